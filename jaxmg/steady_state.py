@@ -1,0 +1,3 @@
+"""placeholder"""
+def solve_islanded(*a, **k):
+    raise NotImplementedError
