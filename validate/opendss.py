@@ -83,26 +83,19 @@ def compare(case: Case, *, x64: bool) -> Comparison:
 
     from jaxmg import powerflow as pf
     from jaxmg.network import build_network
-    from jaxmg.steady_state import solve_islanded  # noqa: F401 (islanded cases)
+    from jaxmg.steady_state import solve_islanded
 
-    network = build_network(case)
-    dtype = jnp.float64 if x64 else jnp.float32
+    network = build_network(case).astype(jnp.float64 if x64 else jnp.float32)
+    dtype = network.branch_from_branch.dtype
     if case.islanded:
         steady = solve_islanded(case, network)
-        inputs = steady.inputs
-        solution = steady.solution
-        emf = np.asarray(steady.inputs.source[0] + 1j * steady.inputs.source[1], dtype=np.complex128)[0::3]
-        network_dtype = network.astype(dtype)
-        inputs = jax.tree_util.tree_map(lambda x: x.astype(dtype), inputs)
-        solution = jax.jit(pf.solve)(network_dtype, inputs)
-        v = pf.node_voltages(network_dtype, inputs, solution)
-        commands = export_dss(case, gfm_emf=emf)
+        inputs = jax.tree_util.tree_map(lambda x: x.astype(dtype), steady.inputs)
+        commands = export_dss(case, gfm_emf=steady.emf_magnitude * np.exp(1j * steady.emf_angle_rad))
     else:
-        network_dtype = network.astype(dtype)
-        inputs = pf.nominal_inputs(network_dtype)
-        solution = jax.jit(pf.solve)(network_dtype, inputs)
-        v = pf.node_voltages(network_dtype, inputs, solution)
+        inputs = pf.nominal_inputs(network)
         commands = export_dss(case)
+    solution = jax.jit(pf.solve)(network, inputs)
+    v = pf.node_voltages(network, inputs, solution)
     if not bool(solution.converged):
         raise RuntimeError(f"JAX power flow did not converge (residual {float(solution.residual):.3g})")
     v = np.asarray(v[0], np.float64) + 1j * np.asarray(v[1], np.float64)
@@ -129,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         description="Export a network_data case to OpenDSS, solve it with dss-python, and compare every "
         "node-phase voltage with the JAX power flow.",
     )
-    parser.add_argument("--case", default="ieee123", help="case folder under network_data/ (default: ieee123)")
+    parser.add_argument(
+        "--case", default="ieee123", help="case folder under network_data/ (default: ieee123)"
+    )
     parser.add_argument("--x64", action="store_true", help="solve the JAX side in float64 (default float32)")
     parser.add_argument("--worst", type=int, default=5, help="list the N node-phases that differ most")
     parser.add_argument("--dss-out", type=Path, help="also write the exported DSS model to this file")
@@ -142,16 +137,22 @@ def main(argv: list[str] | None = None) -> int:
         args.dss_out.write_text(export_dss(case))
     result = compare(case, x64=args.x64)
     s = result.summary()
-    print(f"case {result.case}, JAX {result.dtype} ({result.jax_iterations} iterations) vs OpenDSS "
-          f"({result.dss_iterations} iterations), {s['node_phases']} node-phases")
+    print(
+        f"case {result.case}, JAX {result.dtype} ({result.jax_iterations} iterations) vs OpenDSS "
+        f"({result.dss_iterations} iterations), {s['node_phases']} node-phases"
+    )
     print(f"max |dV|  {s['max_abs_dv_pu']:.3e} pu")
     print(f"mean |dV| {s['mean_abs_dv_pu']:.3e} pu")
-    print(f"max phasor error {s['max_phasor_error_pu']:.3e} pu, max angle error {s['max_angle_error_deg']:.3e} deg")
+    print(
+        f"max phasor error {s['max_phasor_error_pu']:.3e} pu, max angle error {s['max_angle_error_deg']:.3e} deg"
+    )
     order = np.argsort(-result.magnitude_error)[: args.worst]
     for k in order:
         node, phase = result.node_phases[k]
-        print(f"  {node:>5} {phase}  jax {abs(result.v_jax[k]):.7f}  opendss {abs(result.v_dss[k]):.7f}  "
-              f"|dV| {result.magnitude_error[k]:.2e}")
+        print(
+            f"  {node:>5} {phase}  jax {abs(result.v_jax[k]):.7f}  opendss {abs(result.v_dss[k]):.7f}  "
+            f"|dV| {result.magnitude_error[k]:.2e}"
+        )
     return 0
 
 
