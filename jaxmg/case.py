@@ -123,9 +123,7 @@ def _get(table: dict[str, Any], key: str, path: Path, section: str) -> Any:
     return table[key]
 
 
-def _toml_number(
-    table: dict[str, Any], key: str, path: Path, section: str, *, positive: bool = False
-) -> float:
+def _toml_number(table: dict[str, Any], key: str, path: Path, section: str, *, positive: bool = False) -> float:
     value = _get(table, key, path, section)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise DataError(path, None, f"{section}.{key}", value, "must be a number")
@@ -194,9 +192,7 @@ def load_case(name_or_path: str | Path) -> Case:
     if (folder / "inverters.csv").exists():
         inverters = _read_inverters(folder, names)
     if source is None and not any(inv.kind == "gfm" for inv in inverters):
-        raise DataError(
-            path, None, "source", None, "an islanded case (no [source]) needs grid-forming inverters"
-        )
+        raise DataError(path, None, "source", None, "an islanded case (no [source]) needs grid-forming inverters")
 
     return Case(
         name=str(meta.get("name", folder.name)),
@@ -297,13 +293,9 @@ def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inve
         )
         if number not in own:
             missing = gfm_path if r["kind"] == "gfm" else gfl_path
-            raise DataError(
-                missing, None, "inverter", number, f"{r['kind']} inverter {number} has no row here"
-            )
+            raise DataError(missing, None, "inverter", number, f"{r['kind']} inverter {number} has no row here")
         if number in other:
-            raise DataError(
-                other_path, other[number][0], "inverter", number, f"inverter {number} is a {r['kind']}"
-            )
+            raise DataError(other_path, other[number][0], "inverter", number, f"inverter {number} is a {r['kind']}")
         params = {k: v for k, v in own[number][1].items() if k != "inverter"}
         if r["kind"] == "gfm":
             gfm = GridFormingControls(**params)

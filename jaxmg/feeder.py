@@ -37,6 +37,7 @@ class LineSegment:
     node_b: str
     length_ft: float
     config: str
+    note: str
     row: int
 
 
@@ -204,9 +205,7 @@ def _read_configurations(folder: Path) -> dict[str, LineConfiguration]:
         for p in phases:
             k = PHASES.index(p)
             if z[config][k][k] == 0:
-                raise DataError(
-                    impedance_path, None, "phase_i", p, f"configuration {config} lacks its {p}-{p} entry"
-                )
+                raise DataError(impedance_path, None, "phase_i", p, f"configuration {config} lacks its {p}-{p} entry")
         configurations[config] = LineConfiguration(
             config=config,
             construction=construction_of[config],
@@ -278,7 +277,7 @@ def load_feeder(folder: str | Path) -> Feeder:
             raise DataError(line_path, row, "config", r["config"], "not in line_configurations.csv")
         if r["node_a"] == r["node_b"]:
             raise DataError(line_path, row, "node_b", r["node_b"], "a line must join two different nodes")
-        lines.append(LineSegment(r["node_a"], r["node_b"], r["length_ft"], r["config"], row))
+        lines.append(LineSegment(r["node_a"], r["node_b"], r["length_ft"], r["config"], r["note"], row))
     _reject_duplicate_segments(line_path, [(seg.node_a, seg.node_b, seg.row) for seg in lines])
 
     switch_path = folder / "switches.csv"
@@ -317,9 +316,7 @@ def load_feeder(folder: str | Path) -> Feeder:
     for seg in lines:
         for node in (seg.node_a, seg.node_b):
             node_phases.setdefault(node, set()).update(configurations[seg.config].phases)
-    three_phase_ends = [(s.node_a, s.node_b) for s in switches] + [
-        (t.node_high, t.node_low) for t in transformers
-    ]
+    three_phase_ends = [(s.node_a, s.node_b) for s in switches] + [(t.node_high, t.node_low) for t in transformers]
     for ends in three_phase_ends:
         for node in ends:
             node_phases.setdefault(node, set()).update(PHASES)
@@ -365,7 +362,7 @@ def load_feeder(folder: str | Path) -> Feeder:
         },
     ):
         cap = Capacitor(r["node"], (r["kvar_a"], r["kvar_b"], r["kvar_c"]), row)
-        needed = {(p, f"kvar_{p.lower()}") for p, q in zip(PHASES, cap.kvar, strict=True) if q > 0}
+        needed = {(p, f"kvar_{p.lower()}", q) for p, q in zip(PHASES, cap.kvar, strict=True) if q > 0}
         _check_node_carries(capacitor_path, row, cap.node, node_phases, needed)
         capacitors.append(cap)
     _reject_duplicate_nodes(capacitor_path, [(c.node, c.row) for c in capacitors])
@@ -382,30 +379,28 @@ def load_feeder(folder: str | Path) -> Feeder:
     )
 
 
-def _load_phases(load: SpotLoad) -> set[tuple[str, str]]:
-    """(parse_phase, field) pairs a load needs: its own phase (wye) or both phases of its pair (delta)."""
+def _load_phases(load: SpotLoad) -> set[tuple[str, str, float]]:
+    """(phase, field, value) a load needs: its own phase (wye) or both phases of its pair (delta)."""
     needed = set()
     for k in range(3):
         if load.kw[k] == 0 and load.kvar[k] == 0:
             continue
-        field = f"kw_{k + 1}" if load.kw[k] else f"kvar_{k + 1}"
-        if load.connection == "wye":
-            needed.add((PHASES[k], field))
-        else:
-            needed.update({(PHASES[k], field), (PHASES[(k + 1) % 3], field)})
+        field, value = (f"kw_{k + 1}", load.kw[k]) if load.kw[k] else (f"kvar_{k + 1}", load.kvar[k])
+        needed.add((PHASES[k], field, value))
+        if load.connection == "delta":
+            needed.add((PHASES[(k + 1) % 3], field, value))
     return needed
 
 
 def _check_node_carries(
-    path: Path, row: int, node: str, node_phases: dict[str, set[str]], needed: set[tuple[str, str]]
+    path: Path, row: int, node: str, node_phases: dict[str, set[str]], needed: set[tuple[str, str, float]]
 ) -> None:
     if node not in node_phases:
         raise DataError(path, row, "node", node, "no line, switch or transformer reaches this node")
-    for phase, field in sorted(needed):
+    for phase, field, value in sorted(needed):
         if phase not in node_phases[node]:
-            raise DataError(
-                path, row, field, phase, f"node {node} has phases {''.join(sorted(node_phases[node]))} only"
-            )
+            have = "".join(sorted(node_phases[node]))
+            raise DataError(path, row, field, value, f"needs phase {phase}, but node {node} has phases {have} only")
 
 
 def _reject_duplicate_segments(path: Path, segments: list[tuple[str, str, int]]) -> None:

@@ -186,15 +186,11 @@ def _tap_ratios(case: Case, regulator_id: str, phases: str) -> dict[str, float]:
     taps = case.regulator_taps.get(regulator_id)
     path = case.folder / "case.toml"
     if taps is None:
-        raise DataError(
-            path, None, f"regulator_taps.{regulator_id}", None, "regulator is in service: taps needed"
-        )
+        raise DataError(path, None, f"regulator_taps.{regulator_id}", None, "regulator is in service: taps needed")
     ratios = {}
     for phase in phases:
         if phase not in taps:
-            raise DataError(
-                path, None, f"regulator_taps.{regulator_id}.{phase}", None, "missing tap for phase"
-            )
+            raise DataError(path, None, f"regulator_taps.{regulator_id}.{phase}", None, "missing tap for phase")
         ratios[phase] = 1.0 + TAP_STEP_PU * taps[phase]
     return ratios
 
@@ -259,9 +255,7 @@ def _elements(case: Case) -> tuple[list[Line], list[Link], list[Transformer]]:
 
     for key, switch in switches.items():
         if key not in gating and case.switch_states[switch.key] == "closed":
-            links.append(
-                Link(f"switch {switch.key}", switch.node_a, switch.node_b, {})
-            )  # phases filled in below
+            links.append(Link(f"switch {switch.key}", switch.node_a, switch.node_b, {}))  # phases filled in below
 
     lines = []
     for seg in feeder.lines:
@@ -304,7 +298,8 @@ def _node_phases(case: Case, lines: list[Line], links: list[Link], transformers)
 
 
 def _energized(case: Case, lines, links, transformers, source_nodes: set[str], node_phases) -> set[str]:
-    adjacency: dict[str, set[str]] = {node: set() for node in node_phases}
+    loaded = {ld.node for ld in case.feeder.loads} | {c.node for c in case.feeder.capacitors}
+    adjacency: dict[str, set[str]] = {node: set() for node in set(node_phases) | loaded}
     for a, b in (
         [(ln.node_a, ln.node_b) for ln in lines]
         + [(lk.parent, lk.child) for lk in links]
@@ -314,7 +309,6 @@ def _energized(case: Case, lines, links, transformers, source_nodes: set[str], n
         adjacency[b].add(a)
     seen: set[str] = set()
     energized: set[str] = set()
-    loaded = {ld.node for ld in case.feeder.loads} | {c.node for c in case.feeder.capacitors}
     for start in sorted(adjacency):
         if start in seen:
             continue
@@ -424,9 +418,7 @@ def _microgrids(case: Case, lines, links, transformers, energized: set[str]) -> 
                     queue.append(there)
     orphans = sorted(energized - set(membership))
     if orphans:
-        raise DataError(
-            path, None, "microgrids.tie_switches", list(case.tie_switches), f"nodes {orphans[:5]} in no MG"
-        )
+        raise DataError(path, None, "microgrids.tie_switches", list(case.tie_switches), f"nodes {orphans[:5]} in no MG")
     for inv in case.inverters:
         if membership[inv.node] != inv.microgrid:
             raise DataError(
@@ -456,7 +448,10 @@ def _energized_elements(case: Case):
         if node_phases.get(inv.node) != "ABC":
             raise DataError(inverter_path, None, "node", inv.node, "inverters need a three-phase node")
     source_nodes = {case.source.node} if case.source else {inv.node for inv in case.gfms}
-    if case.source and case.source.node not in node_phases:
+    feeder = case.feeder
+    feeder_nodes = set(node_phases) | {n for s in feeder.switches for n in (s.node_a, s.node_b)}
+    feeder_nodes |= {n for r in feeder.regulators for n in (r.node_a, r.node_b)}
+    if case.source and case.source.node not in feeder_nodes:
         raise DataError(case.folder / "case.toml", None, "source.node", case.source.node, "not a feeder node")
     energized = _energized(case, lines, links, transformers, source_nodes, node_phases)
     lines = [ln for ln in lines if ln.node_a in energized]
@@ -607,9 +602,7 @@ def build_network(case: Case) -> Network:
         branch_v_nominal=jnp.asarray([b.v_nominal for b in branches], f32),
         nominal_source=jnp.asarray(split(nominal_source), f32),
         nominal_gfl_power=jnp.asarray(
-            split(
-                np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)
-            ),
+            split(np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)),
             f32,
         ),
         info=info,

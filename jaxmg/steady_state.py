@@ -87,9 +87,7 @@ class IslandedSteadyState:
     mismatch: float
 
 
-def solve_islanded(
-    case: Case, network: Network, *, tol: float = 1e-10, max_newton: int = 30
-) -> IslandedSteadyState:
+def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newton: int = 30) -> IslandedSteadyState:
     """Droop steady state of an islanded ``case`` (float64 inside; results as float64 NumPy/JAX arrays)."""
     if not case.islanded:
         raise ValueError(f"case {case.name} has a stiff source: it has no droop steady state")

@@ -59,7 +59,7 @@ def parse_positive_int(value: str) -> int:
 
 def parse_phase(value: str) -> str:
     value = value.strip().upper()
-    if value not in PHASES:
+    if value not in tuple(PHASES):
         raise ValueError("must be one of A, B, C")
     return value
 
@@ -68,7 +68,7 @@ def parse_phasing(value: str) -> str:
     """Conductor phasing such as 'C A B N': returns the phases present, in A-B-C order."""
     letters = value.split()
     phases = [p for p in letters if p != "N"]
-    if not phases or any(p not in PHASES for p in phases) or len(set(phases)) != len(phases):
+    if not phases or any(p not in tuple(PHASES) for p in phases) or len(set(phases)) != len(phases):
         raise ValueError("must list distinct phases A/B/C, optionally with N")
     return "".join(sorted(phases))
 

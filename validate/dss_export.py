@@ -61,9 +61,7 @@ def export_dss(
         if gfm_emf is None or len(gfm_emf) != len(case.gfms):
             raise ValueError(f"an islanded case needs one EMF per GFM ({len(case.gfms)})")
         for k, (inv, emf) in enumerate(zip(case.gfms, gfm_emf, strict=True)):
-            z_ohm = (
-                complex(inv.gfm.r_filter_pu, inv.gfm.x_filter_pu) * base.kv_ll**2 * 1000.0 / inv.rating_kva
-            )
+            z_ohm = complex(inv.gfm.r_filter_pu, inv.gfm.x_filter_pu) * base.kv_ll**2 * 1000.0 / inv.rating_kva
             keyword = f"New Circuit.{case.name}" if k == 0 else f"New Vsource.gfm{inv.number}"
             out.append(
                 f"{keyword} bus1={inv.node} basekv={base.kv_ll:g} pu={abs(emf):.12g} "
@@ -135,9 +133,7 @@ def export_dss(
                 f"kvar={kvar:.12g} model={LOAD_MODEL[load.kind]} vminpu={vmin} vmaxpu={vmax}"
             )
     gfls = case.gfls
-    powers = (
-        [complex(g.p_set_kw, g.q_set_kvar) for g in gfls] if gfl_power_kva is None else list(gfl_power_kva)
-    )
+    powers = [complex(g.p_set_kw, g.q_set_kvar) for g in gfls] if gfl_power_kva is None else list(gfl_power_kva)
     for inv, power in zip(gfls, powers, strict=True):
         for k, _ in enumerate(PHASES):
             out.append(

@@ -78,7 +78,12 @@ def compare(case: Case, *, x64: bool) -> Comparison:
     """Solve ``case`` in JAX and in OpenDSS and line up every node-phase voltage."""
     import jax
 
-    jax.config.update("jax_enable_x64", x64)
+    with jax.enable_x64(x64):
+        return _compare(case, x64=x64)
+
+
+def _compare(case: Case, *, x64: bool) -> Comparison:
+    import jax
     import jax.numpy as jnp
 
     from jaxmg import powerflow as pf
@@ -122,9 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         description="Export a network_data case to OpenDSS, solve it with dss-python, and compare every "
         "node-phase voltage with the JAX power flow.",
     )
-    parser.add_argument(
-        "--case", default="ieee123", help="case folder under network_data/ (default: ieee123)"
-    )
+    parser.add_argument("--case", default="ieee123", help="case folder under network_data/ (default: ieee123)")
     parser.add_argument("--x64", action="store_true", help="solve the JAX side in float64 (default float32)")
     parser.add_argument("--worst", type=int, default=5, help="list the N node-phases that differ most")
     parser.add_argument("--dss-out", type=Path, help="also write the exported DSS model to this file")
@@ -143,9 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"max |dV|  {s['max_abs_dv_pu']:.3e} pu")
     print(f"mean |dV| {s['mean_abs_dv_pu']:.3e} pu")
-    print(
-        f"max phasor error {s['max_phasor_error_pu']:.3e} pu, max angle error {s['max_angle_error_deg']:.3e} deg"
-    )
+    print(f"max phasor error {s['max_phasor_error_pu']:.3e} pu, max angle error {s['max_angle_error_deg']:.3e} deg")
     order = np.argsort(-result.magnitude_error)[: args.worst]
     for k in order:
         node, phase = result.node_phases[k]

@@ -74,9 +74,7 @@ def branch_injection(network: Network, inputs: PowerFlowInputs, branch_voltage: 
     magnitude_sq = u_re**2 + u_im**2
     magnitude = jnp.sqrt(magnitude_sq)
     # conj(S) * U / |U|^2 is the constant-power current; conj(S) * U / (|U| V_nom) the constant-current one.
-    scale = jnp.where(
-        network.branch_is_current > 0, 1.0 / (magnitude * network.branch_v_nominal), 1.0 / magnitude_sq
-    )
+    scale = jnp.where(network.branch_is_current > 0, 1.0 / (magnitude * network.branch_v_nominal), 1.0 / magnitude_sq)
     conj_s_times_u_re = s[0] * u_re + s[1] * u_im
     conj_s_times_u_im = s[0] * u_im - s[1] * u_re
     return -jnp.stack([conj_s_times_u_re, conj_s_times_u_im]) * scale

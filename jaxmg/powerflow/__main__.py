@@ -29,12 +29,8 @@ def main(argv: list[str] | None = None) -> int:
             "stays a clean CSV."
         ),
     )
-    parser.add_argument(
-        "--case", default="ieee123", help="case folder under network_data/ (ieee123, ieee123_3mg)"
-    )
-    parser.add_argument(
-        "--format", choices=("csv", "table"), default="table", help="node-phase output format"
-    )
+    parser.add_argument("--case", default="ieee123", help="case folder under network_data/ (ieee123, ieee123_3mg)")
+    parser.add_argument("--format", choices=("csv", "table"), default="table", help="node-phase output format")
     parser.add_argument("--x64", action="store_true", help="solve in float64 (default float32)")
     args = parser.parse_args(argv)
 
@@ -104,8 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"  |V| {magnitudes.min():.4f} .. {magnitudes.max():.4f} pu", file=report)
     print(
-        f"  load        {summary.load_kva.real:9.1f} kW {summary.load_kva.imag:9.1f} kvar "
-        f"(scale {case.load_scale:g})",
+        f"  load        {summary.load_kva.real:9.1f} kW {summary.load_kva.imag:9.1f} kvar (scale {case.load_scale:g})",
         file=report,
     )
     print(f"  capacitors  {'':9} {'':2} {summary.capacitor_kvar:9.1f} kvar", file=report)

@@ -51,9 +51,7 @@ def capacitor_kvar(case: Case, info: NetworkInfo, v: np.ndarray) -> float:
     for cap in case.feeder.capacitors:
         if cap.node in energized:
             total += sum(
-                q * abs(_voltage(v, info, cap.node, p)) ** 2
-                for p, q in zip(PHASES, cap.kvar, strict=True)
-                if q
+                q * abs(_voltage(v, info, cap.node, p)) ** 2 for p, q in zip(PHASES, cap.kvar, strict=True) if q
             )
     return total
 

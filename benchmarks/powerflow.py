@@ -1,0 +1,114 @@
+"""Power-flow throughput: JAX (float32, batch 1 and 256) against OpenDSS on the same case, in one run.
+
+    python -m benchmarks.powerflow [--case ieee123] [--batch 256] [--seconds 3]
+
+A *solve* is one converged power flow of the whole feeder from its no-load voltages (cold start), each
+batch member at its own load level (uniform 0.9-1.1 of the case). OpenDSS (dss-python, one core) solves the
+exported model of the same case, changing its load multiplier before every solve, at its default
+tolerance (1e-4) and at 1e-6 (closer to the JAX float32 tolerance of 2e-6). Run it alone on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+
+def _rate(fn, seconds: float) -> tuple[float, int]:
+    """Calls per second of ``fn`` over at least ``seconds`` (after one warm-up call)."""
+    fn()
+    calls, start = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - start) < seconds or calls < 3:
+        fn()
+        calls += 1
+    return calls / elapsed, calls
+
+
+def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, tuple[float, float]]:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmg import powerflow as pf
+    from jaxmg.case import load_case
+    from jaxmg.network import build_network
+    from jaxmg.steady_state import solve_islanded
+
+    case = load_case(case_name)
+    network = build_network(case)
+    if case.islanded:
+        base = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), solve_islanded(case, network).inputs)
+    else:
+        base = pf.nominal_inputs(network)
+    solve_batch = jax.jit(jax.vmap(pf.solve, in_axes=(None, 0)))
+    rates = {}
+    for batch in batches:
+        scales = jnp.asarray(np.random.default_rng(0).uniform(0.9, 1.1, batch), jnp.float32)
+        inputs = jax.vmap(lambda s: base.replace(load_scale=s))(scales)
+        solutions = jax.block_until_ready(solve_batch(network, inputs))
+        assert bool(jnp.all(solutions.converged)), "benchmark batch did not converge"
+        calls_per_s, _ = _rate(lambda inputs=inputs: jax.block_until_ready(solve_batch(network, inputs)), seconds)
+        rates[batch] = (calls_per_s * batch, float(jnp.mean(solutions.iterations)))
+    return rates
+
+
+def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
+    from dss import DSS
+
+    from jaxmg.case import load_case
+    from validate.dss_export import export_dss
+
+    case = load_case(case_name)
+    if case.islanded:
+        raise SystemExit("the OpenDSS benchmark runs on the grid-connected case (islanded EMFs come from JAX)")
+    for line in export_dss(case).splitlines():
+        DSS.Text.Command = line
+    DSS.Text.Command = f"Set Tolerance={tolerance:g}"
+    rng = np.random.default_rng(0)
+    circuit = DSS.ActiveCircuit
+
+    def solve_once():
+        circuit.Solution.LoadMult = rng.uniform(0.9, 1.1)
+        circuit.Solution.Solve()
+        if not circuit.Solution.Converged:
+            raise RuntimeError("OpenDSS did not converge")
+
+    rate, _ = _rate(solve_once, seconds)
+    return rate
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.powerflow",
+        description="Batched JAX power-flow solves per second vs OpenDSS solves per second, same case, same run.",
+    )
+    parser.add_argument("--case", default="ieee123", help="grid-connected case to time (default ieee123)")
+    parser.add_argument("--batch", type=int, default=256, help="large batch size (default 256)")
+    parser.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
+    args = parser.parse_args(argv)
+
+    import jax
+
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
+        f"on {jax.devices()[0].platform}"
+    )
+    dss_default = opendss_rate(args.case, 1e-4, args.seconds)
+    dss_tight = opendss_rate(args.case, 1e-6, args.seconds)
+    rates = jax_rates(args.case, [1, args.batch], args.seconds)
+    print(f"case {args.case}")
+    print(f"{'engine':<40} {'solves/s':>12} {'vs OpenDSS 1e-4':>16} {'mean iters':>11}")
+    print(f"{'OpenDSS (dss-python), tol 1e-4':<40} {dss_default:12.0f} {1.0:16.2f} {'':>11}")
+    print(f"{'OpenDSS (dss-python), tol 1e-6':<40} {dss_tight:12.0f} {dss_tight / dss_default:16.2f} {'':>11}")
+    for batch, (rate, iterations) in rates.items():
+        label = f"JAX float32, batch {batch}, tol 2e-6"
+        print(f"{label:<40} {rate:12.0f} {rate / dss_default:16.2f} {iterations:11.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,35 @@
+"""Shared fixtures: cases and networks are built once per test session (they are immutable)."""
+
+from __future__ import annotations
+
+import pytest
+
+from jaxmg.case import load_case
+from jaxmg.network import build_network
+
+
+@pytest.fixture(scope="session")
+def standard_case():
+    return load_case("ieee123")
+
+
+@pytest.fixture(scope="session")
+def islanded_case():
+    return load_case("ieee123_3mg")
+
+
+@pytest.fixture(scope="session")
+def standard_network(standard_case):
+    return build_network(standard_case)
+
+
+@pytest.fixture(scope="session")
+def islanded_network(islanded_case):
+    return build_network(islanded_case)
+
+
+@pytest.fixture(scope="session")
+def islanded_steady(islanded_case, islanded_network):
+    from jaxmg.steady_state import solve_islanded
+
+    return solve_islanded(islanded_case, islanded_network)

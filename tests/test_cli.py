@@ -1,0 +1,52 @@
+"""The command-line entry points: help, output format, error reporting."""
+
+from __future__ import annotations
+
+import csv
+import io
+import subprocess
+import sys
+
+import pytest
+
+from jaxmg.powerflow.__main__ import main as powerflow_main
+
+
+@pytest.mark.parametrize("module", ["jaxmg.powerflow", "validate.opendss", "benchmarks.powerflow"])
+def test_help(module):
+    done = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0
+    assert "usage:" in done.stdout and "--" in done.stdout
+
+
+def test_powerflow_csv_has_one_row_per_node_phase(capsys, standard_network):
+    assert powerflow_main(["--case", "ieee123", "--format", "csv"]) == 0
+    captured = capsys.readouterr()
+    rows = list(csv.DictReader(io.StringIO(captured.out)))
+    assert len(rows) == len(standard_network.info.node_phases)
+    assert list(rows[0]) == ["node", "phase", "v_mag_pu", "v_angle_deg"]
+    by_key = {(r["node"], r["phase"]): float(r["v_mag_pu"]) for r in rows}
+    assert by_key[("150", "A")] == pytest.approx(1.0)
+    assert by_key[("149", "A")] == pytest.approx(1 + 7 * 0.00625, abs=1e-6)  # RG1 at tap 7
+    assert "losses" in captured.err and "iterations" in captured.err
+
+
+def test_powerflow_islanded_table_reports_inverters(capsys):
+    assert powerflow_main(["--case", "ieee123_3mg"]) == 0
+    out = capsys.readouterr().out
+    assert "droop steady state" in out
+    rows = [line.split() for line in out.splitlines() if line.split()[1:2] in (["GFM"], ["GFL"])]
+    assert [r[1] for r in rows] == ["GFM"] * 3 + ["GFL"] * 6
+
+
+def test_powerflow_reports_bad_case(capsys):
+    assert powerflow_main(["--case", "no_such_case"]) == 2
+    assert "no such case" in capsys.readouterr().err
+
+
+def test_opendss_cli_prints_the_comparison(capsys):
+    from validate.opendss import main
+
+    assert main(["--case", "ieee123"]) == 0
+    out = capsys.readouterr().out
+    assert "max |dV|" in out and "mean |dV|" in out
