@@ -213,36 +213,16 @@ def _elements(case: Case) -> tuple[list[Line], list[Link], list[Transformer]]:
         key = _segment_key(reg.node_a, reg.node_b)
         far = reg.node_b if reg.location == reg.node_a else reg.node_a
         if key in lines_by_segment:
-            internal = f"{reg.location}r"
-            links.append(
-                Link(
-                    f"regulator {reg.regulator}",
-                    reg.location,
-                    internal,
-                    _tap_ratios(case, reg.regulator, reg.phases),
-                )
-            )
-            rewired[key] = (internal, far)
-        elif key in switches:
-            gating.add(key)
-            if case.switch_states[switches[key].key] == "closed":
-                links.append(
-                    Link(
-                        f"regulator {reg.regulator}",
-                        reg.location,
-                        far,
-                        _tap_ratios(case, reg.regulator, reg.phases),
-                    )
-                )
+            rewired[key] = (f"{reg.location}r", far)
+            output = f"{reg.location}r"
         else:
-            links.append(
-                Link(
-                    f"regulator {reg.regulator}",
-                    reg.location,
-                    far,
-                    _tap_ratios(case, reg.regulator, reg.phases),
-                )
-            )
+            output = far
+            if key in switches:
+                gating.add(key)
+                if case.switch_states[switches[key].key] == "open":
+                    continue
+        ratios = _tap_ratios(case, reg.regulator, reg.phases)
+        links.append(Link(f"regulator {reg.regulator}", reg.location, output, ratios))
 
     transformers = []
     for xfm in feeder.transformers:
