@@ -136,3 +136,17 @@ def test_gradients_match_finite_differences(standard_network, islanded_network, 
         grad = jax.grad(deviation)(p0)
         assert float(grad) == pytest.approx(float(_finite_difference(deviation, p0, 1e-6)), rel=1e-5)
         assert float(grad) > 0  # more local generation raises the voltage at 76
+
+
+def test_vmap_over_emfs_and_gfl_set_points(islanded_network, islanded_steady):
+    """Batches of device set-points: a higher GFM EMF or more GFL reactive power raises voltages."""
+    base = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), islanded_steady.inputs)
+    emf_gain = jnp.array([0.99, 1.0, 1.01], jnp.float32)
+    q_extra = jnp.array([0.0, 0.02, 0.04], jnp.float32)  # per unit of the 1000 kVA base, every GFL
+    batch = jax.vmap(lambda a, q: base.replace(source=base.source * a, gfl_power=base.gfl_power.at[1].add(q)))(
+        emf_gain, q_extra
+    )
+    solutions = jax.jit(jax.vmap(pf.solve, in_axes=(None, 0)))(islanded_network, batch)
+    assert bool(jnp.all(solutions.converged))
+    v = jax.vmap(lambda i, s: pf.magnitude(pf.node_voltages(islanded_network, i, s)))(batch, solutions)
+    assert bool(jnp.all(v[1] > v[0])) and bool(jnp.all(v[2] > v[1]))
