@@ -36,14 +36,11 @@ def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, t
     from jaxmg import powerflow as pf
     from jaxmg.case import load_case
     from jaxmg.network import build_network
-    from jaxmg.steady_state import solve_islanded
+    from jaxmg.steady_state import operating_inputs
 
     case = load_case(case_name)
     network = build_network(case)
-    if case.islanded:
-        base = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), solve_islanded(case, network).inputs)
-    else:
-        base = pf.nominal_inputs(network)
+    base = operating_inputs(case, network)
     solve_batch = jax.jit(jax.vmap(pf.solve, in_axes=(None, 0)))
     rates = {}
     for batch in batches:

@@ -139,6 +139,11 @@ def split(vector: np.ndarray) -> np.ndarray:
     return np.stack([vector.real, vector.imag])
 
 
+def unsplit(vector: np.ndarray | jax.Array) -> np.ndarray:
+    """Real ``(2, ...)`` (JAX or NumPy) to complex128 NumPy ``(...)``."""
+    return np.asarray(vector[0], np.float64) + 1j * np.asarray(vector[1], np.float64)
+
+
 def balanced(magnitude: float, angle_rad: float = 0.0) -> np.ndarray:
     """Balanced positive-sequence phasors A, B, C."""
     shifts = np.array([0.0, -2.0 * np.pi / 3.0, 2.0 * np.pi / 3.0])
@@ -537,20 +542,17 @@ def build_network(case: Case) -> Network:
         y_full = y_full + terminal @ np.diag(y_filter) @ terminal.T
 
     z = np.linalg.inv(t_other.T @ y_full @ t_other)
-    if case.source:
-        y_os = t_other.T @ y_full @ t_slack
-        node_from_source = t_other @ z @ (-y_os) + t_slack
-    else:
-        node_from_source = t_other @ z @ (t_other.T @ terminal @ np.diag(y_filter))
     node_from_branch = t_other @ z @ (incidence @ t_other).T
     if case.source:
-        y_ss = t_slack.T @ y_full @ t_slack
+        y_os = t_other.T @ y_full @ t_slack
         y_so = t_slack.T @ y_full @ t_other
-        current_from_source = y_so @ z @ (-y_os) + y_ss
+        node_from_source = t_other @ z @ (-y_os) + t_slack
+        current_from_source = y_so @ z @ (-y_os) + t_slack.T @ y_full @ t_slack
         current_from_branch = y_so @ z @ (incidence @ t_other).T - (incidence @ t_slack).T
     else:
-        rows = [index[(s.node, s.phase)] for s in sources]
         y_f = np.diag(y_filter)
+        node_from_source = t_other @ z @ (t_other.T @ terminal @ y_f)
+        rows = [index[(s.node, s.phase)] for s in sources]
         current_from_source = y_f @ (np.eye(len(sources)) - node_from_source[rows])
         current_from_branch = -y_f @ node_from_branch[rows]
 

@@ -138,3 +138,11 @@ def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newt
             newton_iterations=iteration,
             mismatch=mismatch,
         )
+
+
+def operating_inputs(case: Case, network: Network) -> pf.PowerFlowInputs:
+    """The case's operating point in ``network``'s dtype: its nominal inputs, or its droop steady state."""
+    if not case.islanded:
+        return pf.nominal_inputs(network)
+    dtype = network.branch_from_branch.dtype
+    return jax.tree_util.tree_map(lambda x: x.astype(dtype), solve_islanded(case, network).inputs)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from jaxmg import powerflow as pf
+from jaxmg.network import unsplit
 from validate.opendss import compare
 
 
@@ -35,9 +36,8 @@ def test_losses_match_opendss(standard_case, standard_network):
         network = standard_network.astype(jnp.float64)
         inputs = pf.nominal_inputs(network)
         solution = pf.solve(network, inputs)
-        to_complex = lambda x: np.asarray(x[0]) + 1j * np.asarray(x[1])  # noqa: E731
-        v = to_complex(pf.node_voltages(network, inputs, solution))
-        current = to_complex(pf.source_currents(network, inputs, solution))
+        v = unsplit(pf.node_voltages(network, inputs, solution))
+        current = unsplit(pf.source_currents(network, inputs, solution))
     summary = summarize(standard_case, network.info, v, current, 0j)
     for line in export_dss(standard_case).splitlines():
         DSS.Text.Command = line

@@ -87,23 +87,18 @@ def _compare(case: Case, *, x64: bool) -> Comparison:
     import jax.numpy as jnp
 
     from jaxmg import powerflow as pf
-    from jaxmg.network import build_network
-    from jaxmg.steady_state import solve_islanded
+    from jaxmg.network import build_network, unsplit
+    from jaxmg.steady_state import operating_inputs
 
     network = build_network(case).astype(jnp.float64 if x64 else jnp.float32)
-    dtype = network.branch_from_branch.dtype
-    if case.islanded:
-        steady = solve_islanded(case, network)
-        inputs = jax.tree_util.tree_map(lambda x: x.astype(dtype), steady.inputs)
-        commands = export_dss(case, gfm_emf=steady.emf_magnitude * np.exp(1j * steady.emf_angle_rad))
-    else:
-        inputs = pf.nominal_inputs(network)
-        commands = export_dss(case)
+    inputs = operating_inputs(case, network)
+    emf = unsplit(inputs.source)[0::3] if case.islanded else None  # phase A of each GFM
+    commands = export_dss(case, gfm_emf=emf)
     solution = jax.jit(pf.solve)(network, inputs)
     v = pf.node_voltages(network, inputs, solution)
     if not bool(solution.converged):
         raise RuntimeError(f"JAX power flow did not converge (residual {float(solution.residual):.3g})")
-    v = np.asarray(v[0], np.float64) + 1j * np.asarray(v[1], np.float64)
+    v = unsplit(v)
     info = network.info
     dss_voltages, dss_iterations = solve_opendss(commands, {k.lower(): b for k, b in info.base_kv.items()})
     missing = [np_ for np_ in info.node_phases if (np_[0].lower(), np_[1]) not in dss_voltages]
@@ -112,7 +107,7 @@ def _compare(case: Case, *, x64: bool) -> Comparison:
     v_dss = np.array([dss_voltages[(n.lower(), p)] for n, p in info.node_phases])
     return Comparison(
         case=case.name,
-        dtype=str(jnp.dtype(dtype)),
+        dtype=str(network.branch_from_branch.dtype),
         node_phases=info.node_phases,
         v_jax=v,
         v_dss=v_dss,

@@ -13,10 +13,6 @@ import time
 import numpy as np
 
 
-def _complex(split: np.ndarray) -> np.ndarray:
-    return np.asarray(split[0], np.float64) + 1j * np.asarray(split[1], np.float64)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m jaxmg.powerflow",
@@ -42,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     from jaxmg import powerflow as pf
     from jaxmg.case import load_case
     from jaxmg.errors import DataError
-    from jaxmg.network import build_network
+    from jaxmg.network import build_network, unsplit
     from jaxmg.powerflow.summary import summarize
     from jaxmg.steady_state import GridFormingTable, gfm_terminal_quantities, solve_islanded
 
@@ -75,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 1
 
-    v = _complex(pf.node_voltages(network, inputs, solution))
+    v = unsplit(pf.node_voltages(network, inputs, solution))
     info = network.info
     out = sys.stdout
     if args.format == "csv":
@@ -88,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{node:>6} {phase:>5} {abs(value):10.5f} {np.degrees(np.angle(value)):10.3f}", file=out)
 
     report = sys.stderr if args.format == "csv" else sys.stdout
-    gfl_kva = complex(np.sum(_complex(inputs.gfl_power))) * case.base.kva
-    summary = summarize(case, info, v, _complex(pf.source_currents(network, inputs, solution)), gfl_kva)
+    gfl_kva = complex(np.sum(unsplit(inputs.gfl_power))) * case.base.kva
+    summary = summarize(case, info, v, unsplit(pf.source_currents(network, inputs, solution)), gfl_kva)
     magnitudes = np.abs(v)
     print(f"\ncase {case.name}: {case.description}", file=report)
     print(
