@@ -282,29 +282,49 @@ def _node_phases(case: Case, lines: list[Line], links: list[Link], transformers)
     return {node: "".join(sorted(p)) for node, p in phases.items()}
 
 
+Graph = dict[object, list[tuple[object, float]]]
+
+
+def _graph(edges: list[tuple[object, object, float]]) -> Graph:
+    """Undirected graph whose edge a->b carries ``ratio`` and b->a its inverse."""
+    graph: Graph = {}
+    for a, b, ratio in edges:
+        graph.setdefault(a, []).append((b, ratio))
+        graph.setdefault(b, []).append((a, 1.0 / ratio))
+    return graph
+
+
+def _flood(graph: Graph, start: object) -> dict[object, float]:
+    """Everything reachable from ``start``, with the product of edge ratios along the way (start: 1)."""
+    reached = {start: 1.0}
+    queue = deque([start])
+    while queue:
+        here = queue.popleft()
+        for there, ratio in graph.get(here, ()):
+            if there not in reached:
+                reached[there] = reached[here] * ratio
+                queue.append(there)
+    return reached
+
+
+def _node_pairs(lines, links, transformers, *, skip: set[frozenset[str]] = frozenset()):
+    """(a, b, 1.0) for every element joining two nodes, except the segments in ``skip``."""
+    pairs = [(ln.node_a, ln.node_b) for ln in lines] + [(lk.parent, lk.child) for lk in links]
+    pairs += [(x.node_high, x.node_low) for x in transformers]
+    return [(a, b, 1.0) for a, b in pairs if _segment_key(a, b) not in skip]
+
+
 def _energized(case: Case, lines, links, transformers, source_nodes: set[str], node_phases) -> set[str]:
+    """Nodes connected to a source; an island that has loads but no source is an error."""
     loaded = {ld.node for ld in case.feeder.loads} | {c.node for c in case.feeder.capacitors}
-    adjacency: dict[str, set[str]] = {node: set() for node in set(node_phases) | loaded}
-    for a, b in (
-        [(ln.node_a, ln.node_b) for ln in lines]
-        + [(lk.parent, lk.child) for lk in links]
-        + [(x.node_high, x.node_low) for x in transformers]
-    ):
-        adjacency[a].add(b)
-        adjacency[b].add(a)
+    graph = _graph(_node_pairs(lines, links, transformers))
     seen: set[str] = set()
     energized: set[str] = set()
-    for start in sorted(adjacency):
+    for start in sorted(set(node_phases) | loaded):
         if start in seen:
             continue
-        island, queue = set(), deque([start])
-        seen.add(start)
-        while queue:
-            node = queue.popleft()
-            island.add(node)
-            for other in adjacency[node] - seen:
-                seen.add(other)
-                queue.append(other)
+        island = set(_flood(graph, start))
+        seen |= island
         if island & source_nodes:
             energized |= island
         elif island & loaded:
@@ -320,53 +340,28 @@ def _energized(case: Case, lines, links, transformers, source_nodes: set[str], n
 
 def _merge_factors(links: list[Link], node_phases: dict[str, str], prefer: set[str]):
     """Map each node-phase to (root node-phase, factor) such that V = factor * V_root."""
-    edges: dict[NodePhase, list[tuple[NodePhase, float]]] = {}
+    edges = []
     for link in links:
         ratios = link.ratios or {p: 1.0 for p in node_phases[link.parent]}
-        for phase, ratio in ratios.items():
-            parent, child = (link.parent, phase), (link.child, phase)
-            edges.setdefault(parent, []).append((child, ratio))
-            edges.setdefault(child, []).append((parent, 1.0 / ratio))
+        edges += [((link.parent, p), (link.child, p), ratio) for p, ratio in ratios.items()]
+    graph = _graph(edges)
     root_of: dict[NodePhase, tuple[NodePhase, float]] = {}
     # Visit preferred (source) nodes first so that they become the roots of their groups.
-    order = sorted(edges, key=lambda np_: (np_[0] not in prefer, np_))
-    for start in order:
-        if start in root_of:
-            continue
-        root_of[start] = (start, 1.0)
-        queue = deque([start])
-        while queue:
-            here = queue.popleft()
-            for there, ratio in edges[here]:
-                if there not in root_of:
-                    root_of[there] = (start, root_of[here][1] * ratio)
-                    queue.append(there)
+    for start in sorted(graph, key=lambda np_: (np_[0] not in prefer, np_)):
+        if start not in root_of:
+            root_of.update({member: (start, factor) for member, factor in _flood(graph, start).items()})
     return root_of
 
 
 def _voltage_bases(case: Case, lines, links, transformers, energized: set[str]) -> dict[str, float]:
     """Line-to-line kV base per node: the case base, stepped at transformers by their nominal ratio."""
-    neighbours: dict[str, list[tuple[str, float]]] = {n: [] for n in energized}
-    for a, b in [(ln.node_a, ln.node_b) for ln in lines] + [(lk.parent, lk.child) for lk in links]:
-        if a in energized:
-            neighbours[a].append((b, 1.0))
-            neighbours[b].append((a, 1.0))
-    for x in transformers:
-        if x.node_high in energized:
-            neighbours[x.node_high].append((x.node_low, x.kv_low / x.kv_high))
-            neighbours[x.node_low].append((x.node_high, x.kv_high / x.kv_low))
+    edges = _node_pairs(lines, links, ())
+    edges += [(x.node_high, x.node_low, x.kv_low / x.kv_high) for x in transformers]
+    graph = _graph(edges)
     bases: dict[str, float] = {}
     for start in sorted(energized):
-        if start in bases:
-            continue
-        bases[start] = case.base.kv_ll
-        queue = deque([start])
-        while queue:
-            here = queue.popleft()
-            for there, ratio in neighbours[here]:
-                if there not in bases:
-                    bases[there] = bases[here] * ratio
-                    queue.append(there)
+        if start not in bases:
+            bases.update({node: case.base.kv_ll * ratio for node, ratio in _flood(graph, start).items()})
     return bases
 
 
@@ -375,13 +370,7 @@ def _microgrids(case: Case, lines, links, transformers, energized: set[str]) -> 
     if not case.tie_switches:
         return {}
     ties = {_segment_key(*t.split("-")) for t in case.tie_switches}
-    adjacency: dict[str, set[str]] = {n: set() for n in energized}
-    pairs = [(ln.node_a, ln.node_b) for ln in lines] + [(x.node_high, x.node_low) for x in transformers]
-    pairs += [(lk.parent, lk.child) for lk in links if _segment_key(lk.parent, lk.child) not in ties]
-    for a, b in pairs:
-        if a in energized:
-            adjacency[a].add(b)
-            adjacency[b].add(a)
+    graph = _graph(_node_pairs(lines, links, transformers, skip=ties))
     membership: dict[str, int] = {}
     path = case.folder / "case.toml"
     for gfm in case.gfms:
@@ -393,14 +382,7 @@ def _microgrids(case: Case, lines, links, transformers, energized: set[str]) -> 
                 list(case.tie_switches),
                 f"GFM {gfm.number} shares a microgrid",
             )
-        queue = deque([gfm.node])
-        membership[gfm.node] = gfm.microgrid
-        while queue:
-            here = queue.popleft()
-            for there in adjacency[here]:
-                if there not in membership:
-                    membership[there] = gfm.microgrid
-                    queue.append(there)
+        membership.update(dict.fromkeys(_flood(graph, gfm.node), gfm.microgrid))
     orphans = sorted(energized - set(membership))
     if orphans:
         raise DataError(path, None, "microgrids.tie_switches", list(case.tie_switches), f"nodes {orphans[:5]} in no MG")
