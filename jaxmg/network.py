@@ -55,14 +55,12 @@ class Branch:
     kind: str
     s_nominal: complex  # consumed power at nominal voltage, per-phase per unit (zero for inverters)
     v_nominal: float  # 1 (wye) or sqrt(3) (delta), per unit
-    owner: str  # "load <node>" or "inverter <n>"
 
 
 @dataclass(frozen=True)
 class SourceTerminal:
-    """One phase of a source: a stiff source phase or the EMF of a grid-forming inverter phase."""
+    """One phase of a source: a stiff source phase, or the EMF of a grid-forming inverter (in case order)."""
 
-    owner: str  # "source <node>" or "inverter <n>"
     node: str
     phase: str
 
@@ -77,13 +75,10 @@ class NetworkInfo:
     node_phase_index: dict[NodePhase, int]
     base_kv: dict[str, float]  # node -> line-to-line voltage base, kV
     branches: tuple[Branch, ...]
-    n_load_branches: int
     sources: tuple[SourceTerminal, ...]
-    gfm_numbers: tuple[int, ...]
     gfl_numbers: tuple[int, ...]
     deenergized_nodes: tuple[str, ...]
     microgrid_of_node: dict[str, int]
-    kva_base: float
 
     def index(self, node: str, phase: str) -> int:
         return self.node_phase_index[(node, phase)]
@@ -471,11 +466,11 @@ def build_network(case: Case) -> Network:
             if load.kind == "Z":
                 _stamp_branch_admittance(y_full, index, load.node, phases, np.conj(s) / v_nominal**2)
             else:
-                branches.append(Branch(load.node, phases, load.kind, s, v_nominal, f"load {load.node}"))
+                branches.append(Branch(load.node, phases, load.kind, s, v_nominal))
     n_load_branches = len(branches)
     for inv in case.gfls:
         for p in PHASES:
-            branches.append(Branch(inv.node, p, "PQ", 0j, 1.0, f"inverter {inv.number}"))
+            branches.append(Branch(inv.node, p, "PQ", 0j, 1.0))
 
     # Merge switch- and regulator-joined node-phases; T maps reduced voltages to full ones.
     root_of = _merge_factors(links, node_phases, source_nodes)
@@ -509,7 +504,7 @@ def build_network(case: Case) -> Network:
 
     sources: list[SourceTerminal] = []
     if case.source:
-        sources = [SourceTerminal(f"source {case.source.node}", case.source.node, p) for p in PHASES]
+        sources = [SourceTerminal(case.source.node, p) for p in PHASES]
         nominal_source = balanced(case.source.v_pu, np.deg2rad(case.source.angle_deg))
     else:
         terminal = np.zeros((n_full, 3 * len(case.gfms)))
@@ -517,7 +512,7 @@ def build_network(case: Case) -> Network:
         for g, inv in enumerate(case.gfms):
             z_filter = complex(inv.gfm.r_filter_pu, inv.gfm.x_filter_pu) * case.base.kva / inv.rating_kva
             for k, p in enumerate(PHASES):
-                sources.append(SourceTerminal(f"inverter {inv.number}", inv.node, p))
+                sources.append(SourceTerminal(inv.node, p))
                 terminal[index[(inv.node, p)], 3 * g + k] = 1.0
                 y_filter[3 * g + k] = 1.0 / z_filter
         nominal_source = np.concatenate([balanced(1.0) for _ in case.gfms])
@@ -545,13 +540,10 @@ def build_network(case: Case) -> Network:
         node_phase_index=index,
         base_kv=bases,
         branches=tuple(branches),
-        n_load_branches=n_load_branches,
         sources=tuple(sources),
-        gfm_numbers=tuple(inv.number for inv in case.gfms),
         gfl_numbers=tuple(inv.number for inv in case.gfls),
         deenergized_nodes=deenergized,
         microgrid_of_node=_microgrids(case, lines, links, transformers, energized),
-        kva_base=case.base.kva,
     )
     f32 = np.float32
     return Network(

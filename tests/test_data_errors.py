@@ -158,3 +158,17 @@ def test_load_behind_an_open_switch_is_an_island_without_source(tmp_path):
 def test_unknown_case_lists_the_known_ones():
     with pytest.raises(DataError, match="ieee123_3mg"):
         load_case("ieee999")
+
+
+def test_a_dead_lateral_without_loads_is_dropped_and_reported(tmp_path, capsys, monkeypatch):
+    from jaxmg.powerflow.__main__ import main
+
+    root = _copy_data(tmp_path)
+    with (root / "ieee123" / "line_segments.csv").open("a") as handle:
+        handle.write("998,999,100,1,a segment joined to nothing\n")
+    network = build_network(load_case(root / "ieee123"))
+    assert network.info.deenergized_nodes == ("998", "999")
+    assert ("998", "A") not in network.info.node_phase_index
+    monkeypatch.setenv("JAXMG_NETWORK_DATA", str(root))
+    assert main(["--case", "ieee123"]) == 0
+    assert "de-energized (no path to a source, no load): 998, 999" in capsys.readouterr().out

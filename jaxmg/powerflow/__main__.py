@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         file=report,
     )
     print(f"  |V| {magnitudes.min():.4f} .. {magnitudes.max():.4f} pu", file=report)
+    if info.deenergized_nodes:
+        print(f"  de-energized (no path to a source, no load): {', '.join(info.deenergized_nodes)}", file=report)
     print(
         f"  load        {summary.load_kva.real:9.1f} kW {summary.load_kva.imag:9.1f} kvar (scale {case.load_scale:g})",
         file=report,
