@@ -101,12 +101,14 @@ def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newt
             angle = jnp.concatenate([jnp.zeros(1, x.dtype), x[n : 2 * n - 1]])
             return base_inputs.replace(source=emf_phasors(x[:n], angle))
 
-        def residual(x):
+        def state(x):
             inputs = inputs_of(x)
             solution = pf.solve(net, inputs)
-            p, q, v = gfm_terminal_quantities(net, table, inputs, solution)
-            frequency = x[2 * n - 1]
-            r_p = (frequency - 1.0) + table.m_p * (p - table.p_set)
+            return (inputs, solution, *gfm_terminal_quantities(net, table, inputs, solution))
+
+        def residual(x):
+            _, solution, p, q, v = state(x)
+            r_p = (x[2 * n - 1] - 1.0) + table.m_p * (p - table.p_set)
             r_v = v - (table.v_set - table.m_q * (q - table.q_set))
             return jnp.concatenate([r_p, r_v]), solution.converged
 
@@ -122,9 +124,7 @@ def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newt
             x = x - jnp.linalg.solve(jac, r)
         else:
             raise RuntimeError(f"{case.name}: droop steady state not found (mismatch {mismatch:.3g})")
-        inputs = inputs_of(x)
-        solution = pf.solve(net, inputs)
-        p, q, v = gfm_terminal_quantities(net, table, inputs, solution)
+        inputs, solution, p, q, v = jax.jit(state)(x)
         x = np.asarray(x)
         return IslandedSteadyState(
             inputs=inputs,
