@@ -54,19 +54,16 @@ def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, t
 
 
 def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
-    from dss import DSS
-
     from jaxmg.case import load_case
     from validate.dss_export import export_dss
+    from validate.opendss import compile_opendss
 
     case = load_case(case_name)
     if case.islanded:
         raise SystemExit("the OpenDSS benchmark runs on the grid-connected case (islanded EMFs come from JAX)")
-    for line in export_dss(case).splitlines():
-        DSS.Text.Command = line
-    DSS.Text.Command = f"Set Tolerance={tolerance:g}"
+    circuit = compile_opendss(export_dss(case))
+    circuit.Solution.Tolerance = tolerance
     rng = np.random.default_rng(0)
-    circuit = DSS.ActiveCircuit
 
     def solve_once():
         circuit.Solution.LoadMult = rng.uniform(0.9, 1.1)

@@ -27,10 +27,9 @@ def test_matches_opendss_node_by_node(case_name, x64, bound, request):
 
 def test_losses_match_opendss(standard_case, standard_network):
     """The power accounting (load models at solved voltages, source power) against OpenDSS's own."""
-    from dss import DSS
-
     from jaxmg.powerflow.summary import summarize
     from validate.dss_export import export_dss
+    from validate.opendss import compile_opendss
 
     with jax.enable_x64(True):
         network = standard_network.astype(jnp.float64)
@@ -39,11 +38,11 @@ def test_losses_match_opendss(standard_case, standard_network):
         v = unsplit(pf.node_voltages(network, inputs, solution))
         current = unsplit(pf.source_currents(network, inputs, solution))
     summary = summarize(standard_case, network.info, v, current, 0j)
-    for line in export_dss(standard_case).splitlines():
-        DSS.Text.Command = line
-    DSS.Text.Command = "Solve"
-    dss_losses_kw = DSS.ActiveCircuit.Losses[0] / 1000.0
-    dss_source_kw = -DSS.ActiveCircuit.TotalPower[0]
+    circuit = compile_opendss(export_dss(standard_case))
+    circuit.Solution.Solve()
+    assert circuit.Solution.Converged
+    dss_losses_kw = circuit.Losses[0] / 1000.0
+    dss_source_kw = -circuit.TotalPower[0]
     assert summary.source_kva.real == pytest.approx(dss_source_kw, abs=0.05)
     assert summary.losses_kva.real == pytest.approx(dss_losses_kw, abs=0.05)
     assert 3400 < summary.load_kva.real < 3600

@@ -51,15 +51,20 @@ class Comparison:
         }
 
 
-def solve_opendss(commands: str, base_kv: dict[str, float]) -> tuple[dict[tuple[str, str], complex], int]:
-    """Run DSS ``commands`` (ending before ``Solve``); node-phase -> complex voltage in per unit."""
-    from dss import DSS  # imported here: only this command needs the OpenDSS engine
+def compile_opendss(commands: str):
+    """Load DSS ``commands`` (an exported model, no ``Solve``) into OpenDSS; returns the active circuit."""
+    from dss import DSS  # imported here: only the OpenDSS checks need the engine
 
     DSS.AllowForms = False
     for line in commands.splitlines():
         DSS.Text.Command = line
-    DSS.Text.Command = "Solve"
-    circuit = DSS.ActiveCircuit
+    return DSS.ActiveCircuit
+
+
+def solve_opendss(commands: str, base_kv: dict[str, float]) -> tuple[dict[tuple[str, str], complex], int]:
+    """Solve DSS ``commands`` (ending before ``Solve``); node-phase -> complex voltage in per unit."""
+    circuit = compile_opendss(commands)
+    circuit.Solution.Solve()
     if not circuit.Solution.Converged:
         raise RuntimeError("OpenDSS did not converge")
     names = circuit.AllNodeNames
