@@ -180,6 +180,7 @@ class Topology:
     lines: tuple[Line, ...]
     links: tuple[Link, ...]
     transformers: tuple[Transformer, ...]
+    energized: frozenset[str]  # every node connected to a source
 
 
 def _tap_ratios(case: Case, regulator_id: str, phases: str) -> dict[str, float]:
@@ -398,8 +399,8 @@ def _microgrids(case: Case, lines, links, transformers, energized: set[str]) -> 
 
 def topology(case: Case) -> Topology:
     """The energized elements of ``case`` (what :func:`build_network` assembles, for exporters)."""
-    lines, links, transformers, _, _ = _energized_elements(case)
-    return Topology(tuple(lines), tuple(links), tuple(transformers))
+    lines, links, transformers, _, energized = _energized_elements(case)
+    return Topology(tuple(lines), tuple(links), tuple(transformers), frozenset(energized))
 
 
 def _energized_elements(case: Case):

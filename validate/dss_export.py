@@ -106,10 +106,9 @@ def export_dss(
             f"%rs=[{x.r_pct / 2:.12g} {x.r_pct / 2:.12g}] XHL={x.x_pct:.12g} %noloadloss=0 %imag=0"
         )
 
-    energized = {ln.node_a for ln in topo.lines} | {ln.node_b for ln in topo.lines}
     vmin, vmax = LOAD_VOLTAGE_RANGE
     for cap in case.feeder.capacitors:
-        if cap.node not in energized:
+        if cap.node not in topo.energized:
             continue
         for phase, kvar in zip(PHASES, cap.kvar, strict=True):
             if kvar:
@@ -118,7 +117,7 @@ def export_dss(
                     f"kV={kv_ln:.12g} kvar={kvar:.12g}"
                 )
     for load in case.feeder.loads:
-        if load.node not in energized:
+        if load.node not in topo.energized:
             continue
         for k in range(3):
             kw, kvar = load.kw[k] * case.load_scale, load.kvar[k] * case.load_scale
