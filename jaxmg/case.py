@@ -69,6 +69,10 @@ class GridFormingControls:
     tv_s: float
     e_max_pu: float
     e_min_pu: float
+    v_set_min_pu: float  # set-point limiter on the total Vset (nominal + correction + attack)
+    v_set_max_pu: float
+    p_set_min_pu: float  # set-point limiter on the total Pset, per unit of the rating
+    p_set_max_pu: float
 
 
 @dataclass(frozen=True)
@@ -269,6 +273,10 @@ def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inve
                 "tv_s": parse_positive,
                 "e_max_pu": parse_positive,
                 "e_min_pu": parse_number,
+                "v_set_min_pu": parse_positive,
+                "v_set_max_pu": parse_positive,
+                "p_set_min_pu": parse_number,
+                "p_set_max_pu": parse_positive,
             },
         )
     }
@@ -301,6 +309,11 @@ def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inve
             gfm = GridFormingControls(**params)
             if gfm.e_min_pu >= gfm.e_max_pu:
                 raise DataError(gfm_path, own[number][0], "e_min_pu", gfm.e_min_pu, "must be below e_max_pu")
+            if not gfm.v_set_min_pu <= gfm.v_set_pu <= gfm.v_set_max_pu:
+                raise DataError(gfm_path, own[number][0], "v_set_pu", gfm.v_set_pu, "outside its limiter band")
+            p_set_pu = r["p_set_kw"] / r["rating_kva"]
+            if not gfm.p_set_min_pu <= p_set_pu <= gfm.p_set_max_pu:
+                raise DataError(path, row, "p_set_kw", r["p_set_kw"], "outside the GFM's limiter band")
         else:
             gfl = GridFollowingControls(**params)
         inverters.append(

@@ -84,10 +84,16 @@ def no_load_branch_voltage(network: Network, inputs: PowerFlowInputs) -> jax.Arr
     return _apply(network.branch_from_source, inputs.source)
 
 
-def _fixed_point_map(branch_voltage: jax.Array, theta: tuple[Network, PowerFlowInputs]) -> jax.Array:
+def fixed_point_map(branch_voltage: jax.Array, theta: tuple[Network, PowerFlowInputs]) -> jax.Array:
+    """The Z-bus map ``U -> U_0(s) + Z I(U)`` whose fixed point is the solution."""
     network, inputs = theta
-    injection = branch_injection(network, inputs, branch_voltage)
-    return no_load_branch_voltage(network, inputs) + _apply(network.branch_from_branch, injection)
+    return _map_with_no_load(branch_voltage, (network, inputs, no_load_branch_voltage(network, inputs)))
+
+
+def _map_with_no_load(branch_voltage: jax.Array, theta: tuple[Network, PowerFlowInputs, jax.Array]) -> jax.Array:
+    # The no-load voltages are computed once per solve, outside the iteration.
+    network, inputs, no_load = theta
+    return no_load + _apply(network.branch_from_branch, branch_injection(network, inputs, branch_voltage))
 
 
 def solve(
@@ -107,9 +113,10 @@ def solve(
     chex.assert_shape(inputs.gfl_power, (2, network.n_gfl))
     chex.assert_type([inputs.source, inputs.gfl_power], dtype)
     tol = default_tolerance(dtype) if tol is None else tol
-    x0 = no_load_branch_voltage(network, inputs) if init is None else init
+    no_load = no_load_branch_voltage(network, inputs)
+    x0 = no_load if init is None else init
     chex.assert_shape(x0, (2, network.n_branches))
-    result = solve_fixed_point(_fixed_point_map, (network, inputs), x0, tol, max_iter)
+    result = solve_fixed_point(_map_with_no_load, (network, inputs, no_load), x0, tol, max_iter)
     converged = (result.residual <= tol) & jnp.all(jnp.isfinite(result.value))
     return PowerFlowSolution(result.value, result.iterations, result.residual, converged)
 
@@ -137,6 +144,7 @@ __all__ = [
     "PowerFlowInputs",
     "PowerFlowSolution",
     "branch_injection",
+    "fixed_point_map",
     "magnitude",
     "node_voltages",
     "nominal_inputs",
