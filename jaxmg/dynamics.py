@@ -51,7 +51,6 @@ from jaxmg.steady_state import emf_phasors, solve_islanded
 DEFAULT_SOLVE_TOL = 1e-5
 
 
-
 @struct.dataclass
 class DeviceState:
     """The dynamic state of every inverter."""
@@ -351,7 +350,9 @@ def build_model(
         terminal_order=terminal_order,
     )
     gfm_rows = _real_rows(network, tuple(g.node for g in case.gfms))
-    z_filter = np.array([complex(g.gfm.r_filter_pu, g.gfm.x_filter_pu) * case.base.kva / g.rating_kva for g in case.gfms])
+    z_filter = np.array(
+        [complex(g.gfm.r_filter_pu, g.gfm.x_filter_pu) * case.base.kva / g.rating_kva for g in case.gfms]
+    )
     with jax.enable_x64(True):
         f64 = jnp.float64
         net64 = _with_current_source_gfls(network.astype(f64))
