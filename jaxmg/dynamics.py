@@ -105,6 +105,7 @@ class ModelInfo:
     gfm_positions: tuple[int, ...]  # where each GFM sits in inverter order
     gfl_positions: tuple[int, ...]
     terminal_order: tuple[int, ...]  # gathers inverter-order terminal phases from [GFM phases, GFL phases]
+    emf_follows_set_points: bool  # a GFM has k_pv != 0, so its EMF moves with Vset at once
 
     def __hash__(self) -> int:
         return hash((self.case_name, self.dt, self.solve_tol, self.inverter_numbers))
@@ -124,6 +125,7 @@ class Model:
     omega_base: jax.Array  # rad/s
     w_inverse: jax.Array  # (n_x, n_x): (I - dt/2 J)^-1, J the state Jacobian at the steady state
     steady_state: DeviceState
+    steady_outputs: Outputs
     steady_warm: WarmStart
     info: ModelInfo = struct.field(pytree_node=False)
 
@@ -250,36 +252,44 @@ def _merge(a: StepStatus, b: StepStatus) -> StepStatus:
 
 
 def integration_step(
-    model: Model, state: DeviceState, set_points: SetPoints, warm: WarmStart
-) -> tuple[DeviceState, WarmStart, StepStatus]:
-    """One step of ``model.info.dt`` with the set-points held: ``x += dt (I - dt/2 J)^-1 f(x)``."""
+    model: Model, state: DeviceState, outputs: Outputs, warm: WarmStart, set_points: SetPoints
+) -> tuple[DeviceState, Outputs, WarmStart, StepStatus]:
+    """One step of ``model.info.dt`` with the set-points held: ``x += dt (I - dt/2 J)^-1 f(x)``.
+
+    ``outputs`` is the network solution at ``state``; the step returns the solution at the new state, which
+    the next step starts from, so each step costs exactly one network solve.
+    """
     x, unravel = ravel_pytree(state)
-    outputs, warm = solve_network(model, state, set_points, warm)
     f, _ = ravel_pytree(derivative(model, state, set_points, outputs))
-    step = model.info.dt * (model.w_inverse @ f)
-    return unravel(x + step), warm, StepStatus(outputs.converged, outputs.iterations)
+    state = unravel(x + model.info.dt * (model.w_inverse @ f))
+    outputs, warm = solve_network(model, state, set_points, warm)
+    return state, outputs, warm, StepStatus(outputs.converged, outputs.iterations)
 
 
 def advance(
-    model: Model, state: DeviceState, warm: WarmStart, set_points: SetPoints
-) -> tuple[DeviceState, WarmStart, Outputs, StepStatus]:
+    model: Model, state: DeviceState, outputs: Outputs, warm: WarmStart, set_points: SetPoints
+) -> tuple[DeviceState, Outputs, WarmStart, StepStatus]:
     """Integrate over ``n`` steps, set-points given per step (leading axis ``n``), inside one ``lax.scan``.
 
-    Returns the final state, its network solution (the next warm start), the outputs there, and the status
-    over every solve.
+    ``outputs`` and ``warm`` are the network solution at ``state`` (from the previous interval, or the
+    model's steady state). Returns the final state, the outputs and warm start there, and the status over
+    every solve.
     """
     chex.assert_rank(set_points.v_set, 2)
+    status = StepStatus(jnp.array(True), jnp.int32(0))
+    if model.info.emf_follows_set_points:
+        # With a proportional voltage gain the EMF jumps with Vset: re-solve for the new set-points.
+        first = jax.tree_util.tree_map(lambda leaf: leaf[0], set_points)
+        outputs, warm = solve_network(model, state, first, warm)
+        status = StepStatus(outputs.converged, outputs.iterations)
 
     def body(carry, step_set_points):
-        s, warm, status = carry
-        s, warm, step_status = integration_step(model, s, step_set_points, warm)
-        return (s, warm, _merge(status, step_status)), None
+        s, outputs, warm, status = carry
+        s, outputs, warm, step_status = integration_step(model, s, outputs, warm, step_set_points)
+        return (s, outputs, warm, _merge(status, step_status)), None
 
-    start = StepStatus(jnp.array(True), jnp.int32(0))
-    (state, warm, status), _ = jax.lax.scan(body, (state, warm, start), set_points)
-    last = jax.tree_util.tree_map(lambda leaf: leaf[-1], set_points)
-    outputs, warm = solve_network(model, state, last, warm)
-    return state, warm, outputs, _merge(status, StepStatus(outputs.converged, outputs.iterations))
+    (state, outputs, warm, status), _ = jax.lax.scan(body, (state, outputs, warm, status), set_points)
+    return state, outputs, warm, status
 
 
 # --- building a model ---------------------------------------------------------------------------------
@@ -348,6 +358,7 @@ def build_model(
         gfm_positions=gfm_positions,
         gfl_positions=gfl_positions,
         terminal_order=terminal_order,
+        emf_follows_set_points=any(g.gfm.kpv != 0 for g in case.gfms),
     )
     gfm_rows = _real_rows(network, tuple(g.node for g in case.gfms))
     z_filter = np.array(
@@ -380,6 +391,7 @@ def build_model(
             omega_base=jnp.asarray(2.0 * np.pi * case.base.frequency_hz),
             w_inverse=jnp.zeros((0, 0)),
             steady_state=state,
+            steady_outputs=None,
             steady_warm=WarmStart(steady.solution.branch_voltage, jnp.zeros(0)),
             info=info,
         )
@@ -390,10 +402,19 @@ def build_model(
             branch_sensitivity=_branch_sensitivity(net64, inputs, branch_voltage),
             steady_warm=WarmStart(branch_voltage, _stacked_inputs(inputs)),
         )
+        outputs, _ = solve_network(model, state, model.nominal_set_points(), model.steady_warm)
+        model = model.replace(steady_outputs=outputs)
         jacobian = state_jacobian(model, state, model.nominal_set_points())
         w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * np.asarray(jacobian))
         model = model.replace(w_inverse=jnp.asarray(w_inverse))
-        return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf, dtype), model)
+        model = jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if _is_float(leaf) else leaf, model)
+    # The steady outputs again, in ``dtype``'s own arithmetic: what an episode without attack observes.
+    outputs, _ = solve_network(model, model.steady_state, model.nominal_set_points(), model.steady_warm)
+    return model.replace(steady_outputs=outputs)
+
+
+def _is_float(leaf: jax.Array) -> bool:
+    return jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating)
 
 
 def state_jacobian(model: Model, state: DeviceState, set_points: SetPoints) -> jax.Array:

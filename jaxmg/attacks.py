@@ -1,0 +1,148 @@
+"""False-data attacks on the grid-forming set-points: the training pool and the held-out test distribution.
+
+An attack adds a false offset ``dv`` to one GFM's Vset (and ``dp`` to its Pset) from ``start_s`` for
+``duration_s`` (paper eqs. 4-5). Both the pool and the test distribution live in the case's
+``environment.toml``; the test cases are drawn from their own seed, never from a training seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxmg.errors import DataError
+
+
+@struct.dataclass
+class AttackScenario:
+    """One attack, or a table of them (every field with the same leading axis)."""
+
+    gfm: jax.Array  # int32: which GFM, as its position among the case's GFMs (0 for inverter 1)
+    dv: jax.Array  # Vset offset, pu
+    dp: jax.Array  # Pset offset, pu of rating
+    start_s: jax.Array
+    duration_s: jax.Array
+
+    @property
+    def end_s(self) -> jax.Array:
+        return self.start_s + self.duration_s
+
+    def __len__(self) -> int:
+        return int(np.shape(self.gfm)[0])
+
+    def take(self, index: jax.Array) -> AttackScenario:
+        return jax.tree_util.tree_map(lambda leaf: leaf[index], self)
+
+
+@dataclass(frozen=True)
+class TestDistribution:
+    """Uniform ranges of the held-out test attacks."""
+
+    seed: int
+    gfms: tuple[int, ...]  # positions among the GFMs
+    dv_magnitude: tuple[float, float]
+    dp_magnitude: tuple[float, float]
+    start_s: tuple[float, float]
+    duration_s: tuple[float, float]
+
+    def sample(self, n: int, seed: int | None = None) -> AttackScenario:
+        """``n`` test cases, drawn from the distribution's own seed unless another is given."""
+        rng = np.random.default_rng(self.seed if seed is None else seed)
+        sign = rng.choice([-1.0, 1.0], n)
+        return scenarios(
+            gfm=rng.choice(np.array(self.gfms), n),
+            dv=sign * rng.uniform(*self.dv_magnitude, n),
+            dp=sign * rng.uniform(*self.dp_magnitude, n),
+            start_s=rng.uniform(*self.start_s, n),
+            duration_s=rng.uniform(*self.duration_s, n),
+        )
+
+
+def scenarios(*, gfm, dv, dp, start_s, duration_s) -> AttackScenario:
+    """A table of attacks from array-likes (GFM positions as integers), float32."""
+    f32 = jnp.float32
+    return AttackScenario(
+        gfm=jnp.asarray(np.asarray(gfm), jnp.int32),
+        dv=jnp.asarray(np.asarray(dv), f32),
+        dp=jnp.asarray(np.asarray(dp), f32),
+        start_s=jnp.asarray(np.asarray(start_s), f32),
+        duration_s=jnp.asarray(np.asarray(duration_s), f32),
+    )
+
+
+def _number(entry: dict[str, Any], key: str, path: Path, where: str, *, minimum: float | None = None) -> float:
+    if key not in entry:
+        raise DataError(path, None, f"{where}.{key}", None, "missing")
+    value = entry[key]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+        raise DataError(path, None, f"{where}.{key}", value, "must be a finite number")
+    if minimum is not None and value < minimum:
+        raise DataError(path, None, f"{where}.{key}", value, f"must be at least {minimum}")
+    return float(value)
+
+
+def _gfm_position(number: Any, gfm_numbers: tuple[int, ...], path: Path, where: str) -> int:
+    if number not in gfm_numbers:
+        raise DataError(path, None, where, number, f"not a grid-forming inverter; those are {list(gfm_numbers)}")
+    return gfm_numbers.index(number)
+
+
+def _range(table: dict[str, Any], key: str, path: Path, *, minimum: float = 0.0) -> tuple[float, float]:
+    where = f"test_attacks.{key}"
+    value = table.get(key)
+    if not isinstance(value, list) or len(value) != 2:
+        raise DataError(path, None, where, value, "must be a [low, high] pair")
+    low = _number({"low": value[0]}, "low", path, where, minimum=minimum)
+    high = _number({"high": value[1]}, "high", path, where, minimum=minimum)
+    if high < low:
+        raise DataError(path, None, where, value, "high is below low")
+    return low, high
+
+
+def parse_attack_pool(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: Path) -> AttackScenario:
+    pool = data.get("attack_pool")
+    if not isinstance(pool, list) or not pool:
+        raise DataError(path, None, "attack_pool", None, "needs at least one [[attack_pool]] entry")
+    rows = []
+    for k, entry in enumerate(pool):
+        where = f"attack_pool[{k}]"
+        rows.append(
+            (
+                _gfm_position(entry.get("gfm"), gfm_numbers, path, f"{where}.gfm"),
+                _number(entry, "dv", path, where),
+                _number(entry, "dp", path, where),
+                _number(entry, "start_s", path, where, minimum=0.0),
+                _number(entry, "duration_s", path, where, minimum=0.0),
+            )
+        )
+    gfm, dv, dp, start, duration = zip(*rows, strict=True)
+    return scenarios(gfm=gfm, dv=dv, dp=dp, start_s=start, duration_s=duration)
+
+
+def parse_test_distribution(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: Path) -> TestDistribution:
+    table = data.get("test_attacks")
+    if not isinstance(table, dict):
+        raise DataError(path, None, "test_attacks", None, "missing section")
+    seed = table.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DataError(path, None, "test_attacks.seed", seed, "must be a non-negative integer")
+    numbers = table.get("gfms")
+    if not isinstance(numbers, list) or not numbers:
+        raise DataError(path, None, "test_attacks.gfms", numbers, "must be a non-empty list of GFM numbers")
+    return TestDistribution(
+        seed=seed,
+        gfms=tuple(_gfm_position(n, gfm_numbers, path, "test_attacks.gfms") for n in numbers),
+        dv_magnitude=_range(table, "dv_magnitude", path),
+        dp_magnitude=_range(table, "dp_magnitude", path),
+        start_s=_range(table, "start_s", path),
+        duration_s=_range(table, "duration_s", path),
+    )
+
+
+__all__ = ["AttackScenario", "TestDistribution", "parse_attack_pool", "parse_test_distribution", "scenarios"]
