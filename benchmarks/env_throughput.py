@@ -21,7 +21,7 @@ from jaxmg.env import EnvParams, MicrogridEnv, make
 def rollout_fn(env: MicrogridEnv, params: EnvParams, n_envs: int, steps: int):
     def rollout(key):
         key, reset_key = jax.random.split(key)
-        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, n_envs), params)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(reset_key, n_envs), params)
 
         def body(carry, key):
             state, total = carry
@@ -44,7 +44,7 @@ def measure(env: MicrogridEnv, params: EnvParams, n_envs: int, steps: int, seed:
     jax.block_until_ready(rollout(jax.random.key(seed)))
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    total, converged = jax.block_until_ready(rollout(jax.random.key(seed + 1)))
+    _, converged = jax.block_until_ready(rollout(jax.random.key(seed + 1)))
     elapsed = time.perf_counter() - start
     if not bool(converged):
         raise RuntimeError(f"a network solve failed during the n_envs={n_envs} rollout")
@@ -69,7 +69,9 @@ def main(argv: list[str] | None = None) -> None:
     baseline = results[0]["steps_per_s"]
     print(f"{'n_envs':>7} {'compile s':>10} {'env-steps/s':>12} {'vs n_envs=1':>12}")
     for r in results:
-        print(f"{r['n_envs']:>7} {r['compile_s']:>10.1f} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / baseline:>11.1f}x")
+        print(
+            f"{r['n_envs']:>7} {r['compile_s']:>10.1f} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / baseline:>11.1f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -369,7 +369,7 @@ def build_model(
         net64 = _with_current_source_gfls(network.astype(f64))
         gfm = grid_forming_params(case, f64)
         gfl = grid_following_params(case, f64)
-        node_voltage = pf.node_voltages(network.astype(f64), steady.inputs, steady.solution)
+        node_voltage = jax.jit(pf.node_voltages)(network.astype(f64), steady.inputs, steady.solution)
         gfl_terminal = np.array([[network.info.index(g.node, p) for p in "ABC"] for g in case.gfls])
         v_gfl = jnp.mean(pf.magnitude(node_voltage[:, gfl_terminal]), axis=-1)
         state = DeviceState(
@@ -397,19 +397,19 @@ def build_model(
         )
         inputs = network_inputs(model, state, model.nominal_set_points())
         # The current-source GFLs at their steady currents reproduce the PQ steady state exactly.
-        branch_voltage = pf.solve(net64, inputs, steady.solution.branch_voltage).branch_voltage
+        branch_voltage = jax.jit(pf.solve)(net64, inputs, steady.solution.branch_voltage).branch_voltage
         model = model.replace(
-            branch_sensitivity=_branch_sensitivity(net64, inputs, branch_voltage),
+            branch_sensitivity=jax.jit(_branch_sensitivity)(net64, inputs, branch_voltage),
             steady_warm=WarmStart(branch_voltage, _stacked_inputs(inputs)),
         )
-        outputs, _ = solve_network(model, state, model.nominal_set_points(), model.steady_warm)
+        outputs, _ = jax.jit(solve_network)(model, state, model.nominal_set_points(), model.steady_warm)
         model = model.replace(steady_outputs=outputs)
         jacobian = state_jacobian(model, state, model.nominal_set_points())
         w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * np.asarray(jacobian))
         model = model.replace(w_inverse=jnp.asarray(w_inverse))
         model = jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if _is_float(leaf) else leaf, model)
     # The steady outputs again, in ``dtype``'s own arithmetic: what an episode without attack observes.
-    outputs, _ = solve_network(model, model.steady_state, model.nominal_set_points(), model.steady_warm)
+    outputs, _ = jax.jit(solve_network)(model, model.steady_state, model.nominal_set_points(), model.steady_warm)
     return model.replace(steady_outputs=outputs)
 
 

@@ -1,11 +1,11 @@
 """The multi-agent attack environment: pure ``reset``/``step`` functions in the gymnax style.
 
 One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes the 9 phase-voltage
-magnitudes at its three inverter buses divided by their pre-attack steady-state values (and, by default,
-its previous action), and acts on its GFM's voltage set-point: ``V_res = action * v_correction_scale_pu``,
-``action`` in [-1, 1]. One env step is one control interval of physics (``advance`` over
-``steps_per_interval`` integration steps). Every episode carries one attack, drawn at reset from
-``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
+magnitudes at its three inverter buses (its GFM's bus first) divided by their pre-attack steady-state
+values (and, by default, its previous action), and acts on its GFM's voltage set-point:
+``V_res = action * v_correction_scale_pu``, ``action`` in [-1, 1]. One env step is one control interval
+of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack,
+drawn at reset from ``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
 
 Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the end of the interval:
 ``-c |V_res|`` while ``t <= t_a``; afterwards ``-Q sum_bus ||V_bus - V_bus,ss||_2`` if any of its phase
@@ -273,7 +273,9 @@ def make(
     agent_inverters, agent_gfm = [], []
     gfm_numbers = [g.number for g in case.gfms]
     for mg in microgrids:
+        # The agent's GFM bus first, then its GFLs in inverter order.
         members = [k for k, inv in enumerate(case.inverters) if inv.microgrid == mg]
+        members.sort(key=lambda k: case.inverters[k].kind != "gfm")
         if len(members) != 3:
             raise DataError(
                 case.folder / "inverters.csv", None, "microgrid", mg, "an agent observes exactly 3 inverters"

@@ -1,0 +1,1 @@
+"""Adapters from :mod:`jaxmg.env` to the Gymnasium and PettingZoo APIs (NumPy in, NumPy out)."""
