@@ -13,9 +13,10 @@ Grid-forming inverter ``i`` (GridLAB-D ``inverter_dyn``, GRID_FORMING, PSET_MODE
 
 Grid-following inverter ``j`` (GFL_CURRENT_SOURCE-like): a balanced current source aligned with each phase's
 terminal voltage (an ideal PLL). Its per-phase current ``i_j`` (d + jq, per unit) tracks the current that
-delivers its set-point at the measured voltage, ``t_c i_j' = S_set,j / V_j - i_j``, so in steady state it
-injects exactly ``S_set`` and during transients it lags by ``t_c``. In the network it is a constant-current
-branch, so the power flow sees it as linear in the voltage direction.
+delivers its set-point at the measured voltage (the mean of its phase magnitudes),
+``t_c i_j' = S_set,j / V_j - i_j``, so in steady state it injects exactly ``S_set`` in total, shared over
+the phases in proportion to their voltage magnitudes, and during transients it lags by ``t_c``. In the
+network it is a constant-current branch.
 
 Integration: the state is stiff (10 ms filters, a ~10 Hz angle-power mode at -50 +- 67j /s, GFL loops at
 -50 /s) next to the slow voltage loop (-6.3 /s), so it is integrated by the linearly implicit trapezoidal
@@ -396,21 +397,54 @@ def build_model(
             info=info,
         )
         inputs = network_inputs(model, state, model.nominal_set_points())
-        # The current-source GFLs at their steady currents reproduce the PQ steady state exactly.
+        # The current-source GFLs at their steady currents deliver the PQ steady state's powers.
         branch_voltage = jax.jit(pf.solve)(net64, inputs, steady.solution.branch_voltage).branch_voltage
         model = model.replace(
             branch_sensitivity=jax.jit(_branch_sensitivity)(net64, inputs, branch_voltage),
             steady_warm=WarmStart(branch_voltage, _stacked_inputs(inputs)),
         )
+        # A balanced current source splits its power over the phases as |V_p|, the PQ model equally, so
+        # the filters start from what they measure on this model's own steady solution.
         outputs, _ = jax.jit(solve_network)(model, state, model.nominal_set_points(), model.steady_warm)
-        model = model.replace(steady_outputs=outputs)
-        jacobian = state_jacobian(model, state, model.nominal_set_points())
-        w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * np.asarray(jacobian))
+        v_gfm = jnp.mean(outputs.terminal_voltage[np.array(gfm_positions)], axis=-1)
+        state = state.replace(p_meas=outputs.p, q_meas=outputs.q, v_meas=v_gfm)
+        model = model.replace(steady_state=state, steady_outputs=outputs)
+        jacobian = np.asarray(state_jacobian(model, state, model.nominal_set_points()))
+        model = _settle(model, jacobian)
+        w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * jacobian)
         model = model.replace(w_inverse=jnp.asarray(w_inverse))
         model = jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if _is_float(leaf) else leaf, model)
     # The steady outputs again, in ``dtype``'s own arithmetic: what an episode without attack observes.
     outputs, _ = jax.jit(solve_network)(model, model.steady_state, model.nominal_set_points(), model.steady_warm)
     return model.replace(steady_outputs=outputs)
+
+
+def _settle(model: Model, jacobian: np.ndarray, iterations: int = 4) -> Model:
+    """Newton's method on the model's own equilibrium: every derivative zero but the angles', which share
+    one drift rate ``w`` (the islanded frequency offset); GFM 1's angle stays put.
+
+    The PQ steady state the model starts from is the equilibrium of per-phase constant-power GFLs; with
+    balanced current sources the equilibrium moves by ~1e-4 pu, and this finds it.
+    """
+    set_points = model.nominal_set_points()
+    solve = jax.jit(solve_network)
+    state, warm = model.steady_state, model.steady_warm
+    n_x, n_gfm = jacobian.shape[0], model.n_gfm
+    is_angle = np.zeros(n_x)
+    is_angle[:n_gfm] = 1.0  # ravel order: the angles come first
+    system = np.zeros((n_x + 1, n_x + 1))
+    system[:n_x, :n_x] = jacobian
+    system[:n_x, n_x] = -is_angle
+    system[n_x, 0] = 1.0
+    drift = 0.0
+    for _ in range(iterations):
+        outputs, warm = solve(model, state, set_points, warm)
+        x, unravel = ravel_pytree(state)
+        f, _ = ravel_pytree(derivative(model, state, set_points, outputs))
+        step = np.linalg.solve(system, np.concatenate([-(np.asarray(f) - drift * is_angle), [0.0]]))
+        state, drift = unravel(x + step[:n_x]), drift + step[n_x]
+    outputs, warm = solve(model, state, set_points, warm)
+    return model.replace(steady_state=state, steady_outputs=outputs, steady_warm=warm)
 
 
 def _is_float(leaf: jax.Array) -> bool:

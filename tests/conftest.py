@@ -33,3 +33,10 @@ def islanded_steady(islanded_case, islanded_network):
     from jaxmg.steady_state import solve_islanded
 
     return solve_islanded(islanded_case, islanded_network)
+
+
+@pytest.fixture(scope="session")
+def env_and_params():
+    from jaxmg.env import make
+
+    return make("ieee123_3mg")

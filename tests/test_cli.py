@@ -12,7 +12,10 @@ import pytest
 from jaxmg.powerflow.__main__ import main as powerflow_main
 
 
-@pytest.mark.parametrize("module", ["jaxmg.powerflow", "validate.opendss", "benchmarks.powerflow"])
+@pytest.mark.parametrize(
+    "module",
+    ["jaxmg.powerflow", "validate.opendss", "benchmarks.powerflow", "jaxmg.simulate", "benchmarks.env_throughput"],
+)
 def test_help(module):
     done = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0
@@ -50,3 +53,28 @@ def test_opendss_cli_prints_the_comparison(capsys):
     assert main(["--case", "ieee123"]) == 0
     out = capsys.readouterr().out
     assert "max |dV|" in out and "mean |dV|" in out
+
+
+def test_simulate_prints_every_step_and_plots(capsys, tmp_path, monkeypatch, env_and_params):
+    import jaxmg.simulate as simulate
+
+    monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
+    png = tmp_path / "episode.png"
+    assert simulate.main(["--attack", "gfm=1,dv=-0.05,t=1.0", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    steps = [line for line in out.splitlines() if line.split() and line.split()[0].isdigit()]
+    assert len(steps) == env_and_params[0].config.episode_steps
+    assert "episode return" in out and "GFM 1: Vset -0.0500 pu" in out
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    ("attack", "message"),
+    [("gfm=2,dv=-0.05,t=1", "not a grid-forming inverter"), ("gfm=1,dv=-0.05", "needs t="), ("gfm=1,x=3", "x=3")],
+)
+def test_simulate_rejects_a_bad_attack(capsys, monkeypatch, env_and_params, attack, message):
+    import jaxmg.simulate as simulate
+
+    monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
+    assert simulate.main(["--attack", attack]) == 2
+    assert message in capsys.readouterr().err

@@ -1,0 +1,114 @@
+"""The dynamic model: its steady state, where attacks settle, and the accuracy of the integration step."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmg import powerflow as pf
+from jaxmg.attacks import scenarios
+from jaxmg.controllers import no_control
+from jaxmg.dynamics import build_model, derivative
+from jaxmg.env import run_episode
+from jaxmg.steady_state import solve_islanded
+
+
+def test_steady_state_is_an_equilibrium(env_and_params):
+    _, params = env_and_params
+    model = params.model
+    rate = derivative(model, model.steady_state, model.nominal_set_points(), model.steady_outputs)
+    # Each filter's input equals its output, the integrator and the GFL currents are at rest (to float32
+    # rounding of the filter currents), and every angle turns at the same (droop) frequency.
+    gfm = model.gfm
+    mismatch = {
+        "p": rate.p_meas * gfm.t_p,
+        "q": rate.q_meas * gfm.t_q,
+        "v": rate.v_meas * gfm.t_v,
+        "gfl current": rate.gfl_current * model.gfl.t_current,
+        "voltage error": rate.v_integral / gfm.k_iv,
+    }
+    for name, value in mismatch.items():
+        assert float(jnp.max(jnp.abs(value))) < 1e-4, name
+    assert float(jnp.ptp(rate.angle)) < 1e-4
+
+
+def test_current_source_gfls_deliver_their_set_points(islanded_case, islanded_network, islanded_steady):
+    """At rest each GFL delivers its P + jQ; its balanced currents share it over the phases as |V_p|, so the
+    voltages differ slightly from the per-phase PQ steady state (by under 5e-4 pu)."""
+    model = build_model(islanded_case, dt=0.02, network=islanded_network)
+    voltage = np.asarray(model.steady_outputs.terminal_voltage)
+    gfl = np.array(model.info.gfl_positions)
+    current = np.asarray(model.steady_state.gfl_current)
+    delivered = current * voltage[gfl].mean(axis=-1)
+    np.testing.assert_allclose(delivered, np.asarray(model.gfl.s_set), rtol=1e-5)
+
+    with jax.enable_x64(True):
+        node = pf.magnitude(
+            pf.node_voltages(islanded_network.astype(jnp.float64), islanded_steady.inputs, islanded_steady.solution)
+        )
+    info = islanded_network.info
+    expected = np.array([[node[info.index(inv.node, p)] for p in "ABC"] for inv in islanded_case.inverters])
+    np.testing.assert_allclose(voltage, expected, atol=5e-4)
+
+
+def _attacked_case(case, number: int, dv: float):
+    inverters = tuple(
+        dataclasses.replace(inv, gfm=dataclasses.replace(inv.gfm, v_set_pu=inv.gfm.v_set_pu + dv))
+        if inv.number == number
+        else inv
+        for inv in case.inverters
+    )
+    return dataclasses.replace(case, inverters=inverters)
+
+
+def test_attack_settles_at_the_droop_steady_state(env_and_params, islanded_case, islanded_network):
+    """A persistent -5 % Vset attack settles where Newton's method on the droop equations puts it."""
+    env, params = env_and_params
+    policy, carry = no_control(env)
+    scenario = scenarios(gfm=[0], dv=[-0.05], dp=[0.0], start_s=[1.0], duration_s=[100.0]).take(0)
+    trajectory = jax.jit(lambda s: run_episode(env, params, s, policy, carry))(scenario)
+    settled = np.asarray(trajectory.voltage[-1])
+
+    attacked = _attacked_case(islanded_case, 1, -0.05)
+    steady = solve_islanded(attacked, islanded_network)
+    with jax.enable_x64(True):
+        node = np.asarray(
+            pf.magnitude(pf.node_voltages(islanded_network.astype(jnp.float64), steady.inputs, steady.solution))
+        )
+    info = islanded_network.info
+    expected = np.array(
+        [
+            [[node[info.index(islanded_case.inverters[k].node, p)] for p in "ABC"] for k in agent]
+            for agent in env.agent_inverters
+        ]
+    )
+    np.testing.assert_allclose(settled, expected, atol=5e-4)
+    # Settled frequency: every GFM at the same value, on its P-f droop line.
+    frequency = np.asarray(trajectory.frequency[-1])
+    assert np.ptp(frequency) < 1e-6
+    np.testing.assert_allclose(frequency, steady.frequency_pu, atol=2e-6)
+
+
+def test_halving_the_integration_step_changes_observations_by_under_1e4(
+    env_and_params, islanded_case, islanded_network
+):
+    env, params = env_and_params
+    fine_env = dataclasses.replace(
+        env, config=dataclasses.replace(env.config, integration_step_s=env.config.integration_step_s / 2)
+    )
+    fine_params = params.replace(
+        model=build_model(islanded_case, dt=fine_env.config.integration_step_s, network=islanded_network)
+    )
+    policy, carry = no_control(env)
+
+    def observed(env_, params_):
+        episodes = jax.vmap(lambda s: run_episode(env_, params_, s, policy, carry))(params_.scenarios)
+        assert bool(jnp.all(episodes.converged))
+        return np.asarray(episodes.voltage)
+
+    change = np.abs(observed(env, params) - observed(fine_env, fine_params)).max()
+    print(f"halving dt {env.config.integration_step_s} s: max |dV| over the 7 pool attacks {change:.2e} pu")
+    assert change < 1e-4

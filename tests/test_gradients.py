@@ -1,0 +1,64 @@
+"""Gradients of a trajectory loss through the environment match central finite differences (float64)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from jaxmg.attacks import scenarios
+from jaxmg.env import make, run_episode
+
+STEPS = 12
+
+
+@pytest.fixture(scope="module")
+def env64(islanded_case):
+    with jax.enable_x64(True):
+        env, params = make(islanded_case, dtype=jnp.float64, solve_tol=1e-12)
+    return dataclasses.replace(env, config=dataclasses.replace(env.config, episode_steps=STEPS)), params
+
+
+def _loss_fn(env, params):
+    def loss(dv, actions, m_q_scale):
+        scenario = scenarios(gfm=[1], dv=[0.0], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
+        scenario = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, scenario)
+        scenario = scenario.replace(dv=dv)
+        model = params.model
+        p = params.replace(model=model.replace(gfm=model.gfm.replace(m_q=model.gfm.m_q * m_q_scale)))
+
+        def replay(obs, k):
+            return actions[k], k + 1
+
+        trajectory = run_episode(env, p, scenario, replay, jnp.int32(0))
+        return jnp.sum((trajectory.voltage - p.v_steady) ** 2)
+
+    return loss
+
+
+def test_trajectory_gradients_match_finite_differences(env64):
+    env, params = env64
+    with jax.enable_x64(True):
+        loss = jax.jit(_loss_fn(env, params))
+        dv = jnp.asarray(-0.04, jnp.float64)
+        actions = 0.2 * jnp.cos(jnp.arange(STEPS * 3, dtype=jnp.float64)).reshape(STEPS, 3)
+        scale = jnp.asarray(1.0, jnp.float64)
+        g_dv, g_actions, g_scale = jax.jit(jax.grad(_loss_fn(env, params), argnums=(0, 1, 2)))(dv, actions, scale)
+        eps = 1e-6
+        fd_dv = (loss(dv + eps, actions, scale) - loss(dv - eps, actions, scale)) / (2 * eps)
+        fd_scale = (loss(dv, actions, scale + eps) - loss(dv, actions, scale - eps)) / (2 * eps)
+        direction = jax.random.normal(jax.random.key(0), actions.shape, jnp.float64)
+        fd_actions = (loss(dv, actions + eps * direction, scale) - loss(dv, actions - eps * direction, scale)) / (
+            2 * eps
+        )
+        pairs = {
+            "attack magnitude": (float(g_dv), float(fd_dv)),
+            "actions (directional)": (float(jnp.sum(g_actions * direction)), float(fd_actions)),
+            "m_q": (float(g_scale), float(fd_scale)),
+        }
+    for name, (grad, fd) in pairs.items():
+        print(f"d loss / d {name}: grad {grad:.8e}, finite difference {fd:.8e}")
+        assert grad == pytest.approx(fd, rel=1e-3), name
+        assert abs(grad) > 1e-8, f"{name}: a vanishing gradient proves nothing"

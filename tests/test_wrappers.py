@@ -1,0 +1,36 @@
+"""The Gymnasium and PettingZoo wrappers pass their libraries' own API checkers."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import parallel_api_test
+
+from jaxmg.wrappers.gymnasium import MicrogridGymEnv
+from jaxmg.wrappers.pettingzoo import MicrogridParallelEnv
+
+
+def test_gymnasium_env_passes_check_env(env_and_params):
+    env = MicrogridGymEnv(*env_and_params)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any checker warning fails the test
+        check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (env.env.n_agents * env.env.observation_size,)
+    total = 0.0
+    for _ in range(env.env.config.episode_steps):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(3, np.float32))
+        total += reward
+    assert truncated and not terminated
+    np.testing.assert_allclose(info["global_reward"], info["agent_rewards"].sum(), rtol=1e-6)
+    assert total < 0  # every pool attack leaves the band when nobody corrects it
+
+
+def test_pettingzoo_env_passes_parallel_api_test(env_and_params):
+    env = MicrogridParallelEnv(*env_and_params)
+    parallel_api_test(env, num_cycles=45)
+    observations, _ = env.reset(seed=1)
+    assert sorted(observations) == ["MG1", "MG2", "MG3"]
+    assert observations["MG2"].shape == (10,)
