@@ -46,10 +46,11 @@ from jaxmg.devices import GridFollowingParams, GridFormingParams, grid_following
 from jaxmg.network import Network, build_network
 from jaxmg.steady_state import emf_phasors, solve_islanded
 
-# A solve stops when an iteration moves no branch voltage by more than this; the Z-bus map contracts by
-# ~20x per iteration here, so the voltages are then within ~1e-6 pu, far inside the 1e-4 pu the
-# observations need, and the predicted warm start almost always meets it in one iteration.
-DEFAULT_SOLVE_TOL = 1e-5
+# A solve stops when an iteration moves no branch voltage by more than this. The Z-bus map's Jacobian has
+# max-norm 0.28 at the steady state (spectral radius 0.046), so the voltages are then within
+# 0.28 / (1 - 0.28) * tol = 1e-5 pu of the fixed point (in practice ~1e-6), a tenth of the 1e-4 pu the
+# observations need; the predicted warm start meets it in one iteration unless the set-points jump.
+DEFAULT_SOLVE_TOL = 2.5e-5
 
 
 @struct.dataclass

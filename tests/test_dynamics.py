@@ -112,3 +112,20 @@ def test_halving_the_integration_step_changes_observations_by_under_1e4(
     change = np.abs(observed(env, params) - observed(fine_env, fine_params)).max()
     print(f"halving dt {env.config.integration_step_s} s: max |dV| over the 7 pool attacks {change:.2e} pu")
     assert change < 1e-4
+
+
+def test_the_solve_tolerance_costs_under_1e5_pu(env_and_params, islanded_case, islanded_network):
+    """Observed voltages with the default network-solve tolerance against a 10x tighter one."""
+    env, params = env_and_params
+    tight = params.replace(
+        model=build_model(islanded_case, dt=env.config.integration_step_s, solve_tol=2e-6, network=islanded_network)
+    )
+    policy, carry = no_control(env)
+
+    def observed(params_):
+        episodes = jax.vmap(lambda s: run_episode(env, params_, s, policy, carry))(params_.scenarios)
+        return np.asarray(episodes.voltage)
+
+    change = np.abs(observed(params) - observed(tight)).max()
+    print(f"solve tolerance {params.model.info.solve_tol} vs 2e-6: max |dV| {change:.2e} pu")
+    assert change < 1e-5
