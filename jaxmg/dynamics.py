@@ -102,8 +102,6 @@ class ModelInfo:
     dt: float  # integration step, s
     solve_tol: float  # network solve tolerance (max |change| of a branch voltage, pu)
     inverter_numbers: tuple[int, ...]
-    inverter_nodes: tuple[str, ...]
-    inverter_microgrids: tuple[int, ...]
     gfm_positions: tuple[int, ...]  # where each GFM sits in inverter order
     gfl_positions: tuple[int, ...]
     terminal_order: tuple[int, ...]  # gathers inverter-order terminal phases from [GFM phases, GFL phases]
@@ -355,8 +353,6 @@ def build_model(
         dt=float(dt),
         solve_tol=float(solve_tol),
         inverter_numbers=tuple(inv.number for inv in inverters),
-        inverter_nodes=tuple(inv.node for inv in inverters),
-        inverter_microgrids=tuple(inv.microgrid for inv in inverters),
         gfm_positions=gfm_positions,
         gfl_positions=gfl_positions,
         terminal_order=terminal_order,

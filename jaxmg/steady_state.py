@@ -22,34 +22,13 @@ import numpy as np
 
 from jaxmg import powerflow as pf
 from jaxmg.case import Case
+from jaxmg.devices import grid_forming_params
 from jaxmg.network import Network
 
 
-@dataclass(frozen=True)
-class GridFormingTable:
-    """Per-GFM constants of the steady-state equations, in inverter per unit."""
-
-    rating_pu: np.ndarray  # rating / kVA base
-    p_set: np.ndarray
-    q_set: np.ndarray
-    v_set: np.ndarray
-    m_p: np.ndarray
-    m_q: np.ndarray
-    terminal_rows: np.ndarray  # (n_gfm, 3) indices into the network's node-phases
-
-    @classmethod
-    def from_case(cls, case: Case, network: Network) -> GridFormingTable:
-        gfms = case.gfms
-        info = network.info
-        return cls(
-            rating_pu=np.array([g.rating_kva / case.base.kva for g in gfms]),
-            p_set=np.array([g.p_set_kw / g.rating_kva for g in gfms]),
-            q_set=np.array([g.q_set_kvar / g.rating_kva for g in gfms]),
-            v_set=np.array([g.gfm.v_set_pu for g in gfms]),
-            m_p=np.array([g.gfm.freq_droop_pct / 100.0 for g in gfms]),
-            m_q=np.array([g.gfm.volt_droop_pct / 100.0 for g in gfms]),
-            terminal_rows=np.array([[info.index(g.node, p) for p in "ABC"] for g in gfms]),
-        )
+def gfm_terminal_rows(case: Case, network: Network) -> np.ndarray:
+    """(n_gfm, 3) indices of each GFM's terminal phases among the network's node-phases."""
+    return np.array([[network.info.index(g.node, p) for p in "ABC"] for g in case.gfms])
 
 
 def emf_phasors(magnitude: jax.Array, angle: jax.Array) -> jax.Array:
@@ -61,15 +40,19 @@ def emf_phasors(magnitude: jax.Array, angle: jax.Array) -> jax.Array:
 
 
 def gfm_terminal_quantities(
-    network: Network, table: GridFormingTable, inputs: pf.PowerFlowInputs, solution: pf.PowerFlowSolution
+    network: Network,
+    rating_pu: jax.Array,
+    terminal_rows: np.ndarray,
+    inputs: pf.PowerFlowInputs,
+    solution: pf.PowerFlowSolution,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """P, Q (per unit of each GFM's rating) delivered at the terminal, and V_meas (mean phase magnitude)."""
     current = pf.source_currents(network, inputs, solution).reshape(2, -1, 3)
-    voltage = pf.node_voltages(network, inputs, solution)[:, table.terminal_rows]
+    voltage = pf.node_voltages(network, inputs, solution)[:, terminal_rows]
     p = jnp.sum(voltage[0] * current[0] + voltage[1] * current[1], axis=-1)
     q = jnp.sum(voltage[1] * current[0] - voltage[0] * current[1], axis=-1)
     # Per-phase per unit is on a third of the base: the three-phase sum over 3 is in units of the base.
-    scale = 1.0 / (3.0 * jnp.asarray(table.rating_pu, p.dtype))
+    scale = 1.0 / (3.0 * jnp.asarray(rating_pu, p.dtype))
     return p * scale, q * scale, jnp.mean(pf.magnitude(voltage), axis=-1)
 
 
@@ -91,9 +74,10 @@ def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newt
     """Droop steady state of an islanded ``case`` (float64 inside; results as float64 NumPy/JAX arrays)."""
     if not case.islanded:
         raise ValueError(f"case {case.name} has a stiff source: it has no droop steady state")
-    table = GridFormingTable.from_case(case, network)
     n = len(case.gfms)
+    rows = gfm_terminal_rows(case, network)
     with jax.enable_x64(True):
+        gfm = grid_forming_params(case, jnp.float64)
         net = network.astype(jnp.float64)
         base_inputs = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), pf.nominal_inputs(network))
 
@@ -104,12 +88,12 @@ def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newt
         def state(x):
             inputs = inputs_of(x)
             solution = pf.solve(net, inputs)
-            return (inputs, solution, *gfm_terminal_quantities(net, table, inputs, solution))
+            return (inputs, solution, *gfm_terminal_quantities(net, gfm.rating_pu, rows, inputs, solution))
 
         def residual(x):
             _, solution, p, q, v = state(x)
-            r_p = (x[2 * n - 1] - 1.0) + table.m_p * (p - table.p_set)
-            r_v = v - (table.v_set - table.m_q * (q - table.q_set))
+            r_p = (x[2 * n - 1] - 1.0) + gfm.m_p * (p - gfm.p_set)
+            r_v = v - (gfm.v_set - gfm.m_q * (q - gfm.q_set))
             return jnp.concatenate([r_p, r_v]), solution.converged
 
         step = jax.jit(lambda x: (residual(x), jax.jacrev(lambda y: residual(y)[0])(x)))

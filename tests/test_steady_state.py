@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 
 from jaxmg import powerflow as pf
-from jaxmg.steady_state import GridFormingTable, gfm_terminal_quantities
+from jaxmg.devices import grid_forming_params
+from jaxmg.steady_state import gfm_terminal_quantities, gfm_terminal_rows
 
 
 def test_droop_equations_hold(islanded_case, islanded_network, islanded_steady):
-    table = GridFormingTable.from_case(islanded_case, islanded_network)
+    with jax.enable_x64(True):
+        table = jax.tree_util.tree_map(np.asarray, grid_forming_params(islanded_case, jnp.float64))
     st = islanded_steady
     assert st.mismatch < 1e-9
     # Equal droops and set-points: the GFMs share the power equally.
@@ -38,10 +40,11 @@ def test_operating_point_is_physically_sane(islanded_case, islanded_network, isl
 
 
 def test_float32_reproduces_the_float64_operating_point(islanded_case, islanded_network, islanded_steady):
-    table = GridFormingTable.from_case(islanded_case, islanded_network)
+    rating = grid_forming_params(islanded_case).rating_pu
+    rows = gfm_terminal_rows(islanded_case, islanded_network)
     inputs = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), islanded_steady.inputs)
     solution = pf.solve(islanded_network, inputs)
-    p, q, v = gfm_terminal_quantities(islanded_network, table, inputs, solution)
+    p, q, v = gfm_terminal_quantities(islanded_network, rating, rows, inputs, solution)
     np.testing.assert_allclose(p, islanded_steady.p_pu, atol=1e-4)
     np.testing.assert_allclose(q, islanded_steady.q_pu, atol=1e-4)
     np.testing.assert_allclose(v, islanded_steady.v_meas_pu, atol=1e-5)

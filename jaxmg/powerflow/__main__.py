@@ -37,10 +37,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from jaxmg import powerflow as pf
     from jaxmg.case import load_case
+    from jaxmg.devices import grid_forming_params
     from jaxmg.errors import DataError
     from jaxmg.network import build_network, unsplit
     from jaxmg.powerflow.summary import summarize
-    from jaxmg.steady_state import GridFormingTable, gfm_terminal_quantities, solve_islanded
+    from jaxmg.steady_state import gfm_terminal_quantities, gfm_terminal_rows, solve_islanded
 
     try:
         case = load_case(args.case)
@@ -111,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  GFL total   {summary.gfl_kva.real:9.1f} kW {summary.gfl_kva.imag:9.1f} kvar", file=report)
     print(f"  losses      {summary.losses_kva.real:9.1f} kW {summary.losses_kva.imag:9.1f} kvar", file=report)
     if steady is not None:
-        table = GridFormingTable.from_case(case, network)
-        p, q, vm = (np.asarray(x) for x in gfm_terminal_quantities(network, table, inputs, solution))
+        rating = grid_forming_params(case, dtype).rating_pu
+        rows = gfm_terminal_rows(case, network)
+        p, q, vm = (np.asarray(x) for x in gfm_terminal_quantities(network, rating, rows, inputs, solution))
         print(
             f"  droop steady state: {steady.newton_iterations} Newton steps, mismatch {steady.mismatch:.1e}, "
             f"frequency {steady.frequency_pu * case.base.frequency_hz:.4f} Hz",
