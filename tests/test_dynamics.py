@@ -129,3 +129,17 @@ def test_the_solve_tolerance_costs_under_1e5_pu(env_and_params, islanded_case, i
     change = np.abs(observed(params) - observed(tight)).max()
     print(f"solve tolerance {params.model.info.solve_tol} vs 2e-6: max |dV| {change:.2e} pu")
     assert change < 1e-5
+
+
+def test_a_pset_offset_is_shared_by_the_frequency_droop(env_and_params):
+    """+0.1 pu on GFM 1's Pset: with equal droops and ratings and the load unchanged, the three GFMs share the
+    offset: the common frequency rises by m_p * dp / 3."""
+    env, params = env_and_params
+    policy, carry = no_control(env)
+    dp = 0.1
+    scenario = scenarios(gfm=[0], dv=[0.0], dp=[dp], start_s=[0.5], duration_s=[100.0]).take(0)
+    trajectory = jax.jit(lambda s: run_episode(env, params, s, policy, carry))(scenario)
+    assert bool(jnp.all(trajectory.converged))
+    m_p = float(params.model.gfm.m_p[0])
+    rise = np.asarray(trajectory.frequency[-1]) - np.asarray(params.model.steady_outputs.frequency)
+    np.testing.assert_allclose(rise, m_p * dp / 3, rtol=0.05)
