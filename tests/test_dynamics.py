@@ -143,3 +143,46 @@ def test_a_pset_offset_is_shared_by_the_frequency_droop(env_and_params):
     m_p = float(params.model.gfm.m_p[0])
     rise = np.asarray(trajectory.frequency[-1]) - np.asarray(params.model.steady_outputs.frequency)
     np.testing.assert_allclose(rise, m_p * dp / 3, rtol=0.05)
+
+
+def test_the_w_method_agrees_with_an_explicit_reference_integrator(env_and_params):
+    """ROS-style steps at 20 ms against Heun's method at 1 ms (GridLAB-D's deltamode step), which uses no
+    Jacobian: a wrong W matrix would show here even though halving the step converges."""
+    from jax.flatten_util import ravel_pytree
+
+    from jaxmg.dynamics import solve_network
+
+    env, params = env_and_params
+    model = params.model
+    scenario = scenarios(gfm=[2], dv=[-0.05], dp=[0.0], start_s=[0.1], duration_s=[100.0]).take(0)
+    policy, carry = no_control(env)
+    steps = 8
+    short = dataclasses.replace(env, config=dataclasses.replace(env.config, episode_steps=steps))
+    ours = np.asarray(jax.jit(lambda s: run_episode(short, params, s, policy, carry))(scenario).voltage)
+
+    dt = 1e-3
+    per_interval = round(env.config.control_interval_s / dt)
+    nominal = model.nominal_set_points()
+    attacked = nominal.replace(v_set=nominal.v_set.at[2].add(-0.05))
+
+    def heun(carry, k):
+        state, warm = carry
+        set_points = jax.tree_util.tree_map(lambda a, b: jnp.where(k * dt >= 0.1 - dt / 2, a, b), attacked, nominal)
+        x, unravel = ravel_pytree(state)
+        out0, warm = solve_network(model, state, set_points, warm)
+        f0 = ravel_pytree(derivative(model, state, set_points, out0))[0]
+        predicted = unravel(x + dt * f0)
+        out1, warm = solve_network(model, predicted, set_points, warm)
+        f1 = ravel_pytree(derivative(model, predicted, set_points, out1))[0]
+        state = unravel(x + 0.5 * dt * (f0 + f1))
+        return (state, warm), None
+
+    def interval(carry, j):
+        carry, _ = jax.lax.scan(heun, carry, j * per_interval + jnp.arange(per_interval))
+        outputs, _ = solve_network(model, carry[0], attacked, carry[1])
+        return carry, outputs.terminal_voltage[jnp.array(env.agent_inverters)]
+
+    _, reference = jax.jit(lambda: jax.lax.scan(interval, (model.steady_state, model.steady_warm), jnp.arange(steps)))()
+    difference = np.abs(ours - np.asarray(reference)).max()
+    print(f"20 ms linearly implicit trapezoid vs 1 ms Heun: max |dV| {difference:.2e} pu")
+    assert difference < 1e-4
