@@ -62,7 +62,7 @@ def describe(scenario: AttackScenario, gfm_numbers: tuple[int, ...]) -> str:
     )
 
 
-def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory) -> str:
+def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz: float) -> str:
     ratio = np.asarray(trajectory.voltage / params.v_steady)
     reward = np.asarray(trajectory.reward)
     freq = np.asarray(trajectory.frequency)
@@ -78,7 +78,7 @@ def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory) -> str:
             for a, n in enumerate(names)
         ]
         cells += [f"{reward[k, a]:+.4f}".rjust(len(f"r {n}")) for a, n in enumerate(names)]
-        cells += [" ".join(f"{60.0 * f:.4f}" for f in freq[k])]
+        cells += [" ".join(f"{base_hz * f:.4f}" for f in freq[k])]
         lines.append("  ".join(cells))
     total = reward.sum(axis=0)
     lines.append(
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     trajectory = jax.jit(lambda s, c: run_episode(env, params, s, policy, c))(scenario, carry)
     title = f"{args.case}, attack {describe(scenario, gfm_numbers)}, controller {args.controller}"
     print(title)
-    print(report(env, params, trajectory))
+    print(report(env, params, trajectory, case.base.frequency_hz))
     if not bool(np.all(np.asarray(trajectory.converged))):
         print("warning: a network solve did not converge; the affected steps repeat the last valid voltages")
     if args.plot:
