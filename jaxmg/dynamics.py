@@ -24,7 +24,8 @@ rule ``x_{n+1} = x_n + dt (I - dt/2 J)^-1 f(x_n)`` (the one-stage Rosenbrock met
 ``J`` the Jacobian of the state derivative at the steady state, taken once through the network solution.
 For linear dynamics it is the trapezoidal rule (A-stable, second order); the attacks keep the grid in a
 mildly non-linear regime, where the frozen Jacobian costs little accuracy: halving the step changes the
-observed voltages of the training attacks by under 1e-5 pu (``tests/test_dynamics.py``). Each step costs
+observed voltages of the training attacks by under 1e-5 pu, and 20 ms steps agree with Heun's method at
+1 ms (no Jacobian involved) to 1e-5 pu (``tests/test_dynamics.py``). Each step costs
 one network solve, warm-started from a first-order prediction; every solve's convergence is tracked and
 reported, never hidden.
 """
