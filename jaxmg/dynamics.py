@@ -45,7 +45,7 @@ from jaxmg import powerflow as pf
 from jaxmg.case import Case
 from jaxmg.devices import GridFollowingParams, GridFormingParams, grid_following_params, grid_forming_params
 from jaxmg.network import Network, build_network
-from jaxmg.steady_state import emf_phasors, solve_islanded
+from jaxmg.steady_state import emf_phasors, solve_islanded, terminal_power
 
 # A solve stops when an iteration moves no branch voltage by more than this. The Z-bus map's Jacobian has
 # max-norm 0.28 at the steady state (spectral radius 0.046), so the voltages are then within
@@ -161,18 +161,18 @@ def frequency(model: Model, state: DeviceState, set_points: SetPoints) -> jax.Ar
 
 
 def network_inputs(model: Model, state: DeviceState, set_points: SetPoints) -> pf.PowerFlowInputs:
+    return _network_inputs(state, emf_magnitude(model, state, set_points))
+
+
+def _network_inputs(state: DeviceState, emf: jax.Array) -> pf.PowerFlowInputs:
     # Angles are taken about their mean: the network solution is invariant to a common rotation, and this
     # keeps consecutive solutions (the warm starts) aligned while the islanded frequency drifts.
     angle = state.angle - jnp.mean(state.angle)
     return pf.PowerFlowInputs(
-        source=emf_phasors(emf_magnitude(model, state, set_points), angle),
+        source=emf_phasors(emf, angle),
         load_scale=jnp.ones((), state.angle.dtype),
         gfl_power=state.gfl_current,
     )
-
-
-def _apply(block: jax.Array, vector: jax.Array) -> jax.Array:
-    return (block @ vector.reshape(-1)).reshape(2, -1)
 
 
 def _stacked_inputs(inputs: pf.PowerFlowInputs) -> jax.Array:
@@ -188,12 +188,13 @@ def solve_network(
     sensitivity of the branch voltages to the inputs; from there it usually converges in one iteration.
     """
     net = model.network
-    inputs = network_inputs(model, state, set_points)
+    emf = emf_magnitude(model, state, set_points)
+    inputs = _network_inputs(state, emf)
     stacked = _stacked_inputs(inputs)
     guess = warm.branch_voltage + (model.branch_sensitivity @ (stacked - warm.inputs)).reshape(2, -1)
     solution = pf.solve(net, inputs, guess, tol=model.info.solve_tol)
     injection = pf.branch_injection(net, inputs, solution.branch_voltage)
-    gfm_terminal = _apply(model.gfm_terminal_from_source, inputs.source) + _apply(
+    gfm_terminal = pf.apply_block(model.gfm_terminal_from_source, inputs.source) + pf.apply_block(
         model.gfm_terminal_from_branch, injection
     )
     # A GFL is a wye branch on its terminal's phases: its branch voltage is its terminal voltage.
@@ -204,17 +205,13 @@ def solve_network(
     e_re, e_im = inputs.source
     d_re, d_im = e_re - gfm_terminal[0], e_im - gfm_terminal[1]
     y_re, y_im = jnp.repeat(model.gfm_filter_admittance, 3, axis=-1)
-    i_re, i_im = y_re * d_re - y_im * d_im, y_re * d_im + y_im * d_re
-    v_re, v_im = gfm_terminal
-    # Per-phase per unit is on a third of the base: the three-phase sum over 3 is on the kVA base.
-    scale = 1.0 / (3.0 * model.gfm.rating_pu)
-    p = jnp.sum((v_re * i_re + v_im * i_im).reshape(-1, 3), axis=-1) * scale
-    q = jnp.sum((v_im * i_re - v_re * i_im).reshape(-1, 3), axis=-1) * scale
+    current = jnp.stack([y_re * d_re - y_im * d_im, y_re * d_im + y_im * d_re]).reshape(2, -1, 3)
+    p, q = terminal_power(gfm_terminal.reshape(2, -1, 3), current, model.gfm.rating_pu)
     outputs = Outputs(
         terminal_voltage=terminal,
         p=p,
         q=q,
-        emf=emf_magnitude(model, state, set_points),
+        emf=emf,
         frequency=frequency(model, state, set_points),
         converged=solution.converged,
         iterations=solution.iterations,

@@ -49,11 +49,17 @@ def gfm_terminal_quantities(
     """P, Q (per unit of each GFM's rating) delivered at the terminal, and V_meas (mean phase magnitude)."""
     current = pf.source_currents(network, inputs, solution).reshape(2, -1, 3)
     voltage = pf.node_voltages(network, inputs, solution)[:, terminal_rows]
+    p, q = terminal_power(voltage, current, rating_pu)
+    return p, q, jnp.mean(pf.magnitude(voltage), axis=-1)
+
+
+def terminal_power(voltage: jax.Array, current: jax.Array, rating_pu: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Three-phase P and Q, per unit of each rating, from split phasors (2, n, 3) of V and delivered I."""
     p = jnp.sum(voltage[0] * current[0] + voltage[1] * current[1], axis=-1)
     q = jnp.sum(voltage[1] * current[0] - voltage[0] * current[1], axis=-1)
     # Per-phase per unit is on a third of the base: the three-phase sum over 3 is in units of the base.
     scale = 1.0 / (3.0 * jnp.asarray(rating_pu, p.dtype))
-    return p * scale, q * scale, jnp.mean(pf.magnitude(voltage), axis=-1)
+    return p * scale, q * scale
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ def default_tolerance(dtype: jnp.dtype) -> float:
     return 1e-10 if jnp.dtype(dtype) == jnp.float64 else 2e-6
 
 
-def _apply(block: jax.Array, vector: jax.Array) -> jax.Array:
+def apply_block(block: jax.Array, vector: jax.Array) -> jax.Array:
     """A real-split complex matrix (2m, 2n) times a split vector (2, n) -> (2, m)."""
     return (block @ vector.reshape(-1)).reshape(2, -1)
 
@@ -81,7 +81,7 @@ def branch_injection(network: Network, inputs: PowerFlowInputs, branch_voltage: 
 
 
 def no_load_branch_voltage(network: Network, inputs: PowerFlowInputs) -> jax.Array:
-    return _apply(network.branch_from_source, inputs.source)
+    return apply_block(network.branch_from_source, inputs.source)
 
 
 def fixed_point_map(branch_voltage: jax.Array, theta: tuple[Network, PowerFlowInputs]) -> jax.Array:
@@ -93,7 +93,7 @@ def fixed_point_map(branch_voltage: jax.Array, theta: tuple[Network, PowerFlowIn
 def _map_with_no_load(branch_voltage: jax.Array, theta: tuple[Network, PowerFlowInputs, jax.Array]) -> jax.Array:
     # The no-load voltages are computed once per solve, outside the iteration.
     network, inputs, no_load = theta
-    return no_load + _apply(network.branch_from_branch, branch_injection(network, inputs, branch_voltage))
+    return no_load + apply_block(network.branch_from_branch, branch_injection(network, inputs, branch_voltage))
 
 
 def solve(
@@ -124,13 +124,13 @@ def solve(
 def node_voltages(network: Network, inputs: PowerFlowInputs, solution: PowerFlowSolution) -> jax.Array:
     """Every node-phase voltage (2, N), in the order of ``network.info.node_phases``."""
     injection = branch_injection(network, inputs, solution.branch_voltage)
-    return _apply(network.node_from_source, inputs.source) + _apply(network.node_from_branch, injection)
+    return apply_block(network.node_from_source, inputs.source) + apply_block(network.node_from_branch, injection)
 
 
 def source_currents(network: Network, inputs: PowerFlowInputs, solution: PowerFlowSolution) -> jax.Array:
     """Current each source terminal injects into the network (2, n_src), per unit."""
     injection = branch_injection(network, inputs, solution.branch_voltage)
-    return _apply(network.source_current_from_source, inputs.source) + _apply(
+    return apply_block(network.source_current_from_source, inputs.source) + apply_block(
         network.source_current_from_branch, injection
     )
 
@@ -143,6 +143,7 @@ def magnitude(phasors: jax.Array) -> jax.Array:
 __all__ = [
     "PowerFlowInputs",
     "PowerFlowSolution",
+    "apply_block",
     "branch_injection",
     "fixed_point_map",
     "magnitude",
