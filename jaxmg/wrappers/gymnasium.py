@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg.attacks import AttackScenario
 from jaxmg.env import EnvParams, MicrogridEnv, make
+from jaxmg.wrappers import agent_observation_bounds, episode_scenario
 
 
 class MicrogridGymEnv(gymnasium.Env):
@@ -26,12 +26,9 @@ class MicrogridGymEnv(gymnasium.Env):
         if (env is None) != (params is None):
             raise ValueError("pass both env and params, or neither")
         self.env, self.params = make(case) if env is None else (env, params)
-        n, size = self.env.n_agents, self.env.observation_size
-        low = np.zeros((n, size), np.float32)
-        high = np.full((n, size), 2.0, np.float32)
-        if self.env.config.observe_previous_action:
-            low[:, -1], high[:, -1] = -1.0, 1.0
-        self.observation_space = gymnasium.spaces.Box(low.reshape(-1), high.reshape(-1), dtype=np.float32)
+        low, high = agent_observation_bounds(self.env)
+        n = self.env.n_agents
+        self.observation_space = gymnasium.spaces.Box(np.tile(low, n), np.tile(high, n), dtype=np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (n * self.env.action_size,), dtype=np.float32)
         self._reset_to = jax.jit(self.env.reset_to)
         self._step = jax.jit(self.env.step_env)
@@ -39,12 +36,7 @@ class MicrogridGymEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        scenario = (options or {}).get("scenario")
-        if scenario is None:
-            pool = self.params.scenarios
-            scenario = pool.take(int(self.np_random.integers(len(pool))))
-        elif not isinstance(scenario, AttackScenario):
-            raise TypeError(f"options['scenario'] must be an AttackScenario, got {type(scenario).__name__}")
+        scenario = episode_scenario(self.params, self.np_random, options)
         obs, self._state = self._reset_to(scenario, self.params)
         return self._observation(obs), {"scenario": scenario}
 

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from jaxmg.attacks import AttackScenario
 from jaxmg.env import EnvParams, MicrogridEnv, make
+from jaxmg.wrappers import agent_observation_bounds, episode_scenario
 
 
 class MicrogridParallelEnv(ParallelEnv):
@@ -27,11 +27,7 @@ class MicrogridParallelEnv(ParallelEnv):
         self.env, self.params = make(case) if env is None else (env, params)
         self.possible_agents = list(self.env.microgrid_names)
         self.agents: list[str] = []
-        size = self.env.observation_size
-        low = np.zeros(size, np.float32)
-        high = np.full(size, 2.0, np.float32)
-        if self.env.config.observe_previous_action:
-            low[-1], high[-1] = -1.0, 1.0
+        low, high = agent_observation_bounds(self.env)
         self._observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
         self._action_space = gymnasium.spaces.Box(-1.0, 1.0, (self.env.action_size,), dtype=np.float32)
         self._reset_to = jax.jit(self.env.reset_to)
@@ -48,12 +44,7 @@ class MicrogridParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        scenario = (options or {}).get("scenario")
-        if scenario is None:
-            pool = self.params.scenarios
-            scenario = pool.take(int(self._rng.integers(len(pool))))
-        elif not isinstance(scenario, AttackScenario):
-            raise TypeError(f"options['scenario'] must be an AttackScenario, got {type(scenario).__name__}")
+        scenario = episode_scenario(self.params, self._rng, options)
         obs, self._state = self._reset_to(scenario, self.params)
         self.agents = list(self.possible_agents)
         return self._per_agent(obs), {agent: {} for agent in self.agents}
