@@ -398,12 +398,6 @@ def build_model(
             branch_sensitivity=jax.jit(_branch_sensitivity)(net64, inputs, branch_voltage),
             steady_warm=WarmStart(branch_voltage, _stacked_inputs(inputs)),
         )
-        # A balanced current source splits its power over the phases as |V_p|, the PQ model equally, so
-        # the filters start from what they measure on this model's own steady solution.
-        outputs, _ = jax.jit(solve_network)(model, state, model.nominal_set_points(), model.steady_warm)
-        v_gfm = jnp.mean(outputs.terminal_voltage[np.array(gfm_positions)], axis=-1)
-        state = state.replace(p_meas=outputs.p, q_meas=outputs.q, v_meas=v_gfm)
-        model = model.replace(steady_state=state, steady_outputs=outputs)
         jacobian = np.asarray(state_jacobian(model, state, model.nominal_set_points()))
         model = _settle(model, jacobian)
         w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * jacobian)
