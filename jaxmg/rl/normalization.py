@@ -1,0 +1,42 @@
+"""Running mean and variance of observations, per agent and per feature (Chan et al.'s parallel update)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+CLIP = 10.0
+
+
+@struct.dataclass
+class RunningStats:
+    count: jax.Array  # ()
+    mean: jax.Array  # (n_agents, obs)
+    m2: jax.Array  # sum of squared deviations
+
+
+def init_stats(shape: tuple[int, ...]) -> RunningStats:
+    return RunningStats(count=jnp.zeros(()), mean=jnp.zeros(shape), m2=jnp.zeros(shape))
+
+
+def update_stats(stats: RunningStats, batch: jax.Array) -> RunningStats:
+    """Merge a batch (leading axis) of observations into the statistics."""
+    n = jnp.asarray(batch.shape[0], stats.mean.dtype)
+    batch_mean = jnp.mean(batch, axis=0)
+    batch_m2 = jnp.sum((batch - batch_mean) ** 2, axis=0)
+    total = stats.count + n
+    delta = batch_mean - stats.mean
+    return RunningStats(
+        count=total,
+        mean=stats.mean + delta * n / total,
+        m2=stats.m2 + batch_m2 + delta**2 * stats.count * n / total,
+    )
+
+
+def normalize(stats: RunningStats, obs: jax.Array, eps: float = 1e-8) -> jax.Array:
+    variance = stats.m2 / jnp.maximum(stats.count, 1.0)
+    return jnp.clip((obs - stats.mean) / jnp.sqrt(variance + eps), -CLIP, CLIP)
+
+
+__all__ = ["RunningStats", "init_stats", "normalize", "update_stats"]

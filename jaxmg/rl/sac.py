@@ -1,0 +1,157 @@
+"""Soft actor-critic (Haarnoja et al. 2018) for one agent, as pure functions; ``vmap`` them over agents.
+
+Twin critics with clipped double-Q, a tanh-Gaussian actor, automatic entropy tuning towards
+``-action_size``, Polyak-averaged target critics. ``twin`` is a traced flag: when it is off, only the first
+critic and its target are used and trained (FedSAC's second half), with every shape unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxmg.rl.networks import Actor, TwinCritic, sample_action
+from jaxmg.rl.replay import Transition
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """The paper's values by default."""
+
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (64, 64)
+    initial_alpha: float = 1.0
+
+
+@struct.dataclass
+class AgentState:
+    actor: dict
+    critic: dict
+    target_critic: dict
+    log_alpha: jax.Array
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    alpha_opt: optax.OptState
+
+
+@dataclass(frozen=True)
+class SAC:
+    """The networks and optimizers of one agent; methods are pure."""
+
+    config: SACConfig
+    obs_size: int
+    action_size: int
+
+    @property
+    def actor_net(self) -> Actor:
+        return Actor(self.config.hidden, self.action_size)
+
+    @property
+    def critic_net(self) -> TwinCritic:
+        return TwinCritic(self.config.hidden)
+
+    @property
+    def optimizer(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.learning_rate)
+
+    def init(self, key: jax.Array) -> AgentState:
+        actor_key, critic_key = jax.random.split(key)
+        obs = jnp.zeros((1, self.obs_size))
+        action = jnp.zeros((1, self.action_size))
+        actor = self.actor_net.init(actor_key, obs)
+        critic = self.critic_net.init(critic_key, obs, action)
+        log_alpha = jnp.log(jnp.asarray(self.config.initial_alpha, jnp.float32))
+        return AgentState(
+            actor=actor,
+            critic=critic,
+            target_critic=critic,
+            log_alpha=log_alpha,
+            actor_opt=self.optimizer.init(actor),
+            critic_opt=self.optimizer.init(critic),
+            alpha_opt=self.optimizer.init(log_alpha),
+        )
+
+    def act(self, agent: AgentState, obs: jax.Array, key: jax.Array, deterministic: bool = False) -> jax.Array:
+        mean, log_std = self.actor_net.apply(agent.actor, obs)
+        if deterministic:
+            return jnp.tanh(mean)
+        return sample_action(mean, log_std, key)[0]
+
+    def _policy(self, actor: dict, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean, log_std = self.actor_net.apply(actor, obs)
+        return sample_action(mean, log_std, key)
+
+    @staticmethod
+    def _value(q: jax.Array, twin: jax.Array) -> jax.Array:
+        """Clipped double-Q while ``twin``, else the first critic alone."""
+        return jnp.where(twin, jnp.min(q, axis=0), q[0])
+
+    def update(
+        self, agent: AgentState, batch: Transition, key: jax.Array, twin: jax.Array
+    ) -> tuple[AgentState, dict[str, jax.Array]]:
+        """One gradient step of the critics, the actor and the temperature on ``batch``."""
+        config = self.config
+        target_key, actor_key = jax.random.split(key)
+        alpha = jnp.exp(agent.log_alpha)
+
+        next_action, next_log_prob = self._policy(agent.actor, batch.next_obs, target_key)
+        next_q = self._value(self.critic_net.apply(agent.target_critic, batch.next_obs, next_action), twin)
+        target = batch.reward + config.gamma * (1.0 - batch.done) * (next_q - alpha * next_log_prob)
+        target = jax.lax.stop_gradient(target)
+
+        def critic_loss(critic):
+            q = self.critic_net.apply(critic, batch.obs, batch.action)
+            errors = jnp.mean((q - target) ** 2, axis=-1)
+            return jnp.where(twin, errors[0] + errors[1], errors[0]), jnp.mean(q[0])
+
+        (c_loss, q_mean), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(agent.critic)
+        c_updates, critic_opt = self.optimizer.update(c_grad, agent.critic_opt, agent.critic)
+        critic = optax.apply_updates(agent.critic, c_updates)
+
+        def actor_loss(actor):
+            action, log_prob = self._policy(actor, batch.obs, actor_key)
+            q = self._value(self.critic_net.apply(critic, batch.obs, action), twin)
+            return jnp.mean(alpha * log_prob - q), log_prob
+
+        (a_loss, log_prob), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
+        a_updates, actor_opt = self.optimizer.update(a_grad, agent.actor_opt, agent.actor)
+        actor = optax.apply_updates(agent.actor, a_updates)
+
+        target_entropy = -float(self.action_size)
+
+        def alpha_loss(log_alpha):
+            return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+        al_loss, al_grad = jax.value_and_grad(alpha_loss)(agent.log_alpha)
+        al_updates, alpha_opt = self.optimizer.update(al_grad, agent.alpha_opt, agent.log_alpha)
+        log_alpha = optax.apply_updates(agent.log_alpha, al_updates)
+
+        target_critic = optax.incremental_update(critic, agent.target_critic, config.tau)
+        new_agent = AgentState(
+            actor=actor,
+            critic=critic,
+            target_critic=target_critic,
+            log_alpha=log_alpha,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            alpha_opt=alpha_opt,
+        )
+        metrics = {
+            "critic_loss": c_loss,
+            "actor_loss": a_loss,
+            "alpha_loss": al_loss,
+            "alpha": alpha,
+            "q_mean": q_mean,
+            "entropy": -jnp.mean(log_prob),
+        }
+        return new_agent, metrics
+
+
+__all__ = ["SAC", "AgentState", "SACConfig"]
