@@ -84,7 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     try:
         case = load_case(args.case)
-        env, params = make(case)
     except DataError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -102,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ckpt.CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    env, params = make(case)
     trainer = Trainer(env, config)
     names = list(env.microgrid_names) if trainer.n_learners > 1 else ["central"]
     state = trainer.init(jax.random.PRNGKey(seed), params)
