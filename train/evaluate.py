@@ -1,0 +1,169 @@
+"""Evaluate a trained policy on the held-out test attacks, beside the grid without a controller.
+
+    python -m train.evaluate --policy ckpt/ [--cases 600] [--seed S] [--out DIR]
+
+A case is *recovered* when, from 10 control steps after the attack instant until the episode ends, every
+observed phase voltage stays inside +-band (1 %) of its pre-attack value. Writes ``summary.json``
+(recovery rates, reward statistics, mean |action| before the attack) and the paper's figures as PNG: the
+histogram of test rewards (Fig. 3a) and the bus 1, 4, 7 voltages with and without the controller and the
+safety band (Figs. 3b, 4), for the case with the median controlled reward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmg.attacks import AttackScenario
+from jaxmg.case import load_case
+from jaxmg.controllers import no_control
+from jaxmg.env import EnvParams, MicrogridEnv, Trajectory, make, run_episode
+from jaxmg.rl.train import Trainer, TrainState
+from train import checkpoint as ckpt
+
+RECOVERY_STEPS = 10
+
+
+def recovered(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, scenario: AttackScenario) -> np.ndarray:
+    """(cases,) bool: inside the band at every observation from ``RECOVERY_STEPS`` steps after the attack."""
+    ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, 3, 3)
+    inside = np.all(np.abs(ratio - 1.0) <= float(params.band), axis=(2, 3, 4))
+    time = (np.arange(inside.shape[1]) + 1) * env.config.control_interval_s
+    judged = time[None, :] >= np.asarray(scenario.start_s)[:, None] + RECOVERY_STEPS * env.config.control_interval_s
+    return np.all(inside | ~judged, axis=1) & np.all(np.asarray(trajectory.converged), axis=1)
+
+
+def policy_fn(trainer: Trainer, state: TrainState):
+    def policy(obs: jax.Array, carry: jax.Array):
+        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.PRNGKey(0), True)[0]
+        return action, carry
+
+    return policy, jnp.zeros(())
+
+
+def rollouts(env, params, scenarios: AttackScenario, policy, carry) -> Trajectory:
+    return jax.jit(jax.vmap(lambda s: run_episode(env, params, s, policy, carry)))(scenarios)
+
+
+def summarize(env, params, scenarios, trajectory: Trajectory) -> dict:
+    total = np.asarray(trajectory.reward).sum(axis=1)  # (cases, agents)
+    global_total = total.sum(axis=1)
+    before = np.asarray(trajectory.attacked) == 0
+    action = np.abs(np.asarray(trajectory.action))
+    return {
+        "recovery_rate": float(recovered(env, params, trajectory, scenarios).mean()),
+        "reward_global": {
+            "mean": float(global_total.mean()),
+            "std": float(global_total.std()),
+            "median": float(np.median(global_total)),
+            "p5": float(np.percentile(global_total, 5)),
+        },
+        "reward_per_agent_mean": {n: float(total[:, k].mean()) for k, n in enumerate(env.microgrid_names)},
+        "mean_abs_action_before_attack": float(action[before].mean()) if before.any() else 0.0,
+        "converged": bool(np.all(np.asarray(trajectory.converged))),
+    }
+
+
+def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    bins = np.linspace(min(controlled.min(), uncontrolled.min()), 0.0, 40)
+    ax.hist(uncontrolled, bins=bins, alpha=0.6, label="no controller")
+    ax.hist(controlled, bins=bins, alpha=0.6, label="trained agents")
+    ax.set_xlabel("episode reward (sum over agents)")
+    ax.set_ylabel("test cases")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_voltages(env, params, with_ctrl: Trajectory, without: Trajectory, start_s: float, gfm_numbers, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steady = np.asarray(params.v_steady)
+    band = float(params.band)
+    time = np.arange(env.config.episode_steps + 1) * env.config.control_interval_s
+    fig, axes = plt.subplots(env.n_agents, 1, figsize=(8, 2.6 * env.n_agents), sharex=True)
+    for a, ax in enumerate(np.atleast_1d(axes)):
+        for label, trajectory, style in (("no controller", without, ":"), ("trained agents", with_ctrl, "-")):
+            voltage = np.concatenate([steady[None], np.asarray(trajectory.voltage)])[:, a, 0]
+            for p, phase in enumerate("ABC"):
+                ax.plot(time, voltage[:, p], style, color=f"C{p}", label=f"{phase}, {label}")
+        for p in range(3):
+            for factor in (1 - band, 1 + band):
+                ax.axhline(steady[a, 0, p] * factor, color=f"C{p}", linestyle="--", linewidth=0.7)
+        ax.axvline(start_s, color="k", linestyle=":", linewidth=1)
+        ax.set_ylabel(f"bus {gfm_numbers[env.agent_gfm[a]]} |V| [pu]")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].legend(ncol=2, fontsize=7, loc="lower right")
+    np.atleast_1d(axes)[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", type=Path, required=True, help="a training output folder (with checkpoints/)")
+    parser.add_argument("--cases", type=int, default=600)
+    parser.add_argument("--seed", type=int, help="test-case seed (default: the test distribution's own)")
+    parser.add_argument("--out", type=Path, help="where to write the report (default: POLICY/evaluation)")
+    args = parser.parse_args(argv)
+    try:
+        step, record = ckpt.latest_record(args.policy)
+        case = load_case(record["case"])
+        ckpt.check_record(record, case, args.policy)
+        env, params = make(case)
+        trainer = Trainer(env, ckpt.config_from_json(record["config"]))
+        state = ckpt.restore(args.policy, step, trainer.init(jax.random.PRNGKey(0), params))
+    except ckpt.CheckpointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    out = args.out or args.policy / "evaluation"
+    out.mkdir(parents=True, exist_ok=True)
+    scenarios = env.config.test_attacks.sample(args.cases, seed=args.seed)
+    controlled = rollouts(env, params, scenarios, *policy_fn(trainer, state))
+    uncontrolled = rollouts(env, params, scenarios, *no_control(env))
+    summary = {
+        "policy": str(args.policy),
+        "checkpoint_iteration": step,
+        "cases": args.cases,
+        "seed": env.config.test_attacks.seed if args.seed is None else args.seed,
+        "recovery_rule": f"inside +-{float(params.band):.0%} from {RECOVERY_STEPS} control steps after the attack "
+        "to the episode end",
+        "controller": summarize(env, params, scenarios, controlled),
+        "no_controller": summarize(env, params, scenarios, uncontrolled),
+        "git_revision": ckpt.git_revision(),
+    }
+    ckpt.write_json(out / "summary.json", summary)
+    rewards = np.asarray(controlled.reward).sum(axis=(1, 2))
+    plot_histogram(rewards, np.asarray(uncontrolled.reward).sum(axis=(1, 2)), out / "reward_histogram.png")
+    median = int(np.argsort(rewards)[len(rewards) // 2])
+    pick = jax.tree_util.tree_map(lambda x: x[median], (controlled, uncontrolled))
+    gfm_numbers = tuple(g.number for g in case.gfms)
+    plot_voltages(env, params, *pick, float(scenarios.start_s[median]), gfm_numbers, out / "bus_voltages.png")
+    c, u = summary["controller"], summary["no_controller"]
+    print(
+        f"{args.cases} test cases: recovered {c['recovery_rate']:.1%} with the agents, "
+        f"{u['recovery_rate']:.1%} without; mean global reward {c['reward_global']['mean']:.3f} vs "
+        f"{u['reward_global']['mean']:.3f}; mean |action| before the attack {c['mean_abs_action_before_attack']:.4f}"
+    )
+    print(f"wrote {out / 'summary.json'}, {out / 'reward_histogram.png'}, {out / 'bus_voltages.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
