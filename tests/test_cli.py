@@ -14,7 +14,17 @@ from jaxmg.powerflow.__main__ import main as powerflow_main
 
 @pytest.mark.parametrize(
     "module",
-    ["jaxmg.powerflow", "validate.opendss", "benchmarks.powerflow", "jaxmg.simulate", "benchmarks.env_throughput"],
+    [
+        "jaxmg.powerflow",
+        "validate.opendss",
+        "benchmarks.powerflow",
+        "jaxmg.simulate",
+        "benchmarks.env_throughput",
+        "train.fedsac",
+        "train.evaluate",
+        "train.experiments",
+        "benchmarks.train_throughput",
+    ],
 )
 def test_help(module):
     done = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)

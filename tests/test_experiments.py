@@ -1,0 +1,28 @@
+"""train.experiments paper: every (mode, seed) is trained, evaluated, logged and drawn."""
+
+from __future__ import annotations
+
+import csv
+
+
+def test_paper_experiment_writes_curves_finals_and_figures(tmp_path, monkeypatch, env_and_params):
+    import train.experiments as experiments
+
+    monkeypatch.setattr(experiments, "make", lambda case: env_and_params)
+    out = tmp_path / "paper"
+    args = ["paper", "--seeds", "2", "--n-envs", "4", "--total-steps", "400", "--cases", "6", "--chunk", "20"]
+    assert experiments.main([*args, "--out", str(out)]) == 0
+    with (out / "final.csv").open() as handle:
+        finals = list(csv.DictReader(handle))
+    assert [(r["mode"], r["seed"]) for r in finals] == [
+        ("fed", "0"),
+        ("fed", "1"),
+        ("decentralized", "0"),
+        ("decentralized", "1"),
+    ]
+    assert {"final_return_MG1", "final_return_MG3", "recovery_rate"} <= set(finals[0])
+    with (out / "curves.csv").open() as handle:
+        curves = list(csv.DictReader(handle))
+    assert {"return_MG1", "return_MG2", "return_MG3", "env_steps"} <= set(curves[0])
+    for png in ("fig2a_fedsac_seeds.png", "fig2b_fed_vs_decentralized.png"):
+        assert (out / png).stat().st_size > 10_000

@@ -1,0 +1,173 @@
+"""The paper's training experiments: FedSAC over seeds (Fig. 2a) and FedSAC against decentralized SAC (Fig. 2b).
+
+    python -m train.experiments paper [--seeds 3] [--total-steps N] [--n-envs 256] [--out experiments/]
+
+Trains every (mode, seed) with the same configuration, logs the per-agent mean episode reward of each
+chunk, then evaluates every trained policy on the held-out test attacks. Writes ``curves.csv``,
+``final.csv`` (final per-agent returns and recovery of each run), ``fig2a_fedsac_seeds.png`` and
+``fig2b_fed_vs_decentralized.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from jaxmg.env import make
+from jaxmg.rl.train import TrainConfig, Trainer
+from train import checkpoint as ckpt
+from train.evaluate import policy_fn, rollouts, summarize
+
+MODES = ("fed", "decentralized")
+
+
+def train_run(trainer: Trainer, params, seed: int, chunk: int, run_fn, bar) -> tuple[object, list[dict]]:
+    state = trainer.init(jax.random.PRNGKey(seed), params)
+    curve = []
+    config = trainer.config
+    while int(state.iteration) < config.iterations:
+        n = min(chunk, config.iterations - int(state.iteration))
+        state, metrics = run_fn(state, params, n)
+        episodes = float(np.asarray(metrics.finished_episodes).sum())
+        if episodes:
+            returns = np.asarray(metrics.finished_return).sum(axis=0) / episodes
+            curve.append(
+                {
+                    "iteration": int(state.iteration),
+                    "env_steps": int(state.iteration) * config.n_envs,
+                    **{f"return_{k}": float(r) for k, r in enumerate(returns)},
+                }
+            )
+        bar.update(n)
+    return state, curve
+
+
+def plot_curves(rows: list[dict], names: tuple[str, ...], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def stack(mode):
+        seeds = sorted({r["seed"] for r in rows if r["mode"] == mode})
+        runs = [[r for r in rows if r["mode"] == mode and r["seed"] == s] for s in seeds]
+        length = min(len(run) for run in runs)
+        steps = np.array([r["env_steps"] for r in runs[0][:length]])
+        values = np.array([[[r[f"return_{k}"] for k in range(len(names))] for r in run[:length]] for run in runs])
+        return steps, values  # (seeds, T, agents)
+
+    steps, fed = stack("fed")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for k, name in enumerate(names):
+        mean, std = fed[:, :, k].mean(0), fed[:, :, k].std(0)
+        ax.plot(steps, mean, label=f"{name}-agent")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel("env-steps")
+    ax.set_ylabel("episode reward (mean ± std over seeds)")
+    ax.set_title("FedSAC, per agent")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "fig2a_fedsac_seeds.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for mode, label in (("fed", "FedSAC"), ("decentralized", "decentralized SAC")):
+        steps, values = stack(mode)
+        total = values.sum(axis=2)
+        ax.plot(steps, total.mean(0), label=label)
+        ax.fill_between(steps, total.mean(0) - total.std(0), total.mean(0) + total.std(0), alpha=0.25)
+    ax.set_xlabel("env-steps")
+    ax.set_ylabel("episode reward, sum over agents")
+    ax.set_title("FedSAC vs decentralized SAC (mean ± std over seeds)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "fig2b_fed_vs_decentralized.png", dpi=120)
+    plt.close(fig)
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    temporary = path.with_suffix(".csv.tmp")
+    with temporary.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    temporary.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("experiment", choices=["paper"])
+    parser.add_argument("--case", default="ieee123_3mg")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--n-envs", type=int, default=256)
+    parser.add_argument("--total-steps", type=int, default=1_000_000)
+    parser.add_argument("--updates-per-iteration", type=int, default=4)
+    parser.add_argument("--cases", type=int, default=600, help="test cases per trained policy")
+    parser.add_argument("--chunk", type=int, default=50)
+    parser.add_argument("--out", type=Path, default=Path("experiments"))
+    args = parser.parse_args(argv)
+    env, params = make(args.case)
+    names = env.microgrid_names
+    args.out.mkdir(parents=True, exist_ok=True)
+    scenarios = env.config.test_attacks.sample(args.cases)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    curves, finals = [], []
+    for mode in MODES:
+        config = TrainConfig(
+            mode=mode,
+            n_envs=args.n_envs,
+            total_env_steps=args.total_steps,
+            updates_per_iteration=args.updates_per_iteration,
+        )
+        trainer = Trainer(env, config)
+        run_fn = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
+        for seed in seeds:
+            start = time.perf_counter()
+            with tqdm(total=config.iterations, desc=f"{mode} seed {seed}", unit="it") as bar:
+                state, curve = train_run(trainer, params, seed, args.chunk, run_fn, bar)
+            wall = time.perf_counter() - start
+            curves += [{"mode": mode, "seed": seed, **row} for row in curve]
+            evaluation = summarize(env, params, scenarios, rollouts(env, params, scenarios, *policy_fn(trainer, state)))
+            last = curve[-5:]
+            finals.append(
+                {
+                    "mode": mode,
+                    "seed": seed,
+                    "train_wall_s": round(wall, 1),
+                    **{
+                        f"final_return_{n}": float(np.mean([r[f"return_{k}"] for r in last]))
+                        for k, n in enumerate(names)
+                    },
+                    "recovery_rate": evaluation["recovery_rate"],
+                    "test_reward_mean": evaluation["reward_global"]["mean"],
+                }
+            )
+            print(finals[-1], flush=True)
+    write_csv(
+        args.out / "curves.csv",
+        [
+            {**r, **{f"return_{n}": r.pop(f"return_{k}") for k, n in enumerate(names)}}
+            for r in [dict(r) for r in curves]
+        ],
+    )
+    write_csv(args.out / "final.csv", finals)
+    plot_curves(curves, names, args.out)
+    ckpt.write_json(
+        args.out / "run.json", {"args": {k: str(v) for k, v in vars(args).items()}, "git_revision": ckpt.git_revision()}
+    )
+    print(f"wrote {args.out / 'curves.csv'}, {args.out / 'final.csv'} and the two figures")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
