@@ -80,14 +80,13 @@ def sb3_throughput(env, params, steps: int, seed: int) -> dict[str, float] | Non
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=8192, help="env-steps measured for each trainer")
-    parser.add_argument("--sb3-steps", type=int, default=2000, help="env-steps for stable-baselines3 (slow)")
     parser.add_argument("--n-envs", type=int, default=256)
     parser.add_argument("--updates-per-iteration", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     env, params = make()
     ours = jax_throughput(env, params, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
-    theirs = sb3_throughput(env, params, args.sb3_steps, args.seed)
+    theirs = sb3_throughput(env, params, args.steps, args.seed)
     print(f"{'trainer':<44} {'env-steps/s':>12} {'grad steps/s':>13}")
     print(
         f"{'jaxmg FedSAC, ' + str(args.n_envs) + ' envs, 3 agents (per agent)':<44} "

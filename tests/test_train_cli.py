@@ -87,15 +87,18 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupte
     assert len(rows) == 1 + FINAL // 25  # the rows after the kill's checkpoint were replaced, not repeated
 
 
-def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted):
+def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, capsys, env_and_params):
     out = tmp_path / "damaged"
     shutil.copytree(uninterrupted, out)
     state = out / "checkpoints" / str(FINAL) / "state"
     for data in (state / "d", state / "ocdbt.process_0"):  # the array data is lost, the metadata stays
         shutil.rmtree(data)
-    done = _train(out, "--resume")
-    assert done.returncode == 2
-    assert "damaged or incomplete" in done.stderr and str(out) in done.stderr
+    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    from train.fedsac import main
+
+    assert main([*ARGS, "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "damaged or incomplete" in err and str(out) in err
 
 
 def test_a_checkpoint_of_another_case_is_refused(tmp_path, uninterrupted, monkeypatch, capsys):
