@@ -169,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             if iteration % args.checkpoint_every == 0 or iteration == total:
                 ckpt.save(checkpoints, state, {**record, "iteration": iteration})
     writer.close()
+    checkpoints.close()
     print(
         f"trained {total} iterations ({total * config.n_envs} env-steps, {int(state.updates)} updates per agent)"
         f" in {wall:.0f} s of compute; checkpoint {out / 'checkpoints'}"
