@@ -23,6 +23,6 @@ def test_paper_experiment_writes_curves_finals_and_figures(tmp_path, monkeypatch
     assert {"final_return_MG1", "final_return_MG3", "recovery_rate"} <= set(finals[0])
     with (out / "curves.csv").open() as handle:
         curves = list(csv.DictReader(handle))
-    assert {"return_MG1", "return_MG2", "return_MG3", "env_steps"} <= set(curves[0])
+    assert set(curves[0]) == {"mode", "seed", "iteration", "env_steps", "return_MG1", "return_MG2", "return_MG3"}
     for png in ("fig2a_fedsac_seeds.png", "fig2b_fed_vs_decentralized.png"):
         assert (out / png).stat().st_size > 10_000

@@ -28,7 +28,7 @@ from train.evaluate import policy_fn, rollouts, summarize
 MODES = ("fed", "decentralized")
 
 
-def train_run(trainer: Trainer, params, seed: int, chunk: int, run_fn, bar) -> tuple[object, list[dict]]:
+def train_run(trainer: Trainer, params, seed: int, chunk: int, run_fn, bar, names) -> tuple[object, list[dict]]:
     state = trainer.init(jax.random.PRNGKey(seed), params)
     curve = []
     config = trainer.config
@@ -42,7 +42,7 @@ def train_run(trainer: Trainer, params, seed: int, chunk: int, run_fn, bar) -> t
                 {
                     "iteration": int(state.iteration),
                     "env_steps": int(state.iteration) * config.n_envs,
-                    **{f"return_{k}": float(r) for k, r in enumerate(returns)},
+                    **{f"return_{n}": float(r) for n, r in zip(names, returns, strict=True)},
                 }
             )
         bar.update(n)
@@ -60,7 +60,7 @@ def plot_curves(rows: list[dict], names: tuple[str, ...], out: Path) -> None:
         runs = [[r for r in rows if r["mode"] == mode and r["seed"] == s] for s in seeds]
         length = min(len(run) for run in runs)
         steps = np.array([r["env_steps"] for r in runs[0][:length]])
-        values = np.array([[[r[f"return_{k}"] for k in range(len(names))] for r in run[:length]] for run in runs])
+        values = np.array([[[r[f"return_{n}"] for n in names] for r in run[:length]] for run in runs])
         return steps, values  # (seeds, T, agents)
 
     steps, fed = stack("fed")
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         for seed in seeds:
             start = time.perf_counter()
             with tqdm(total=config.iterations, desc=f"{mode} seed {seed}", unit="it") as bar:
-                state, curve = train_run(trainer, params, seed, args.chunk, run_fn, bar)
+                state, curve = train_run(trainer, params, seed, args.chunk, run_fn, bar, names)
             wall = time.perf_counter() - start
             curves += [{"mode": mode, "seed": seed, **row} for row in curve]
             evaluation = summarize(env, params, scenarios, rollouts(env, params, scenarios, *policy_fn(trainer, state)))
@@ -144,22 +144,13 @@ def main(argv: list[str] | None = None) -> int:
                     "mode": mode,
                     "seed": seed,
                     "train_wall_s": round(wall, 1),
-                    **{
-                        f"final_return_{n}": float(np.mean([r[f"return_{k}"] for r in last]))
-                        for k, n in enumerate(names)
-                    },
+                    **{f"final_return_{n}": float(np.mean([r[f"return_{n}"] for r in last])) for n in names},
                     "recovery_rate": evaluation["recovery_rate"],
                     "test_reward_mean": evaluation["reward_global"]["mean"],
                 }
             )
             print(finals[-1], flush=True)
-    write_csv(
-        args.out / "curves.csv",
-        [
-            {**r, **{f"return_{n}": r.pop(f"return_{k}") for k, n in enumerate(names)}}
-            for r in [dict(r) for r in curves]
-        ],
-    )
+    write_csv(args.out / "curves.csv", curves)
     write_csv(args.out / "final.csv", finals)
     plot_curves(curves, names, args.out)
     ckpt.write_json(
