@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxmg import controllers
+from jaxmg import controllers, plots
 from jaxmg.attacks import AttackScenario, scenarios
 from jaxmg.case import load_case
 from jaxmg.env import EnvParams, MicrogridEnv, Trajectory, make, run_episode
@@ -89,43 +89,6 @@ def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz
     return "\n".join(lines)
 
 
-def plot(
-    env: MicrogridEnv,
-    params: EnvParams,
-    trajectory: Trajectory,
-    scenario: AttackScenario,
-    path: Path,
-    gfm_numbers: tuple[int, ...],
-    gfm_nodes: tuple[str, ...],
-    title: str,
-) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steady = np.asarray(params.v_steady)
-    voltage = np.concatenate([steady[None], np.asarray(trajectory.voltage)])
-    time = np.arange(voltage.shape[0]) * env.config.control_interval_s
-    band = float(params.band)
-    fig, axes = plt.subplots(env.n_agents, 1, figsize=(8, 2.6 * env.n_agents), sharex=True)
-    for a, ax in enumerate(np.atleast_1d(axes)):
-        for p, phase in enumerate("ABC"):
-            (line,) = ax.plot(time, voltage[:, a, 0, p], label=f"phase {phase}")
-            for factor in (1 - band, 1 + band):
-                ax.axhline(steady[a, 0, p] * factor, color=line.get_color(), linestyle="--", linewidth=0.8)
-        ax.axvline(float(scenario.start_s), color="k", linestyle=":", linewidth=1, label="attack")
-        number = gfm_numbers[env.agent_gfm[a]]
-        ax.set_ylabel(f"bus {number} (node {gfm_nodes[env.agent_gfm[a]]})\n|V| [pu]")
-        ax.grid(alpha=0.3)
-    np.atleast_1d(axes)[0].legend(loc="lower right", ncol=4, fontsize=8)
-    np.atleast_1d(axes)[0].set_title(title, fontsize=9)
-    np.atleast_1d(axes)[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--case", default="ieee123_3mg", help="an islanded case of network_data/")
@@ -160,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     if not bool(np.all(np.asarray(trajectory.converged))):
         print("warning: a network solve did not converge; the affected steps repeat the last valid voltages")
     if args.plot:
-        plot(env, params, trajectory, scenario, args.plot, gfm_numbers, tuple(g.node for g in case.gfms), title)
+        labels = [f"bus {gfm_numbers[g]} (node {case.gfms[g].node})" for g in env.agent_gfm]
+        plots.gfm_bus_voltages(env, params, [("", trajectory, "-")], float(scenario.start_s), labels, args.plot, title)
         print(f"wrote {args.plot}")
     return 0
 

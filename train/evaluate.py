@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg import plots
 from jaxmg.attacks import AttackScenario
 from jaxmg.case import load_case
 from jaxmg.controllers import no_control
@@ -87,34 +88,6 @@ def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path)
     plt.close(fig)
 
 
-def plot_voltages(env, params, with_ctrl: Trajectory, without: Trajectory, start_s: float, gfm_numbers, path: Path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steady = np.asarray(params.v_steady)
-    band = float(params.band)
-    time = np.arange(env.config.episode_steps + 1) * env.config.control_interval_s
-    fig, axes = plt.subplots(env.n_agents, 1, figsize=(8, 2.6 * env.n_agents), sharex=True)
-    for a, ax in enumerate(np.atleast_1d(axes)):
-        for label, trajectory, style in (("no controller", without, ":"), ("trained agents", with_ctrl, "-")):
-            voltage = np.concatenate([steady[None], np.asarray(trajectory.voltage)])[:, a, 0]
-            for p, phase in enumerate("ABC"):
-                ax.plot(time, voltage[:, p], style, color=f"C{p}", label=f"{phase}, {label}")
-        for p in range(3):
-            for factor in (1 - band, 1 + band):
-                ax.axhline(steady[a, 0, p] * factor, color=f"C{p}", linestyle="--", linewidth=0.7)
-        ax.axvline(start_s, color="k", linestyle=":", linewidth=1)
-        ax.set_ylabel(f"bus {gfm_numbers[env.agent_gfm[a]]} |V| [pu]")
-        ax.grid(alpha=0.3)
-    np.atleast_1d(axes)[0].legend(ncol=2, fontsize=7, loc="lower right")
-    np.atleast_1d(axes)[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", type=Path, required=True, help="a training output folder (with checkpoints/)")
@@ -154,7 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     median = int(np.argsort(rewards)[len(rewards) // 2])
     pick = jax.tree_util.tree_map(lambda x: x[median], (controlled, uncontrolled))
     gfm_numbers = tuple(g.number for g in case.gfms)
-    plot_voltages(env, params, *pick, float(scenarios.start_s[median]), gfm_numbers, out / "bus_voltages.png")
+    with_agents, without = pick
+    plots.gfm_bus_voltages(
+        env,
+        params,
+        [("no controller", without, ":"), ("trained agents", with_agents, "-")],
+        float(scenarios.start_s[median]),
+        [f"bus {gfm_numbers[g]}" for g in env.agent_gfm],
+        out / "bus_voltages.png",
+    )
     c, u = summary["controller"], summary["no_controller"]
     print(
         f"{args.cases} test cases: recovered {c['recovery_rate']:.1%} with the agents, "
