@@ -63,20 +63,39 @@ def plot_curves(rows: list[dict], names: tuple[str, ...], out: Path) -> None:
         values = np.array([[[r[f"return_{n}"] for n in names] for r in run[:length]] for run in runs])
         return steps, values  # (seeds, T, agents)
 
+    def band_plot(curves, ylabel: str, title: str, path: Path) -> None:
+        """Each (label, steps, values (seeds, T)) as its mean over seeds with a ±1 std band."""
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for label, steps, values in curves:
+            mean, std = values.mean(0), values.std(0)
+            ax.plot(steps, mean, label=label)
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+        ax.set_xlabel("env-steps")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+
     steps, fed = stack("fed")
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for k, name in enumerate(names):
-        mean, std = fed[:, :, k].mean(0), fed[:, :, k].std(0)
-        ax.plot(steps, mean, label=f"{name}-agent")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
-    ax.set_xlabel("env-steps")
-    ax.set_ylabel("episode reward (mean ± std over seeds)")
-    ax.set_title("FedSAC, per agent")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "fig2a_fedsac_seeds.png", dpi=120)
-    plt.close(fig)
+    band_plot(
+        [(f"{name}-agent", steps, fed[:, :, k]) for k, name in enumerate(names)],
+        "episode reward (mean ± std over seeds)",
+        "FedSAC, per agent",
+        out / "fig2a_fedsac_seeds.png",
+    )
+    totals = []
+    for mode, label in (("fed", "FedSAC"), ("decentralized", "decentralized SAC")):
+        steps, values = stack(mode)
+        totals.append((label, steps, values.sum(axis=2)))
+    band_plot(
+        totals,
+        "episode reward, sum over agents",
+        "FedSAC vs decentralized SAC (mean ± std over seeds)",
+        out / "fig2b_fed_vs_decentralized.png",
+    )
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for mode, label in (("fed", "FedSAC"), ("decentralized", "decentralized SAC")):
