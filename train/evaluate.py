@@ -21,7 +21,7 @@ import numpy as np
 
 from jaxmg import plots
 from jaxmg.attacks import AttackScenario
-from jaxmg.case import load_case
+from jaxmg.case import Case, load_case
 from jaxmg.controllers import no_control
 from jaxmg.env import EnvParams, MicrogridEnv, Trajectory, make, run_episode
 from jaxmg.rl.train import Trainer, TrainState
@@ -30,13 +30,31 @@ from train import checkpoint as ckpt
 RECOVERY_STEPS = 10
 
 
+def recovered_mask(ratio: np.ndarray, start_s: np.ndarray, interval_s: float, band: float) -> np.ndarray:
+    """(cases,) bool from V/V_ss ``ratio`` (cases, T, ...) observed at the end of each interval: inside
+    +-``band`` at every observation from ``RECOVERY_STEPS`` intervals after the attack instant ``start_s``."""
+    inside = np.all(np.abs(ratio - 1.0) <= band, axis=tuple(range(2, ratio.ndim)))
+    time = (np.arange(inside.shape[1]) + 1) * interval_s
+    judged = time[None, :] >= np.asarray(start_s)[:, None] + RECOVERY_STEPS * interval_s
+    return np.all(inside | ~judged, axis=1)
+
+
 def recovered(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, scenario: AttackScenario) -> np.ndarray:
-    """(cases,) bool: inside the band at every observation from ``RECOVERY_STEPS`` steps after the attack."""
+    """(cases,) bool: the recovery rule on JAX rollouts (a case whose solve failed is not recovered)."""
     ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, 3, 3)
-    inside = np.all(np.abs(ratio - 1.0) <= float(params.band), axis=(2, 3, 4))
-    time = (np.arange(inside.shape[1]) + 1) * env.config.control_interval_s
-    judged = time[None, :] >= np.asarray(scenario.start_s)[:, None] + RECOVERY_STEPS * env.config.control_interval_s
-    return np.all(inside | ~judged, axis=1) & np.all(np.asarray(trajectory.converged), axis=1)
+    inside = recovered_mask(ratio, np.asarray(scenario.start_s), env.config.control_interval_s, float(params.band))
+    return inside & np.all(np.asarray(trajectory.converged), axis=1)
+
+
+def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, TrainState, int]:
+    """The case, environment, trainer and restored state of a training folder (raises CheckpointError)."""
+    step, record = ckpt.latest_record(policy)
+    case = load_case(record["case"])
+    ckpt.check_record(record, case, policy)
+    env, params = make(case)
+    trainer = Trainer(env, ckpt.config_from_json(record["config"]))
+    state = ckpt.restore(policy, step, trainer.init(jax.random.PRNGKey(0), params))
+    return case, env, params, trainer, state, step
 
 
 def policy_fn(trainer: Trainer, state: TrainState):
@@ -96,12 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="where to write the report (default: POLICY/evaluation)")
     args = parser.parse_args(argv)
     try:
-        step, record = ckpt.latest_record(args.policy)
-        case = load_case(record["case"])
-        ckpt.check_record(record, case, args.policy)
-        env, params = make(case)
-        trainer = Trainer(env, ckpt.config_from_json(record["config"]))
-        state = ckpt.restore(args.policy, step, trainer.init(jax.random.PRNGKey(0), params))
+        case, env, params, trainer, state, step = load_trained(args.policy)
     except ckpt.CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
