@@ -24,6 +24,10 @@ from jaxmg.powerflow.__main__ import main as powerflow_main
         "train.evaluate",
         "train.experiments",
         "benchmarks.train_throughput",
+        "validate.gridlabd",
+        "validate.gld_federate",
+        "validate.policy_federate",
+        "benchmarks.gridlabd_vs_jax",
     ],
 )
 def test_help(module):

@@ -1,7 +1,7 @@
 """Each microgrid owner's deployable policy: its own actor and observation statistics, nothing else.
 
-:func:`export_owner_policies` plays the training coordinator handing every owner its own agent: it reads a
-training checkpoint and writes one ``<MG>.npz`` per microgrid (the actor's weights, the observation
+:func:`export_owner_policies` plays the training coordinator handing every owner its own agent: from a
+restored training state it writes one ``<MG>.npz`` per microgrid (the actor's weights, the observation
 normalization, the action scale). A policy federate loads exactly one of these files, so no process of the
 replay holds another owner's actor. :class:`OwnerPolicy` evaluates the deterministic action (``tanh`` of the
 actor's mean) in NumPy, the same arithmetic as :meth:`jaxmg.rl.train.Trainer.policy_action`.
@@ -9,12 +9,15 @@ actor's mean) in NumPy, the same arithmetic as :meth:`jaxmg.rl.train.Trainer.pol
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from jaxmg.env import MicrogridEnv
 from jaxmg.rl.normalization import CLIP
+from jaxmg.rl.train import Trainer, TrainState
 
 FORMAT = "jaxmg-owner-policy-1"
 NORMALIZE_EPS = 1e-8  # the epsilon of jaxmg.rl.normalization.normalize
@@ -74,9 +77,16 @@ class OwnerPolicy:
         path = Path(path)
         if not path.is_file():
             raise PolicyFileError(f"{path}: no such owner policy file")
-        with np.load(path) as data:
+        try:
+            data = np.load(path)
+        except (OSError, ValueError, zipfile.BadZipFile) as error:
+            raise PolicyFileError(f"{path}: not an owner policy file ({error})") from None
+        with data:
             if "format" not in data or str(data["format"]) != FORMAT:
                 raise PolicyFileError(f"{path}: field 'format' is not {FORMAT!r}")
+            missing = [f for f in ("microgrid", "agent", "obs_mean", "obs_std", "kernel_0", "bias_0") if f not in data]
+            if missing:
+                raise PolicyFileError(f"{path}: field {missing[0]!r} is missing")
             n = sum(1 for key in data.files if key.startswith("kernel_"))
             kernels = tuple(np.asarray(data[f"kernel_{k}"], np.float64) for k in range(n))
             biases = tuple(np.asarray(data[f"bias_{k}"], np.float64) for k in range(n))
@@ -95,27 +105,15 @@ class OwnerPolicy:
         return policy
 
 
-def export_owner_policies(policy_dir: Path, out_dir: Path) -> list[Path]:
-    """Split a decentralized or federated training checkpoint into one owner policy file per microgrid."""
+def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
+    """Split a decentralized or federated training state into one owner policy file per microgrid."""
     import jax
 
-    from jaxmg.case import load_case
-    from jaxmg.env import make
-    from jaxmg.rl.train import Trainer
-    from train import checkpoint as ckpt
-
-    step, record = ckpt.latest_record(policy_dir)
-    case = load_case(record["case"])
-    ckpt.check_record(record, case, policy_dir)
-    config = ckpt.config_from_json(record["config"])
-    env, params = make(case)
-    trainer = Trainer(env, config)
     if trainer.centralized:
-        raise ckpt.CheckpointError(
-            f"{policy_dir}: a centralized policy needs every microgrid's voltages; the owners' federates "
-            "cannot run it (train with --mode fed or decentralized)"
+        raise PolicyFileError(
+            "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
+            "(train with --mode fed or decentralized)"
         )
-    state = ckpt.restore(policy_dir, step, trainer.init(jax.random.PRNGKey(0), params))
     out_dir.mkdir(parents=True, exist_ok=True)
     variance = np.asarray(state.stats.m2) / max(float(state.stats.count), 1.0)
     paths = []

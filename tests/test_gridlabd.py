@@ -1,0 +1,223 @@
+"""GridLAB-D and HELICS: the GLM export loads and steps in the gridlabd wheel, agrees with the JAX model, a short
+co-simulation closes the loop through the owners' policy federates, and no process outlives a case.
+
+These run the real wheels (gridlabd 6, helics 3) on loopback; each GridLAB-D step is ~20-35 ms of wall time,
+so the simulated spans are kept to a few tenths of a second.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxmg.rl.normalization import RunningStats
+from validate.cosim import CosimError, run_case
+from validate.gld_federate import CaseSpec
+from validate.glm_export import export_glm
+from validate.gridlabd_grid import GridLabDError, parse_complex, parse_real
+from validate.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
+
+AGENTS = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
+
+
+def _spec(**overrides) -> CaseSpec:
+    values = dict(
+        case="ieee123_3mg",
+        gfm=0,
+        dv=-0.05,
+        start_s=0.1,
+        duration_s=5.0,
+        episode_steps=3,
+        control_interval_s=0.1,
+        jax_step_s=0.02,
+        warmup_s=0.1,
+        trace_every_steps=10,
+        agent_inverters=AGENTS,
+    )
+    return CaseSpec(**(values | overrides))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead for our purposes (its parent has not reaped it yet).
+    status = Path(f"/proc/{pid}/status")
+    return status.exists() and "\nState:\tZ" not in status.read_text()
+
+
+def _pids(folder: Path) -> list[int]:
+    return [int(line.split()[0]) for line in (folder / "pids.txt").read_text().splitlines()]
+
+
+def _owner_policies(folder: Path) -> list[Path]:
+    rng = np.random.default_rng(0)
+    paths = []
+    for agent, name in enumerate(["MG1", "MG2", "MG3"]):
+        policy = OwnerPolicy(
+            microgrid=name,
+            agent=agent,
+            kernels=(rng.normal(size=(10, 8)) * 0.3, rng.normal(size=(8, 2)) * 0.3),
+            biases=(np.zeros(8), np.zeros(2)),
+            obs_mean=np.ones(10),
+            obs_std=np.full(10, 0.01),
+            v_correction_scale_pu=0.06,
+            observe_previous_action=True,
+        )
+        path = folder / f"{name}.npz"
+        policy.save(path)
+        paths.append(path)
+    return paths
+
+
+# --- pieces without GridLAB-D ---
+
+
+def test_gridlabd_value_strings_are_read_in_every_form():
+    assert parse_complex("+2369.95-117.27j V") == pytest.approx(complex(2369.95, -117.27))
+    assert parse_complex("+274.9656-0.0229d V") == pytest.approx(274.9656 * np.exp(-1j * np.deg2rad(0.0229)))
+    assert parse_complex("+1+0.5r") == pytest.approx(np.exp(0.5j))
+    assert parse_real("+60.0000000023 Hz") == pytest.approx(60.0000000023)
+    with pytest.raises(GridLabDError, match=r"inv1\.freq.*'nan Hz'"):
+        parse_real("nan Hz", "inv1.freq")
+
+
+def test_the_export_refuses_a_case_it_cannot_represent(standard_case, islanded_case):
+    with pytest.raises(ValueError, match="stiff source"):
+        export_glm(standard_case, np.ones((0, 3)), stop_s=1.0)
+    with pytest.raises(ValueError, match=r"\(3, 3\)"):
+        export_glm(islanded_case, np.ones((2, 3)), stop_s=1.0)
+
+
+def test_attacks_switch_on_at_the_jax_integration_step():
+    # The environment applies an attack from the 20 ms step nearest its instant; GridLAB-D must too.
+    assert _spec(start_s=0.505).attack_window()[0] == pytest.approx(0.5)
+    assert _spec(start_s=0.515).attack_window()[0] == pytest.approx(0.52)
+
+
+def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_params):
+    from jaxmg.rl.train import TrainConfig, Trainer
+
+    env, params = env_and_params
+    trainer = Trainer(env, TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16))
+    state = trainer.init(jax.random.PRNGKey(3), params)
+    rng = np.random.default_rng(1)
+    stats = RunningStats(
+        count=jax.numpy.asarray(50.0),
+        mean=jax.numpy.asarray(1.0 + 0.01 * rng.normal(size=(3, 10)), jax.numpy.float32),
+        m2=jax.numpy.asarray(50.0 * (0.02 + 0.01 * rng.random(size=(3, 10))) ** 2, jax.numpy.float32),
+    )
+    state = state.replace(stats=stats)
+    paths = export_owner_policies(env, trainer, state, tmp_path)
+    assert [p.name for p in paths] == ["MG1.npz", "MG2.npz", "MG3.npz"]
+    obs = (1.0 + 0.03 * rng.normal(size=(5, 3, 10))).astype(np.float32)
+    expected = np.asarray(
+        trainer.policy_action(state.agents, state.stats, jax.numpy.asarray(obs), jax.random.PRNGKey(0), True)
+    )
+    owners = [OwnerPolicy.load(p) for p in paths]
+    actual = np.array([[owners[a].action(obs[k, a]) for a in range(3)] for k in range(5)])
+    np.testing.assert_allclose(actual, expected, atol=2e-5)
+    (tmp_path / "bad.npz").write_bytes(b"not a policy")
+    with pytest.raises(PolicyFileError, match=r"bad\.npz: not an owner policy file"):
+        OwnerPolicy.load(tmp_path / "bad.npz")
+    np.savez(tmp_path / "other.npz", format="something-else")
+    with pytest.raises(PolicyFileError, match=r"other\.npz: field 'format'"):
+        OwnerPolicy.load(tmp_path / "other.npz")
+
+
+# --- GridLAB-D ---
+
+
+def test_the_glm_loads_steps_and_starts_at_the_jax_steady_state(tmp_path, islanded_case):
+    from validate.jax_reference import gfm_terminal_phasors
+
+    # DirectGridLabD holds one model per process: GridLAB-D runs in a process of its own, as in a replay.
+    script = f"""
+import numpy as np
+from jaxmg.case import load_case
+from validate.gridlabd_grid import GridLabDGrid
+from validate.jax_reference import gfm_terminal_phasors
+case = load_case("ieee123_3mg")
+grid = GridLabDGrid(case, gfm_terminal_phasors(case), {str(tmp_path)!r}, duration_s=1.0)
+grid.step(6)
+obs = grid.observe()
+np.savez({str(tmp_path / "obs.npz")!r}, v=obs.terminal_voltage, f=obs.gfm_frequency)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    glm = (tmp_path / "ieee123_3mg.glm").read_text()
+    assert glm.count("object inverter_dyn") == 9
+    assert glm.count("GRID_FORMING") == 3 and glm.count("GFL_CURRENT_SOURCE") == 6
+    obs = np.load(tmp_path / "obs.npz")
+    assert obs["v"].shape == (9, 3) and np.all(np.isfinite(obs["v"]))
+    assert np.all(np.abs(obs["f"] - 1.0) < 1e-3)
+    # Started from the JAX operating point, GridLAB-D stays within 0.5 % of it at every GFM terminal phase.
+    assert np.abs(obs["v"][[0, 3, 6]] - np.abs(gfm_terminal_phasors(islanded_case))).max() < 5e-3
+
+
+def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):
+    owners = _owner_policies(tmp_path)
+    progress = []
+    result = run_case(_spec(), tmp_path / "case.npz", owner_policies=owners, timeout_s=400, on_progress=progress.append)
+    assert progress == pytest.approx([0.1, 0.2, 0.3])
+    voltage, correction = result["interval_voltage"], result["interval_correction"]
+    assert voltage.shape == (3, 3, 3, 3) and correction.shape == (3, 3)
+    # What each owner sent is its own policy's answer to the voltages it was shown (its 9, over its own
+    # pre-attack values), so the exchange carried the right data to the right federate at the right time.
+    shown = np.concatenate([result["v_pre"][None], voltage[:-1]])
+    for a, path in enumerate(owners):
+        policy = OwnerPolicy.load(path)
+        previous = 0.0
+        for n in range(3):
+            action = policy.action(np.concatenate([(shown[n, a] / result["v_pre"][a]).ravel(), [previous]]))
+            assert correction[n, a] == pytest.approx(action * 0.06, abs=1e-9)
+            previous = action
+    # The attack (GFM 1, -5 % at 0.1 s) moved its bus.
+    assert voltage[-1, 0, 0].mean() < result["v_pre"][0, 0].mean() - 0.005
+    time.sleep(0.5)
+    assert not [pid for pid in _pids(tmp_path / "case") if _alive(pid)]
+
+
+def test_a_case_past_its_time_limit_leaves_no_process(tmp_path):
+    owners = _owner_policies(tmp_path)
+    with pytest.raises(CosimError, match="limit"):
+        run_case(_spec(episode_steps=40), tmp_path / "slow.npz", owner_policies=owners, timeout_s=8)
+    pids = _pids(tmp_path / "slow")
+    assert len(pids) == 5  # broker, GridLAB-D, three owners
+    time.sleep(0.5)
+    assert not [pid for pid in pids if _alive(pid)]
+    assert not (tmp_path / "slow.npz").exists()
+
+
+def test_ctrl_c_leaves_no_process(tmp_path):
+    owners = _owner_policies(tmp_path)
+    _spec(episode_steps=40).write(tmp_path / "spec.json")
+    script = f"""
+from pathlib import Path
+from validate.cosim import run_case
+from validate.gld_federate import CaseSpec
+run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_path / "int.npz")!r}),
+         owner_policies=[Path(p) for p in {[str(p) for p in owners]!r}], timeout_s=300)
+"""
+    orchestrator = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE, text=True)
+    pids_file = tmp_path / "int" / "pids.txt"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not pids_file.exists() or len(pids_file.read_text().splitlines()) < 5):
+        time.sleep(0.2)
+    time.sleep(2.0)  # the federates are connecting or stepping
+    orchestrator.send_signal(signal.SIGINT)
+    _, stderr = orchestrator.communicate(timeout=60)
+    assert "KeyboardInterrupt" in stderr
+    pids = _pids(tmp_path / "int")
+    assert len(pids) == 5
+    time.sleep(0.5)
+    assert not [pid for pid in pids if _alive(pid)]
