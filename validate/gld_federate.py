@@ -9,9 +9,9 @@ the federate publishes every owner's 9 observed phase voltages (per unit, its GF
 HELICS the corrections are zero (the no-controller replay). The GFM set-point is then nominal + correction +
 attack, through the case's set-point limiter (paper eqs. 3-5), written to GridLAB-D when it changes.
 
-HELICS time is episode time in seconds: observations of interval ``n`` are published at ``n T``, each owner
-answers at ``n T + d`` and the corrections are read at ``n T + 2 d`` (``d`` = 1 ms), so each owner acts on
-the voltages at the interval's start, as in the JAX environment. Stdout carries one
+HELICS time is episode time in seconds: observations of interval ``n`` are published at ``n T``; each owner
+answers a handshake step ``d`` = 1 ms or a few later, and the federate reads the answers before it simulates
+the interval, so each owner acts on the voltages at the interval's start, as in the JAX environment. Stdout carries one
 ``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar; GridLAB-D's own messages
 go to stderr.
 """
@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 HANDSHAKE_S = 1e-3
+HANDSHAKE_TRIES = 40  # handshake times per interval (40 ms of HELICS time, inside the 100 ms interval)
 PROGRESS = "PROGRESS"
 
 
@@ -47,6 +48,7 @@ class CaseSpec:
     time_accurate: bool = True
     snapshot_times_s: tuple[float, ...] = ()  # episode times at which every node-phase voltage is read
     helics: dict[str, Any] | None = None  # {"broker": address, "microgrids": [...], "timeout_s": s}
+    policy_digest: str = ""  # sha256 of the owners' policy files: a report resumes only the same policy's cases
 
     @classmethod
     def read(cls, path: Path) -> CaseSpec:
@@ -95,19 +97,26 @@ class _Helics:
         h.helicsFederateEnterExecutingMode(self.fed)
 
     def exchange(self, interval_start_s: float, voltages: np.ndarray) -> np.ndarray:
-        """Publish each owner's 9 voltages and return the owners' corrections for this interval."""
+        """Publish each owner's 9 voltages and return the owners' corrections for this interval.
+
+        HELICS may grant a time before every owner's answer has arrived (the owners run in parallel and
+        are scheduled by the OS), so the federate asks for later handshake times until each owner has
+        answered, at most ``HANDSHAKE_TRIES`` of them, well inside the interval."""
         h = self.h
         if interval_start_s > 0:
             h.helicsFederateRequestTime(self.fed, interval_start_s)
         for pub, v in zip(self.pubs, voltages, strict=True):
             h.helicsPublicationPublishVector(pub, [float(x) for x in v.reshape(-1)])
-        h.helicsFederateRequestTime(self.fed, interval_start_s + 2 * HANDSHAKE_S)
-        corrections = []
-        for mg, sub in zip(self.microgrids, self.subs, strict=True):
-            if not h.helicsInputIsUpdated(sub):
-                raise RuntimeError(f"owner {mg} sent no correction for the interval at {interval_start_s:.3f} s")
-            corrections.append(h.helicsInputGetDouble(sub))
-        return np.array(corrections)
+        corrections: dict[str, float] = {}
+        for k in range(2, HANDSHAKE_TRIES + 2):
+            h.helicsFederateRequestTime(self.fed, interval_start_s + k * HANDSHAKE_S)
+            for mg, sub in zip(self.microgrids, self.subs, strict=True):
+                if mg not in corrections and h.helicsInputIsUpdated(sub):
+                    corrections[mg] = h.helicsInputGetDouble(sub)
+            if len(corrections) == len(self.microgrids):
+                return np.array([corrections[mg] for mg in self.microgrids])
+        missing = [mg for mg in self.microgrids if mg not in corrections]
+        raise RuntimeError(f"owner {missing[0]} sent no correction for the interval at {interval_start_s:.3f} s")
 
     def close(self) -> None:
         h = self.h

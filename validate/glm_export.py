@@ -23,16 +23,17 @@ export therefore starts the swing meters at given terminal voltages (the JAX dro
 the initial power flow lands on the case's operating point; the replay then writes the case's own ``Vset``,
 and GridLAB-D settles to its own equilibrium from there (see :mod:`validate.gridlabd_grid`).
 
-Deltamode starts 1 ms after the start, triggered by a player on an unloaded probe load. Time accuracy (measured
+Deltamode starts 1 ms after the start, triggered by a player on an unloaded probe load. Stepping (measured
 with the wheel, ``validate/README.md``): one API ``step()`` runs one deltamode *episode*, which GridLAB-D
 continues until every ``inverter_dyn`` reports convergence. With the default criteria that is one step while
-the grid is steady, but after a set-point write it is tens of steps (and seconds of wall time) reported as one
+the grid is steady, but after a set-point write it is tens of steps (and 0.4 s of wall time) reported as one
 millisecond: transients come out compressed. The export therefore gives every inverter convergence criteria
-it always meets (``TIME_ACCURATE_CRITERIA``): each ``step()`` is then one 1 ms step of physics, and a -5 %
-Vset step follows the JAX trajectory (EMF within 1e-3 pu over 0.5 s). The price: each deltamode entry
-re-initializes the inverters' measurement filters from the network solution, so their 10 ms lags are not
-modelled by GridLAB-D in this mode. (``deltamode_forced_always`` keeps GridLAB-D's own loop running, and one
-``step()`` then ran the whole simulation; a 1 ms ``deltamode_maximumtime`` froze the inverters.)
+it always meets (``TIME_ACCURATE_CRITERIA``): each ``step()`` is then one 1 ms step, and the voltage loop
+follows the JAX trajectory (GFM EMF within 1e-3 pu over 0.5 s after a -5 % Vset step). What remains off the
+clock in that mode: GridLAB-D re-initializes the inverters at every deltamode entry, so their measurement
+filters carry no lag, and the GFM angles only take up the P-f droop's drift at each whole second
+(:mod:`validate.gridlabd_grid` handles that step). ``deltamode_forced_always`` is not used: with it one
+``step()`` ran the whole simulation.
 """
 
 from __future__ import annotations

@@ -15,13 +15,16 @@ voltage in the steady state before the attack and in the settled state after it,
 and the observed voltages' trajectories (RMS difference). Writes ``fidelity.json`` and ``fidelity.png``.
 
 GridLAB-D runs 1 ms steps at ~35 ms of wall time each on this feeder (one core per case), so a 4 s episode
-with its 1 s warm-up takes ~3 minutes; ``--cases 4`` with 2 workers takes ~12 minutes, ``--fidelity`` ~10.
+with its 1 s warm-up takes ~3 minutes. Measured on 2 cores with 2 workers: ``--cases 10`` (20 episodes)
+31 minutes, so the default ``--cases 4`` ~12; ``--fidelity`` 10 minutes. An interrupted report resumes:
+cases already run with the same settings are read back from ``cases/``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import math
 import sys
 import threading
@@ -76,8 +79,12 @@ class _Progress:
         self.bar.close()
 
 
-def _run_all(jobs: list[tuple[str, CaseSpec, list[Path] | None]], out: Path, workers: int, label: str) -> dict:
-    """Run ``(name, spec, owners)`` jobs, ``workers`` at a time; returns name -> result arrays."""
+def _run_all(
+    jobs: list[tuple[str, CaseSpec, list[Path] | None]], out: Path, workers: int, label: str
+) -> tuple[dict, float]:
+    """Run ``(name, spec, owners)`` jobs, ``workers`` at a time: name -> result arrays, and the wall time.
+    Raises :class:`CosimError` from the first case that fails, after stopping the others."""
+    started = time.perf_counter()
     seconds = sum(spec.episode_steps * spec.control_interval_s for _, spec, _ in jobs)
     progress = _Progress(len(jobs), seconds, label)
 
@@ -114,7 +121,7 @@ def _run_all(jobs: list[tuple[str, CaseSpec, list[Path] | None]], out: Path, wor
                 for future in futures:
                     future.cancel()
                 raise
-        return results
+        return results, time.perf_counter() - started
     finally:
         progress.close()
 
@@ -180,6 +187,7 @@ def replay(args) -> int:
     import jax
 
     from jaxmg import plots
+    from jaxmg.controllers import no_control
     from train import checkpoint as ckpt
     from train.evaluate import load_trained, plot_histogram, policy_fn, recovered, recovered_mask, rollouts
     from validate.owner_policy import PolicyFileError, export_owner_policies
@@ -194,21 +202,14 @@ def replay(args) -> int:
     scenarios = env.config.test_attacks.sample(args.cases, seed=args.seed)
     rows = _scenario_rows(scenarios)
     controlled_jax = rollouts(env, params, scenarios, *policy_fn(trainer, state))
-    from jaxmg.controllers import no_control
-
     uncontrolled_jax = rollouts(env, params, scenarios, *no_control(env))
     steps = env.config.episode_steps
     jobs = []
+    digest = hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
     for k, row in enumerate(rows):
-        jobs.append((f"case{k:03d}_agents", _spec(case.name, env, row, steps), owners))
+        jobs.append((f"case{k:03d}_agents", _spec(case.name, env, row, steps, policy_digest=digest), owners))
         jobs.append((f"case{k:03d}_none", _spec(case.name, env, row, steps), None))
-    wall = time.perf_counter()
-    try:
-        results = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay")
-    except CosimError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    wall = time.perf_counter() - wall
+    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay")
     interval = env.config.control_interval_s
     band = float(params.band)
     start = np.array([r["start_s"] for r in rows])
@@ -325,6 +326,29 @@ def _steady(case):
     return v[0] + 1j * v[1], steady
 
 
+def _magnitudes(case, node_phases: list[tuple[str, str]]):
+    """Phase magnitudes to compare: line-to-neutral, but line-to-line (over sqrt 3) on a delta secondary,
+    whose line-to-neutral voltages depend on where each engine puts its floating neutral."""
+    from jaxmg.network import topology
+
+    delta = {x.node_low for x in topology(case).transformers if x.conn_low == "delta"}
+    rows = {key: k for k, key in enumerate(node_phases)}
+    pairs = [
+        (rows[(node, p)], rows[(node, q)])
+        for node in sorted(delta)
+        for p, q in ("AB", "BC", "CA")
+        if (node, p) in rows and (node, q) in rows
+    ]
+
+    def magnitudes(v: np.ndarray) -> np.ndarray:
+        out = np.abs(v)
+        for i, j in pairs:
+            out[i] = abs(v[i] - v[j]) / math.sqrt(3.0)
+        return out
+
+    return magnitudes
+
+
 def fidelity(args) -> int:
     from jaxmg.case import load_case
     from jaxmg.env import make
@@ -345,14 +369,9 @@ def fidelity(args) -> int:
         settle_times.append(steps * interval)
         spec = _spec(case.name, env, row, steps, snapshot_times_s=(0.0, steps * interval))
         jobs.append((f"pool{k}", spec, None))
-    wall = time.perf_counter()
-    try:
-        results = _run_all(jobs, out / "cases", args.workers, "GridLAB-D fidelity")
-    except CosimError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    wall = time.perf_counter() - wall
+    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D fidelity")
     v_pre_jax, steady = _steady(case)
+    comparable = _magnitudes(case, node_phases)
     observed = [(inv.node, p) for inv in case.inverters for p in "ABC"]
     obs_index = [node_phases.index(x) for x in observed]
     model = params.model
@@ -360,8 +379,8 @@ def fidelity(args) -> int:
     for k, row in enumerate(pool):
         gld = results[f"pool{k}"]
         v_settled_jax, settled = _steady(_attacked_case(case, row["gfm"], row["dv"]))
-        pre = np.abs(np.abs(gld["snapshots"][0]) - np.abs(v_pre_jax))
-        post = np.abs(np.abs(gld["snapshots"][1]) - np.abs(v_settled_jax))
+        pre = np.abs(comparable(gld["snapshots"][0]) - comparable(v_pre_jax))
+        post = np.abs(comparable(gld["snapshots"][1]) - comparable(v_settled_jax))
         n_steps = round(settle_times[k] / model.info.dt)
         jax_trace = trace(
             model,
@@ -464,7 +483,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give either --policy DIR (replay) or --fidelity")
     if args.cases < 1 or args.workers < 1:
         parser.error("--cases and --workers must be at least 1")
-    return fidelity(args) if args.fidelity else replay(args)
+    try:
+        return fidelity(args) if args.fidelity else replay(args)
+    except CosimError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

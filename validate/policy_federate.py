@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from validate.cosim import die_with_parent
-from validate.gld_federate import HANDSHAKE_S
+from validate.gld_federate import HANDSHAKE_S, HANDSHAKE_TRIES
 from validate.owner_policy import OwnerPolicy, observation
 
 
@@ -50,8 +50,11 @@ def main(argv: list[str] | None = None) -> int:
         v_steady = None
         previous = 0.0
         for n in range(args.steps):
-            h.helicsFederateRequestTime(fed, n * args.interval + HANDSHAKE_S)
-            if not h.helicsInputIsUpdated(voltage_in):
+            for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
+                h.helicsFederateRequestTime(fed, n * args.interval + k * HANDSHAKE_S)
+                if h.helicsInputIsUpdated(voltage_in):
+                    break
+            else:
                 raise RuntimeError(f"{policy.microgrid}: no voltages for the interval at {n * args.interval:.3f} s")
             voltage = np.asarray(h.helicsInputGetVector(voltage_in), np.float64)
             if v_steady is None:
