@@ -201,7 +201,11 @@ def test_a_case_past_its_time_limit_leaves_no_process(tmp_path):
 def test_ctrl_c_leaves_no_process(tmp_path):
     owners = _owner_policies(tmp_path)
     _spec(episode_steps=40).write(tmp_path / "spec.json")
+    # A shell that starts jobs in the background (nohup, CI runners) hands them SIGINT ignored; an interactive
+    # terminal does not. The orchestrator here gets the terminal's default, as a user's Ctrl-C would find it.
     script = f"""
+import signal
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from pathlib import Path
 from validate.cosim import run_case
 from validate.gld_federate import CaseSpec
@@ -215,7 +219,11 @@ run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_pat
         time.sleep(0.2)
     time.sleep(2.0)  # the federates are connecting or stepping
     orchestrator.send_signal(signal.SIGINT)
-    _, stderr = orchestrator.communicate(timeout=60)
+    try:
+        _, stderr = orchestrator.communicate(timeout=60)
+    finally:
+        if orchestrator.poll() is None:
+            orchestrator.kill()
     assert "KeyboardInterrupt" in stderr
     pids = _pids(tmp_path / "int")
     assert len(pids) == 5
