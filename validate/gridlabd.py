@@ -220,9 +220,10 @@ def replay(args) -> int:
         ratio = np.stack([e["interval_voltage"] / e["v_pre"] for e in episodes])
         reward = np.stack([_episode_rewards(env, params, e, row) for e, row in zip(episodes, rows, strict=True)])
         rewards[mode] = reward.sum(axis=(1, 2))
+        recovered_cases = recovered_mask(ratio, start, interval, band)
         report[mode] = {
-            "recovery_rate": float(recovered_mask(ratio, start, interval, band).mean()),
-            "recovered": recovered_mask(ratio, start, interval, band).tolist(),
+            "recovery_rate": float(recovered_cases.mean()),
+            "recovered": recovered_cases.tolist(),
             "reward_global": {"mean": float(rewards[mode].mean()), "std": float(rewards[mode].std())},
             "wall_s_per_case": float(np.mean([float(e["wall_s"]) for e in episodes])),
         }
@@ -427,7 +428,7 @@ def fidelity(args) -> int:
     }
     out.mkdir(parents=True, exist_ok=True)
     ckpt.write_json(out / "fidelity.json", report)
-    _plot_fidelity(case, pool, results, traces, v_pre_jax, out / "fidelity.png")
+    _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, out / "fidelity.png")
     print(
         f"{len(pool)} training-pool attacks, {len(node_phases)} node-phases: max |dV| "
         f"{worst['pre_attack_max_dv_pu']:.2e} pu before the attack, {worst['settled_max_dv_pu']:.2e} pu settled; "
@@ -438,15 +439,15 @@ def fidelity(args) -> int:
     return 0
 
 
-def _plot_fidelity(case, pool, results, traces, v_pre_jax, path: Path) -> None:
+def _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(len(pool) + 1, 1, figsize=(8, 2.2 * (len(pool) + 1)))
-    gld_pre = np.abs(results["pool0"]["snapshots"][0])
-    axes[0].plot(np.abs(v_pre_jax), gld_pre - np.abs(v_pre_jax), ".", markersize=3)
+    jax_pre = comparable(v_pre_jax)
+    axes[0].plot(jax_pre, comparable(results["pool0"]["snapshots"][0]) - jax_pre, ".", markersize=3)
     axes[0].set_xlabel("|V| JAX [pu]")
     axes[0].set_ylabel("GLD - JAX\n[pu]")
     axes[0].set_title(f"pre-attack steady state, {len(v_pre_jax)} node-phases", fontsize=9)
