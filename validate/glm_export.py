@@ -42,7 +42,7 @@ import math
 
 import numpy as np
 
-from jaxmg.case import Case
+from jaxmg.case import Case, Inverter
 from jaxmg.network import topology
 from jaxmg.tables import PHASES
 
@@ -63,7 +63,7 @@ def node_name(node: str) -> str:
     return f"n{node}"
 
 
-def gfm_name(number: int) -> str:
+def inverter_name(number: int) -> str:
     return f"inv{number}"
 
 
@@ -301,14 +301,10 @@ def export_glm(
             _object(
                 "inverter_dyn",
                 {
-                    "name": gfm_name(inv.number),
-                    "parent": node_name(inv.node),
-                    "flags": "DELTAMODE",
+                    **_inverter(inv),
                     "control_mode": "GRID_FORMING",
                     "grid_forming_mode": "CONSTANT_DC_BUS",
                     "P_f_droop_setting_mode": "PSET_MODE",
-                    "rated_power": f"{inv.rating_kva * 1000:.12g}",
-                    "rated_DC_Voltage": 850,
                     "Rfilter": f"{g.r_filter_pu:.12g}",
                     "Xfilter": f"{g.x_filter_pu:.12g}",
                     "mp": f"{g.freq_droop_pct / 100 * 2 * math.pi * frequency:.12g}",
@@ -320,8 +316,6 @@ def export_glm(
                     "Tv": f"{g.tv_s:.12g}",
                     "E_max": f"{g.e_max_pu:.12g}",
                     "E_min": f"{g.e_min_pu:.12g}",
-                    "Pref": f"{inv.p_set_kw * 1000:.12g}",
-                    "Qref": f"{inv.q_set_kvar * 1000:.12g}",
                     **criteria,
                 },
             )
@@ -331,14 +325,8 @@ def export_glm(
             _object(
                 "inverter_dyn",
                 {
-                    "name": gfm_name(inv.number),
-                    "parent": node_name(inv.node),
-                    "flags": "DELTAMODE",
+                    **_inverter(inv),
                     "control_mode": GFL_MODE,
-                    "rated_power": f"{inv.rating_kva * 1000:.12g}",
-                    "rated_DC_Voltage": 850,
-                    "Pref": f"{inv.p_set_kw * 1000:.12g}",
-                    "Qref": f"{inv.q_set_kvar * 1000:.12g}",
                     "Tif": f"{inv.gfl.t_current_s:.12g}",
                     **criteria,
                 },
@@ -363,6 +351,19 @@ def export_glm(
         f"    file {trigger_file};\n}}\n"
     )
     return "".join(out)
+
+
+def _inverter(inv: Inverter) -> dict[str, object]:
+    """The properties every inverter_dyn of the export shares (a GFM's Pref/Qref seed only its first power flow)."""
+    return {
+        "name": inverter_name(inv.number),
+        "parent": node_name(inv.node),
+        "flags": "DELTAMODE",
+        "rated_power": f"{inv.rating_kva * 1000:.12g}",
+        "rated_DC_Voltage": 850,
+        "Pref": f"{inv.p_set_kw * 1000:.12g}",
+        "Qref": f"{inv.q_set_kvar * 1000:.12g}",
+    }
 
 
 def trigger_player() -> str:
@@ -400,4 +401,4 @@ def _node_phases(topo) -> dict[str, str]:
     return {node: "".join(p for p in PHASES if p in found[node]) for node in found}
 
 
-__all__ = ["export_glm", "gfm_name", "node_name", "trigger_player"]
+__all__ = ["export_glm", "inverter_name", "node_name", "trigger_player"]

@@ -32,7 +32,7 @@ import numpy as np
 from jaxmg.case import Case
 from jaxmg.network import topology
 from jaxmg.tables import PHASES
-from validate.glm_export import TIME_ACCURATE_CRITERIA, export_glm, gfm_name, node_name, trigger_player
+from validate.glm_export import TIME_ACCURATE_CRITERIA, export_glm, inverter_name, node_name, trigger_player
 
 STEP_S = 1e-3
 # inverter_dyn's own exit criteria (its defaults), used on the steps around each whole second.
@@ -158,8 +158,8 @@ class GridLabDGrid:
         step so that the episode clock starts half a grid step off GridLAB-D's whole seconds."""
         self.step(SETTLING_STEPS)
         for inv in self.case.gfms:
-            self.set(gfm_name(inv.number), "Vset", inv.gfm.v_set_pu)
-            self.set(gfm_name(inv.number), "Pset", inv.p_set_kw / inv.rating_kva)
+            self.set(inverter_name(inv.number), "Vset", inv.gfm.v_set_pu)
+            self.set(inverter_name(inv.number), "Pset", inv.p_set_kw / inv.rating_kva)
         warmup = round(warmup_s / STEP_S)
         grid = round(write_grid_s / STEP_S)
         self.step(warmup + (grid // 2 - self.steps - warmup) % grid)
@@ -181,7 +181,7 @@ class GridLabDGrid:
         for inv in self.case.inverters:
             for prop, value in criteria.items():
                 if (prop == "current_convergence_criterion") == (inv.kind == "gfl"):
-                    self.set(gfm_name(inv.number), prop, float(value))
+                    self.set(inverter_name(inv.number), prop, float(value))
         self._guarding = near
 
     @property
@@ -203,7 +203,7 @@ class GridLabDGrid:
             raise GridLabDError(f"{self.case.name}: cannot write {obj}.{prop} = {value!r} ({code})")
 
     def set_v_set(self, gfm_position: int, value_pu: float) -> None:
-        self.set(gfm_name(self.case.gfms[gfm_position].number), "Vset", value_pu)
+        self.set(inverter_name(self.case.gfms[gfm_position].number), "Vset", value_pu)
 
     def node_voltage(self, node: str, phase: str) -> complex:
         """Per unit of the node's own base (the feeder's, or a transformer's secondary)."""
@@ -216,7 +216,7 @@ class GridLabDGrid:
         voltage = np.array([[abs(self.node_voltage(inv.node, p)) for p in PHASES] for inv in case.inverters])
         p, q, f, e = [], [], [], []
         for inv in case.gfms:
-            name = gfm_name(inv.number)
+            name = inverter_name(inv.number)
             # The controller's own measured P and Q (per unit of rating), the quantities its droops act on.
             p.append(parse_real(self.get(name, "p_measure"), f"{name}.p_measure"))
             q.append(parse_real(self.get(name, "q_measure"), f"{name}.q_measure"))
