@@ -311,22 +311,6 @@ def _attacked_case(case, gfm: int, dv: float):
     return dataclasses.replace(case, inverters=tuple(inverters))
 
 
-def _steady(case):
-    """Every node-phase voltage (complex pu) and the GFM P, Q, frequency of ``case``'s droop steady state."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxmg import powerflow as pf
-    from jaxmg.network import build_network
-    from jaxmg.steady_state import solve_islanded
-
-    network = build_network(case)
-    steady = solve_islanded(case, network)
-    with jax.enable_x64(True):
-        v = np.asarray(pf.node_voltages(network.astype(jnp.float64), steady.inputs, steady.solution))
-    return v[0] + 1j * v[1], steady
-
-
 def _magnitudes(case, node_phases: list[tuple[str, str]]):
     """Phase magnitudes to compare: line-to-neutral, but line-to-line (over sqrt 3) on a delta secondary,
     whose line-to-neutral voltages depend on where each engine puts its floating neutral."""
@@ -355,7 +339,7 @@ def fidelity(args) -> int:
     from jaxmg.env import make
     from jaxmg.network import build_network
     from train import checkpoint as ckpt
-    from validate.jax_reference import set_point_schedule, trace
+    from validate.jax_reference import set_point_schedule, steady_node_voltages, trace
 
     case = load_case(args.case)
     env, params = make(case)
@@ -371,7 +355,7 @@ def fidelity(args) -> int:
         spec = _spec(case.name, env, row, steps, snapshot_times_s=(0.0, steps * interval))
         jobs.append((f"pool{k}", spec, None))
     results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D fidelity")
-    v_pre_jax, steady = _steady(case)
+    v_pre_jax, steady = steady_node_voltages(case)
     comparable = _magnitudes(case, node_phases)
     observed = [(inv.node, p) for inv in case.inverters for p in "ABC"]
     obs_index = [node_phases.index(x) for x in observed]
@@ -379,7 +363,7 @@ def fidelity(args) -> int:
     cases, traces = [], []
     for k, row in enumerate(pool):
         gld = results[f"pool{k}"]
-        v_settled_jax, settled = _steady(_attacked_case(case, row["gfm"], row["dv"]))
+        v_settled_jax, settled = steady_node_voltages(_attacked_case(case, row["gfm"], row["dv"]))
         pre = np.abs(comparable(gld["snapshots"][0]) - comparable(v_pre_jax))
         post = np.abs(comparable(gld["snapshots"][1]) - comparable(v_settled_jax))
         n_steps = round(settle_times[k] / model.info.dt)

@@ -3,7 +3,7 @@
 :func:`trace` integrates the model with the GFM set-points an attack schedule gives (no controller) and keeps
 every step's outputs, finer than the environment's control interval, so trajectories can be laid over
 GridLAB-D's. :func:`gfm_terminal_phasors` gives the steady-state GFM terminal voltages that the GLM export
-starts GridLAB-D's power flow from.
+starts GridLAB-D's power flow from; :func:`steady_node_voltages` every node-phase of that steady state.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import numpy as np
 from jaxmg import powerflow as pf
 from jaxmg.case import Case
 from jaxmg.dynamics import Model, SetPoints, integration_step
-from jaxmg.network import build_network
-from jaxmg.steady_state import gfm_terminal_rows, solve_islanded
+from jaxmg.network import Network, build_network
+from jaxmg.steady_state import IslandedSteadyState, gfm_terminal_rows, solve_islanded
 
 
 @dataclass(frozen=True)
@@ -33,14 +33,21 @@ class Trace:
     gfm_emf: np.ndarray
 
 
+def steady_node_voltages(case: Case, network: Network | None = None) -> tuple[np.ndarray, IslandedSteadyState]:
+    """Every node-phase voltage (complex pu, ``network.info.node_phases`` order) of the droop steady state,
+    and the steady state itself (float64). ``network``: the case's, if already built."""
+    network = build_network(case) if network is None else network
+    steady = solve_islanded(case, network)
+    with jax.enable_x64(True):
+        voltage = np.asarray(pf.node_voltages(network.astype(jnp.float64), steady.inputs, steady.solution))
+    return voltage[0] + 1j * voltage[1], steady
+
+
 def gfm_terminal_phasors(case: Case) -> np.ndarray:
     """(n_gfm, 3) complex per-unit terminal voltages of the GFMs at the droop steady state (float64)."""
     network = build_network(case)
-    steady = solve_islanded(case, network)
-    with jax.enable_x64(True):
-        net = network.astype(jnp.float64)
-        voltage = np.asarray(pf.node_voltages(net, steady.inputs, steady.solution))
-    return (voltage[0] + 1j * voltage[1])[gfm_terminal_rows(case, network)]
+    voltage, _ = steady_node_voltages(case, network)
+    return voltage[gfm_terminal_rows(case, network)]
 
 
 def set_point_schedule(model: Model, n_steps: int, gfm: int, dv: float, start_s: float, end_s: float) -> SetPoints:
@@ -79,4 +86,4 @@ def trace(model: Model, set_points: SetPoints) -> Trace:
     )
 
 
-__all__ = ["Trace", "gfm_terminal_phasors", "set_point_schedule", "trace"]
+__all__ = ["Trace", "gfm_terminal_phasors", "set_point_schedule", "steady_node_voltages", "trace"]
