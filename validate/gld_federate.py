@@ -125,6 +125,11 @@ class _Helics:
         h.helicsCloseLibrary()
 
 
+def _gfm_fields(obs) -> dict[str, np.ndarray]:
+    """The GFM quantities kept at every trace point and every interval end."""
+    return {"p": obs.gfm_p, "q": obs.gfm_q, "frequency": obs.gfm_frequency, "emf": obs.gfm_emf}
+
+
 def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
     from jaxmg.case import load_case
     from jaxmg.network import build_network
@@ -180,23 +185,18 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
                 grid.step()
                 if (s + 1) % spec.trace_every_steps == 0:
                     obs = grid.observe()
-                    for key, value in zip(
-                        trace,
-                        (obs.time_s, obs.terminal_voltage, obs.gfm_emf, obs.gfm_frequency, obs.gfm_p, obs.gfm_q),
-                        strict=True,
-                    ):
+                    for key, value in (
+                        _gfm_fields(obs) | {"time": obs.time_s, "voltage": obs.terminal_voltage}
+                    ).items():
                         trace[key].append(value)
                 if snapshot_times and grid.time_s >= snapshot_times[0] - 1e-9:
                     snapshots.append(grid.all_node_voltages(node_phases))
                     snapshot_times.pop(0)
             obs = grid.observe()
             voltage_now = obs.terminal_voltage
-            record["voltage"].append(voltage_now[agents])
-            record["correction"].append(correction[owner_gfm])
-            record["p"].append(obs.gfm_p)
-            record["q"].append(obs.gfm_q)
-            record["frequency"].append(obs.gfm_frequency)
-            record["emf"].append(obs.gfm_emf)
+            fields = _gfm_fields(obs) | {"voltage": voltage_now[agents], "correction": correction[owner_gfm]}
+            for key, value in fields.items():
+                record[key].append(value)
             print(f"{PROGRESS} {(n + 1) * spec.control_interval_s:.3f}", flush=True)
     finally:
         if helics is not None:
