@@ -1,4 +1,4 @@
-"""Environment throughput: env-steps per second of ``jaxmg.env`` (one env-step = one control interval).
+"""Environment throughput: env-steps per second of ``jaxmg.env.environment`` (one env-step = one control interval).
 
 Each measurement rolls ``--steps`` env-steps of ``n`` vectorized environments (random actions, automatic
 reset, the training attack pool) inside one jitted ``lax.scan``, after a warm-up call that compiles it.
@@ -15,7 +15,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from jaxmg.env import EnvParams, MicrogridEnv, make
+from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 
 
 def rollout_fn(env: MicrogridEnv, params: EnvParams, n_envs: int, steps: int):

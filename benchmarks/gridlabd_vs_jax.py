@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 
 from benchmarks.env_throughput import measure
-from jaxmg.env import make
-from validate.cosim import run_case
-from validate.gld_federate import CaseSpec
-from validate.gridlabd import WARMUP_S
+from jaxmg.env.environment import make
+from validate.cosim.orchestrator import run_case
+from validate.gridlabd.federate import CaseSpec
+from validate.gridlabd.replay import WARMUP_S
 
 INTERVAL_S = 0.1
 

@@ -33,10 +33,10 @@ def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, t
     import jax
     import jax.numpy as jnp
 
-    from jaxmg import powerflow as pf
-    from jaxmg.case import load_case
-    from jaxmg.network import build_network
-    from jaxmg.steady_state import operating_inputs
+    from jaxmg.grid import powerflow as pf
+    from jaxmg.grid.case import load_case
+    from jaxmg.grid.network import build_network
+    from jaxmg.grid.steady_state import operating_inputs
 
     case = load_case(case_name)
     network = build_network(case)
@@ -54,9 +54,9 @@ def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, t
 
 
 def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
-    from jaxmg.case import load_case
-    from validate.dss_export import export_dss
-    from validate.opendss import compile_opendss
+    from jaxmg.grid.case import load_case
+    from validate.opendss.crosscheck import compile_opendss
+    from validate.opendss.export import export_dss
 
     case = load_case(case_name)
     if case.islanded:

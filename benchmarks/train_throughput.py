@@ -15,8 +15,8 @@ import time
 
 import jax
 
-from jaxmg.env import make
-from jaxmg.rl.train import TrainConfig, Trainer
+from jaxmg.env.environment import make
+from jaxmg.rl.trainer import TrainConfig, Trainer
 
 
 def jax_throughput(env, params, n_envs: int, steps: int, updates_per_iteration: int, seed: int) -> dict[str, float]:
@@ -53,7 +53,7 @@ def sb3_throughput(env, params, steps: int, seed: int) -> dict[str, float] | Non
         return None
     import torch
 
-    from jaxmg.wrappers.gymnasium import MicrogridGymEnv
+    from jaxmg.env.wrappers.gymnasium import MicrogridGymEnv
 
     torch.set_num_threads(2)
     gym_env = MicrogridGymEnv(env, params)

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmg.env import EnvParams, MicrogridEnv, Trajectory
+from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.rollout import Trajectory
 
 
 def gfm_bus_voltages(

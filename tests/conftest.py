@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from jaxmg.case import load_case
-from jaxmg.network import build_network
+from jaxmg.grid.case import load_case
+from jaxmg.grid.network import build_network
 
 
 @pytest.fixture(scope="session")
@@ -30,13 +30,13 @@ def islanded_network(islanded_case):
 
 @pytest.fixture(scope="session")
 def islanded_steady(islanded_case, islanded_network):
-    from jaxmg.steady_state import solve_islanded
+    from jaxmg.grid.steady_state import solve_islanded
 
     return solve_islanded(islanded_case, islanded_network)
 
 
 @pytest.fixture(scope="session")
 def env_and_params():
-    from jaxmg.env import make
+    from jaxmg.env.environment import make
 
     return make("ieee123_3mg")

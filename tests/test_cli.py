@@ -9,24 +9,24 @@ import sys
 
 import pytest
 
-from jaxmg.powerflow.__main__ import main as powerflow_main
+from jaxmg.grid.powerflow.__main__ import main as powerflow_main
 
 
 @pytest.mark.parametrize(
     "module",
     [
-        "jaxmg.powerflow",
+        "jaxmg.grid.powerflow",
         "validate.opendss",
         "benchmarks.powerflow",
-        "jaxmg.simulate",
+        "jaxmg.env.simulate",
         "benchmarks.env_throughput",
         "train.fedsac",
         "train.evaluate",
         "train.experiments",
         "benchmarks.train_throughput",
         "validate.gridlabd",
-        "validate.gld_federate",
-        "validate.policy_federate",
+        "validate.gridlabd.federate",
+        "validate.cosim.policy_federate",
         "benchmarks.gridlabd_vs_jax",
     ],
 )
@@ -62,7 +62,7 @@ def test_powerflow_reports_bad_case(capsys):
 
 
 def test_opendss_cli_prints_the_comparison(capsys):
-    from validate.opendss import main
+    from validate.opendss.crosscheck import main
 
     assert main(["--case", "ieee123"]) == 0
     out = capsys.readouterr().out
@@ -70,7 +70,7 @@ def test_opendss_cli_prints_the_comparison(capsys):
 
 
 def test_simulate_prints_every_step_and_plots(capsys, tmp_path, monkeypatch, env_and_params):
-    import jaxmg.simulate as simulate
+    import jaxmg.env.simulate as simulate
 
     monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
     png = tmp_path / "episode.png"
@@ -87,7 +87,7 @@ def test_simulate_prints_every_step_and_plots(capsys, tmp_path, monkeypatch, env
     [("gfm=2,dv=-0.05,t=1", "not a grid-forming inverter"), ("gfm=1,dv=-0.05", "needs t="), ("gfm=1,x=3", "x=3")],
 )
 def test_simulate_rejects_a_bad_attack(capsys, monkeypatch, env_and_params, attack, message):
-    import jaxmg.simulate as simulate
+    import jaxmg.env.simulate as simulate
 
     monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
     assert simulate.main(["--attack", attack]) == 2

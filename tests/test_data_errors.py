@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from jaxmg.case import load_case, network_data_root
 from jaxmg.errors import DataError
-from jaxmg.network import build_network
+from jaxmg.grid.case import load_case, network_data_root
+from jaxmg.grid.network import build_network
 
 NOT_A_NUMBER = st.sampled_from(["", "abc", "nan", "inf", "1,5", "--2"])
 NEGATIVE = st.floats(min_value=-1e4, max_value=-1e-3, allow_nan=False).map(lambda x: f"{x:.4g}")
@@ -161,7 +161,7 @@ def test_unknown_case_lists_the_known_ones():
 
 
 def test_a_dead_lateral_without_loads_is_dropped_and_reported(tmp_path, capsys, monkeypatch):
-    from jaxmg.powerflow.__main__ import main
+    from jaxmg.grid.powerflow.__main__ import main
 
     root = _copy_data(tmp_path)
     with (root / "ieee123" / "line_segments.csv").open("a") as handle:

@@ -8,12 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg import powerflow as pf
-from jaxmg.attacks import scenarios
-from jaxmg.controllers import no_control
-from jaxmg.dynamics import build_model, derivative
-from jaxmg.env import run_episode
-from jaxmg.steady_state import solve_islanded
+from jaxmg.dynamics.model import build_model, derivative
+from jaxmg.env.attacks import scenarios
+from jaxmg.env.controllers import no_control
+from jaxmg.env.rollout import run_episode
+from jaxmg.grid import powerflow as pf
+from jaxmg.grid.steady_state import solve_islanded
 
 
 def test_steady_state_is_an_equilibrium(env_and_params):
@@ -150,7 +150,7 @@ def test_the_w_method_agrees_with_an_explicit_reference_integrator(env_and_param
     Jacobian: a wrong W matrix would show here even though halving the step converges."""
     from jax.flatten_util import ravel_pytree
 
-    from jaxmg.dynamics import solve_network
+    from jaxmg.dynamics.model import solve_network
 
     env, params = env_and_params
     model = params.model

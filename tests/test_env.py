@@ -11,11 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.attacks import scenarios
-from jaxmg.case import load_case, network_data_root
-from jaxmg.controllers import integral_controller, no_control
-from jaxmg.env import load_env_config, run_episode
+from jaxmg.env.attacks import scenarios
+from jaxmg.env.controllers import integral_controller, no_control
+from jaxmg.env.environment import load_env_config
+from jaxmg.env.rollout import run_episode
 from jaxmg.errors import DataError
+from jaxmg.grid.case import load_case, network_data_root
 
 
 def _episode(env, params, scenario, policy=None, carry=None):

@@ -7,8 +7,8 @@ import json
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg.attacks import scenarios
-from jaxmg.controllers import integral_controller, no_control
+from jaxmg.env.attacks import scenarios
+from jaxmg.env.controllers import integral_controller, no_control
 from train.evaluate import RECOVERY_STEPS, recovered, rollouts
 
 

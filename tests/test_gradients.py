@@ -8,8 +8,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from jaxmg.attacks import scenarios
-from jaxmg.env import make, run_episode
+from jaxmg.env.attacks import scenarios
+from jaxmg.env.environment import make
+from jaxmg.env.rollout import run_episode
 
 STEPS = 12
 

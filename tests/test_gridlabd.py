@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 from jaxmg.rl.normalization import RunningStats
-from validate.cosim import CosimError, run_case
-from validate.gld_federate import CaseSpec
-from validate.glm_export import export_glm
-from validate.gridlabd_grid import GridLabDError, parse_complex, parse_real
-from validate.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
+from validate.cosim.orchestrator import CosimError, run_case
+from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
+from validate.gridlabd.federate import CaseSpec
+from validate.gridlabd.glm_export import export_glm
+from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
 
 AGENTS = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
 
@@ -105,7 +105,7 @@ def test_attacks_switch_on_at_the_jax_integration_step():
 
 
 def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_params):
-    from jaxmg.rl.train import TrainConfig, Trainer
+    from jaxmg.rl.trainer import TrainConfig, Trainer
 
     env, params = env_and_params
     trainer = Trainer(env, TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16))
@@ -138,14 +138,14 @@ def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_
 
 
 def test_the_glm_loads_steps_and_starts_at_the_jax_steady_state(tmp_path, islanded_case):
-    from validate.jax_reference import gfm_terminal_phasors
+    from validate.gridlabd.jax_reference import gfm_terminal_phasors
 
     # DirectGridLabD holds one model per process: GridLAB-D runs in a process of its own, as in a replay.
     script = f"""
 import numpy as np
-from jaxmg.case import load_case
-from validate.gridlabd_grid import GridLabDGrid
-from validate.jax_reference import gfm_terminal_phasors
+from jaxmg.grid.case import load_case
+from validate.gridlabd.grid import GridLabDGrid
+from validate.gridlabd.jax_reference import gfm_terminal_phasors
 case = load_case("ieee123_3mg")
 grid = GridLabDGrid(case, gfm_terminal_phasors(case), {str(tmp_path)!r}, duration_s=1.0)
 grid.step(6)
@@ -207,8 +207,8 @@ def test_ctrl_c_leaves_no_process(tmp_path):
 import signal
 signal.signal(signal.SIGINT, signal.default_int_handler)
 from pathlib import Path
-from validate.cosim import run_case
-from validate.gld_federate import CaseSpec
+from validate.cosim.orchestrator import run_case
+from validate.gridlabd.federate import CaseSpec
 run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_path / "int.npz")!r}),
          owner_policies=[Path(p) for p in {[str(p) for p in owners]!r}], timeout_s=300)
 """

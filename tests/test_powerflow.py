@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg import powerflow as pf
-from jaxmg.network import unsplit
-from validate.opendss import compare
+from jaxmg.grid import powerflow as pf
+from jaxmg.grid.network import unsplit
+from validate.opendss.crosscheck import compare
 
 
 @pytest.mark.parametrize(
@@ -27,9 +27,9 @@ def test_matches_opendss_node_by_node(case_name, x64, bound, request):
 
 def test_losses_match_opendss(standard_case, standard_network):
     """The power accounting (load models at solved voltages, source power) against OpenDSS's own."""
-    from jaxmg.powerflow.summary import summarize
-    from validate.dss_export import export_dss
-    from validate.opendss import compile_opendss
+    from jaxmg.grid.powerflow.summary import summarize
+    from validate.opendss.crosscheck import compile_opendss
+    from validate.opendss.export import export_dss
 
     with jax.enable_x64(True):
         network = standard_network.astype(jnp.float64)

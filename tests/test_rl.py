@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.rl.federated import fedsac_round, is_aggregation_step, mean_over_agents
+from jaxmg.rl.aggregators import fedsac_round, is_aggregation_step, mean_over_agents
 from jaxmg.rl.normalization import init_stats, normalize, update_stats
 from jaxmg.rl.replay import Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, SACConfig
-from jaxmg.rl.train import TrainConfig, Trainer
+from jaxmg.rl.trainer import TrainConfig, Trainer
 
 
 def _transition(value: float, n: int) -> Transition:

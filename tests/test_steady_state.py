@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg import powerflow as pf
-from jaxmg.devices import grid_forming_params
-from jaxmg.steady_state import gfm_terminal_quantities, gfm_terminal_rows
+from jaxmg.dynamics.devices import grid_forming_params
+from jaxmg.grid import powerflow as pf
+from jaxmg.grid.steady_state import gfm_terminal_quantities, gfm_terminal_rows
 
 
 def test_droop_equations_hold(islanded_case, islanded_network, islanded_steady):
@@ -51,7 +51,7 @@ def test_float32_reproduces_the_float64_operating_point(islanded_case, islanded_
 
 
 def test_grid_connected_case_has_no_droop_steady_state(standard_case, standard_network):
-    from jaxmg.steady_state import solve_islanded
+    from jaxmg.grid.steady_state import solve_islanded
 
     with pytest.raises(ValueError, match="stiff source"):
         solve_islanded(standard_case, standard_network)

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxmg.case import network_data_root
+from jaxmg.grid.case import network_data_root
 from train import checkpoint as ckpt
 
 ARGS = [
@@ -56,7 +56,7 @@ def uninterrupted(tmp_path_factory):
 
 
 def _state(folder: Path, step: int, env_and_params):
-    from jaxmg.rl.train import Trainer
+    from jaxmg.rl.trainer import Trainer
 
     env, params = env_and_params
     _, record = ckpt.latest_record(folder)

@@ -8,8 +8,8 @@ import numpy as np
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import parallel_api_test
 
-from jaxmg.wrappers.gymnasium import MicrogridGymEnv
-from jaxmg.wrappers.pettingzoo import MicrogridParallelEnv
+from jaxmg.env.wrappers.gymnasium import MicrogridGymEnv
+from jaxmg.env.wrappers.pettingzoo import MicrogridParallelEnv
 
 
 def test_gymnasium_env_passes_check_env(env_and_params):

@@ -19,9 +19,9 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-from jaxmg.case import Case
+from jaxmg.grid.case import Case
 from jaxmg.rl.sac import SACConfig
-from jaxmg.rl.train import TrainConfig, TrainState
+from jaxmg.rl.trainer import TrainConfig, TrainState
 
 
 class CheckpointError(RuntimeError):

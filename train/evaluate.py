@@ -20,11 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmg import plots
-from jaxmg.attacks import AttackScenario
-from jaxmg.case import Case, load_case
-from jaxmg.controllers import no_control
-from jaxmg.env import EnvParams, MicrogridEnv, Trajectory, make, run_episode
-from jaxmg.rl.train import Trainer, TrainState
+from jaxmg.env.attacks import AttackScenario
+from jaxmg.env.controllers import no_control
+from jaxmg.env.environment import EnvParams, MicrogridEnv, make
+from jaxmg.env.rollout import Trajectory, run_episode
+from jaxmg.grid.case import Case, load_case
+from jaxmg.rl.trainer import Trainer, TrainState
 from train import checkpoint as ckpt
 
 RECOVERY_STEPS = 10

@@ -20,8 +20,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from jaxmg.env import make
-from jaxmg.rl.train import TrainConfig, Trainer
+from jaxmg.env.environment import make
+from jaxmg.rl.trainer import TrainConfig, Trainer
 from train import checkpoint as ckpt
 from train.evaluate import policy_fn, rollouts, summarize
 

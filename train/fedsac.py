@@ -25,11 +25,11 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from jaxmg.case import load_case
-from jaxmg.env import make
+from jaxmg.env.environment import make
 from jaxmg.errors import DataError
+from jaxmg.grid.case import load_case
 from jaxmg.rl.sac import SACConfig
-from jaxmg.rl.train import MODES, IterationMetrics, TrainConfig, Trainer
+from jaxmg.rl.trainer import MODES, IterationMetrics, TrainConfig, Trainer
 from train import checkpoint as ckpt
 
 CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes"]

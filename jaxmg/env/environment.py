@@ -1,0 +1,312 @@
+"""The multi-agent attack environment: pure ``reset``/``step`` functions in the gymnax style.
+
+One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes the 9 phase-voltage
+magnitudes at its three inverter buses (its GFM's bus first) divided by their pre-attack steady-state
+values (and, by default, its previous action), and acts on its GFM's voltage set-point:
+``V_res = action * v_correction_scale_pu``, ``action`` in [-1, 1]. One env step is one control interval
+of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack,
+drawn at reset from ``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
+
+Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the end of the interval:
+``-c |V_res|`` while ``t <= t_a``; afterwards ``-Q sum_bus ||V_bus - V_bus,ss||_2`` if any of its phase
+voltages is outside ``+-band`` of its pre-attack value, else 0. The global reward is the sum over agents.
+
+``step`` resets automatically when an episode ends (``truncated`` after ``episode_steps``, or
+``terminated`` if a network solve failed, which the info reports and which never feeds NaN to a learner).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmStart, advance, build_model
+from jaxmg.env.attacks import AttackScenario, TestDistribution, parse_attack_pool, parse_test_distribution
+from jaxmg.errors import DataError
+from jaxmg.grid.case import Case, load_case
+
+CONFIG_FILE = "environment.toml"
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The environment's static settings (from the case's ``environment.toml``)."""
+
+    case_name: str
+    control_interval_s: float
+    integration_step_s: float
+    episode_steps: int
+    v_correction_scale_pu: float
+    observe_previous_action: bool
+    invalid_action_weight: float
+    voltage_weight: float
+    band: float
+    test_attacks: TestDistribution
+
+    @property
+    def steps_per_interval(self) -> int:
+        return round(self.control_interval_s / self.integration_step_s)
+
+
+def _positive(table: dict[str, Any], key: str, path: Path, section: str) -> float:
+    value = table.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise DataError(path, None, f"{section}.{key}", value, "must be a positive number")
+    return float(value)
+
+
+def _section(data: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
+    if not isinstance(data.get(name), dict):
+        raise DataError(path, None, name, None, "missing section")
+    return data[name]
+
+
+def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
+    """The environment settings and the training attack pool of ``case``."""
+    path = case.folder / CONFIG_FILE
+    if not path.is_file():
+        raise DataError(path, None, "(file)", None, f"case {case.name} has no environment file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as error:
+        raise DataError(path, None, "(toml)", None, str(error)) from None
+    timing, action, reward = (_section(data, name, path) for name in ("timing", "action", "reward"))
+    interval = _positive(timing, "control_interval_s", path, "timing")
+    step = _positive(timing, "integration_step_s", path, "timing")
+    if abs(interval / step - round(interval / step)) > 1e-9 or step > interval:
+        raise DataError(path, None, "timing.integration_step_s", step, f"must divide control_interval_s {interval}")
+    episode_steps = timing.get("episode_steps")
+    if isinstance(episode_steps, bool) or not isinstance(episode_steps, int) or episode_steps < 1:
+        raise DataError(path, None, "timing.episode_steps", episode_steps, "must be a positive integer")
+    observe = action.get("observe_previous_action")
+    if not isinstance(observe, bool):
+        raise DataError(path, None, "action.observe_previous_action", observe, "must be true or false")
+    band = _positive(reward, "band", path, "reward")
+    if band >= 1:
+        raise DataError(path, None, "reward.band", band, "is a fraction of the voltage: must be below 1")
+    gfm_numbers = tuple(g.number for g in case.gfms)
+    config = EnvConfig(
+        case_name=case.name,
+        control_interval_s=interval,
+        integration_step_s=step,
+        episode_steps=episode_steps,
+        v_correction_scale_pu=_positive(action, "v_correction_scale_pu", path, "action"),
+        observe_previous_action=observe,
+        invalid_action_weight=_positive(reward, "invalid_action_weight", path, "reward"),
+        voltage_weight=_positive(reward, "voltage_weight", path, "reward"),
+        band=band,
+        test_attacks=parse_test_distribution(data, gfm_numbers, path),
+    )
+    return config, parse_attack_pool(data, gfm_numbers, path)
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything ``reset``/``step`` read that is not static; batch or differentiate any leaf."""
+
+    model: Model
+    scenarios: AttackScenario  # (K,) the attacks ``reset`` draws from, uniformly
+    v_steady: jax.Array  # (n_agents, 3, 3) pre-attack terminal magnitudes: agent, bus, phase
+    v_correction_scale: jax.Array  # pu per unit of action
+    invalid_action_weight: jax.Array
+    voltage_weight: jax.Array
+    band: jax.Array
+
+
+@struct.dataclass
+class EnvState:
+    device: DeviceState
+    outputs: Outputs  # the network solution at ``device``
+    warm: WarmStart
+    scenario: AttackScenario  # this episode's attack
+    time_step: jax.Array  # int32: control steps taken
+    previous_action: jax.Array  # (n_agents,) the action in force
+    voltage: jax.Array  # (n_agents, 3, 3) last observed terminal magnitudes, pu
+
+
+@dataclass(frozen=True)
+class MicrogridEnv:
+    """The environment's static structure; its methods are pure and ``jit``/``vmap``-able."""
+
+    config: EnvConfig
+    agent_inverters: tuple[tuple[int, ...], ...]  # per agent: its inverters' positions in inverter order
+    agent_gfm: tuple[int, ...]  # per agent: its GFM's position among the GFMs
+    microgrid_names: tuple[str, ...]
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agent_gfm)
+
+    @property
+    def observation_size(self) -> int:
+        return 9 + int(self.config.observe_previous_action)
+
+    @property
+    def action_size(self) -> int:
+        return 1
+
+    # --- reset ---
+
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
+        """Start an episode at the pre-attack steady state with an attack drawn from ``params.scenarios``."""
+        index = jax.random.randint(key, (), 0, params.scenarios.gfm.shape[0])
+        return self.reset_to(params.scenarios.take(index), params)
+
+    def reset_to(self, scenario: AttackScenario, params: EnvParams) -> tuple[jax.Array, EnvState]:
+        """Start an episode with a given attack."""
+        model = params.model
+        state = EnvState(
+            device=model.steady_state,
+            outputs=model.steady_outputs,
+            warm=model.steady_warm,
+            scenario=scenario,
+            time_step=jnp.int32(0),
+            previous_action=jnp.zeros(self.n_agents, params.v_steady.dtype),
+            voltage=params.v_steady,
+        )
+        return self.observe(state, params), state
+
+    # --- step ---
+
+    def step(
+        self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """One control interval; at an episode's end the returned obs and state are a fresh episode's."""
+        obs, next_state, reward, terminated, truncated, info = self.step_env(state, action, params)
+        reset_obs, reset_state = self.reset(key, params)
+        done = terminated | truncated
+        next_state = jax.tree_util.tree_map(lambda r, s: jnp.where(done, r, s), reset_state, next_state)
+        return jnp.where(done, reset_obs, obs), next_state, reward, terminated, truncated, info
+
+    def set_points(self, state: EnvState, action: jax.Array, params: EnvParams) -> SetPoints:
+        """The GFM set-points of each integration step of the coming interval (leading axis)."""
+        model = params.model
+        n = self.config.steps_per_interval
+        dt = self.config.integration_step_s
+        correction = jnp.clip(action, -1.0, 1.0) * params.v_correction_scale
+        v_res = jnp.zeros(model.n_gfm, correction.dtype).at[jnp.array(self.agent_gfm)].set(correction)
+        time = (state.time_step * n + jnp.arange(n)) * dt
+        scenario = state.scenario
+        # The attack switches on at the integration step nearest its instant (half a step of slack).
+        active = (time >= scenario.start_s - 0.5 * dt) & (time < scenario.end_s - 0.5 * dt)
+        target = (jnp.arange(model.n_gfm) == scenario.gfm)[None, :] & active[:, None]
+        nominal = model.nominal_set_points()
+        return SetPoints(
+            v_set=nominal.v_set + v_res + jnp.where(target, scenario.dv, 0.0),
+            p_set=jnp.broadcast_to(nominal.p_set, (n, model.n_gfm)) + jnp.where(target, scenario.dp, 0.0),
+        )
+
+    def step_env(
+        self, state: EnvState, action: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+        """One control interval without the automatic reset."""
+        chex.assert_shape(action, (self.n_agents,))
+        config = self.config
+        action = jnp.clip(action, -1.0, 1.0)
+        device, outputs, warm, status = advance(
+            params.model, state.device, state.outputs, state.warm, self.set_points(state, action, params)
+        )
+        voltage = outputs.terminal_voltage[jnp.array(self.agent_inverters)]
+        ok = status.converged & jnp.all(jnp.isfinite(voltage))
+        voltage = jnp.where(ok, voltage, state.voltage)
+        time_step = state.time_step + 1
+        t_end = time_step * config.control_interval_s
+        attacked = t_end > state.scenario.start_s + 0.5 * config.integration_step_s
+        reward = self.reward(voltage, action, attacked, params)
+        next_state = EnvState(
+            device=device,
+            outputs=outputs,
+            warm=warm,
+            scenario=state.scenario,
+            time_step=time_step,
+            previous_action=action,
+            voltage=voltage,
+        )
+        truncated = time_step >= config.episode_steps
+        info = {
+            "global_reward": jnp.sum(reward),
+            "voltage": voltage,
+            "frequency": outputs.frequency,
+            "gfm_p": outputs.p,
+            "gfm_q": outputs.q,
+            "attacked": attacked,
+            "converged": ok,
+            "max_iterations": status.max_iterations,
+            "time_s": t_end,
+        }
+        return self.observe(next_state, params), next_state, reward, ~ok, truncated, info
+
+    def reward(self, voltage: jax.Array, action: jax.Array, attacked: jax.Array, params: EnvParams) -> jax.Array:
+        """Paper eq. (6), per agent: (n_agents,)."""
+        deviation = voltage - params.v_steady
+        outside = jnp.any(jnp.abs(voltage / params.v_steady - 1.0) > params.band, axis=(1, 2))
+        bus_norm = jnp.sqrt(jnp.sum(deviation**2, axis=-1))
+        voltage_penalty = params.voltage_weight * jnp.sum(bus_norm, axis=-1)
+        invalid_action = params.invalid_action_weight * jnp.abs(action * params.v_correction_scale)
+        return jnp.where(attacked, jnp.where(outside, -voltage_penalty, 0.0), -invalid_action)
+
+    def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """(n_agents, observation_size): V / V_ss at the agent's 9 phases [, its previous action]."""
+        normalized = (state.voltage / params.v_steady).reshape(self.n_agents, 9)
+        if self.config.observe_previous_action:
+            return jnp.concatenate([normalized, state.previous_action[:, None]], axis=-1)
+        return normalized
+
+
+def make(
+    case: str | Case = "ieee123_3mg", *, dtype: jnp.dtype = jnp.float32, solve_tol: float | None = None
+) -> tuple[MicrogridEnv, EnvParams]:
+    """The environment of an islanded case and its default parameters (the training attack pool)."""
+    case = load_case(case) if isinstance(case, str | Path) else case
+    config, pool = load_env_config(case)
+    extra = {} if solve_tol is None else {"solve_tol": solve_tol}
+    model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
+    microgrids = sorted({inv.microgrid for inv in case.inverters})
+    agent_inverters, agent_gfm = [], []
+    gfm_numbers = [g.number for g in case.gfms]
+    for mg in microgrids:
+        # The agent's GFM bus first, then its GFLs in inverter order.
+        members = [k for k, inv in enumerate(case.inverters) if inv.microgrid == mg]
+        members.sort(key=lambda k: case.inverters[k].kind != "gfm")
+        if len(members) != 3:
+            raise DataError(
+                case.folder / "inverters.csv", None, "microgrid", mg, "an agent observes exactly 3 inverters"
+            )
+        agent_inverters.append(tuple(members))
+        gfms = [case.inverters[k].number for k in members if case.inverters[k].kind == "gfm"]
+        agent_gfm.append(gfm_numbers.index(gfms[0]))
+    env = MicrogridEnv(
+        config=config,
+        agent_inverters=tuple(agent_inverters),
+        agent_gfm=tuple(agent_gfm),
+        microgrid_names=tuple(case.microgrid_names.get(mg, f"MG{mg}") for mg in microgrids),
+    )
+    cast = jnp.asarray
+    params = EnvParams(
+        model=model,
+        scenarios=jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if leaf.dtype != jnp.int32 else leaf, pool),
+        v_steady=model.steady_outputs.terminal_voltage[np.array(agent_inverters)],
+        v_correction_scale=cast(config.v_correction_scale_pu, dtype),
+        invalid_action_weight=cast(config.invalid_action_weight, dtype),
+        voltage_weight=cast(config.voltage_weight, dtype),
+        band=cast(config.band, dtype),
+    )
+    return env, params
+
+
+__all__ = [
+    "EnvConfig",
+    "EnvParams",
+    "EnvState",
+    "MicrogridEnv",
+    "load_env_config",
+    "make",
+]

@@ -1,0 +1,135 @@
+"""Run one attack episode of the three-microgrid environment and report it.
+
+    python -m jaxmg.env.simulate --case ieee123_3mg --attack gfm=1,dv=-0.05,t=1.0 --plot episode.png
+
+Prints, per control step, the time, each microgrid's lowest and highest phase voltage relative to its
+pre-attack value, the per-agent rewards and the GFM frequencies; ``--plot`` draws the phase voltages of
+the GFM buses (inverters 1, 4, 7) with the +-band. Without ``--attack`` one case of the test distribution
+is drawn with ``--seed``. ``--controller integral`` applies the hand-written integral correction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxmg import plots
+from jaxmg.env import controllers
+from jaxmg.env.attacks import AttackScenario, scenarios
+from jaxmg.env.environment import EnvParams, MicrogridEnv, make
+from jaxmg.env.rollout import Trajectory, run_episode
+from jaxmg.errors import DataError
+from jaxmg.grid.case import load_case
+
+ATTACK_FIELDS = {"gfm", "dv", "dp", "t", "duration"}
+
+
+def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
+    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0]`` -> one scenario (duration: to the episode's end)."""
+    fields: dict[str, str] = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in ATTACK_FIELDS:
+            raise ValueError(f"--attack: '{item}' is not one of {sorted(ATTACK_FIELDS)} as key=value")
+        fields[key] = value.strip()
+    for required in ("gfm", "dv", "t"):
+        if required not in fields:
+            raise ValueError(f"--attack needs {required}=...")
+    try:
+        number = int(fields["gfm"])
+        values = {k: float(fields[k]) for k in ("dv", "t")}
+        dp = float(fields.get("dp", 0.0))
+        duration = float(fields.get("duration", 1e6))
+    except ValueError as error:
+        raise ValueError(f"--attack: {error}") from None
+    if number not in gfm_numbers:
+        raise ValueError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
+    scenario = scenarios(
+        gfm=[gfm_numbers.index(number)], dv=[values["dv"]], dp=[dp], start_s=[values["t"]], duration_s=[duration]
+    )
+    return scenario.take(0)
+
+
+def describe(scenario: AttackScenario, gfm_numbers: tuple[int, ...]) -> str:
+    end = float(scenario.end_s)
+    until = "the end" if end > 1e5 else f"{end:.2f} s"
+    return (
+        f"GFM {gfm_numbers[int(scenario.gfm)]}: Vset {float(scenario.dv):+.4f} pu, Pset {float(scenario.dp):+.4f} pu"
+        f" from {float(scenario.start_s):.2f} s to {until}"
+    )
+
+
+def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz: float) -> str:
+    ratio = np.asarray(trajectory.voltage / params.v_steady)
+    reward = np.asarray(trajectory.reward)
+    freq = np.asarray(trajectory.frequency)
+    names = env.microgrid_names
+    header = ["step", "t [s]"] + [f"{n} V/Vss min..max" for n in names] + [f"r {n}" for n in names]
+    header += ["f [Hz] GFMs"]
+    lines = ["  ".join(header)]
+    for k in range(ratio.shape[0]):
+        t = (k + 1) * env.config.control_interval_s
+        cells = [f"{k + 1:4d}", f"{t:5.2f}"]
+        cells += [
+            f"{ratio[k, a].min():.4f}..{ratio[k, a].max():.4f}".rjust(len(f"{n} V/Vss min..max"))
+            for a, n in enumerate(names)
+        ]
+        cells += [f"{reward[k, a]:+.4f}".rjust(len(f"r {n}")) for a, n in enumerate(names)]
+        cells += [" ".join(f"{base_hz * f:.4f}" for f in freq[k])]
+        lines.append("  ".join(cells))
+    total = reward.sum(axis=0)
+    lines.append(
+        "episode return: "
+        + ", ".join(f"{n} {r:+.3f}" for n, r in zip(names, total, strict=True))
+        + f", global {total.sum():+.3f}"
+    )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--case", default="ieee123_3mg", help="an islanded case of network_data/")
+    parser.add_argument("--attack", help="gfm=N,dv=PU,t=S[,dp=PU,duration=S]; default: a test-distribution case")
+    parser.add_argument("--seed", type=int, default=0, help="which test case to draw when --attack is not given")
+    parser.add_argument("--controller", choices=["none", "integral"], default="none")
+    parser.add_argument("--plot", type=Path, help="write the GFM-bus voltages to this PNG")
+    args = parser.parse_args(argv)
+    try:
+        case = load_case(args.case)
+        env, params = make(case)
+    except (DataError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    gfm_numbers = tuple(g.number for g in case.gfms)
+    if args.attack:
+        try:
+            scenario = parse_attack(args.attack, gfm_numbers)
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+    else:
+        scenario = env.config.test_attacks.sample(1, seed=args.seed).take(0)
+    if args.controller == "integral":
+        policy, carry = controllers.integral_controller(env, params)
+    else:
+        policy, carry = controllers.no_control(env)
+    trajectory = jax.jit(lambda s, c: run_episode(env, params, s, policy, c))(scenario, carry)
+    title = f"{args.case}, attack {describe(scenario, gfm_numbers)}, controller {args.controller}"
+    print(title)
+    print(report(env, params, trajectory, case.base.frequency_hz))
+    if not bool(np.all(np.asarray(trajectory.converged))):
+        print("warning: a network solve did not converge; the affected steps repeat the last valid voltages")
+    if args.plot:
+        labels = [f"bus {gfm_numbers[g]} (node {case.gfms[g].node})" for g in env.agent_gfm]
+        plots.gfm_bus_voltages(env, params, [("", trajectory, "-")], float(scenario.start_s), labels, args.plot, title)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,596 @@
+"""The network model of a case: node-phase index, admittance matrix, and the linear maps the power flow needs.
+
+Everything here is built once per case, in float64 NumPy, then handed to JAX as a :class:`Network` pytree.
+
+Modelling (per unit, line-to-neutral voltage base ``kv_ll / sqrt(3)``, per-phase power base ``kva / 3``):
+
+* Lines are pi-models from their configuration's phase impedance matrix, shunt susceptance split in half.
+* A closed switch merges its two nodes into one (no tiny impedance, so no ill-conditioning); an open switch
+  leaves its far side de-energized unless something else feeds it.
+* A regulator is an ideal wye step regulator: its regulated node's phase voltages are
+  ``(1 + 0.00625 tap)`` times the input side's; it is folded in the same way as a switch, with that ratio.
+  On a segment that also carries a line (9-14, 25-26, 160-67) it feeds an internal node ``<location>r``
+  from which the line leaves; on a segment that carries a switch (150-149) the switch gates it.
+* A transformer (XFM-1, delta-delta) is three single-phase units on the line-to-line voltages with their
+  leakage impedance; a switch on the same segment gates it. A delta secondary has no path to ground, so a
+  grounding admittance of ``FLOATING_DELTA_SHUNT_PU`` per phase fixes its zero-sequence voltage at zero.
+* Capacitors and constant-impedance loads are constant admittances folded into the matrix. Constant-power
+  and constant-current loads, and grid-following inverters, are non-linear *branch* injections: a wye branch
+  is one node-phase, a delta branch a phase pair.
+* Sources: a stiff source fixes its node's phase voltages (slack); a grid-forming inverter is an internal
+  EMF behind its filter impedance, i.e. a Norton shunt plus an injection linear in the EMF.
+
+With ``Z`` the inverse of the non-slack admittance block, every node voltage is
+``V = node_from_source @ s + node_from_branch @ I_b`` where ``s`` are the source phasors and ``I_b`` the
+branch injections: the power flow only iterates on the branch voltages.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxmg.errors import DataError
+from jaxmg.grid.case import TAP_STEP_PU, Case
+from jaxmg.grid.feeder import LineSegment, Transformer
+from jaxmg.grid.tables import PHASES
+
+FEET_PER_MILE = 5280.0
+FLOATING_DELTA_SHUNT_PU = 1e-6
+
+NodePhase = tuple[str, str]
+
+
+@dataclass(frozen=True)
+class Branch:
+    """A non-linear injection: ``kind`` 'PQ' or 'I'; ``phases`` one phase (wye) or two (delta, from-to)."""
+
+    node: str
+    phases: str
+    kind: str
+    s_nominal: complex  # consumed power at nominal voltage, per-phase per unit (zero for inverters)
+    v_nominal: float  # 1 (wye) or sqrt(3) (delta), per unit
+
+
+@dataclass(frozen=True)
+class SourceTerminal:
+    """One phase of a source: a stiff source phase, or the EMF of a grid-forming inverter (in case order)."""
+
+    node: str
+    phase: str
+
+
+@dataclass(frozen=True)
+class NetworkInfo:
+    """Names and index maps of a built network (static: not traced by JAX)."""
+
+    case_name: str
+    islanded: bool
+    node_phases: tuple[NodePhase, ...]
+    node_phase_index: dict[NodePhase, int]
+    base_kv: dict[str, float]  # node -> line-to-line voltage base, kV
+    branches: tuple[Branch, ...]
+    sources: tuple[SourceTerminal, ...]
+    gfl_numbers: tuple[int, ...]
+    deenergized_nodes: tuple[str, ...]
+    microgrid_of_node: dict[str, int]
+
+    def index(self, node: str, phase: str) -> int:
+        return self.node_phase_index[(node, phase)]
+
+    def __hash__(self) -> int:
+        return hash((self.case_name, self.node_phases))
+
+
+@struct.dataclass
+class Network:
+    """Dense linear maps of one case, real-split: a complex ``m x n`` map is a real ``2m x 2n`` block.
+
+    Vectors are stacked ``[real; imag]`` with shape ``(2, n)``.
+    """
+
+    branch_from_source: jax.Array  # (2 n_b, 2 n_src)
+    branch_from_branch: jax.Array  # (2 n_b, 2 n_b)
+    node_from_source: jax.Array  # (2 N, 2 n_src)
+    node_from_branch: jax.Array  # (2 N, 2 n_b)
+    source_current_from_source: jax.Array  # (2 n_src, 2 n_src)
+    source_current_from_branch: jax.Array  # (2 n_src, 2 n_b)
+    load_s_nominal: jax.Array  # (2, n_load_branches) consumed power at nominal voltage
+    branch_is_current: jax.Array  # (n_b,) 1 for constant-current, 0 for constant-power
+    branch_v_nominal: jax.Array  # (n_b,)
+    nominal_source: jax.Array  # (2, n_src) stiff-source phasors, or balanced 1 pu EMFs
+    nominal_gfl_power: jax.Array  # (2, n_gfl) GFL set-points, three-phase, per unit of the kVA base
+    info: NetworkInfo = struct.field(pytree_node=False)
+
+    @property
+    def n_branches(self) -> int:
+        return self.branch_v_nominal.shape[0]
+
+    @property
+    def n_sources(self) -> int:
+        return self.nominal_source.shape[1]
+
+    @property
+    def n_gfl(self) -> int:
+        return len(self.info.gfl_numbers)
+
+    def astype(self, dtype: jnp.dtype) -> Network:
+        """The same network with every float array cast to ``dtype`` (float64 needs ``jax_enable_x64``)."""
+        return jax.tree_util.tree_map(lambda x: x.astype(dtype), self)
+
+
+def complex_block(matrix: np.ndarray) -> np.ndarray:
+    """Real ``[[Re, -Im], [Im, Re]]`` block of a complex matrix, acting on stacked ``[re; im]`` vectors."""
+    return np.block([[matrix.real, -matrix.imag], [matrix.imag, matrix.real]])
+
+
+def split(vector: np.ndarray) -> np.ndarray:
+    """Complex ``(n,)`` to real ``(2, n)``."""
+    return np.stack([vector.real, vector.imag])
+
+
+def unsplit(vector: np.ndarray | jax.Array) -> np.ndarray:
+    """Real ``(2, ...)`` (JAX or NumPy) to complex128 NumPy ``(...)``."""
+    return np.asarray(vector[0], np.float64) + 1j * np.asarray(vector[1], np.float64)
+
+
+def balanced(magnitude: float, angle_rad: float = 0.0) -> np.ndarray:
+    """Balanced positive-sequence phasors A, B, C."""
+    shifts = np.array([0.0, -2.0 * np.pi / 3.0, 2.0 * np.pi / 3.0])
+    return magnitude * np.exp(1j * (angle_rad + shifts))
+
+
+# --- topology ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Link:
+    """A zero-impedance connection: ``V[child, p] = ratio[p] * V[parent, p]`` for each phase.
+
+    ``name`` is ``"switch a-b"`` (ratios empty: 1 on every phase) or ``"regulator <id>"``.
+    """
+
+    name: str
+    parent: str
+    child: str
+    ratios: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Line:
+    """A line segment in service, its ends after regulator rewiring (e.g. 9r-14 for segment 9-14)."""
+
+    node_a: str
+    node_b: str
+    segment: LineSegment
+    phases: str
+    z_pu: np.ndarray  # (len(phases),)^2
+    y_shunt_pu: np.ndarray
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The case's in-service elements, with its switch and regulator rules applied."""
+
+    lines: tuple[Line, ...]
+    links: tuple[Link, ...]
+    transformers: tuple[Transformer, ...]
+    energized: frozenset[str]  # every node connected to a source
+
+
+def _tap_ratios(case: Case, regulator_id: str, phases: str) -> dict[str, float]:
+    taps = case.regulator_taps.get(regulator_id)
+    path = case.folder / "case.toml"
+    if taps is None:
+        raise DataError(path, None, f"regulator_taps.{regulator_id}", None, "regulator is in service: taps needed")
+    ratios = {}
+    for phase in phases:
+        if phase not in taps:
+            raise DataError(path, None, f"regulator_taps.{regulator_id}.{phase}", None, "missing tap for phase")
+        ratios[phase] = 1.0 + TAP_STEP_PU * taps[phase]
+    return ratios
+
+
+def _segment_key(a: str, b: str) -> frozenset[str]:
+    return frozenset((a, b))
+
+
+def _elements(case: Case) -> tuple[list[Line], list[Link], list[Transformer]]:
+    """Lines, zero-impedance links and transformers in service, with regulator and switch rules applied."""
+    feeder = case.feeder
+    z_base = case.base.kv_ll**2 * 1000.0 / case.base.kva  # ohm, line-to-line kV^2 / three-phase MVA
+    switches = {_segment_key(s.node_a, s.node_b): s for s in feeder.switches}
+    lines_by_segment = {_segment_key(seg.node_a, seg.node_b): seg for seg in feeder.lines}
+    gating: set[frozenset[str]] = set()
+    links: list[Link] = []
+    rewired: dict[frozenset[str], tuple[str, str]] = {}
+
+    for reg in feeder.regulators:
+        key = _segment_key(reg.node_a, reg.node_b)
+        far = reg.node_b if reg.location == reg.node_a else reg.node_a
+        if key in lines_by_segment:
+            rewired[key] = (f"{reg.location}r", far)
+            output = f"{reg.location}r"
+        else:
+            output = far
+            if key in switches:
+                gating.add(key)
+                if case.switch_states[switches[key].key] == "open":
+                    continue
+        ratios = _tap_ratios(case, reg.regulator, reg.phases)
+        links.append(Link(f"regulator {reg.regulator}", reg.location, output, ratios))
+
+    transformers = []
+    for xfm in feeder.transformers:
+        key = _segment_key(xfm.node_high, xfm.node_low)
+        if key in switches:
+            gating.add(key)
+            if case.switch_states[switches[key].key] == "open":
+                continue
+        transformers.append(xfm)
+
+    for key, switch in switches.items():
+        if key not in gating and case.switch_states[switch.key] == "closed":
+            links.append(Link(f"switch {switch.key}", switch.node_a, switch.node_b, {}))  # phases filled in below
+
+    lines = []
+    for seg in feeder.lines:
+        config = feeder.configurations[seg.config]
+        idx = [PHASES.index(p) for p in config.phases]
+        miles = seg.length_ft / FEET_PER_MILE
+        z = np.array(config.z_ohm_per_mile)[np.ix_(idx, idx)] * miles / z_base
+        b = np.array(config.b_us_per_mile)[np.ix_(idx, idx)] * 1e-6 * miles * z_base
+        node_a, node_b = rewired.get(_segment_key(seg.node_a, seg.node_b), (seg.node_a, seg.node_b))
+        lines.append(Line(node_a, node_b, seg, config.phases, z, 1j * b))
+    return lines, links, transformers
+
+
+def _node_phases(case: Case, lines: list[Line], links: list[Link], transformers) -> dict[str, str]:
+    phases: dict[str, set[str]] = {}
+    for line in lines:
+        for node in (line.node_a, line.node_b):
+            phases.setdefault(node, set()).update(line.phases)
+    for xfm in transformers:
+        for node in (xfm.node_high, xfm.node_low):
+            phases.setdefault(node, set()).update(PHASES)
+    for link in links:
+        if link.ratios:
+            phases.setdefault(link.parent, set()).update(link.ratios)
+            phases.setdefault(link.child, set()).update(link.ratios)
+    for link in links:
+        if not link.ratios:
+            a, b = phases.get(link.parent, set()), phases.get(link.child, set())
+            if a and b and a != b:
+                raise DataError(
+                    case.feeder.folder / "switches.csv",
+                    None,
+                    "node_b",
+                    link.child,
+                    f"switch joins phases {a} and {b}",
+                )
+            phases.setdefault(link.parent, set()).update(a | b)
+            phases.setdefault(link.child, set()).update(a | b)
+    return {node: "".join(sorted(p)) for node, p in phases.items()}
+
+
+Graph = dict[object, list[tuple[object, float]]]
+
+
+def _graph(edges: list[tuple[object, object, float]]) -> Graph:
+    """Undirected graph whose edge a->b carries ``ratio`` and b->a its inverse."""
+    graph: Graph = {}
+    for a, b, ratio in edges:
+        graph.setdefault(a, []).append((b, ratio))
+        graph.setdefault(b, []).append((a, 1.0 / ratio))
+    return graph
+
+
+def _flood(graph: Graph, start: object) -> dict[object, float]:
+    """Everything reachable from ``start``, with the product of edge ratios along the way (start: 1)."""
+    reached = {start: 1.0}
+    queue = deque([start])
+    while queue:
+        here = queue.popleft()
+        for there, ratio in graph.get(here, ()):
+            if there not in reached:
+                reached[there] = reached[here] * ratio
+                queue.append(there)
+    return reached
+
+
+def _node_pairs(lines, links, transformers, *, skip: set[frozenset[str]] = frozenset()):
+    """(a, b, 1.0) for every element joining two nodes, except the segments in ``skip``."""
+    pairs = [(ln.node_a, ln.node_b) for ln in lines] + [(lk.parent, lk.child) for lk in links]
+    pairs += [(x.node_high, x.node_low) for x in transformers]
+    return [(a, b, 1.0) for a, b in pairs if _segment_key(a, b) not in skip]
+
+
+def _energized(case: Case, lines, links, transformers, source_nodes: set[str], node_phases) -> set[str]:
+    """Nodes connected to a source; an island that has loads but no source is an error."""
+    loaded = {ld.node for ld in case.feeder.loads} | {c.node for c in case.feeder.capacitors}
+    graph = _graph(_node_pairs(lines, links, transformers))
+    seen: set[str] = set()
+    energized: set[str] = set()
+    for start in sorted(set(node_phases) | loaded):
+        if start in seen:
+            continue
+        island = set(_flood(graph, start))
+        seen |= island
+        if island & source_nodes:
+            energized |= island
+        elif island & loaded:
+            raise DataError(
+                case.folder / "case.toml",
+                None,
+                "switches",
+                sorted(island & loaded)[:5],
+                f"an island of {len(island)} nodes with loads has no source",
+            )
+    return energized
+
+
+def _merge_factors(links: list[Link], node_phases: dict[str, str], prefer: set[str]):
+    """Map each node-phase to (root node-phase, factor) such that V = factor * V_root."""
+    edges = []
+    for link in links:
+        ratios = link.ratios or {p: 1.0 for p in node_phases[link.parent]}
+        edges += [((link.parent, p), (link.child, p), ratio) for p, ratio in ratios.items()]
+    graph = _graph(edges)
+    root_of: dict[NodePhase, tuple[NodePhase, float]] = {}
+    # Visit preferred (source) nodes first so that they become the roots of their groups.
+    for start in sorted(graph, key=lambda np_: (np_[0] not in prefer, np_)):
+        if start not in root_of:
+            root_of.update({member: (start, factor) for member, factor in _flood(graph, start).items()})
+    return root_of
+
+
+def _voltage_bases(case: Case, lines, links, transformers, energized: set[str]) -> dict[str, float]:
+    """Line-to-line kV base per node: the case base, stepped at transformers by their nominal ratio."""
+    edges = _node_pairs(lines, links, ())
+    edges += [(x.node_high, x.node_low, x.kv_low / x.kv_high) for x in transformers]
+    graph = _graph(edges)
+    bases: dict[str, float] = {}
+    for start in sorted(energized):
+        if start not in bases:
+            bases.update({node: case.base.kv_ll * ratio for node, ratio in _flood(graph, start).items()})
+    return bases
+
+
+def _microgrids(case: Case, lines, links, transformers, energized: set[str]) -> dict[str, int]:
+    """Microgrid of each node: the islands left when the tie switches open, named by their GFM."""
+    if not case.tie_switches:
+        return {}
+    ties = {_segment_key(*t.split("-")) for t in case.tie_switches}
+    graph = _graph(_node_pairs(lines, links, transformers, skip=ties))
+    membership: dict[str, int] = {}
+    path = case.folder / "case.toml"
+    for gfm in case.gfms:
+        if gfm.node in membership:
+            raise DataError(
+                path,
+                None,
+                "microgrids.tie_switches",
+                list(case.tie_switches),
+                f"GFM {gfm.number} shares a microgrid",
+            )
+        membership.update(dict.fromkeys(_flood(graph, gfm.node), gfm.microgrid))
+    orphans = sorted(energized - set(membership))
+    if orphans:
+        raise DataError(path, None, "microgrids.tie_switches", list(case.tie_switches), f"nodes {orphans[:5]} in no MG")
+    for inv in case.inverters:
+        if membership[inv.node] != inv.microgrid:
+            raise DataError(
+                case.folder / "inverters.csv",
+                None,
+                "microgrid",
+                inv.microgrid,
+                f"inverter {inv.number} at node {inv.node} lies in microgrid {membership[inv.node]}",
+            )
+    return membership
+
+
+# --- assembly ----------------------------------------------------------------------------------
+
+
+def topology(case: Case) -> Topology:
+    """The energized elements of ``case`` (what :func:`build_network` assembles, for exporters)."""
+    lines, links, transformers, _, energized = _energized_elements(case)
+    return Topology(tuple(lines), tuple(links), tuple(transformers), frozenset(energized))
+
+
+def _energized_elements(case: Case):
+    lines, links, transformers = _elements(case)
+    node_phases = _node_phases(case, lines, links, transformers)
+    inverter_path = case.folder / "inverters.csv"
+    for inv in case.inverters:
+        if node_phases.get(inv.node) != "ABC":
+            raise DataError(inverter_path, None, "node", inv.node, "inverters need a three-phase node")
+    source_nodes = {case.source.node} if case.source else {inv.node for inv in case.gfms}
+    feeder = case.feeder
+    feeder_nodes = set(node_phases) | {n for s in feeder.switches for n in (s.node_a, s.node_b)}
+    feeder_nodes |= {n for r in feeder.regulators for n in (r.node_a, r.node_b)}
+    if case.source and case.source.node not in feeder_nodes:
+        raise DataError(case.folder / "case.toml", None, "source.node", case.source.node, "not a feeder node")
+    energized = _energized(case, lines, links, transformers, source_nodes, node_phases)
+    lines = [ln for ln in lines if ln.node_a in energized]
+    links = [lk for lk in links if lk.parent in energized]
+    transformers = [x for x in transformers if x.node_high in energized]
+    return lines, links, transformers, node_phases, energized
+
+
+def build_network(case: Case) -> Network:
+    """Assemble the network model of ``case`` (float32 arrays; see :meth:`Network.astype`)."""
+    lines, links, transformers, node_phases, energized = _energized_elements(case)
+    source_nodes = {case.source.node} if case.source else {inv.node for inv in case.gfms}
+    deenergized = tuple(sorted(set(node_phases) - energized))
+
+    full = tuple((node, p) for node in _sorted_nodes(energized) for p in node_phases[node])
+    index = {np_: k for k, np_ in enumerate(full)}
+    n_full = len(full)
+    bases = _voltage_bases(case, lines, links, transformers, energized)
+
+    y_full = np.zeros((n_full, n_full), dtype=complex)
+    for line in lines:
+        ia = [index[(line.node_a, p)] for p in line.phases]
+        ib = [index[(line.node_b, p)] for p in line.phases]
+        y_series = np.linalg.inv(line.z_pu)
+        y_full[np.ix_(ia, ia)] += y_series + line.y_shunt_pu / 2
+        y_full[np.ix_(ib, ib)] += y_series + line.y_shunt_pu / 2
+        y_full[np.ix_(ia, ib)] -= y_series
+        y_full[np.ix_(ib, ia)] -= y_series
+    for xfm in transformers:
+        _stamp_delta_delta(y_full, index, xfm, case.base.kva)
+    for cap in case.feeder.capacitors:
+        if cap.node not in energized:
+            continue
+        for p, kvar in zip(PHASES, cap.kvar, strict=True):
+            if kvar:
+                k = index[(cap.node, p)]
+                y_full[k, k] += 1j * kvar / case.base.kva_per_phase
+
+    branches: list[Branch] = []
+    scale = case.load_scale
+    for load in case.feeder.loads:
+        if load.node not in energized:
+            continue
+        for k in range(3):
+            s = complex(load.kw[k], load.kvar[k]) * scale / case.base.kva_per_phase
+            if s == 0:
+                continue
+            phases = PHASES[k] if load.connection == "wye" else PHASES[k] + PHASES[(k + 1) % 3]
+            v_nominal = 1.0 if load.connection == "wye" else np.sqrt(3.0)
+            if load.kind == "Z":
+                _stamp_branch_admittance(y_full, index, load.node, phases, np.conj(s) / v_nominal**2)
+            else:
+                branches.append(Branch(load.node, phases, load.kind, s, v_nominal))
+    n_load_branches = len(branches)
+    for inv in case.gfls:
+        for p in PHASES:
+            branches.append(Branch(inv.node, p, "PQ", 0j, 1.0))
+
+    # Merge switch- and regulator-joined node-phases; T maps reduced voltages to full ones.
+    root_of = _merge_factors(links, node_phases, source_nodes)
+    roots = sorted({root_of.get(np_, (np_, 1.0))[0] for np_ in full}, key=index.__getitem__)
+    slack_roots = []
+    if case.source:
+        slack_roots = [root_of.get((case.source.node, p), ((case.source.node, p), 1.0))[0] for p in PHASES]
+    other_roots = [r for r in roots if r not in slack_roots]
+    t_other = np.zeros((n_full, len(other_roots)))
+    t_slack = np.zeros((n_full, len(slack_roots)))
+    other_col = {r: k for k, r in enumerate(other_roots)}
+    slack_col = {r: k for k, r in enumerate(slack_roots)}
+    for np_, row in index.items():
+        root, factor = root_of.get(np_, (np_, 1.0))
+        if root in slack_col:
+            t_slack[row, slack_col[root]] = factor
+        else:
+            t_other[row, other_col[root]] = factor
+
+    incidence = np.zeros((len(branches), n_full))
+    for k, branch in enumerate(branches):
+        incidence[k, index[(branch.node, branch.phases[0])]] = 1.0
+        if len(branch.phases) == 2:
+            incidence[k, index[(branch.node, branch.phases[1])]] = -1.0
+
+    # A delta secondary floats: ground it weakly so its zero-sequence voltage is defined (zero).
+    for xfm in transformers:
+        for p in PHASES:
+            k = index[(xfm.node_low, p)]
+            y_full[k, k] += FLOATING_DELTA_SHUNT_PU
+
+    sources: list[SourceTerminal] = []
+    if case.source:
+        sources = [SourceTerminal(case.source.node, p) for p in PHASES]
+        nominal_source = balanced(case.source.v_pu, np.deg2rad(case.source.angle_deg))
+    else:
+        terminal = np.zeros((n_full, 3 * len(case.gfms)))
+        y_filter = np.zeros(3 * len(case.gfms), dtype=complex)
+        for g, inv in enumerate(case.gfms):
+            z_filter = complex(inv.gfm.r_filter_pu, inv.gfm.x_filter_pu) * case.base.kva / inv.rating_kva
+            for k, p in enumerate(PHASES):
+                sources.append(SourceTerminal(inv.node, p))
+                terminal[index[(inv.node, p)], 3 * g + k] = 1.0
+                y_filter[3 * g + k] = 1.0 / z_filter
+        nominal_source = np.concatenate([balanced(1.0) for _ in case.gfms])
+        y_full = y_full + terminal @ np.diag(y_filter) @ terminal.T
+
+    z = np.linalg.inv(t_other.T @ y_full @ t_other)
+    node_from_branch = t_other @ z @ (incidence @ t_other).T
+    if case.source:
+        y_os = t_other.T @ y_full @ t_slack
+        y_so = t_slack.T @ y_full @ t_other
+        node_from_source = t_other @ z @ (-y_os) + t_slack
+        current_from_source = y_so @ z @ (-y_os) + t_slack.T @ y_full @ t_slack
+        current_from_branch = y_so @ z @ (incidence @ t_other).T - (incidence @ t_slack).T
+    else:
+        y_f = np.diag(y_filter)
+        node_from_source = t_other @ z @ (t_other.T @ terminal @ y_f)
+        rows = [index[(s.node, s.phase)] for s in sources]
+        current_from_source = y_f @ (np.eye(len(sources)) - node_from_source[rows])
+        current_from_branch = -y_f @ node_from_branch[rows]
+
+    info = NetworkInfo(
+        case_name=case.name,
+        islanded=case.islanded,
+        node_phases=full,
+        node_phase_index=index,
+        base_kv=bases,
+        branches=tuple(branches),
+        sources=tuple(sources),
+        gfl_numbers=tuple(inv.number for inv in case.gfls),
+        deenergized_nodes=deenergized,
+        microgrid_of_node=_microgrids(case, lines, links, transformers, energized),
+    )
+    f32 = np.float32
+    return Network(
+        branch_from_source=jnp.asarray(complex_block(incidence @ node_from_source), f32),
+        branch_from_branch=jnp.asarray(complex_block(incidence @ node_from_branch), f32),
+        node_from_source=jnp.asarray(complex_block(node_from_source), f32),
+        node_from_branch=jnp.asarray(complex_block(node_from_branch), f32),
+        source_current_from_source=jnp.asarray(complex_block(current_from_source), f32),
+        source_current_from_branch=jnp.asarray(complex_block(current_from_branch), f32),
+        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in branches[:n_load_branches]])), f32),
+        branch_is_current=jnp.asarray([b.kind == "I" for b in branches], f32),
+        branch_v_nominal=jnp.asarray([b.v_nominal for b in branches], f32),
+        nominal_source=jnp.asarray(split(nominal_source), f32),
+        nominal_gfl_power=jnp.asarray(
+            split(np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)),
+            f32,
+        ),
+        info=info,
+    )
+
+
+def _sorted_nodes(nodes: set[str]) -> list[str]:
+    """Numeric node names in numeric order, then the rest (internal nodes such as '9r') alphabetically."""
+    return sorted(nodes, key=lambda n: (not n.isdigit(), int(n) if n.isdigit() else 0, n))
+
+
+def _stamp_branch_admittance(y: np.ndarray, index, node: str, phases: str, admittance: complex) -> None:
+    a = index[(node, phases[0])]
+    y[a, a] += admittance
+    if len(phases) == 2:
+        b = index[(node, phases[1])]
+        y[b, b] += admittance
+        y[a, b] -= admittance
+        y[b, a] -= admittance
+
+
+def _stamp_delta_delta(y: np.ndarray, index, xfm, kva_base: float) -> None:
+    """Three single-phase units on the line-to-line voltages; per unit, the nominal ratio is 1:1."""
+    if (xfm.conn_high, xfm.conn_low) != ("delta", "delta"):
+        raise DataError("transformers.csv", xfm.row, "conn_low", xfm.conn_low, "only delta-delta is modelled")
+    z_winding = complex(xfm.r_pct, xfm.x_pct) / 100.0
+    y_unit = xfm.kva / (3.0 * kva_base * z_winding)
+    rows = [index[(xfm.node_high, p)] for p in PHASES] + [index[(xfm.node_low, p)] for p in PHASES]
+    windings = np.zeros((3, 6))
+    for k in range(3):
+        j = (k + 1) % 3
+        windings[k, k], windings[k, j] = 1.0, -1.0
+        windings[k, 3 + k], windings[k, 3 + j] = -1.0, 1.0
+    y[np.ix_(rows, rows)] += y_unit * windings.T @ windings

@@ -1,0 +1,146 @@
+"""Each microgrid owner's deployable policy: its own actor and observation statistics, nothing else.
+
+:func:`export_owner_policies` plays the training coordinator handing every owner its own agent: from a
+restored training state it writes one ``<MG>.npz`` per microgrid (the actor's weights, the observation
+normalization, the action scale). A policy federate loads exactly one of these files, so no process of the
+replay holds another owner's actor. :class:`OwnerPolicy` evaluates the deterministic action (``tanh`` of the
+actor's mean) in NumPy, the same arithmetic as :meth:`jaxmg.rl.trainer.Trainer.policy_action`.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from jaxmg.env.environment import MicrogridEnv
+from jaxmg.rl.normalization import CLIP
+from jaxmg.rl.trainer import Trainer, TrainState
+
+FORMAT = "jaxmg-owner-policy-1"
+NORMALIZE_EPS = 1e-8  # the epsilon of jaxmg.rl.normalization.normalize
+
+
+class PolicyFileError(ValueError):
+    """An owner policy file is missing, of another format, or inconsistent."""
+
+
+@dataclass(frozen=True)
+class OwnerPolicy:
+    microgrid: str
+    agent: int
+    kernels: tuple[np.ndarray, ...]  # Dense layers, input to output
+    biases: tuple[np.ndarray, ...]
+    obs_mean: np.ndarray
+    obs_std: np.ndarray  # sqrt(variance + eps), as the trainer normalizes
+    v_correction_scale_pu: float
+    observe_previous_action: bool
+
+    @property
+    def observation_size(self) -> int:
+        return self.kernels[0].shape[0]
+
+    def action(self, observation: np.ndarray) -> float:
+        """The deterministic action in [-1, 1] for one observation (9 V/V_ss values [, previous action])."""
+        x = np.asarray(observation, np.float64)
+        if x.shape != (self.observation_size,):
+            raise ValueError(f"{self.microgrid}: observation of shape {x.shape}, expected ({self.observation_size},)")
+        x = np.clip((x - self.obs_mean) / self.obs_std, -CLIP, CLIP)
+        for k, (w, b) in enumerate(zip(self.kernels, self.biases, strict=True)):
+            x = x @ w + b
+            if k < len(self.kernels) - 1:
+                x = np.maximum(x, 0.0)
+        mean = x[: x.shape[0] // 2]
+        return float(np.tanh(mean[0]))
+
+    def save(self, path: Path) -> None:
+        arrays = {f"kernel_{k}": w for k, w in enumerate(self.kernels)}
+        arrays |= {f"bias_{k}": b for k, b in enumerate(self.biases)}
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(
+            tmp,
+            format=FORMAT,
+            microgrid=self.microgrid,
+            agent=self.agent,
+            obs_mean=self.obs_mean,
+            obs_std=self.obs_std,
+            v_correction_scale_pu=self.v_correction_scale_pu,
+            observe_previous_action=self.observe_previous_action,
+            **arrays,
+        )
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> OwnerPolicy:
+        path = Path(path)
+        if not path.is_file():
+            raise PolicyFileError(f"{path}: no such owner policy file")
+        try:
+            data = np.load(path)
+        except (OSError, ValueError, zipfile.BadZipFile) as error:
+            raise PolicyFileError(f"{path}: not an owner policy file ({error})") from None
+        with data:
+            if "format" not in data or str(data["format"]) != FORMAT:
+                raise PolicyFileError(f"{path}: field 'format' is not {FORMAT!r}")
+            missing = [f for f in ("microgrid", "agent", "obs_mean", "obs_std", "kernel_0", "bias_0") if f not in data]
+            if missing:
+                raise PolicyFileError(f"{path}: field {missing[0]!r} is missing")
+            n = sum(1 for key in data.files if key.startswith("kernel_"))
+            kernels = tuple(np.asarray(data[f"kernel_{k}"], np.float64) for k in range(n))
+            biases = tuple(np.asarray(data[f"bias_{k}"], np.float64) for k in range(n))
+            policy = cls(
+                microgrid=str(data["microgrid"]),
+                agent=int(data["agent"]),
+                kernels=kernels,
+                biases=biases,
+                obs_mean=np.asarray(data["obs_mean"], np.float64),
+                obs_std=np.asarray(data["obs_std"], np.float64),
+                v_correction_scale_pu=float(data["v_correction_scale_pu"]),
+                observe_previous_action=bool(data["observe_previous_action"]),
+            )
+        if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
+            raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
+        return policy
+
+
+def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
+    """Split a decentralized or federated training state into one owner policy file per microgrid."""
+    import jax
+
+    if trainer.centralized:
+        raise PolicyFileError(
+            "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
+            "(train with --mode fed or decentralized)"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    variance = np.asarray(state.stats.m2) / max(float(state.stats.count), 1.0)
+    paths = []
+    for agent, name in enumerate(env.microgrid_names):
+        layers = jax.tree_util.tree_map(lambda leaf, a=agent: np.asarray(leaf[a], np.float64), state.agents.actor)
+        dense = layers["params"]["MLP_0"]
+        names = sorted(dense, key=lambda key: int(key.split("_")[1]))
+        policy = OwnerPolicy(
+            microgrid=name,
+            agent=agent,
+            kernels=tuple(dense[k]["kernel"] for k in names),
+            biases=tuple(dense[k]["bias"] for k in names),
+            obs_mean=np.asarray(state.stats.mean[agent], np.float64),
+            obs_std=np.sqrt(variance[agent] + NORMALIZE_EPS),
+            v_correction_scale_pu=float(env.config.v_correction_scale_pu),
+            observe_previous_action=bool(env.config.observe_previous_action),
+        )
+        path = out_dir / f"{name}.npz"
+        policy.save(path)
+        paths.append(path)
+    return paths
+
+
+def observation(voltage_ratio: np.ndarray, previous_action: float, policy: OwnerPolicy) -> np.ndarray:
+    """The owner's observation: its 9 V/V_ss values (GFM bus first) [and its previous action]."""
+    flat = np.asarray(voltage_ratio, np.float64).reshape(-1)
+    return np.concatenate([flat, [previous_action]]) if policy.observe_previous_action else flat
+
+
+__all__ = ["OwnerPolicy", "PolicyFileError", "export_owner_policies", "observation"]

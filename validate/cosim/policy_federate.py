@@ -1,0 +1,73 @@
+"""One microgrid owner's controller in a replay: its own policy file in, its Vset correction out.
+
+    python -m validate.cosim.policy_federate POLICY.npz --broker tcp://127.0.0.1:PORT --steps 40 --interval 0.1
+
+The process loads exactly one owner policy (:mod:`validate.cosim.owner_policy`), subscribes to its own 9 phase
+voltages (``gridlabd/<MG>/voltage``) and publishes ``<MG>/v_correction`` (per unit) once per control interval;
+it never sees another owner's voltages or actor. Its observation is V over the voltages it measured before
+the attack (the first interval's values; the owner's own steady state), plus its previous action.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from validate.cosim.orchestrator import die_with_parent
+from validate.cosim.owner_policy import OwnerPolicy, observation
+from validate.gridlabd.federate import HANDSHAKE_S, HANDSHAKE_TRIES
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("policy", type=Path, help="this owner's policy file (<MG>.npz)")
+    parser.add_argument("--broker", required=True, help="HELICS broker address, e.g. tcp://127.0.0.1:23500")
+    parser.add_argument("--steps", type=int, required=True, help="control intervals in the episode")
+    parser.add_argument("--interval", type=float, required=True, help="control interval, s")
+    parser.add_argument("--timeout", type=float, default=60.0, help="HELICS connection timeout, s")
+    args = parser.parse_args(argv)
+    die_with_parent()
+    policy = OwnerPolicy.load(args.policy)
+
+    import helics as h
+
+    info = h.helicsCreateFederateInfo()
+    h.helicsFederateInfoSetCoreTypeFromString(info, "zmq")
+    h.helicsFederateInfoSetCoreInitString(
+        info,
+        f"--federates=1 --broker_address={args.broker} --local_interface=tcp://127.0.0.1 --timeout={args.timeout}s",
+    )
+    fed = h.helicsCreateValueFederate(f"owner_{policy.microgrid}", info)
+    voltage_in = h.helicsFederateRegisterSubscription(fed, f"gridlabd/{policy.microgrid}/voltage", "pu")
+    correction_out = h.helicsFederateRegisterGlobalPublication(
+        fed, f"{policy.microgrid}/v_correction", h.HELICS_DATA_TYPE_DOUBLE, "pu"
+    )
+    h.helicsFederateEnterExecutingMode(fed)
+    try:
+        v_steady = None
+        previous = 0.0
+        for n in range(args.steps):
+            for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
+                h.helicsFederateRequestTime(fed, n * args.interval + k * HANDSHAKE_S)
+                if h.helicsInputIsUpdated(voltage_in):
+                    break
+            else:
+                raise RuntimeError(f"{policy.microgrid}: no voltages for the interval at {n * args.interval:.3f} s")
+            voltage = np.asarray(h.helicsInputGetVector(voltage_in), np.float64)
+            if v_steady is None:
+                v_steady = voltage
+            action = float(np.clip(policy.action(observation(voltage / v_steady, previous, policy)), -1.0, 1.0))
+            h.helicsPublicationPublishDouble(correction_out, action * policy.v_correction_scale_pu)
+            previous = action
+    finally:
+        h.helicsFederateDisconnect(fed)
+        h.helicsFederateFree(fed)
+        h.helicsCloseLibrary()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,404 @@
+"""Write an islanded case from ``network_data/`` as a GridLAB-D model: the same grid the JAX model solves.
+
+Element by element (GridLAB-D 6 powerflow/generators semantics):
+
+* lines: ``overhead_line`` / ``underground_line`` on a ``line_configuration`` that gives the phase impedance
+  matrix directly (``z11..z33`` in Ohm/mile, ``c11..c33`` in nF/mile, ``line_capacitance true``), so no
+  conductor or spacing data is re-derived;
+* loads: one ``load`` per spot load in GridLAB-D's ZIP form (``base_power``, a fraction of 1 on the load's own
+  model, ``pf``), whose constant-current part keeps its power-factor angle relative to the voltage, as the IEEE
+  model and the JAX model do; delta loads use phases ``ABCD`` (``_A/_B/_C`` are AB/BC/CA, referred to the
+  line-to-line voltage);
+* capacitors: fixed banks (``control MANUAL``, switches closed), constant admittances;
+* switches and regulators: closed ``switch`` objects and ``regulator`` objects under ``Control MANUAL`` at the
+  case's taps (GridLAB-D adds its 1e-4 Ohm default series resistance to both);
+* XFM-1: a ``transformer`` on its own kVA base;
+* inverters: ``inverter_dyn`` objects in deltamode, GFMs ``GRID_FORMING`` in ``PSET_MODE`` on meters (GFM 1's
+  ``bustype SWING``, the others ``SWING_PQ``: an islanded feeder has no other source), GFLs
+  ``GFL_CURRENT_SOURCE`` with their P/Q set-points and current-loop time constant.
+
+Initialization. At its first deltamode step ``inverter_dyn`` overwrites a GFM's ``Vset`` and ``Pset`` with the
+values that make the power-flow operating point an equilibrium (``Vset = V_avg + mq Q``, ``Pset = P``). The
+export therefore starts the swing meters at given terminal voltages (the JAX droop steady state), so that
+the initial power flow lands on the case's operating point; the replay then writes the case's own ``Vset``,
+and GridLAB-D settles to its own equilibrium from there (see :mod:`validate.gridlabd.grid`).
+
+Deltamode starts 1 ms after the start, triggered by a player on an unloaded probe load. Stepping (measured
+with the wheel, ``validate/README.md``): one API ``step()`` runs one deltamode *episode*, which GridLAB-D
+continues until every ``inverter_dyn`` reports convergence. With the default criteria that is one step while
+the grid is steady, but after a set-point write it is tens of steps (and 0.4 s of wall time) reported as one
+millisecond: transients come out compressed. The export therefore gives every inverter convergence criteria
+it always meets (``TIME_ACCURATE_CRITERIA``): each ``step()`` is then one 1 ms step, and the voltage loop
+follows the JAX trajectory (GFM EMF within 1e-3 pu over 0.5 s after a -5 % Vset step). What remains off the
+clock in that mode: GridLAB-D re-initializes the inverters at every deltamode entry, so their measurement
+filters carry no lag, and the GFM angles only take up the P-f droop's drift at each whole second
+(:mod:`validate.gridlabd.grid` handles that step). ``deltamode_forced_always`` is not used: with it one
+``step()`` ran the whole simulation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from jaxmg.grid.case import Case, Inverter
+from jaxmg.grid.network import topology
+from jaxmg.grid.tables import PHASES
+
+START_TIME = "2026-01-01 00:00:00"
+TIMEZONE = "UTC0"
+TRIGGER_OBJECT = "deltamode_trigger"
+ZIP_FRACTION = {"PQ": "power_fraction", "I": "current_fraction", "Z": "impedance_fraction"}
+GFL_MODE = "GFL_CURRENT_SOURCE"
+# Limits an inverter_dyn always meets, so every deltamode episode ends after its step (module docstring).
+TIME_ACCURATE_CRITERIA = {
+    "voltage_convergence_criterion": "1e9",
+    "frequency_convergence_criterion": "1e9",
+    "current_convergence_criterion": "1e9",
+}
+
+
+def node_name(node: str) -> str:
+    return f"n{node}"
+
+
+def inverter_name(number: int) -> str:
+    return f"inv{number}"
+
+
+def _complex(value: complex) -> str:
+    return f"{value.real:+.12g}{value.imag:+.12g}j"
+
+
+def _object(kind: str, properties: dict[str, object]) -> str:
+    body = "".join(f"    {key} {value};\n" for key, value in properties.items())
+    return f"object {kind} {{\n{body}}}\n"
+
+
+def _clock(stop_s: float) -> str:
+    whole = math.ceil(stop_s) + 1
+    stop = f"2026-01-01 00:{whole // 60:02d}:{whole % 60:02d}"
+    return f"clock {{\n    timezone {TIMEZONE};\n    starttime '{START_TIME}';\n    stoptime '{stop}';\n}}\n"
+
+
+def export_glm(
+    case: Case,
+    gfm_terminal_voltage: np.ndarray,
+    *,
+    stop_s: float,
+    dt_s: float = 1e-3,
+    trigger_file: str = "deltamode_trigger.player",
+    time_accurate: bool = True,
+) -> str:
+    """GLM text for the islanded ``case``.
+
+    ``gfm_terminal_voltage``: (n_gfm, 3) complex per-unit phase voltages at the GFM terminals that the initial
+    power flow holds (e.g. the JAX droop steady state). ``stop_s``: simulated seconds the run must cover.
+    ``trigger_file``: where GridLAB-D finds :func:`trigger_player`'s text. ``time_accurate``: give every
+    ``inverter_dyn`` convergence criteria it always meets (see the module docstring); ``False`` keeps
+    GridLAB-D's defaults, whose API steps compress transients.
+    """
+    criteria = TIME_ACCURATE_CRITERIA if time_accurate else {}
+    if case.source is not None:
+        raise ValueError(f"case {case.name} has a stiff source; the GridLAB-D export is for islanded cases")
+    gfm_terminal_voltage = np.asarray(gfm_terminal_voltage, complex)
+    if gfm_terminal_voltage.shape != (len(case.gfms), 3):
+        raise ValueError(f"gfm_terminal_voltage must be ({len(case.gfms)}, 3), got {gfm_terminal_voltage.shape}")
+    base = case.base
+    v_ln = base.kv_ll * 1000.0 / math.sqrt(3.0)
+    frequency = base.frequency_hz
+    topo = topology(case)
+    dt_ns = round(dt_s * 1e9)
+    out = [
+        f"// {case.name}: {case.description}. Written by validate.gridlabd.glm_export from network_data/{case.name}.\n",
+        _clock(stop_s),
+        "#set double_format=%+.12lg\n#set complex_format=%+.12lg%+.12lg%c\n",
+        "#set relax_naming_rules=1\n",
+        f"#set deltamode_timestep={dt_ns}\n",
+        "#set deltamode_iteration_limit=10\n",
+        "module tape;\n",
+        _object_module(
+            "powerflow",
+            {
+                "solver_method": "NR",
+                "line_capacitance": "true",
+                "enable_subsecond_models": "true",
+                "all_powerflow_delta": "true",
+                "deltamode_timestep": f"{dt_ns}",
+                "NR_iteration_limit": 100,
+            },
+        ),
+        _object_module("generators", {"enable_subsecond_models": "true", "deltamode_timestep": f"{dt_ns}"}),
+    ]
+
+    for config in sorted({ln.segment.config for ln in topo.lines}, key=int):
+        cfg = case.feeder.configurations[config]
+        props: dict[str, object] = {"name": f"cfg{config}"}
+        for i, pi in enumerate(PHASES):
+            for j, pj in enumerate(PHASES):
+                if pi in cfg.phases and pj in cfg.phases:
+                    props[f"z{i + 1}{j + 1}"] = _complex(complex(cfg.z_ohm_per_mile[i][j]))
+                    c_nf = cfg.b_us_per_mile[i][j] * 1e3 / (2.0 * math.pi * frequency)
+                    props[f"c{i + 1}{j + 1}"] = f"{c_nf:.12g}"
+        out.append(_object("line_configuration", props))
+
+    nominal = {node: v_ln for node in topo.energized}
+    for x in topo.transformers:
+        nominal[x.node_low] = x.kv_low * 1000.0 / math.sqrt(3.0)
+    phases = _node_phases(topo)
+    gfm_nodes = {g.node: (k, g) for k, g in enumerate(case.gfms)}
+    for node in sorted(topo.energized, key=_node_key):
+        props = {"name": node_name(node), "phases": phases[node] + "N", "nominal_voltage": f"{nominal[node]:.12g}"}
+        kind = "node"
+        if node in gfm_nodes:
+            k, _ = gfm_nodes[node]
+            kind = "meter"
+            props["bustype"] = "SWING" if k == 0 else "SWING_PQ"
+            for p, v in zip(PHASES, gfm_terminal_voltage[k], strict=True):
+                props[f"voltage_{p}"] = _complex(v * v_ln)
+        out.append(_object(kind, props))
+
+    for ln in topo.lines:
+        kind = (
+            "underground_line"
+            if case.feeder.configurations[ln.segment.config].construction.startswith("u")
+            else ("overhead_line")
+        )
+        out.append(
+            _object(
+                kind,
+                {
+                    "name": f"line_{ln.node_a}_{ln.node_b}",
+                    "phases": ln.phases,
+                    "from": node_name(ln.node_a),
+                    "to": node_name(ln.node_b),
+                    "length": f"{ln.segment.length_ft:.12g} ft",
+                    "configuration": f"cfg{ln.segment.config}",
+                },
+            )
+        )
+    for link in topo.links:
+        link_phases = "".join(p for p in PHASES if p in phases[link.parent] and p in phases[link.child])
+        name = link.name.replace(" ", "_")
+        if link.name.startswith("switch"):
+            out.append(
+                _object(
+                    "switch",
+                    {
+                        "name": name,
+                        "phases": link_phases,
+                        "from": node_name(link.parent),
+                        "to": node_name(link.child),
+                        "status": "CLOSED",
+                    },
+                )
+            )
+            continue
+        if any(abs(ratio - 1.0) > 1e-12 for ratio in link.ratios.values()):
+            # GridLAB-D's type-B tap sign convention is not yet mapped onto the case's; refuse, don't guess.
+            raise ValueError(f"{link.name}: the GLM export supports regulators at neutral (tap 0) only")
+        config = {
+            "name": f"{name}_config",
+            "connect_type": "WYE_WYE",
+            "Control": "MANUAL",
+            "raise_taps": 16,
+            "lower_taps": 16,
+            "regulation": 0.1,
+            "band_center": f"{v_ln:.12g}",
+            "band_width": 2.0,
+        }
+        config.update({f"tap_pos_{p}": 0 for p in PHASES})
+        out.append(_object("regulator_configuration", config))
+        out.append(
+            _object(
+                "regulator",
+                {
+                    "name": name,
+                    "phases": "".join(sorted(link.ratios)),
+                    "from": node_name(link.parent),
+                    "to": node_name(link.child),
+                    "configuration": f"{name}_config",
+                },
+            )
+        )
+    for x in topo.transformers:
+        connect = f"{x.conn_high.upper()}_{x.conn_low.upper()}"
+        out.append(
+            _object(
+                "transformer_configuration",
+                {
+                    "name": f"{x.name}_config",
+                    "connect_type": connect,
+                    "install_type": "PADMOUNT",
+                    "power_rating": f"{x.kva:g} kVA",
+                    "primary_voltage": f"{x.kv_high * 1000:g} V",
+                    "secondary_voltage": f"{x.kv_low * 1000:g} V",
+                    "resistance": f"{x.r_pct / 100:.12g}",
+                    "reactance": f"{x.x_pct / 100:.12g}",
+                },
+            )
+        )
+        out.append(
+            _object(
+                "transformer",
+                {
+                    "name": x.name,
+                    "phases": "ABC",
+                    "from": node_name(x.node_high),
+                    "to": node_name(x.node_low),
+                    "configuration": f"{x.name}_config",
+                },
+            )
+        )
+
+    for cap in case.feeder.capacitors:
+        if cap.node not in topo.energized:
+            continue
+        connected = "".join(p for p, kvar in zip(PHASES, cap.kvar, strict=True) if kvar)
+        props = {
+            "name": f"cap_{cap.node}",
+            "parent": node_name(cap.node),
+            "phases": phases[cap.node] + "N",
+            "phases_connected": connected + "N",
+            "control": "MANUAL",
+            "cap_nominal_voltage": f"{v_ln:.12g}",
+            "nominal_voltage": f"{v_ln:.12g}",
+        }
+        for p, kvar in zip(PHASES, cap.kvar, strict=True):
+            if kvar:
+                props[f"capacitor_{p}"] = f"{kvar * 1000:.12g}"
+                props[f"switch{p}"] = "CLOSED"
+        out.append(_object("capacitor", props))
+
+    for load in case.feeder.loads:
+        if load.node not in topo.energized:
+            continue
+        delta = load.connection == "delta"
+        props = {
+            "name": f"load_{load.node}",
+            "parent": node_name(load.node),
+            "phases": "ABCD"
+            if delta
+            else "".join(p for p, kw, kvar in zip(PHASES, load.kw, load.kvar, strict=True) if kw or kvar) + "N",
+            "nominal_voltage": f"{v_ln:.12g}",
+        }
+        for p, kw, kvar in zip(PHASES, load.kw, load.kvar, strict=True):
+            s = complex(kw, kvar) * case.load_scale * 1000.0
+            if not s:
+                continue
+            pf = s.real / abs(s)
+            props[f"base_power_{p}"] = f"{abs(s):.12g}"
+            for fraction in ZIP_FRACTION.values():
+                props[f"{fraction}_{p}"] = "1" if fraction == ZIP_FRACTION[load.kind] else "0"
+            for pf_name in ("power_pf", "current_pf", "impedance_pf"):
+                props[f"{pf_name}_{p}"] = f"{pf if s.imag >= 0 else -pf:.12g}"
+        out.append(_object("load", props))
+
+    for inv in case.gfms:
+        g = inv.gfm
+        out.append(
+            _object(
+                "inverter_dyn",
+                {
+                    **_inverter(inv),
+                    "control_mode": "GRID_FORMING",
+                    "grid_forming_mode": "CONSTANT_DC_BUS",
+                    "P_f_droop_setting_mode": "PSET_MODE",
+                    "Rfilter": f"{g.r_filter_pu:.12g}",
+                    "Xfilter": f"{g.x_filter_pu:.12g}",
+                    "mp": f"{g.freq_droop_pct / 100 * 2 * math.pi * frequency:.12g}",
+                    "mq": f"{g.volt_droop_pct / 100:.12g}",
+                    "kpv": f"{g.kpv:.12g}",
+                    "kiv": f"{g.kiv:.12g}",
+                    "Tp": f"{g.tp_s:.12g}",
+                    "Tq": f"{g.tq_s:.12g}",
+                    "Tv": f"{g.tv_s:.12g}",
+                    "E_max": f"{g.e_max_pu:.12g}",
+                    "E_min": f"{g.e_min_pu:.12g}",
+                    **criteria,
+                },
+            )
+        )
+    for inv in case.gfls:
+        out.append(
+            _object(
+                "inverter_dyn",
+                {
+                    **_inverter(inv),
+                    "control_mode": GFL_MODE,
+                    "Tif": f"{inv.gfl.t_current_s:.12g}",
+                    **criteria,
+                },
+            )
+        )
+
+    probe = sorted(topo.energized, key=_node_key)[0]
+    out.append(
+        _object(
+            "load",
+            {
+                "name": TRIGGER_OBJECT,
+                "parent": node_name(probe),
+                "phases": phases[probe] + "N",
+                "nominal_voltage": f"{v_ln:.12g}",
+            },
+        )
+    )
+    out.append(
+        "object player {\n"
+        f"    parent {TRIGGER_OBJECT};\n    property constant_power_{phases[probe][0]};\n    flags DELTAMODE;\n"
+        f"    file {trigger_file};\n}}\n"
+    )
+    return "".join(out)
+
+
+def _inverter(inv: Inverter) -> dict[str, object]:
+    """The properties every inverter_dyn of the export shares (a GFM's Pref/Qref seed only its first power flow)."""
+    return {
+        "name": inverter_name(inv.number),
+        "parent": node_name(inv.node),
+        "flags": "DELTAMODE",
+        "rated_power": f"{inv.rating_kva * 1000:.12g}",
+        "rated_DC_Voltage": 850,
+        "Pref": f"{inv.p_set_kw * 1000:.12g}",
+        "Qref": f"{inv.q_set_kvar * 1000:.12g}",
+    }
+
+
+def trigger_player() -> str:
+    """The player file that puts GridLAB-D into deltamode 1 ms after the start (a zero load, written twice)."""
+    return f"{START_TIME} UTC,0+0j\n+0.001s,0+0j\n"
+
+
+def _object_module(name: str, properties: dict[str, object]) -> str:
+    body = "".join(f"    {key} {value};\n" for key, value in properties.items())
+    return f"module {name} {{\n{body}}}\n"
+
+
+def _node_key(node: str) -> tuple[int, str]:
+    digits = "".join(ch for ch in node if ch.isdigit())
+    return (int(digits) if digits else 0, node)
+
+
+def _node_phases(topo) -> dict[str, str]:
+    found: dict[str, set[str]] = {}
+    for ln in topo.lines:
+        for node in (ln.node_a, ln.node_b):
+            found.setdefault(node, set()).update(ln.phases)
+    for x in topo.transformers:
+        for node in (x.node_high, x.node_low):
+            found.setdefault(node, set()).update(PHASES)
+    changed = True
+    while changed:  # links carry their parent's phases to nodes that no line reaches (e.g. 9r, 135)
+        changed = False
+        for link in topo.links:
+            phases = set(link.ratios) or found.get(link.parent, set()) | found.get(link.child, set())
+            for node in (link.parent, link.child):
+                if not phases <= found.setdefault(node, set()):
+                    found[node] |= phases
+                    changed = True
+    return {node: "".join(p for p in PHASES if p in found[node]) for node in found}
+
+
+__all__ = ["export_glm", "inverter_name", "node_name", "trigger_player"]

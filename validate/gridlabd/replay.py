@@ -1,0 +1,479 @@
+"""Replay trained policies on GridLAB-D over HELICS, and measure how closely the JAX model follows GridLAB-D.
+
+    python -m validate.gridlabd --policy ckpt/ [--cases 4] [--workers 2] [--out DIR] [--seed S]
+    python -m validate.gridlabd --fidelity [--case ieee123_3mg] [--workers 2] [--out DIR]
+
+Replay: the test attacks of ``train.evaluate`` (same distribution, seed and recovery rule) run on GridLAB-D
+twice, with every owner's policy federate and without a controller, and in JAX with the same policy. Writes
+``summary.json`` (recovery rates and rewards on both engines, per-case agreement, wall times),
+``reward_histogram.png``, ``bus_voltages.png`` (GridLAB-D, the median controlled case, with and without the
+agents) and ``jax_vs_gridlabd.png`` (the same case on both engines). On GridLAB-D a case's observations are
+normalized by the voltages GridLAB-D itself shows before the attack, as an owner would measure them.
+
+Fidelity: each no-control attack of the training pool on GridLAB-D beside the JAX model: every node-phase
+voltage in the steady state before the attack and in the settled state after it, the GFM P, Q and frequency,
+and the observed voltages' trajectories (RMS difference). Writes ``fidelity.json`` and ``fidelity.png``.
+
+GridLAB-D runs 1 ms steps at ~35 ms of wall time each on this feeder (one core per case), so a 4 s episode
+with its 1 s warm-up takes ~3 minutes. Measured on 2 cores with 2 workers: ``--cases 10`` (20 episodes)
+31 minutes, so the default ``--cases 4`` ~12; ``--fidelity`` 10 minutes. An interrupted report resumes:
+cases already run with the same settings are read back from ``cases/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import math
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from validate.cosim.orchestrator import CosimError, run_case
+from validate.gridlabd.federate import CaseSpec
+
+WARMUP_S = 1.0
+SETTLE_S = 2.5  # after the attack, the voltage loop (slowest mode -6.3 /s) has settled to 1e-6
+TRACE_EVERY_STEPS = 10
+CASE_TIMEOUT_S = 3600.0
+
+
+class _Progress:
+    """One tqdm bar over the simulated seconds of every case, with the cases done as its postfix."""
+
+    def __init__(self, cases: int, total_s: float, label: str) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(
+            total=round(total_s, 3),
+            desc=label,
+            dynamic_ncols=True,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} simulated s "
+            "[{elapsed}<{remaining}{postfix}]",
+        )
+        self.cases, self.done = cases, 0
+        self.lock = threading.Lock()
+        self.bar.set_postfix_str(f"cases 0/{cases}")
+
+    def tracker(self):
+        last = [0.0]
+
+        def advance(episode_s: float) -> None:
+            with self.lock:
+                self.bar.update(round(episode_s - last[0], 3))
+                last[0] = episode_s
+
+        return advance
+
+    def case_done(self) -> None:
+        with self.lock:
+            self.done += 1
+            self.bar.set_postfix_str(f"cases {self.done}/{self.cases}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _run_all(
+    jobs: list[tuple[str, CaseSpec, list[Path] | None]], out: Path, workers: int, label: str
+) -> tuple[dict, float]:
+    """Run ``(name, spec, owners)`` jobs, ``workers`` at a time: name -> result arrays, and the wall time.
+    Raises :class:`CosimError` from the first case that fails, after stopping the others."""
+    started = time.perf_counter()
+    seconds = sum(spec.episode_steps * spec.control_interval_s for _, spec, _ in jobs)
+    progress = _Progress(len(jobs), seconds, label)
+
+    stop = threading.Event()
+
+    def one(job):
+        name, spec, owners = job
+        reused = _finished(out / f"{name}.npz", spec)
+        if reused is not None:
+            progress.tracker()(spec.episode_steps * spec.control_interval_s)
+            progress.case_done()
+            return name, reused
+        result = run_case(
+            spec,
+            out / f"{name}.npz",
+            owner_policies=owners,
+            timeout_s=CASE_TIMEOUT_S,
+            on_progress=progress.tracker(),
+            stop=stop,
+        )
+        progress.case_done()
+        return name, result
+
+    results = {}
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(one, job) for job in jobs]
+            try:
+                for future in as_completed(futures):
+                    name, result = future.result()
+                    results[name] = result
+            except BaseException:
+                stop.set()  # the running cases end at once; the waiting ones never start
+                for future in futures:
+                    future.cancel()
+                raise
+        return results, time.perf_counter() - started
+    finally:
+        progress.close()
+
+
+def _finished(path: Path, spec: CaseSpec) -> dict | None:
+    """A case's earlier result when it ran the same spec (GridLAB-D is slow: an interrupted report resumes)."""
+    spec_path = path.with_suffix("") / "spec.json"
+    if not (path.is_file() and spec_path.is_file()):
+        return None
+    earlier = dataclasses.replace(CaseSpec.read(spec_path), helics=None)
+    if earlier != dataclasses.replace(spec, helics=None):
+        return None
+    with np.load(path) as data:
+        return {key: data[key] for key in data.files}
+
+
+def _spec(case_name: str, env, scenario: dict, episode_steps: int, **extra) -> CaseSpec:
+    return CaseSpec(
+        case=case_name,
+        gfm=int(scenario["gfm"]),
+        dv=float(scenario["dv"]),
+        start_s=float(scenario["start_s"]),
+        duration_s=float(scenario["duration_s"]),
+        episode_steps=episode_steps,
+        control_interval_s=env.config.control_interval_s,
+        jax_step_s=env.config.integration_step_s,
+        warmup_s=WARMUP_S,
+        trace_every_steps=TRACE_EVERY_STEPS,
+        agent_inverters=[list(a) for a in env.agent_inverters],
+        **extra,
+    )
+
+
+def _scenario_rows(scenarios) -> list[dict]:
+    fields = ("gfm", "dv", "dp", "start_s", "duration_s")
+    arrays = {f: np.asarray(getattr(scenarios, f)) for f in fields}
+    return [{f: arrays[f][k].item() for f in fields} for k in range(len(arrays["gfm"]))]
+
+
+# --- replay --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _GridLabDEpisode:
+    """A GridLAB-D episode in the shape :func:`jaxmg.plots.gfm_bus_voltages` reads."""
+
+    voltage: np.ndarray  # (T, agents, 3, 3)
+
+
+def _episode_rewards(env, params, result: dict, scenario: dict) -> np.ndarray:
+    """(T, agents) paper eq. (6) on a GridLAB-D episode, against its own pre-attack voltages."""
+    import jax
+    import jax.numpy as jnp
+
+    own = params.replace(v_steady=jnp.asarray(result["v_pre"], params.v_steady.dtype))
+    voltage = jnp.asarray(result["interval_voltage"], own.v_steady.dtype)
+    action = jnp.asarray(result["interval_correction"] / env.config.v_correction_scale_pu, own.v_steady.dtype)
+    attacked = jnp.asarray(result["interval_time_s"] > scenario["start_s"] + 0.5 * env.config.integration_step_s)
+    return np.asarray(jax.vmap(env.reward, in_axes=(0, 0, 0, None))(voltage, action, attacked, own))
+
+
+def replay(args) -> int:
+    import jax
+
+    from jaxmg import plots
+    from jaxmg.env.controllers import no_control
+    from train import checkpoint as ckpt
+    from train.evaluate import load_trained, plot_histogram, policy_fn, recovered, recovered_mask, rollouts
+    from validate.cosim.owner_policy import PolicyFileError, export_owner_policies
+
+    try:
+        case, env, params, trainer, state, step = load_trained(args.policy)
+        out = args.out or args.policy / "gridlabd"
+        owners = export_owner_policies(env, trainer, state, out / "owners")
+    except (ckpt.CheckpointError, PolicyFileError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    scenarios = env.config.test_attacks.sample(args.cases, seed=args.seed)
+    rows = _scenario_rows(scenarios)
+    controlled_jax = rollouts(env, params, scenarios, *policy_fn(trainer, state))
+    uncontrolled_jax = rollouts(env, params, scenarios, *no_control(env))
+    steps = env.config.episode_steps
+    jobs = []
+    digest = hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
+    for k, row in enumerate(rows):
+        jobs.append((f"case{k:03d}_agents", _spec(case.name, env, row, steps, policy_digest=digest), owners))
+        jobs.append((f"case{k:03d}_none", _spec(case.name, env, row, steps), None))
+    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay")
+    interval = env.config.control_interval_s
+    band = float(params.band)
+    start = np.array([r["start_s"] for r in rows])
+    report: dict = {}
+    rewards = {}
+    for mode in ("agents", "none"):
+        episodes = [results[f"case{k:03d}_{mode}"] for k in range(len(rows))]
+        ratio = np.stack([e["interval_voltage"] / e["v_pre"] for e in episodes])
+        reward = np.stack([_episode_rewards(env, params, e, row) for e, row in zip(episodes, rows, strict=True)])
+        rewards[mode] = reward.sum(axis=(1, 2))
+        recovered_cases = recovered_mask(ratio, start, interval, band)
+        report[mode] = {
+            "recovery_rate": float(recovered_cases.mean()),
+            "recovered": recovered_cases.tolist(),
+            "reward_global": {"mean": float(rewards[mode].mean()), "std": float(rewards[mode].std())},
+            "wall_s_per_case": float(np.mean([float(e["wall_s"]) for e in episodes])),
+        }
+    agreement = []
+    for k in range(len(rows)):
+        gld = results[f"case{k:03d}_agents"]["interval_voltage"]
+        jx = np.asarray(controlled_jax.voltage[k])
+        agreement.append(
+            {"rms_dv_pu": float(np.sqrt(np.mean((gld - jx) ** 2))), "max_dv_pu": float(np.abs(gld - jx).max())}
+        )
+    jax_rewards = np.asarray(controlled_jax.reward).sum(axis=(1, 2))
+    summary = {
+        "policy": str(args.policy),
+        "checkpoint_iteration": step,
+        "cases": args.cases,
+        "seed": env.config.test_attacks.seed if args.seed is None else args.seed,
+        "scenarios": rows,
+        "recovery_rule": f"inside +-{band:.0%} of the pre-attack voltages from 10 control steps after the attack "
+        "to the episode end (train.evaluate's rule)",
+        "gridlabd": {"controller": report["agents"], "no_controller": report["none"]},
+        "jax": {
+            "controller": {
+                "recovery_rate": float(recovered(env, params, controlled_jax, scenarios).mean()),
+                "reward_global_mean": float(jax_rewards.mean()),
+            },
+            "no_controller": {
+                "recovery_rate": float(recovered(env, params, uncontrolled_jax, scenarios).mean()),
+                "reward_global_mean": float(np.asarray(uncontrolled_jax.reward).sum(axis=(1, 2)).mean()),
+            },
+        },
+        "jax_vs_gridlabd_controlled": agreement,
+        "wall_s": wall,
+        "workers": args.workers,
+        "git_revision": ckpt.git_revision(),
+    }
+    ckpt.write_json(out / "summary.json", summary)
+    plot_histogram(rewards["agents"], rewards["none"], out / "reward_histogram.png")
+    median = int(np.argsort(rewards["agents"])[len(rows) // 2])
+    gld_params = params.replace(v_steady=results[f"case{median:03d}_agents"]["v_pre"])
+    labels = [f"bus {case.gfms[g].number}" for g in env.agent_gfm]
+    plots.gfm_bus_voltages(
+        env,
+        gld_params,
+        [
+            ("no controller", _GridLabDEpisode(results[f"case{median:03d}_none"]["interval_voltage"]), ":"),
+            ("trained agents", _GridLabDEpisode(results[f"case{median:03d}_agents"]["interval_voltage"]), "-"),
+        ],
+        rows[median]["start_s"],
+        labels,
+        out / "bus_voltages.png",
+        title=f"GridLAB-D, test case {median}",
+    )
+    plots.gfm_bus_voltages(
+        env,
+        params,
+        [
+            ("JAX", jax.tree_util.tree_map(lambda x: x[median], controlled_jax), ":"),
+            ("GridLAB-D", _GridLabDEpisode(results[f"case{median:03d}_agents"]["interval_voltage"]), "-"),
+        ],
+        rows[median]["start_s"],
+        labels,
+        out / "jax_vs_gridlabd.png",
+        title=f"test case {median} with the trained agents: JAX model vs GridLAB-D",
+    )
+    a, n = report["agents"], report["none"]
+    print(
+        f"{args.cases} test cases on GridLAB-D: recovered {a['recovery_rate']:.0%} with the agents, "
+        f"{n['recovery_rate']:.0%} without (JAX: {summary['jax']['controller']['recovery_rate']:.0%} / "
+        f"{summary['jax']['no_controller']['recovery_rate']:.0%}); mean global reward {a['reward_global']['mean']:.3f} "
+        f"vs {n['reward_global']['mean']:.3f}; {wall / 60:.1f} min"
+    )
+    print(f"wrote {out / 'summary.json'}, reward_histogram.png, bus_voltages.png, jax_vs_gridlabd.png")
+    return 0
+
+
+# --- fidelity ------------------------------------------------------------------------------------------
+
+
+def _attacked_case(case, gfm: int, dv: float):
+    """``case`` with the attacked GFM's nominal Vset moved by ``dv``: its settled state is a droop steady state."""
+    inverters = list(case.inverters)
+    target = case.gfms[gfm]
+    k = inverters.index(target)
+    inverters[k] = dataclasses.replace(target, gfm=dataclasses.replace(target.gfm, v_set_pu=target.gfm.v_set_pu + dv))
+    return dataclasses.replace(case, inverters=tuple(inverters))
+
+
+def _magnitudes(case, node_phases: list[tuple[str, str]]):
+    """Phase magnitudes to compare: line-to-neutral, but line-to-line (over sqrt 3) on a delta secondary,
+    whose line-to-neutral voltages depend on where each engine puts its floating neutral."""
+    from jaxmg.grid.network import topology
+
+    delta = {x.node_low for x in topology(case).transformers if x.conn_low == "delta"}
+    rows = {key: k for k, key in enumerate(node_phases)}
+    pairs = [
+        (rows[(node, p)], rows[(node, q)])
+        for node in sorted(delta)
+        for p, q in ("AB", "BC", "CA")
+        if (node, p) in rows and (node, q) in rows
+    ]
+
+    def magnitudes(v: np.ndarray) -> np.ndarray:
+        out = np.abs(v)
+        for i, j in pairs:
+            out[i] = abs(v[i] - v[j]) / math.sqrt(3.0)
+        return out
+
+    return magnitudes
+
+
+def fidelity(args) -> int:
+    from jaxmg.env.environment import make
+    from jaxmg.grid.case import load_case
+    from jaxmg.grid.network import build_network
+    from train import checkpoint as ckpt
+    from validate.gridlabd.jax_reference import set_point_schedule, steady_node_voltages, trace
+
+    case = load_case(args.case)
+    env, params = make(case)
+    pool = _scenario_rows(params.scenarios)
+    out = args.out or Path("fidelity")
+    interval = env.config.control_interval_s
+    node_phases = list(build_network(case).info.node_phases)
+    jobs, settle_times = [], []
+    for k, row in enumerate(pool):
+        settled = row["start_s"] + min(SETTLE_S, row["duration_s"] - interval)
+        steps = math.ceil(settled / interval - 1e-9)
+        settle_times.append(steps * interval)
+        spec = _spec(case.name, env, row, steps, snapshot_times_s=(0.0, steps * interval))
+        jobs.append((f"pool{k}", spec, None))
+    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D fidelity")
+    v_pre_jax, steady = steady_node_voltages(case)
+    comparable = _magnitudes(case, node_phases)
+    observed = [(inv.node, p) for inv in case.inverters for p in "ABC"]
+    obs_index = [node_phases.index(x) for x in observed]
+    model = params.model
+    cases, traces = [], []
+    for k, row in enumerate(pool):
+        gld = results[f"pool{k}"]
+        v_settled_jax, settled = steady_node_voltages(_attacked_case(case, row["gfm"], row["dv"]))
+        pre = np.abs(comparable(gld["snapshots"][0]) - comparable(v_pre_jax))
+        post = np.abs(comparable(gld["snapshots"][1]) - comparable(v_settled_jax))
+        n_steps = round(settle_times[k] / model.info.dt)
+        jax_trace = trace(
+            model,
+            set_point_schedule(
+                model, n_steps, row["gfm"], row["dv"], row["start_s"], row["start_s"] + row["duration_s"]
+            ),
+        )
+        traces.append(jax_trace)
+        stride = round(model.info.dt / (TRACE_EVERY_STEPS * 1e-3))
+        gld_v = gld["trace_voltage"][stride - 1 :: stride][:n_steps]
+        jax_v = jax_trace.terminal_voltage[: len(gld_v)]
+        after = jax_trace.time_s[: len(gld_v)] >= row["start_s"]
+        cases.append(
+            {
+                "scenario": row,
+                "settled_at_s": settle_times[k],
+                "pre_attack_max_dv_pu": float(pre.max()),
+                "pre_attack_observed_max_dv_pu": float(pre[obs_index].max()),
+                "settled_max_dv_pu": float(post.max()),
+                "settled_observed_max_dv_pu": float(post[obs_index].max()),
+                "settled_worst_node_phase": list(node_phases[int(np.argmax(post))]),
+                "trajectory_rms_dv_pu": float(np.sqrt(np.mean((gld_v[after] - jax_v[after]) ** 2))),
+                "trajectory_max_dv_pu": float(np.abs(gld_v[after] - jax_v[after]).max()),
+                "gfm_p_pu": {"jax": settled.p_pu.tolist(), "gridlabd": gld["trace_p"][-1].tolist()},
+                "gfm_q_pu": {"jax": settled.q_pu.tolist(), "gridlabd": gld["trace_q"][-1].tolist()},
+                "frequency_pu": {"jax": float(settled.frequency_pu), "gridlabd": gld["trace_frequency"][-1].tolist()},
+                "pre_attack_gfm_p_pu": {"jax": steady.p_pu.tolist(), "gridlabd": gld["trace_p"][0].tolist()},
+                "wall_s": float(gld["wall_s"]),
+            }
+        )
+    worst = {
+        key: max(c[key] for c in cases)
+        for key in ("pre_attack_max_dv_pu", "settled_max_dv_pu", "trajectory_rms_dv_pu", "trajectory_max_dv_pu")
+    }
+    report = {
+        "case": case.name,
+        "node_phases": len(node_phases),
+        "stepping": "time-accurate (validate.gridlabd.glm_export.TIME_ACCURATE_CRITERIA): one API step = one 1 ms step",
+        "warmup_s": WARMUP_S,
+        "worst": worst,
+        "cases": cases,
+        "wall_s": wall,
+        "git_revision": ckpt.git_revision(),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt.write_json(out / "fidelity.json", report)
+    _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, out / "fidelity.png")
+    print(
+        f"{len(pool)} training-pool attacks, {len(node_phases)} node-phases: max |dV| "
+        f"{worst['pre_attack_max_dv_pu']:.2e} pu before the attack, {worst['settled_max_dv_pu']:.2e} pu settled; "
+        "observed-voltage trajectories RMS "
+        f"<= {worst['trajectory_rms_dv_pu']:.2e} pu (max {worst['trajectory_max_dv_pu']:.2e}); {wall / 60:.1f} min"
+    )
+    print(f"wrote {out / 'fidelity.json'}, {out / 'fidelity.png'}")
+    return 0
+
+
+def _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(pool) + 1, 1, figsize=(8, 2.2 * (len(pool) + 1)))
+    jax_pre = comparable(v_pre_jax)
+    axes[0].plot(jax_pre, comparable(results["pool0"]["snapshots"][0]) - jax_pre, ".", markersize=3)
+    axes[0].set_xlabel("|V| JAX [pu]")
+    axes[0].set_ylabel("GLD - JAX\n[pu]")
+    axes[0].set_title(f"pre-attack steady state, {len(v_pre_jax)} node-phases", fontsize=9)
+    for k, (ax, row) in enumerate(zip(axes[1:], pool, strict=True)):
+        gfm = case.gfms[row["gfm"]]
+        position = [inv.number for inv in case.inverters].index(gfm.number)
+        ref = traces[k]
+        gld = results[f"pool{k}"]
+        for p, phase in enumerate("ABC"):
+            ax.plot(gld["trace_time"], gld["trace_voltage"][:, position, p], color=f"C{p}", label=f"{phase} GridLAB-D")
+            ax.plot(ref.time_s, ref.terminal_voltage[:, position, p], ":", color=f"C{p}", label=f"{phase} JAX")
+        ax.axvline(row["start_s"], color="k", linestyle=":", linewidth=1)
+        ax.set_ylabel(f"bus {gfm.number}\n|V| [pu]")
+        ax.set_title(f"GFM {gfm.number} Vset {row['dv']:+.0%} at {row['start_s']:.1f} s", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[1].legend(ncol=3, fontsize=6, loc="lower right")
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", type=Path, help="a training output folder (with checkpoints/) to replay")
+    parser.add_argument("--fidelity", action="store_true", help="compare JAX and GridLAB-D on the training pool")
+    parser.add_argument("--case", default="ieee123_3mg", help="case for --fidelity (a replay uses its checkpoint's)")
+    parser.add_argument("--cases", type=int, default=4, help="test attacks to replay (each runs twice)")
+    parser.add_argument("--workers", type=int, default=2, help="GridLAB-D cases run at once (one core each)")
+    parser.add_argument("--seed", type=int, help="test-case seed (default: the test distribution's own)")
+    parser.add_argument("--out", type=Path, help="report folder (default: POLICY/gridlabd, or fidelity/)")
+    args = parser.parse_args(argv)
+    if args.fidelity == (args.policy is not None):
+        parser.error("give either --policy DIR (replay) or --fidelity")
+    if args.cases < 1 or args.workers < 1:
+        parser.error("--cases and --workers must be at least 1")
+    try:
+        return fidelity(args) if args.fidelity else replay(args)
+    except CosimError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
