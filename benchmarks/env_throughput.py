@@ -10,11 +10,14 @@ The baseline, measured in the same run, is one environment (n = 1); the ratio is
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 
+from jaxmg import cli
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 
 
@@ -51,13 +54,20 @@ def measure(env: MicrogridEnv, params: EnvParams, n_envs: int, steps: int, seed:
     return {"n_envs": n_envs, "compile_s": compile_s, "steps_per_s": n_envs * steps / elapsed, "seconds": elapsed}
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n-envs", type=int, default=256, help="largest batch of environments (default 256)")
-    parser.add_argument("--steps", type=int, default=200, help="env-steps per environment per measurement")
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = cli.ArgumentParser(description=__doc__)
+    parser.add_argument("--n-envs", type=cli.positive_int, default=256, help="largest batch of environments")
+    parser.add_argument("--steps", type=cli.positive_int, default=200, help="env-steps per environment per measurement")
     parser.add_argument("--case", default="ieee123_3mg")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+    parser.add_argument("--seed", type=cli.non_negative_int, default=0)
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: benchmark(parse_args(argv)))
+
+
+def benchmark(args: argparse.Namespace) -> int:
     env, params = make(args.case)
     config = env.config
     print(
@@ -72,7 +82,8 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"{r['n_envs']:>7} {r['compile_s']:>10.1f} {r['steps_per_s']:>12,.0f} {r['steps_per_s'] / baseline:>11.1f}x"
         )
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

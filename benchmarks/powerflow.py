@@ -15,8 +15,11 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
 
 import numpy as np
+
+from jaxmg import cli
 
 
 def _rate(fn, seconds: float) -> tuple[float, int]:
@@ -75,15 +78,22 @@ def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
     return rate
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = cli.ArgumentParser(
         prog="python -m benchmarks.powerflow",
         description="Batched JAX power-flow solves per second vs OpenDSS solves per second, same case, same run.",
     )
     parser.add_argument("--case", default="ieee123", help="grid-connected case to time (default ieee123)")
-    parser.add_argument("--batch", type=int, default=256, help="large batch size (default 256)")
-    parser.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
-    args = parser.parse_args(argv)
+    parser.add_argument("--batch", type=cli.positive_int, default=256, help="large batch size (default 256)")
+    parser.add_argument("--seconds", type=cli.positive_float, default=3.0, help="timing window per measurement")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: benchmark(parse_args(argv)))
+
+
+def benchmark(args: argparse.Namespace) -> int:
 
     import jax
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
@@ -91,10 +91,14 @@ def output_file(path: Path, flag: str) -> Path:
     return path
 
 
-def run(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
-    """Call ``main(argv)`` and turn the project's errors into one line on stderr and an exit status."""
+def run(body: Callable[[], int]) -> int:
+    """Call ``body()`` and turn the project's errors into one line on stderr and an exit status.
+
+    Each CLI's ``main(argv)`` is ``cli.run(lambda: work(parse_args(argv)))``, so ``main`` returns the exit
+    status a shell would see, in-process as well.
+    """
     try:
-        return main(argv)
+        return body()
     except InputError as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT

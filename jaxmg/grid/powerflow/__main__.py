@@ -9,12 +9,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
+from jaxmg import cli
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = cli.ArgumentParser(
         prog="python -m jaxmg.grid.powerflow",
         description=(
             "Three-phase unbalanced power flow of a network_data case. Prints one row per node-phase "
@@ -28,7 +31,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--case", default="ieee123", help="case folder under network_data/ (ieee123, ieee123_3mg)")
     parser.add_argument("--format", choices=("csv", "table"), default="table", help="node-phase output format")
     parser.add_argument("--x64", action="store_true", help="solve in float64 (default float32)")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: solve(parse_args(argv)))
+
+
+def solve(args: argparse.Namespace) -> int:
 
     import jax
 
@@ -36,19 +46,14 @@ def main(argv: list[str] | None = None) -> int:
     import jax.numpy as jnp
 
     from jaxmg.dynamics.devices import grid_forming_params
-    from jaxmg.errors import DataError
     from jaxmg.grid import powerflow as pf
     from jaxmg.grid.case import load_case
     from jaxmg.grid.network import build_network, unsplit
     from jaxmg.grid.powerflow.summary import summarize
     from jaxmg.grid.steady_state import gfm_terminal_quantities, gfm_terminal_rows, solve_islanded
 
-    try:
-        case = load_case(args.case)
-        network = build_network(case)
-    except DataError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    case = load_case(args.case)
+    network = build_network(case)
     dtype = jnp.float64 if args.x64 else jnp.float32
     network = network.astype(dtype)
     steady = None
