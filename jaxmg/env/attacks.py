@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +74,59 @@ def scenarios(*, gfm, dv, dp, start_s, duration_s) -> AttackScenario:
         start_s=jnp.asarray(np.asarray(start_s), f32),
         duration_s=jnp.asarray(np.asarray(duration_s), f32),
     )
+
+
+class Scenario(Protocol):
+    """What the set-point rule reads of an attack: an :class:`AttackScenario` or a co-simulation case spec."""
+
+    gfm: Any
+    dv: Any
+    dp: Any
+    start_s: Any
+    duration_s: Any
+
+
+# Times less than this share of an integration step before a grid point count as on it: ``k * dt`` in float32
+# can land a few ulps short of the point, and a finer grid (GridLAB-D's 1 ms in a 20 ms step) never gets close.
+_GRID_SLACK = 1e-2
+
+
+def set_point_offsets(scenario: Scenario, time_s: jax.Array, dt: float, n_gfm: int) -> tuple[jax.Array, jax.Array]:
+    """The attack's (Vset, Pset) offsets on every GFM at times ``time_s``: two (n_times, n_gfm) arrays, pu.
+
+    This is the attack rule of every engine. An offset is held over each integration step of ``dt``, and the
+    attack is on in the steps whose start lies in ``[start_s, end_s)`` shifted back by half a step: it switches
+    on (and off) at the integration step nearest its instant. ``time_s`` may be finer than ``dt`` (GridLAB-D's
+    1 ms steps then see the set-points of the JAX step they fall in). ``jit``/``vmap``-able over the scenario.
+    """
+    time_s = jnp.asarray(time_s)
+    step_start = jnp.floor(time_s / dt + _GRID_SLACK) * dt
+    end_s = scenario.start_s + scenario.duration_s
+    active = (step_start >= scenario.start_s - 0.5 * dt) & (step_start < end_s - 0.5 * dt)
+    target = (jnp.arange(n_gfm) == scenario.gfm)[None, :] & active[:, None]
+    return jnp.where(target, scenario.dv, 0.0), jnp.where(target, scenario.dp, 0.0)
+
+
+def set_point_offsets_numpy(
+    scenario: Scenario, time_s: np.ndarray, dt: float, n_gfm: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`set_point_offsets` in NumPy, operation for operation, for processes that run no JAX (the
+    GridLAB-D federate); computed in the precision of ``time_s`` and the scenario's fields."""
+    time_s = np.asarray(time_s)
+    step_start = np.floor(time_s / time_s.dtype.type(dt) + time_s.dtype.type(_GRID_SLACK)) * time_s.dtype.type(dt)
+    start_s, duration_s = np.asarray(scenario.start_s), np.asarray(scenario.duration_s)
+    half = step_start.dtype.type(0.5 * dt)
+    end_s = start_s + duration_s
+    active = (step_start >= start_s - half) & (step_start < end_s - half)
+    target = (np.arange(n_gfm) == scenario.gfm)[None, :] & active[:, None]
+    zero = np.zeros((), np.asarray(scenario.dv).dtype)
+    return np.where(target, np.asarray(scenario.dv), zero), np.where(target, np.asarray(scenario.dp), zero)
+
+
+def attack_started(scenario: Scenario, time_s: jax.Array, dt: float) -> jax.Array:
+    """Whether the attack has been on before ``time_s`` (the end of a control interval), by the same half-step
+    rule: the reward counts an interval as attacked once the attack's first integration step lies inside it."""
+    return jnp.asarray(time_s) > scenario.start_s + 0.5 * dt
 
 
 def _number(entry: dict[str, Any], key: str, path: Path, where: str, *, minimum: float | None = None) -> float:
@@ -145,4 +198,14 @@ def parse_test_distribution(data: dict[str, Any], gfm_numbers: tuple[int, ...], 
     )
 
 
-__all__ = ["AttackScenario", "TestDistribution", "parse_attack_pool", "parse_test_distribution", "scenarios"]
+__all__ = [
+    "AttackScenario",
+    "Scenario",
+    "TestDistribution",
+    "attack_started",
+    "parse_attack_pool",
+    "parse_test_distribution",
+    "scenarios",
+    "set_point_offsets",
+    "set_point_offsets_numpy",
+]

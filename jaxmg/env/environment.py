@@ -29,7 +29,13 @@ import numpy as np
 from flax import struct
 
 from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmStart, advance, build_model
-from jaxmg.env.attacks import AttackScenario, TestDistribution, parse_attack_pool, parse_test_distribution
+from jaxmg.env.attacks import (
+    AttackScenario,
+    TestDistribution,
+    parse_attack_pool,
+    parse_test_distribution,
+    set_point_offsets,
+)
 from jaxmg.errors import DataError
 from jaxmg.grid.case import Case, load_case
 
@@ -194,14 +200,11 @@ class MicrogridEnv:
         correction = jnp.clip(action, -1.0, 1.0) * params.v_correction_scale
         v_res = jnp.zeros(model.n_gfm, correction.dtype).at[jnp.array(self.agent_gfm)].set(correction)
         time = (state.time_step * n + jnp.arange(n)) * dt
-        scenario = state.scenario
-        # The attack switches on at the integration step nearest its instant (half a step of slack).
-        active = (time >= scenario.start_s - 0.5 * dt) & (time < scenario.end_s - 0.5 * dt)
-        target = (jnp.arange(model.n_gfm) == scenario.gfm)[None, :] & active[:, None]
+        dv, dp = set_point_offsets(state.scenario, time, dt, model.n_gfm)
         nominal = model.nominal_set_points()
         return SetPoints(
-            v_set=nominal.v_set + v_res + jnp.where(target, scenario.dv, 0.0),
-            p_set=jnp.broadcast_to(nominal.p_set, (n, model.n_gfm)) + jnp.where(target, scenario.dp, 0.0),
+            v_set=nominal.v_set + v_res + dv,
+            p_set=jnp.broadcast_to(nominal.p_set, (n, model.n_gfm)) + dp,
         )
 
     def step_env(
