@@ -10,9 +10,7 @@ so a killed run leaves no half-written checkpoint; one that is damaged or from a
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -20,33 +18,13 @@ import jax
 import orbax.checkpoint as ocp
 
 from jaxmg.grid.case import Case
+from jaxmg.provenance import case_fingerprint, git_revision
 from jaxmg.rl.sac import SACConfig
 from jaxmg.rl.trainer import TrainConfig, TrainState
 
 
 class CheckpointError(RuntimeError):
     pass
-
-
-def case_fingerprint(case: Case) -> str:
-    """SHA-256 over the case's and its feeder's data files (names and bytes)."""
-    digest = hashlib.sha256()
-    folders = sorted({case.folder.resolve(), case.feeder.folder.resolve()})
-    for folder in folders:
-        for path in sorted(p for p in folder.iterdir() if p.suffix in {".csv", ".toml"}):
-            digest.update(f"{folder.name}/{path.name}".encode())
-            digest.update(path.read_bytes())
-    return digest.hexdigest()
-
-
-def git_revision() -> str:
-    try:
-        done = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, cwd=Path(__file__).parent
-        )
-        return done.stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
 
 
 def config_to_json(config: TrainConfig) -> dict[str, Any]:
