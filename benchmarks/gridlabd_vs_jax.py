@@ -20,7 +20,7 @@ from pathlib import Path
 from benchmarks.env_throughput import measure
 from jaxmg.env.environment import make
 from validate.cosim.orchestrator import run_case
-from validate.gridlabd.federate import CaseSpec
+from validate.cosim.protocol import CaseSpec
 from validate.gridlabd.replay import WARMUP_S
 
 INTERVAL_S = 0.1
@@ -34,6 +34,7 @@ def gridlabd_episode(env, seconds: float) -> dict[str, float]:
         case=env.config.case_name,
         gfm=pool_gfm,
         dv=dv,
+        dp=0.0,
         start_s=start,
         duration_s=10.0,
         episode_steps=steps,

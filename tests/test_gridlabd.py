@@ -21,7 +21,7 @@ import pytest
 from jaxmg.rl.normalization import RunningStats
 from validate.cosim.orchestrator import CosimError, run_case
 from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
-from validate.gridlabd.federate import CaseSpec
+from validate.cosim.protocol import CaseSpec
 from validate.gridlabd.glm_export import export_glm
 from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
 
@@ -33,6 +33,7 @@ def _spec(**overrides) -> CaseSpec:
         case="ieee123_3mg",
         gfm=0,
         dv=-0.05,
+        dp=0.0,
         start_s=0.1,
         duration_s=5.0,
         episode_steps=3,
@@ -66,6 +67,7 @@ def _owner_policies(folder: Path) -> list[Path]:
         policy = OwnerPolicy(
             microgrid=name,
             agent=agent,
+            inverters=tuple(AGENTS[agent]),
             kernels=(rng.normal(size=(10, 8)) * 0.3, rng.normal(size=(8, 2)) * 0.3),
             biases=(np.zeros(8), np.zeros(2)),
             obs_mean=np.ones(10),
@@ -208,7 +210,7 @@ import signal
 signal.signal(signal.SIGINT, signal.default_int_handler)
 from pathlib import Path
 from validate.cosim.orchestrator import run_case
-from validate.gridlabd.federate import CaseSpec
+from validate.cosim.protocol import CaseSpec
 run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_path / "int.npz")!r}),
          owner_policies=[Path(p) for p in {[str(p) for p in owners]!r}], timeout_s=300)
 """

@@ -2,16 +2,16 @@
 
 Every process is started in a session of its own (so a Ctrl-C at the terminal reaches only the orchestrator)
 and is killed, with its whole process group, when the case ends, fails, times out or is interrupted: the
-:class:`ProcessGroup` context manager does it on the way out, whatever the way out is. The federates also
-ask the kernel to kill them if the orchestrator dies first (:func:`die_with_parent`), and the broker exits
-once its federates are gone. Every PID is written to ``pids.txt`` in the case folder, so a test can check
-that none is left.
+:class:`ProcessGroup` context manager does it on the way out, whatever the way out is. A SIGHUP or SIGTERM
+is an interruption too, once :func:`interrupt_on_termination` is installed. If the orchestrator is killed
+outright (SIGKILL), the kernel kills every child, the HELICS broker included: each is started with
+:func:`validate.cosim.protocol.die_with_parent`. Every PID is written to ``pids.txt`` in the case folder, so a
+test can check that none is left.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 import queue
 import shutil
@@ -27,26 +27,31 @@ from pathlib import Path
 
 import numpy as np
 
-from validate.gridlabd.federate import PROGRESS, CaseSpec
+from validate.cosim.protocol import PROGRESS, CaseSpec, die_with_parent
 
-PARENT_ENV = "JAXMG_COSIM_PARENT"
 HELICS_TIMEOUT_S = 60.0
-_PR_SET_PDEATHSIG = 1
 
 
 class CosimError(RuntimeError):
     """A replay case failed: a process exited with an error, or the case ran past its time limit."""
 
 
-def die_with_parent() -> None:
-    """In a child: ask Linux to SIGKILL this process when the orchestrator that started it dies."""
-    parent = os.environ.get(PARENT_ENV)
-    if parent is None or not sys.platform.startswith("linux"):
-        return
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != int(parent):  # the orchestrator died before the request took effect
-        os._exit(1)
+class Terminated(KeyboardInterrupt):
+    """SIGHUP or SIGTERM, handled as a Ctrl-C: every running case's processes are killed on the way out."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise Terminated(signum)
+
+
+def interrupt_on_termination() -> None:
+    """In the main thread: make SIGHUP (the terminal closed) and SIGTERM raise :class:`Terminated`."""
+    for signum in (signal.SIGHUP, signal.SIGTERM):
+        signal.signal(signum, _terminated)
 
 
 def free_port() -> int:
@@ -71,14 +76,16 @@ class ProcessGroup:
     def start(self, name: str, argv: list[str], *, stdout=None) -> subprocess.Popen:
         log = open(self.folder / f"{name}.log", "w")  # noqa: SIM115 - closed in __exit__
         self._logs.append(log)
-        env = os.environ | {PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+        # PR_SET_PDEATHSIG fires when the *thread* that started the child ends: each case's processes are
+        # started and killed by the one thread that runs the case, which outlives them.
         process = subprocess.Popen(
             argv,
             stdout=log if stdout is None else stdout,
             stderr=log,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            env=env,
+            preexec_fn=die_with_parent(os.getpid()),
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
             text=True,
         )
         self.processes[name] = process
@@ -216,4 +223,4 @@ def run_case(
         return {key: data[key] for key in data.files}
 
 
-__all__ = ["CosimError", "ProcessGroup", "die_with_parent", "free_port", "run_case"]
+__all__ = ["CosimError", "ProcessGroup", "Terminated", "free_port", "interrupt_on_termination", "run_case"]

@@ -2,9 +2,10 @@
 
 :func:`export_owner_policies` plays the training coordinator handing every owner its own agent: from a
 restored training state it writes one ``<MG>.npz`` per microgrid (the actor's weights, the observation
-normalization, the action scale). A policy federate loads exactly one of these files, so no process of the
-replay holds another owner's actor. :class:`OwnerPolicy` evaluates the deterministic action (``tanh`` of the
-actor's mean) in NumPy, the same arithmetic as :meth:`jaxmg.rl.trainer.Trainer.policy_action`.
+normalization, the action scale, and which inverters it observes). A policy federate loads exactly one of
+these files, so no process of the replay holds another owner's actor. :class:`OwnerPolicy` evaluates the
+deterministic action (``tanh`` of the actor's mean) in NumPy, the same arithmetic as
+:meth:`jaxmg.rl.trainer.Trainer.policy_action`.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ import numpy as np
 from jaxmg.env.environment import MicrogridEnv
 from jaxmg.rl.normalization import CLIP
 from jaxmg.rl.trainer import Trainer, TrainState
+from validate.cosim.protocol import PHASES_PER_INVERTER
 
-FORMAT = "jaxmg-owner-policy-1"
+FORMAT = "jaxmg-owner-policy-2"
 NORMALIZE_EPS = 1e-8  # the epsilon of jaxmg.rl.normalization.normalize
 
 
@@ -31,6 +33,7 @@ class PolicyFileError(ValueError):
 class OwnerPolicy:
     microgrid: str
     agent: int
+    inverters: tuple[int, ...]  # the inverters it observes (positions in inverter order), its GFM first
     kernels: tuple[np.ndarray, ...]  # Dense layers, input to output
     biases: tuple[np.ndarray, ...]
     obs_mean: np.ndarray
@@ -42,8 +45,13 @@ class OwnerPolicy:
     def observation_size(self) -> int:
         return self.kernels[0].shape[0]
 
+    @property
+    def voltage_width(self) -> int:
+        """The phase voltages it observes: its topic's width."""
+        return PHASES_PER_INVERTER * len(self.inverters)
+
     def action(self, observation: np.ndarray) -> float:
-        """The deterministic action in [-1, 1] for one observation (9 V/V_ss values [, previous action])."""
+        """The deterministic action in [-1, 1] for one observation (its V/V_ss values [, previous action])."""
         x = np.asarray(observation, np.float64)
         if x.shape != (self.observation_size,):
             raise ValueError(f"{self.microgrid}: observation of shape {x.shape}, expected ({self.observation_size},)")
@@ -64,6 +72,7 @@ class OwnerPolicy:
             format=FORMAT,
             microgrid=self.microgrid,
             agent=self.agent,
+            inverters=np.array(self.inverters, np.int64),
             obs_mean=self.obs_mean,
             obs_std=self.obs_std,
             v_correction_scale_pu=self.v_correction_scale_pu,
@@ -84,7 +93,8 @@ class OwnerPolicy:
         with data:
             if "format" not in data or str(data["format"]) != FORMAT:
                 raise PolicyFileError(f"{path}: field 'format' is not {FORMAT!r}")
-            missing = [f for f in ("microgrid", "agent", "obs_mean", "obs_std", "kernel_0", "bias_0") if f not in data]
+            required = ("microgrid", "agent", "inverters", "obs_mean", "obs_std", "kernel_0", "bias_0")
+            missing = [f for f in required if f not in data]
             if missing:
                 raise PolicyFileError(f"{path}: field {missing[0]!r} is missing")
             n = sum(1 for key in data.files if key.startswith("kernel_"))
@@ -93,6 +103,7 @@ class OwnerPolicy:
             policy = cls(
                 microgrid=str(data["microgrid"]),
                 agent=int(data["agent"]),
+                inverters=tuple(int(k) for k in np.atleast_1d(data["inverters"])),
                 kernels=kernels,
                 biases=biases,
                 obs_mean=np.asarray(data["obs_mean"], np.float64),
@@ -102,6 +113,12 @@ class OwnerPolicy:
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
+        expected = policy.voltage_width + int(policy.observe_previous_action)
+        if expected != policy.observation_size:
+            raise PolicyFileError(
+                f"{path}: field 'inverters' = {list(policy.inverters)} gives {expected} observations, "
+                f"the actor takes {policy.observation_size}"
+            )
         return policy
 
 
@@ -124,6 +141,7 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
         policy = OwnerPolicy(
             microgrid=name,
             agent=agent,
+            inverters=tuple(env.agent_inverters[agent]),
             kernels=tuple(dense[k]["kernel"] for k in names),
             biases=tuple(dense[k]["bias"] for k in names),
             obs_mean=np.asarray(state.stats.mean[agent], np.float64),
@@ -138,7 +156,7 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
 
 
 def observation(voltage_ratio: np.ndarray, previous_action: float, policy: OwnerPolicy) -> np.ndarray:
-    """The owner's observation: its 9 V/V_ss values (GFM bus first) [and its previous action]."""
+    """The owner's observation: its V/V_ss values (GFM bus first, three phases each) [and its previous action]."""
     flat = np.asarray(voltage_ratio, np.float64).reshape(-1)
     return np.concatenate([flat, [previous_action]]) if policy.observe_previous_action else flat
 

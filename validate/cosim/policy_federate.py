@@ -2,10 +2,11 @@
 
     python -m validate.cosim.policy_federate POLICY.npz --broker tcp://127.0.0.1:PORT --steps 40 --interval 0.1
 
-The process loads exactly one owner policy (:mod:`validate.cosim.owner_policy`), subscribes to its own 9 phase
-voltages (``gridlabd/<MG>/voltage``) and publishes ``<MG>/v_correction`` (per unit) once per control interval;
-it never sees another owner's voltages or actor. Its observation is V over the voltages it measured before
-the attack (the first interval's values; the owner's own steady state), plus its previous action.
+The process loads exactly one owner policy (:mod:`validate.cosim.owner_policy`), subscribes to its own phase
+voltages (``gridlabd/<MG>/voltage``, three per inverter that its policy file names) and publishes
+``<MG>/v_correction`` (per unit) once per control interval; it never sees another owner's voltages or actor.
+Its observation is V over the voltages it measured before the attack (the first interval's values; the owner's
+own steady state), plus its previous action.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from validate.cosim.orchestrator import die_with_parent
-from validate.cosim.owner_policy import OwnerPolicy, observation
-from validate.gridlabd.federate import HANDSHAKE_S, HANDSHAKE_TRIES
+from validate.cosim.helics_io import ValueFederate
+from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, observation
+from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,43 +30,36 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--interval", type=float, required=True, help="control interval, s")
     parser.add_argument("--timeout", type=float, default=60.0, help="HELICS connection timeout, s")
     args = parser.parse_args(argv)
-    die_with_parent()
-    policy = OwnerPolicy.load(args.policy)
-
-    import helics as h
-
-    info = h.helicsCreateFederateInfo()
-    h.helicsFederateInfoSetCoreTypeFromString(info, "zmq")
-    h.helicsFederateInfoSetCoreInitString(
-        info,
-        f"--federates=1 --broker_address={args.broker} --local_interface=tcp://127.0.0.1 --timeout={args.timeout}s",
-    )
-    fed = h.helicsCreateValueFederate(f"owner_{policy.microgrid}", info)
-    voltage_in = h.helicsFederateRegisterSubscription(fed, f"gridlabd/{policy.microgrid}/voltage", "pu")
-    correction_out = h.helicsFederateRegisterGlobalPublication(
-        fed, f"{policy.microgrid}/v_correction", h.HELICS_DATA_TYPE_DOUBLE, "pu"
-    )
-    h.helicsFederateEnterExecutingMode(fed)
     try:
+        policy = OwnerPolicy.load(args.policy)
+    except PolicyFileError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    mg = policy.microgrid
+    with ValueFederate(f"owner_{mg}", args.broker, args.timeout) as fed:
+        voltage_in = fed.subscribe(f"gridlabd/{mg}/voltage")
+        correction_out = fed.publish(f"{mg}/v_correction", "double")
+        fed.enter()
         v_steady = None
         previous = 0.0
         for n in range(args.steps):
             for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
-                h.helicsFederateRequestTime(fed, n * args.interval + k * HANDSHAKE_S)
-                if h.helicsInputIsUpdated(voltage_in):
+                fed.request_time(n * args.interval + k * HANDSHAKE_S)
+                if fed.updated(voltage_in):
                     break
             else:
-                raise RuntimeError(f"{policy.microgrid}: no voltages for the interval at {n * args.interval:.3f} s")
-            voltage = np.asarray(h.helicsInputGetVector(voltage_in), np.float64)
+                raise RuntimeError(f"{mg}: no voltages for the interval at {n * args.interval:.3f} s")
+            voltage = np.asarray(fed.get_vector(voltage_in), np.float64)
+            if voltage.shape != (policy.voltage_width,):
+                raise RuntimeError(
+                    f"{mg}: gridlabd/{mg}/voltage carried {voltage.size} values, its policy observes "
+                    f"{policy.voltage_width} (inverters {list(policy.inverters)})"
+                )
             if v_steady is None:
                 v_steady = voltage
             action = float(np.clip(policy.action(observation(voltage / v_steady, previous, policy)), -1.0, 1.0))
-            h.helicsPublicationPublishDouble(correction_out, action * policy.v_correction_scale_pu)
+            fed.send_double(correction_out, action * policy.v_correction_scale_pu)
             previous = action
-    finally:
-        h.helicsFederateDisconnect(fed)
-        h.helicsFederateFree(fed)
-        h.helicsCloseLibrary()
     return 0
 
 

@@ -2,127 +2,72 @@
 
     python -m validate.gridlabd.federate SPEC.json OUT.npz
 
-``SPEC.json`` (written by :mod:`validate.cosim.orchestrator`) names the case, the attack, the episode timing, the
-warm-up and, for a controlled case, the HELICS broker and the microgrids whose owners answer. Each control interval
-the federate publishes every owner's 9 observed phase voltages (per unit, its GFM bus first) on
-``gridlabd/<MG>/voltage`` and reads back the owner's Vset correction from ``<MG>/v_correction``; without
-HELICS the corrections are zero (the no-controller replay). The GFM set-point is then nominal + correction +
-attack, through the case's set-point limiter (paper eqs. 3-5), written to GridLAB-D when it changes.
+``SPEC.json`` (a :class:`validate.cosim.protocol.CaseSpec`, written by the orchestrator) names the case, the
+whole attack scenario, the episode timing, the warm-up and, for a controlled case, the HELICS broker and the
+microgrids whose owners answer. Each control interval the federate publishes every owner's observed phase
+voltages (per unit, its GFM bus first; three per inverter of the owner) on ``gridlabd/<MG>/voltage`` and reads
+back the owner's Vset correction from ``<MG>/v_correction``; without HELICS the corrections are zero (the
+no-controller replay). The GFM set-points are then nominal + correction + attack (Vset) and nominal + attack
+(Pset), through the case's set-point limiter (paper eqs. 3-5), and written to GridLAB-D when they change. The
+attack's offsets come from :func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's own rule.
 
-HELICS time is episode time in seconds: observations of interval ``n`` are published at ``n T``; each owner
-answers a handshake step ``d`` = 1 ms or a few later, and the federate reads the answers before it simulates
-the interval, so each owner acts on the voltages at the interval's start, as in the JAX environment. Stdout carries one
-``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar; GridLAB-D's own messages
-go to stderr.
+The exchange's timing is :mod:`validate.cosim.protocol`'s: each owner acts on the voltages at the interval's
+start, as in the JAX environment. Stdout carries the progress lines; GridLAB-D's own messages go to stderr.
 """
 
 from __future__ import annotations
 
-import json
+import argparse
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-HANDSHAKE_S = 1e-3
-HANDSHAKE_TRIES = 40  # handshake times per interval (40 ms of HELICS time, inside the 100 ms interval)
-PROGRESS = "PROGRESS"
+from validate.cosim.helics_io import ValueFederate
+from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, PROGRESS, CaseSpec
 
 
-@dataclass(frozen=True)
-class CaseSpec:
-    case: str
-    gfm: int  # attacked GFM, position among the GFMs
-    dv: float
-    start_s: float
-    duration_s: float
-    episode_steps: int
-    control_interval_s: float
-    jax_step_s: float  # the JAX integration step: the attack switches on at its grid, as in the environment
-    warmup_s: float
-    trace_every_steps: int
-    agent_inverters: list[list[int]]
-    time_accurate: bool = True
-    snapshot_times_s: tuple[float, ...] = ()  # episode times at which every node-phase voltage is read
-    helics: dict[str, Any] | None = None  # {"broker": address, "microgrids": [...], "timeout_s": s}
-    policy_digest: str = ""  # sha256 of the owners' policy files: a report resumes only the same policy's cases
+class _Owners:
+    """The GridLAB-D side of the HELICS exchange with the owners' policy federates."""
 
-    @classmethod
-    def read(cls, path: Path) -> CaseSpec:
-        data = json.loads(Path(path).read_text())
-        data["snapshot_times_s"] = tuple(data.get("snapshot_times_s", ()))
-        return cls(**data)
-
-    def write(self, path: Path) -> None:
-        data = dict(self.__dict__)
-        data["snapshot_times_s"] = list(self.snapshot_times_s)
-        Path(path).write_text(json.dumps(data, indent=1))
-
-    def attack_window(self) -> tuple[float, float]:
-        """On and off instants on the JAX integration grid (the step nearest the instant, half a step of slack)."""
-        dt = self.jax_step_s
-        on = np.ceil((self.start_s - 0.5 * dt) / dt - 1e-9) * dt
-        off = np.ceil((self.start_s + self.duration_s - 0.5 * dt) / dt - 1e-9) * dt
-        return float(on), float(off)
-
-
-class _Helics:
-    """The GridLAB-D side of the HELICS exchange."""
-
-    def __init__(self, config: dict[str, Any]) -> None:
-        import helics as h
-
-        self.h = h
-        info = h.helicsCreateFederateInfo()
-        h.helicsFederateInfoSetCoreTypeFromString(info, "zmq")
-        h.helicsFederateInfoSetCoreInitString(
-            info,
-            f"--federates=1 --broker_address={config['broker']} --local_interface=tcp://127.0.0.1 "
-            f"--timeout={config['timeout_s']}s",
-        )
-        self.fed = h.helicsCreateValueFederate("gridlabd", info)
+    def __init__(self, spec: CaseSpec) -> None:
+        config = spec.helics
+        self.fed = ValueFederate("gridlabd", config["broker"], config["timeout_s"])
         self.microgrids = list(config["microgrids"])
-        self.pubs = [
-            h.helicsFederateRegisterGlobalPublication(
-                self.fed, f"gridlabd/{mg}/voltage", h.HELICS_DATA_TYPE_VECTOR, "pu"
+        self.widths = spec.topic_widths()
+        if len(self.widths) != len(self.microgrids):
+            raise ValueError(
+                f"spec helics.microgrids: {len(self.microgrids)} owners for {len(self.widths)} agent_inverters"
             )
-            for mg in self.microgrids
-        ]
-        self.subs = [
-            h.helicsFederateRegisterSubscription(self.fed, f"{mg}/v_correction", "pu") for mg in self.microgrids
-        ]
-        h.helicsFederateEnterExecutingMode(self.fed)
+        self.pubs = [self.fed.publish(f"gridlabd/{mg}/voltage", "vector") for mg in self.microgrids]
+        self.subs = [self.fed.subscribe(f"{mg}/v_correction") for mg in self.microgrids]
+        self.fed.enter()
 
-    def exchange(self, interval_start_s: float, voltages: np.ndarray) -> np.ndarray:
-        """Publish each owner's 9 voltages and return the owners' corrections for this interval.
+    def exchange(self, interval_start_s: float, voltages: list[np.ndarray]) -> np.ndarray:
+        """Publish each owner's voltages and return the owners' corrections for this interval.
 
         HELICS may grant a time before every owner's answer has arrived (the owners run in parallel and
         are scheduled by the OS), so the federate asks for later handshake times until each owner has
         answered, at most ``HANDSHAKE_TRIES`` of them, well inside the interval."""
-        h = self.h
+        fed = self.fed
         if interval_start_s > 0:
-            h.helicsFederateRequestTime(self.fed, interval_start_s)
-        for pub, v in zip(self.pubs, voltages, strict=True):
-            h.helicsPublicationPublishVector(pub, [float(x) for x in v.reshape(-1)])
+            fed.request_time(interval_start_s)
+        for pub, v, width in zip(self.pubs, voltages, self.widths, strict=True):
+            fed.send_vector(pub, list(np.reshape(v, width)))
         corrections: dict[str, float] = {}
         for k in range(2, HANDSHAKE_TRIES + 2):
-            h.helicsFederateRequestTime(self.fed, interval_start_s + k * HANDSHAKE_S)
+            fed.request_time(interval_start_s + k * HANDSHAKE_S)
             for mg, sub in zip(self.microgrids, self.subs, strict=True):
-                if mg not in corrections and h.helicsInputIsUpdated(sub):
-                    corrections[mg] = h.helicsInputGetDouble(sub)
+                if mg not in corrections and fed.updated(sub):
+                    corrections[mg] = fed.get_double(sub)
             if len(corrections) == len(self.microgrids):
                 return np.array([corrections[mg] for mg in self.microgrids])
         missing = [mg for mg in self.microgrids if mg not in corrections]
         raise RuntimeError(f"owner {missing[0]} sent no correction for the interval at {interval_start_s:.3f} s")
 
     def close(self) -> None:
-        h = self.h
-        h.helicsFederateDisconnect(self.fed)
-        h.helicsFederateFree(self.fed)
-        h.helicsCloseLibrary()
+        self.fed.close()
 
 
 def _gfm_fields(obs) -> dict[str, np.ndarray]:
@@ -131,6 +76,7 @@ def _gfm_fields(obs) -> dict[str, np.ndarray]:
 
 
 def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
+    from jaxmg.env.attacks import set_point_offsets_numpy
     from jaxmg.grid.case import load_case
     from jaxmg.grid.network import build_network
     from validate.gridlabd.grid import STEP_S, GridLabDGrid
@@ -147,20 +93,20 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
         duration_s=spec.warmup_s + total_s + 0.1,
         time_accurate=spec.time_accurate,
     )
-    helics = _Helics(spec.helics) if spec.helics else None
+    owners = _Owners(spec) if spec.helics else None
     try:
         grid.start(spec.warmup_s, write_grid_s=spec.jax_step_s)
-        agents = np.array(spec.agent_inverters)
+        agents = [list(a) for a in spec.agent_inverters]
         gfms = case.gfms
-        v_nominal = np.array([g.gfm.v_set_pu for g in gfms])
-        v_min = np.array([g.gfm.v_set_min_pu for g in gfms])
-        v_max = np.array([g.gfm.v_set_max_pu for g in gfms])
+        nominal = np.array([[g.gfm.v_set_pu, g.p_set_kw / g.rating_kva] for g in gfms])  # (n_gfm, Vset/Pset)
+        low = np.array([[g.gfm.v_set_min_pu, g.gfm.p_set_min_pu] for g in gfms])
+        high = np.array([[g.gfm.v_set_max_pu, g.gfm.p_set_max_pu] for g in gfms])
         owner_gfm = np.array(
             [next(k for k, g in enumerate(gfms) if g.number == case.inverters[a[0]].number) for a in agents]
         )
-        on_s, off_s = spec.attack_window()
         steps_per_interval = round(spec.control_interval_s / STEP_S)
-        written = v_nominal.copy()
+        written = nominal.copy()
+        writers = (grid.set_v_set, grid.set_p_set)
         first = grid.observe()
         record: dict[str, list] = {k: [] for k in ("voltage", "correction", "p", "q", "frequency", "emf")}
         trace: dict[str, list] = {k: [] for k in ("time", "voltage", "emf", "frequency", "p", "q")}
@@ -172,15 +118,15 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
         for n in range(spec.episode_steps):
             t0 = n * spec.control_interval_s
             correction = np.zeros(len(gfms))
-            if helics is not None:
-                owner_correction = helics.exchange(t0, voltage_now[agents])
-                correction[owner_gfm] = owner_correction
+            if owners is not None:
+                correction[owner_gfm] = owners.exchange(t0, [voltage_now[a] for a in agents])
+            times = (n * steps_per_interval + np.arange(steps_per_interval)) * STEP_S
+            dv, dp = set_point_offsets_numpy(spec, times, spec.jax_step_s, len(gfms))
             for s in range(steps_per_interval):
-                t = t0 + s * STEP_S
-                attack = np.where((np.arange(len(gfms)) == spec.gfm) & (on_s - 1e-9 <= t < off_s - 1e-9), spec.dv, 0.0)
-                target = np.clip(v_nominal + correction + attack, v_min, v_max)
-                for k in np.flatnonzero(np.abs(target - written) > 1e-12):
-                    grid.set_v_set(int(k), float(target[k]))
+                offset = np.stack([correction + dv[s], dp[s]], axis=-1)
+                target = np.clip(nominal + offset, low, high)
+                for k, which in zip(*np.nonzero(np.abs(target - written) > 1e-12), strict=True):
+                    writers[which](int(k), float(target[k, which]))
                 written = target
                 grid.step()
                 if (s + 1) % spec.trace_every_steps == 0:
@@ -199,11 +145,12 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
                 record[key].append(value)
             print(f"{PROGRESS} {(n + 1) * spec.control_interval_s:.3f}", flush=True)
     finally:
-        if helics is not None:
-            helics.close()
+        if owners is not None:
+            owners.close()
     result = {f"interval_{k}": np.array(v) for k, v in record.items()}
     result |= {f"trace_{k}": np.array(v) for k, v in trace.items()}
     result["v_pre"] = first.terminal_voltage[agents]
+    result["attack_window_s"] = np.array(spec.attack_window())
     result["interval_time_s"] = (np.arange(spec.episode_steps) + 1) * spec.control_interval_s
     result["snapshots"] = np.array(snapshots) if snapshots else np.zeros((0, len(node_phases)), complex)
     result["snapshot_times_s"] = np.array(spec.snapshot_times_s)
@@ -214,15 +161,10 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    from validate.cosim.orchestrator import die_with_parent
-
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("spec", type=Path, help="the case (JSON, written by validate.cosim.orchestrator)")
     parser.add_argument("out", type=Path, help="where to write the episode's arrays (npz)")
     args = parser.parse_args(argv)
-    die_with_parent()
     result = run(CaseSpec.read(args.spec), args.out.with_suffix("") / "gridlabd")
     tmp = args.out.with_name(args.out.name + ".tmp.npz")
     np.savez(tmp, **result)

@@ -1,6 +1,7 @@
 """One GridLAB-D simulation of a case, driven 1 ms deltamode step by step through the ``gridlabd`` wheel.
 
-What the wheel does on this feeder (measured; ``../shared/notes/gridlabd-helics.md`` and this module's tests):
+What the wheel does on this feeder (measured; ``validate/README.md`` has the findings, this module's tests
+check them):
 
 * ``DirectGridLabD`` runs GridLAB-D inside this process, one model per process, so each simulation lives in
   a process of its own (:mod:`validate.gridlabd.federate`) and dies with it: no worker to orphan.
@@ -204,6 +205,10 @@ class GridLabDGrid:
 
     def set_v_set(self, gfm_position: int, value_pu: float) -> None:
         self.set(inverter_name(self.case.gfms[gfm_position].number), "Vset", value_pu)
+
+    def set_p_set(self, gfm_position: int, value_pu: float) -> None:
+        """Per unit of the GFM's rating, as the JAX model's ``p_set``."""
+        self.set(inverter_name(self.case.gfms[gfm_position].number), "Pset", value_pu)
 
     def node_voltage(self, node: str, phase: str) -> complex:
         """Per unit of the node's own base (the feeder's, or a transformer's secondary)."""

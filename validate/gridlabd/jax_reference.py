@@ -1,8 +1,8 @@
 """The JAX side of a GridLAB-D comparison: the same case and attack, integration step by integration step.
 
-:func:`trace` integrates the model with the GFM set-points an attack schedule gives (no controller) and keeps
-every step's outputs, finer than the environment's control interval, so trajectories can be laid over
-GridLAB-D's. :func:`gfm_terminal_phasors` gives the steady-state GFM terminal voltages that the GLM export
+:func:`trace` integrates the model with the GFM set-points an attack gives (:func:`set_point_schedule`, no
+controller) and keeps every step's outputs, finer than the environment's control interval, so trajectories can
+be laid over GridLAB-D's. :func:`gfm_terminal_phasors` gives the steady-state GFM terminal voltages that the GLM export
 starts GridLAB-D's power flow from; :func:`steady_node_voltages` every node-phase of that steady state.
 """
 
@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmg.dynamics.model import Model, SetPoints, integration_step
+from jaxmg.env.attacks import Scenario, set_point_offsets
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
 from jaxmg.grid.network import Network, build_network
@@ -50,17 +51,12 @@ def gfm_terminal_phasors(case: Case) -> np.ndarray:
     return voltage[gfm_terminal_rows(case, network)]
 
 
-def set_point_schedule(model: Model, n_steps: int, gfm: int, dv: float, start_s: float, end_s: float) -> SetPoints:
-    """Per-step set-points: nominal, plus ``dv`` on GFM ``gfm`` from the step nearest ``start_s`` to ``end_s``."""
+def set_point_schedule(model: Model, n_steps: int, scenario: Scenario) -> SetPoints:
+    """Per-step set-points from the steady state's start: nominal plus the attack's offsets (no controller)."""
     dt = model.info.dt
-    time = jnp.arange(n_steps) * dt
-    active = (time >= start_s - 0.5 * dt) & (time < end_s - 0.5 * dt)
-    target = (jnp.arange(model.n_gfm) == gfm)[None, :] & active[:, None]
+    dv, dp = set_point_offsets(scenario, jnp.arange(n_steps) * dt, dt, model.n_gfm)
     nominal = model.nominal_set_points()
-    return SetPoints(
-        v_set=nominal.v_set + jnp.where(target, dv, 0.0),
-        p_set=jnp.broadcast_to(nominal.p_set, (n_steps, model.n_gfm)),
-    )
+    return SetPoints(v_set=nominal.v_set + dv, p_set=jnp.broadcast_to(nominal.p_set, (n_steps, model.n_gfm)) + dp)
 
 
 def trace(model: Model, set_points: SetPoints) -> Trace:

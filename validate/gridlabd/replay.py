@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import hashlib
 import math
+import signal
 import sys
 import threading
 import time
@@ -34,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from validate.cosim.orchestrator import CosimError, run_case
-from validate.gridlabd.federate import CaseSpec
+from jaxmg.provenance import git_revision
+from validate.cosim.orchestrator import CosimError, Terminated, interrupt_on_termination, run_case
+from validate.cosim.protocol import CaseSpec, SpecError
 
 WARMUP_S = 1.0
 SETTLE_S = 2.5  # after the attack, the voltage loop (slowest mode -6.3 /s) has settled to 1e-6
@@ -131,7 +133,10 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
     spec_path = path.with_suffix("") / "spec.json"
     if not (path.is_file() and spec_path.is_file()):
         return None
-    earlier = dataclasses.replace(CaseSpec.read(spec_path), helics=None)
+    try:
+        earlier = dataclasses.replace(CaseSpec.read(spec_path), helics=None)
+    except SpecError:  # written by an older version: run the case again
+        return None
     if earlier != dataclasses.replace(spec, helics=None):
         return None
     with np.load(path) as data:
@@ -143,6 +148,7 @@ def _spec(case_name: str, env, scenario: dict, episode_steps: int, **extra) -> C
         case=case_name,
         gfm=int(scenario["gfm"]),
         dv=float(scenario["dv"]),
+        dp=float(scenario["dp"]),
         start_s=float(scenario["start_s"]),
         duration_s=float(scenario["duration_s"]),
         episode_steps=episode_steps,
@@ -153,6 +159,13 @@ def _spec(case_name: str, env, scenario: dict, episode_steps: int, **extra) -> C
         agent_inverters=[list(a) for a in env.agent_inverters],
         **extra,
     )
+
+
+def _scenario(row: dict):
+    """One row of :func:`_scenario_rows` as an attack scenario (float32, as the environment holds it)."""
+    from jaxmg.env.attacks import scenarios
+
+    return scenarios(**{key: [value] for key, value in row.items()}).take(0)
 
 
 def _scenario_rows(scenarios) -> list[dict]:
@@ -176,10 +189,12 @@ def _episode_rewards(env, params, result: dict, scenario: dict) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
+    from jaxmg.env.attacks import attack_started
+
     own = params.replace(v_steady=jnp.asarray(result["v_pre"], params.v_steady.dtype))
     voltage = jnp.asarray(result["interval_voltage"], own.v_steady.dtype)
     action = jnp.asarray(result["interval_correction"] / env.config.v_correction_scale_pu, own.v_steady.dtype)
-    attacked = jnp.asarray(result["interval_time_s"] > scenario["start_s"] + 0.5 * env.config.integration_step_s)
+    attacked = attack_started(_scenario(scenario), result["interval_time_s"], env.config.integration_step_s)
     return np.asarray(jax.vmap(env.reward, in_axes=(0, 0, 0, None))(voltage, action, attacked, own))
 
 
@@ -257,7 +272,7 @@ def replay(args) -> int:
         "jax_vs_gridlabd_controlled": agreement,
         "wall_s": wall,
         "workers": args.workers,
-        "git_revision": ckpt.git_revision(),
+        "git_revision": git_revision(),
     }
     ckpt.write_json(out / "summary.json", summary)
     plot_histogram(rewards["agents"], rewards["none"], out / "reward_histogram.png")
@@ -302,12 +317,17 @@ def replay(args) -> int:
 # --- fidelity ------------------------------------------------------------------------------------------
 
 
-def _attacked_case(case, gfm: int, dv: float):
-    """``case`` with the attacked GFM's nominal Vset moved by ``dv``: its settled state is a droop steady state."""
+def _attacked_case(case, scenario: dict):
+    """``case`` with the attacked GFM's nominal Vset and Pset moved by the attack's offsets: its settled state is
+    a droop steady state."""
     inverters = list(case.inverters)
-    target = case.gfms[gfm]
+    target = case.gfms[scenario["gfm"]]
     k = inverters.index(target)
-    inverters[k] = dataclasses.replace(target, gfm=dataclasses.replace(target.gfm, v_set_pu=target.gfm.v_set_pu + dv))
+    inverters[k] = dataclasses.replace(
+        target,
+        p_set_kw=target.p_set_kw + scenario["dp"] * target.rating_kva,
+        gfm=dataclasses.replace(target.gfm, v_set_pu=target.gfm.v_set_pu + scenario["dv"]),
+    )
     return dataclasses.replace(case, inverters=tuple(inverters))
 
 
@@ -363,16 +383,11 @@ def fidelity(args) -> int:
     cases, traces = [], []
     for k, row in enumerate(pool):
         gld = results[f"pool{k}"]
-        v_settled_jax, settled = steady_node_voltages(_attacked_case(case, row["gfm"], row["dv"]))
+        v_settled_jax, settled = steady_node_voltages(_attacked_case(case, row))
         pre = np.abs(comparable(gld["snapshots"][0]) - comparable(v_pre_jax))
         post = np.abs(comparable(gld["snapshots"][1]) - comparable(v_settled_jax))
         n_steps = round(settle_times[k] / model.info.dt)
-        jax_trace = trace(
-            model,
-            set_point_schedule(
-                model, n_steps, row["gfm"], row["dv"], row["start_s"], row["start_s"] + row["duration_s"]
-            ),
-        )
+        jax_trace = trace(model, set_point_schedule(model, n_steps, _scenario(row)))
         traces.append(jax_trace)
         stride = round(model.info.dt / (TRACE_EVERY_STEPS * 1e-3))
         gld_v = gld["trace_voltage"][stride - 1 :: stride][:n_steps]
@@ -408,7 +423,7 @@ def fidelity(args) -> int:
         "worst": worst,
         "cases": cases,
         "wall_s": wall,
-        "git_revision": ckpt.git_revision(),
+        "git_revision": git_revision(),
     }
     out.mkdir(parents=True, exist_ok=True)
     ckpt.write_json(out / "fidelity.json", report)
@@ -445,7 +460,8 @@ def _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, path: Pat
             ax.plot(ref.time_s, ref.terminal_voltage[:, position, p], ":", color=f"C{p}", label=f"{phase} JAX")
         ax.axvline(row["start_s"], color="k", linestyle=":", linewidth=1)
         ax.set_ylabel(f"bus {gfm.number}\n|V| [pu]")
-        ax.set_title(f"GFM {gfm.number} Vset {row['dv']:+.0%} at {row['start_s']:.1f} s", fontsize=9)
+        pset = f", Pset {row['dp']:+.0%}" if row["dp"] else ""
+        ax.set_title(f"GFM {gfm.number} Vset {row['dv']:+.0%}{pset} at {row['start_s']:.1f} s", fontsize=9)
         ax.grid(alpha=0.3)
     axes[1].legend(ncol=3, fontsize=6, loc="lower right")
     axes[-1].set_xlabel("time [s]")
@@ -468,11 +484,19 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give either --policy DIR (replay) or --fidelity")
     if args.cases < 1 or args.workers < 1:
         parser.error("--cases and --workers must be at least 1")
+    interrupt_on_termination()
     try:
         return fidelity(args) if args.fidelity else replay(args)
     except CosimError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as interrupt:
+        signum = interrupt.signum if isinstance(interrupt, Terminated) else signal.SIGINT
+        print(
+            f"error: interrupted ({signal.Signals(signum).name}); the running cases' processes were stopped",
+            file=sys.stderr,
+        )
+        return 128 + signum
 
 
 if __name__ == "__main__":
