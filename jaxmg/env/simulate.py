@@ -11,6 +11,7 @@ is drawn with ``--seed``. ``--controller integral`` applies the hand-written int
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -22,42 +23,64 @@ from jaxmg.env import controllers
 from jaxmg.env.attacks import AttackScenario, scenarios
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.rollout import Trajectory, run_episode
-from jaxmg.errors import DataError
+from jaxmg.errors import DataError, UsageError
 from jaxmg.grid.case import load_case
 
 ATTACK_FIELDS = {"gfm", "dv", "dp", "t", "duration"}
+NON_NEGATIVE_FIELDS = {"t", "duration"}
+UNTIL_THE_END_S = 1e6  # the default duration: past any episode's end
 
 
 def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
-    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0]`` -> one scenario (duration: to the episode's end)."""
+    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0]`` -> one scenario (duration: to the episode's end).
+
+    Each value is checked as it is read, so a bad value is named even when other fields are missing.
+    """
     fields: dict[str, str] = {}
+    values: dict[str, float] = {"dp": 0.0, "duration": UNTIL_THE_END_S}
     for item in text.split(","):
         key, sep, value = item.partition("=")
         key = key.strip()
         if not sep or key not in ATTACK_FIELDS:
-            raise ValueError(f"--attack: '{item}' is not one of {sorted(ATTACK_FIELDS)} as key=value")
+            raise UsageError(f"--attack: '{item}' is not one of {sorted(ATTACK_FIELDS)} as key=value")
         fields[key] = value.strip()
+        if key != "gfm":
+            values[key] = _attack_number(key, fields[key])
     for required in ("gfm", "dv", "t"):
         if required not in fields:
-            raise ValueError(f"--attack needs {required}=...")
+            raise UsageError(f"--attack needs {required}=...")
     try:
         number = int(fields["gfm"])
-        values = {k: float(fields[k]) for k in ("dv", "t")}
-        dp = float(fields.get("dp", 0.0))
-        duration = float(fields.get("duration", 1e6))
-    except ValueError as error:
-        raise ValueError(f"--attack: {error}") from None
+    except ValueError:
+        raise UsageError(f"--attack: gfm={fields['gfm']}: must be an inverter number") from None
     if number not in gfm_numbers:
-        raise ValueError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
+        raise UsageError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
     scenario = scenarios(
-        gfm=[gfm_numbers.index(number)], dv=[values["dv"]], dp=[dp], start_s=[values["t"]], duration_s=[duration]
+        gfm=[gfm_numbers.index(number)],
+        dv=[values["dv"]],
+        dp=[values["dp"]],
+        start_s=[values["t"]],
+        duration_s=[values["duration"]],
     )
     return scenario.take(0)
 
 
+def _attack_number(key: str, text: str) -> float:
+    # NaN would make every solve fail and the episode score a perfect 0; inf offsets or instants likewise.
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"--attack: {key}={text}: must be a number") from None
+    if not math.isfinite(value):
+        raise UsageError(f"--attack: {key}={text}: must be a finite number")
+    if key in NON_NEGATIVE_FIELDS and value < 0:
+        raise UsageError(f"--attack: {key}={text}: must not be negative")
+    return value
+
+
 def describe(scenario: AttackScenario, gfm_numbers: tuple[int, ...]) -> str:
     end = float(scenario.end_s)
-    until = "the end" if end > 1e5 else f"{end:.2f} s"
+    until = "the end" if end >= UNTIL_THE_END_S else f"{end:.2f} s"
     return (
         f"GFM {gfm_numbers[int(scenario.gfm)]}: Vset {float(scenario.dv):+.4f} pu, Pset {float(scenario.dp):+.4f} pu"
         f" from {float(scenario.start_s):.2f} s to {until}"
@@ -68,6 +91,7 @@ def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz
     ratio = np.asarray(trajectory.voltage / params.v_steady)
     reward = np.asarray(trajectory.reward)
     freq = np.asarray(trajectory.frequency)
+    converged = np.asarray(trajectory.converged)
     names = env.microgrid_names
     header = ["step", "t [s]"] + [f"{n} V/Vss min..max" for n in names] + [f"r {n}" for n in names]
     header += ["f [Hz] GFMs"]
@@ -79,9 +103,15 @@ def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz
             f"{ratio[k, a].min():.4f}..{ratio[k, a].max():.4f}".rjust(len(f"{n} V/Vss min..max"))
             for a, n in enumerate(names)
         ]
-        cells += [f"{reward[k, a]:+.4f}".rjust(len(f"r {n}")) for a, n in enumerate(names)]
+        # A failed step's reward is computed from the last valid voltages: a number that means nothing.
+        cells += [
+            (f"{reward[k, a]:+.4f}" if converged[k] else "failed").rjust(len(f"r {n}")) for a, n in enumerate(names)
+        ]
         cells += [" ".join(f"{base_hz * f:.4f}" for f in freq[k])]
         lines.append("  ".join(cells))
+    if not converged.all():
+        lines.append(failure(env, converged))
+        return "\n".join(lines)
     total = reward.sum(axis=0)
     lines.append(
         "episode return: "
@@ -89,6 +119,16 @@ def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz
         + f", global {total.sum():+.3f}"
     )
     return "\n".join(lines)
+
+
+def failure(env: MicrogridEnv, converged: np.ndarray) -> str:
+    """The verdict on an episode with a failed network solve: it failed, whatever its rewards add up to."""
+    failed = np.flatnonzero(~converged)
+    first_s = (failed[0] + 1) * env.config.control_interval_s
+    return (
+        f"episode failed: the network solve did not converge in {failed.size} of {converged.size} steps"
+        f" (first at t = {first_s:.2f} s); it has no return"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -122,12 +162,14 @@ def main(argv: list[str] | None = None) -> int:
     title = f"{args.case}, attack {describe(scenario, gfm_numbers)}, controller {args.controller}"
     print(title)
     print(report(env, params, trajectory, case.base.frequency_hz))
-    if not bool(np.all(np.asarray(trajectory.converged))):
-        print("warning: a network solve did not converge; the affected steps repeat the last valid voltages")
     if args.plot:
         labels = [f"bus {gfm_numbers[g]} (node {case.gfms[g].node})" for g in env.agent_gfm]
         plots.gfm_bus_voltages(env, params, [("", trajectory, "-")], float(scenario.start_s), labels, args.plot, title)
         print(f"wrote {args.plot}")
+    converged = np.asarray(trajectory.converged)
+    if not converged.all():
+        print(f"error: {failure(env, converged)}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,0 +1,48 @@
+"""``jaxmg.env.simulate`` refuses attack values that cannot be simulated, and never scores a failed episode."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+import jaxmg.env.simulate as simulate
+
+
+@pytest.mark.parametrize(
+    ("attack", "message"),
+    [
+        ("dv=nan", "--attack: dv=nan: must be a finite number"),
+        ("gfm=1,dv=nan,t=1", "--attack: dv=nan: must be a finite number"),
+        ("gfm=1,dv=-0.05,t=inf", "--attack: t=inf: must be a finite number"),
+        ("gfm=1,dv=-0.05,t=1,dp=-inf", "--attack: dp=-inf: must be a finite number"),
+        ("gfm=1,dv=-0.05,t=1,duration=nan", "--attack: duration=nan: must be a finite number"),
+        ("gfm=1,dv=-0.05,t=-1", "--attack: t=-1: must not be negative"),
+        ("gfm=1,dv=-0.05,t=1,duration=-2", "--attack: duration=-2: must not be negative"),
+        ("gfm=1,dv=big,t=1", "--attack: dv=big: must be a number"),
+        ("gfm=one,dv=0.01,t=1", "--attack: gfm=one: must be an inverter number"),
+    ],
+)
+def test_an_attack_value_that_cannot_be_simulated_is_refused_in_one_line(
+    capsys, monkeypatch, env_and_params, attack, message
+):
+    monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
+    assert simulate.main(["--attack", attack]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"error: {message}\n"
+    assert captured.out == ""
+
+
+def test_an_episode_whose_solves_fail_is_reported_as_failed_not_scored(capsys, monkeypatch, env_and_params):
+    env, params = env_and_params
+    # A negative tolerance no residual meets: every solve of the episode reports non-convergence, and the
+    # voltages it keeps (the last valid ones, the steady state) would score a perfect 0.
+    info = dataclasses.replace(params.model.info, solve_tol=-1.0)
+    failing = params.replace(model=params.model.replace(info=info))
+    monkeypatch.setattr(simulate, "make", lambda case: (env, failing))
+    assert simulate.main(["--attack", "gfm=1,dv=-0.05,t=1.0"]) == 1
+    captured = capsys.readouterr()
+    assert "episode return" not in captured.out
+    assert "episode failed" in captured.out and "failed" in captured.out.splitlines()[2]
+    assert captured.err.startswith("error: episode failed: the network solve did not converge in 40 of 40 steps")
+    assert len(captured.err.splitlines()) == 1
