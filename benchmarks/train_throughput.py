@@ -16,13 +16,13 @@ import time
 import jax
 
 from jaxmg.env.environment import make
-from jaxmg.rl.trainer import TrainConfig, Trainer
+from jaxmg.rl.trainer import MODES, TrainConfig, Trainer
 
 
 def jax_throughput(env, params, n_envs: int, steps: int, updates_per_iteration: int, seed: int) -> dict[str, float]:
     iterations = max(1, steps // n_envs)
     config = TrainConfig(
-        mode="fed",
+        **MODES["fed"],
         n_envs=n_envs,
         total_env_steps=n_envs * iterations * 2,
         updates_per_iteration=updates_per_iteration,
@@ -30,7 +30,7 @@ def jax_throughput(env, params, n_envs: int, steps: int, updates_per_iteration: 
     )
     trainer = Trainer(env, config)
     run = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
-    state = trainer.init(jax.random.PRNGKey(seed), params)
+    state = trainer.init(jax.random.key(seed), params)
     start = time.perf_counter()
     state, _ = jax.block_until_ready(run(state, params, iterations))
     compile_and_first = time.perf_counter() - start

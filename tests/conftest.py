@@ -35,6 +35,31 @@ def islanded_steady(islanded_case, islanded_network):
     return solve_islanded(islanded_case, islanded_network)
 
 
+# train.fedsac flags of a short run shared by the CLI tests: 8 envs, 400 iterations, a checkpoint every 100.
+TRAIN_ARGS = (
+    "--n-envs",
+    "8",
+    "--total-steps",
+    "3200",
+    "--chunk",
+    "25",
+    "--checkpoint-every",
+    "100",
+    "--random-steps",
+    "320",
+    "--batch-size",
+    "64",
+    "--buffer-size",
+    "4000",
+    "--quiet",
+)
+
+
+@pytest.fixture(scope="session")
+def train_args() -> list[str]:
+    return list(TRAIN_ARGS)
+
+
 @pytest.fixture(scope="session")
 def env_and_params():
     from jaxmg.env.environment import make

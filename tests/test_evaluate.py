@@ -28,15 +28,14 @@ def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):
     assert np.abs(ratio[first_judged:] - 1).max() <= float(params.band)
 
 
-def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_params, capsys):
+def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_params, capsys, train_args):
     import train.evaluate as evaluate
-    from tests.test_train_cli import ARGS
     from train.fedsac import main as train_main
 
     monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
     monkeypatch.setattr(evaluate, "make", lambda case: env_and_params)
     policy = tmp_path / "policy"
-    assert train_main([*ARGS, "--out", str(policy)]) == 0
+    assert train_main([*train_args, "--out", str(policy)]) == 0
     assert evaluate.main(["--policy", str(policy), "--cases", "24", "--out", str(tmp_path / "report")]) == 0
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
     for side in ("controller", "no_controller"):

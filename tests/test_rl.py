@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.rl.aggregators import fedsac_round, is_aggregation_step, mean_over_agents
+from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, fedsac_round, is_aggregation_step, mean_over_agents
 from jaxmg.rl.normalization import init_stats, normalize, update_stats
 from jaxmg.rl.replay import Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, SACConfig
-from jaxmg.rl.trainer import TrainConfig, Trainer
+from jaxmg.rl.trainer import MODES, SolveFailureError, TrainConfig, Trainer, check_solves, nonconverged_share
 
 
 def _transition(value: float, n: int) -> Transition:
@@ -66,6 +66,22 @@ def test_fedsac_round_averages_only_critics():
     np.testing.assert_array_equal(np.asarray(mean_over_agents(tree)["w"]), [[2.0, 3.0]] * 3)
 
 
+def test_every_registered_aggregator_maps_stacked_critics_to_their_shapes():
+    sac = SAC(SACConfig(), obs_size=4, action_size=1)
+    agents = jax.vmap(sac.init)(jax.random.split(jax.random.key(0), 3))
+    for name, aggregator in AGGREGATORS.items():
+        out = jax.jit(aggregator)(agents.critic)
+        assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(agents.critic), name
+        for new, old in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(agents.critic), strict=True):
+            assert new.shape == old.shape and new.dtype == old.dtype, name
+    kept = aggregate_critics(agents, AGGREGATORS["none"])
+    for new, old in zip(jax.tree_util.tree_leaves(kept), jax.tree_util.tree_leaves(agents), strict=True):
+        np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
+    averaged, fedsac = aggregate_critics(agents, AGGREGATORS["mean"]), fedsac_round(agents)
+    for new, old in zip(jax.tree_util.tree_leaves(averaged), jax.tree_util.tree_leaves(fedsac), strict=True):
+        np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
+
+
 def test_aggregation_schedule_is_after_100_then_every_10():
     steps = np.arange(1, 141)
     chosen = steps[np.asarray(is_aggregation_step(jnp.asarray(steps), 100, 10))]
@@ -114,7 +130,7 @@ def test_single_critic_mode_leaves_the_second_critic_untouched():
 def test_training_loop_runs_in_every_mode(env_and_params, mode):
     env, params = env_and_params
     config = TrainConfig(
-        mode=mode,
+        **MODES[mode],
         n_envs=4,
         total_env_steps=4 * 60,
         updates_per_iteration=2,
@@ -138,3 +154,22 @@ def test_training_loop_runs_in_every_mode(env_and_params, mode):
         assert not np.allclose(np.asarray(critic[0]), np.asarray(critic[1]))
     else:
         assert critic.shape[0] == 1
+
+
+def test_failed_solves_are_counted_and_past_the_threshold_stop_training(env_and_params):
+    env, params = env_and_params
+    # Every attack starts at once and is NaN: every solve fails from the first step.
+    broken = params.replace(
+        scenarios=params.scenarios.replace(
+            dv=jnp.full_like(params.scenarios.dv, jnp.nan), start_s=jnp.zeros_like(params.scenarios.start_s)
+        )
+    )
+    config = TrainConfig(n_envs=4, total_env_steps=4 * 3, random_env_steps=4 * 3, sac=SACConfig(batch_size=8))
+    trainer = Trainer(env, config)
+    state = trainer.init(jax.random.key(0), broken)
+    _, metrics = jax.jit(trainer.run, static_argnums=2)(state, broken, 3)
+    assert np.asarray(metrics.nonconverged).tolist() == [4, 4, 4]
+    assert nonconverged_share(metrics, config.n_envs) == 1.0
+    check_solves(0.01, config, 3)  # at the threshold: go on
+    with pytest.raises(SolveFailureError, match="did not converge"):
+        check_solves(0.011, config, 3)

@@ -18,29 +18,12 @@ import pytest
 from jaxmg.grid.case import network_data_root
 from train import checkpoint as ckpt
 
-ARGS = [
-    "--n-envs",
-    "8",
-    "--total-steps",
-    "3200",
-    "--chunk",
-    "25",
-    "--checkpoint-every",
-    "100",
-    "--random-steps",
-    "320",
-    "--batch-size",
-    "64",
-    "--buffer-size",
-    "4000",
-    "--quiet",
-]
 FINAL = 3200 // 8
 
 
-def _train(out: Path, *extra: str) -> subprocess.CompletedProcess:
+def _train(args: list[str], out: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "train.fedsac", *ARGS, "--out", str(out), *extra],
+        [sys.executable, "-m", "train.fedsac", *args, "--out", str(out), *extra],
         capture_output=True,
         text=True,
         timeout=600,
@@ -48,9 +31,9 @@ def _train(out: Path, *extra: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
+def uninterrupted(tmp_path_factory, train_args):
     out = tmp_path_factory.mktemp("uninterrupted")
-    done = _train(out)
+    done = _train(train_args, out)
     assert done.returncode == 0, done.stderr
     return out
 
@@ -61,13 +44,14 @@ def _state(folder: Path, step: int, env_and_params):
     env, params = env_and_params
     _, record = ckpt.latest_record(folder)
     trainer = Trainer(env, ckpt.config_from_json(record["config"]))
-    return ckpt.restore(folder, step, trainer.init(jax.random.PRNGKey(0), params))
+    return ckpt.restore(folder, step, trainer.init(jax.random.key(0), params))
 
 
-def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupted, env_and_params):
+@pytest.mark.slow
+def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupted, env_and_params, train_args):
     out = tmp_path / "killed"
     process = subprocess.Popen(
-        [sys.executable, "-m", "train.fedsac", *ARGS, "--out", str(out)],
+        [sys.executable, "-m", "train.fedsac", *train_args, "--out", str(out)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
@@ -78,7 +62,7 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupte
     process.wait()
     kept = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
     assert kept and kept[-1] < FINAL, f"the run was not interrupted (checkpoints {kept})"
-    done = _train(out, "--resume")
+    done = _train(train_args, out, "--resume")
     assert done.returncode == 0, done.stderr
     a, b = _state(uninterrupted, FINAL, env_and_params), _state(out, FINAL, env_and_params)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
@@ -87,7 +71,8 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupte
     assert len(rows) == 1 + FINAL // 25  # the rows after the kill's checkpoint were replaced, not repeated
 
 
-def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, capsys, env_and_params):
+@pytest.mark.slow
+def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, capsys, env_and_params, train_args):
     out = tmp_path / "damaged"
     shutil.copytree(uninterrupted, out)
     state = out / "checkpoints" / str(FINAL) / "state"
@@ -96,12 +81,13 @@ def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, c
     monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
     from train.fedsac import main
 
-    assert main([*ARGS, "--out", str(out), "--resume"]) == 2
+    assert main([*train_args, "--out", str(out), "--resume"]) == 2
     err = capsys.readouterr().err
     assert "damaged or incomplete" in err and str(out) in err
 
 
-def test_a_checkpoint_of_another_case_is_refused(tmp_path, uninterrupted, monkeypatch, capsys):
+@pytest.mark.slow
+def test_a_checkpoint_of_another_case_is_refused(tmp_path, uninterrupted, monkeypatch, capsys, train_args):
     root = tmp_path / "network_data"
     shutil.copytree(network_data_root(), root)
     loads = root / "ieee123_3mg" / "case.toml"
@@ -109,12 +95,179 @@ def test_a_checkpoint_of_another_case_is_refused(tmp_path, uninterrupted, monkey
     monkeypatch.setenv("JAXMG_NETWORK_DATA", str(root))
     from train.fedsac import main
 
-    assert main([*ARGS, "--out", str(uninterrupted), "--resume"]) == 2
+    assert main([*train_args, "--out", str(uninterrupted), "--resume"]) == 2
     assert "data fingerprint" in capsys.readouterr().err
 
 
-def test_a_fresh_run_will_not_overwrite_checkpoints(uninterrupted, capsys):
+@pytest.mark.slow
+def test_a_fresh_run_will_not_overwrite_checkpoints(uninterrupted, capsys, train_args):
     from train.fedsac import main
 
-    assert main([*ARGS, "--out", str(uninterrupted)]) == 2
+    assert main([*train_args, "--out", str(uninterrupted)]) == 2
     assert "already holds checkpoints" in capsys.readouterr().err
+
+
+# --- fast tier: flags, configs, resuming with other flags, failed solves ---
+
+TINY = ["--n-envs", "4", "--total-steps", "80", "--chunk", "10", "--checkpoint-every", "10"]
+TINY += ["--random-steps", "40", "--batch-size", "16", "--buffer-size", "200", "--quiet"]
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, env_and_params):
+    """A 20-iteration run trained in-process (the session's environment stands in for the case's)."""
+    from train.fedsac import main
+
+    out = tmp_path_factory.mktemp("tiny")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("train.fedsac.make", lambda case: env_and_params)
+        assert main([*TINY, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--chunk", "0"], "--chunk"),
+        (["--checkpoint-every", "0"], "--checkpoint-every"),
+        (["--n-envs", "0"], "--n-envs"),
+        (["--total-steps", "-5"], "--total-steps"),
+        (["--updates-per-iteration", "0"], "--updates-per-iteration"),
+        (["--buffer-size", "0"], "--buffer-size"),
+        (["--batch-size", "0"], "--batch-size"),
+        (["--random-steps", "-1"], "--random-steps"),
+        (["--fed-start", "-1"], "--fed-start"),
+        (["--fed-every", "0"], "--fed-every"),
+        (["--twin-fraction", "1.5"], "--twin-fraction"),
+        (["--learning-rate", "0"], "--learning-rate"),
+        (["--max-nonconverged", "nan"], "--max-nonconverged"),
+        (["--n-envs", "8", "--total-steps", "4"], "--total-steps"),
+        (["--aggregator", "krum"], "--aggregator"),
+        (["--mode", "federated"], "--mode"),
+    ],
+)
+def test_a_bad_flag_gets_one_line(flags, named, tmp_path, capsys):
+    from train.fedsac import main
+
+    assert main([*flags, "--out", str(tmp_path / "run")]) == 2
+    assert named in _one_line_error(capsys)
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_output_folder_that_cannot_be_made_gets_one_line(tmp_path, capsys):
+    from train.fedsac import main
+
+    (tmp_path / "file").write_text("")
+    for out in ("/proc/jaxmg_x", str(tmp_path / "file" / "run")):
+        assert main([*TINY, "--out", out]) == 2
+        assert _one_line_error(capsys).startswith(f"error: --out {out}: cannot create the folder")
+
+
+def test_a_case_without_or_with_a_bad_environment_file_gets_one_line(tmp_path, capsys):
+    from train.fedsac import main
+
+    assert main([*TINY, "--case", "ieee123", "--out", str(tmp_path / "a")]) == 2
+    assert "environment.toml" in _one_line_error(capsys) and not (tmp_path / "a").exists()
+    root = tmp_path / "data"
+    for name in ("ieee123", "ieee123_3mg"):
+        shutil.copytree(network_data_root() / name, root / name)
+    env_file = root / "ieee123_3mg" / "environment.toml"
+    env_file.write_text(env_file.read_text().replace("episode_steps = 40", "episode_steps = 0"))
+    assert main([*TINY, "--case", str(root / "ieee123_3mg"), "--out", str(tmp_path / "b")]) == 2
+    assert "timing.episode_steps" in _one_line_error(capsys) and not (tmp_path / "b").exists()
+    env_file.write_text("[timing\n")
+    assert main([*TINY, "--case", str(root / "ieee123_3mg"), "--out", str(tmp_path / "b")]) == 2
+    assert "(toml)" in _one_line_error(capsys)
+
+
+def test_modes_are_aliases_of_learners_and_aggregator():
+    from jaxmg.rl.trainer import MODES
+    from train.fedsac import config_from_args, parse_args
+
+    assert config_from_args(parse_args([])) == config_from_args(parse_args(["--mode", "fed"]))
+    for mode, preset in MODES.items():
+        config = config_from_args(parse_args(["--mode", mode]))
+        assert (config.learners, config.aggregator, config.twin_fraction) == tuple(preset.values())
+    explicit = config_from_args(parse_args(["--learners", "per_agent", "--aggregator", "none", "--twin-fraction", "1"]))
+    assert explicit == config_from_args(parse_args(["--mode", "decentralized"]))
+    schedule = config_from_args(parse_args(["--fed-start", "7", "--fed-every", "3", "--twin-fraction", "0.25"]))
+    assert (schedule.fed_start, schedule.fed_every, schedule.twin_fraction) == (7, 3, 0.25)
+
+
+def test_configs_round_trip_through_json_by_their_type_hints():
+    import json
+
+    from jaxmg.rl.sac import SACConfig
+    from jaxmg.rl.trainer import TrainConfig
+
+    config = TrainConfig(
+        learners="central", aggregator="none", fed_every=3, twin_fraction=1.0, sac=SACConfig(hidden=(32, 16, 8))
+    )
+    data = json.loads(json.dumps(ckpt.config_to_json(config)))
+    assert ckpt.config_from_json(data) == config
+    del data["max_nonconverged_fraction"]  # a field the run predates takes its default
+    assert ckpt.config_from_json(data).max_nonconverged_fraction == TrainConfig().max_nonconverged_fraction
+    legacy = {k: v for k, v in ckpt.config_to_json(TrainConfig()).items() if k not in ("learners", "aggregator")}
+    assert ckpt.config_from_json({**legacy, "mode": "decentralized"}).aggregator == "none"
+    with pytest.raises(ckpt.CheckpointError, match="unknown field"):
+        ckpt.config_from_json({**data, "colour": "blue"})
+    with pytest.raises(ckpt.CheckpointError, match="aggregator"):
+        ckpt.config_from_json({**data, "aggregator": "krum"})
+
+
+def test_the_progress_bar_keeps_the_last_finite_return():
+    from train.fedsac import last_finite
+
+    shown = {"MG1": float("nan"), "MG2": float("nan")}
+    shown = last_finite(shown, {"return_MG1": -1.5, "return_MG2": float("nan")})
+    shown = last_finite(shown, {"return_MG1": float("nan"), "return_MG2": -2.0})
+    assert shown == {"MG1": -1.5, "MG2": -2.0}
+
+
+def test_resume_with_a_larger_total_extends_the_run(tmp_path, tiny_run, monkeypatch, capsys, env_and_params):
+    from train.fedsac import main
+
+    out = tmp_path / "extended"
+    shutil.copytree(tiny_run, out)
+    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    assert main([*TINY, "--out", str(out), "--resume", "--total-steps", "120"]) == 0
+    err = capsys.readouterr().err
+    assert "--total-steps 120 extends the run from 80 env-steps" in err
+    step, record = ckpt.latest_record(out)
+    assert step == 30 and record["config"]["total_env_steps"] == 120
+    assert len((out / "progress.csv").read_text().splitlines()) == 1 + 3
+
+
+def test_resume_says_which_flags_it_ignores(tiny_run, monkeypatch, capsys, env_and_params):
+    from train.fedsac import main
+
+    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    flags = [*TINY, "--out", str(tiny_run), "--resume", "--batch-size", "32", "--seed", "5", "--mode", "centralized"]
+    assert main(flags) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note: ")]
+    assert sorted(notes) == [
+        "note: --aggregator none ignored: the checkpoint's run has mean",
+        "note: --batch-size 32 ignored: the checkpoint's run has 16",
+        "note: --learners central ignored: the checkpoint's run has per_agent",
+        "note: --seed 5 ignored: the checkpoint's run has 0",
+        "note: --twin-fraction 1.0 ignored: the checkpoint's run has 0.5",
+    ]
+    assert ckpt.latest_record(tiny_run)[0] == 20
+
+
+def test_training_stops_past_the_share_of_failed_solves(tmp_path, monkeypatch, capsys, env_and_params):
+    from train.fedsac import main
+
+    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    monkeypatch.setattr("train.fedsac.nonconverged_share", lambda metrics, n_envs: 0.05)
+    assert main([*TINY, "--out", str(tmp_path / "run")]) == 1
+    line = _one_line_error(capsys)
+    assert "5.00% of the solves did not converge" in line and "max_nonconverged_fraction 1.00%" in line

@@ -19,12 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg import plots
+from jaxmg import cli, plots
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.controllers import no_control
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.rollout import Trajectory, run_episode
-from jaxmg.grid.case import Case, load_case
+from jaxmg.grid.case import Case
 from jaxmg.rl.trainer import Trainer, TrainState
 from train import checkpoint as ckpt
 
@@ -48,19 +48,19 @@ def recovered(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, scen
 
 
 def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, TrainState, int]:
-    """The case, environment, trainer and restored state of a training folder (raises CheckpointError)."""
+    """The case, environment, trainer and restored state of a training folder, read without writing to it
+    (raises CheckpointError). The case comes from the folder the run recorded, so a user's own case works."""
     step, record = ckpt.latest_record(policy)
-    case = load_case(record["case"])
-    ckpt.check_record(record, case, policy)
+    case = ckpt.recorded_case(record, policy)
     env, params = make(case)
     trainer = Trainer(env, ckpt.config_from_json(record["config"]))
-    state = ckpt.restore(policy, step, trainer.init(jax.random.PRNGKey(0), params))
+    state = ckpt.restore(policy, step, trainer.init(jax.random.key(0), params))
     return case, env, params, trainer, state, step
 
 
 def policy_fn(trainer: Trainer, state: TrainState):
     def policy(obs: jax.Array, carry: jax.Array):
-        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.PRNGKey(0), True)[0]
+        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
         return action, carry
 
     return policy, jnp.zeros(())
@@ -107,20 +107,24 @@ def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path)
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--policy", type=Path, required=True, help="a training output folder (with checkpoints/)")
-    parser.add_argument("--cases", type=int, default=600)
+    parser.add_argument("--cases", type=cli.positive_int, default=600)
     parser.add_argument("--seed", type=int, help="test-case seed (default: the test distribution's own)")
     parser.add_argument("--out", type=Path, help="where to write the report (default: POLICY/evaluation)")
-    args = parser.parse_args(argv)
-    try:
-        case, env, params, trainer, state, step = load_trained(args.policy)
-    except ckpt.CheckpointError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    out = args.out or args.policy / "evaluation"
-    out.mkdir(parents=True, exist_ok=True)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run(lambda: evaluate(parse_args(argv)))
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    if args.out is not None:  # a bad --out is reported before the policy is loaded
+        cli.output_folder(args.out, "--out")
+    case, env, params, trainer, state, step = load_trained(args.policy)
+    out = cli.output_folder(args.out or args.policy / "evaluation", "--out")
     scenarios = env.config.test_attacks.sample(args.cases, seed=args.seed)
     controlled = rollouts(env, params, scenarios, *policy_fn(trainer, state))
     uncontrolled = rollouts(env, params, scenarios, *no_control(env))

@@ -10,7 +10,6 @@ chunk, then evaluates every trained policy on the held-out test attacks. Writes 
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
@@ -20,21 +19,23 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from jaxmg import cli
 from jaxmg.env.environment import make
-from jaxmg.rl.trainer import TrainConfig, Trainer
+from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
 from train import checkpoint as ckpt
 from train.evaluate import policy_fn, rollouts, summarize
 
-MODES = ("fed", "decentralized")
+COMPARED = ("fed", "decentralized")  # names of trainer.MODES
 
 
 def train_run(trainer: Trainer, params, seed: int, chunk: int, run_fn, bar, names) -> tuple[object, list[dict]]:
-    state = trainer.init(jax.random.PRNGKey(seed), params)
+    state = trainer.init(jax.random.key(seed), params)
     curve = []
     config = trainer.config
     while int(state.iteration) < config.iterations:
         n = min(chunk, config.iterations - int(state.iteration))
         state, metrics = run_fn(state, params, n)
+        check_solves(nonconverged_share(metrics, config.n_envs), config, int(state.iteration))
         episodes = float(np.asarray(metrics.finished_episodes).sum())
         if episodes:
             returns = np.asarray(metrics.finished_return).sum(axis=0) / episodes
@@ -97,21 +98,6 @@ def plot_curves(rows: list[dict], names: tuple[str, ...], out: Path) -> None:
         out / "fig2b_fed_vs_decentralized.png",
     )
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for mode, label in (("fed", "FedSAC"), ("decentralized", "decentralized SAC")):
-        steps, values = stack(mode)
-        total = values.sum(axis=2)
-        ax.plot(steps, total.mean(0), label=label)
-        ax.fill_between(steps, total.mean(0) - total.std(0), total.mean(0) + total.std(0), alpha=0.25)
-    ax.set_xlabel("env-steps")
-    ax.set_ylabel("episode reward, sum over agents")
-    ax.set_title("FedSAC vs decentralized SAC (mean ± std over seeds)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "fig2b_fed_vs_decentralized.png", dpi=120)
-    plt.close(fig)
-
 
 def write_csv(path: Path, rows: list[dict]) -> None:
     temporary = path.with_suffix(".csv.tmp")
@@ -123,27 +109,33 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    return cli.run(lambda: paper(argv))
+
+
+def paper(argv: list[str] | None) -> int:
+    parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("experiment", choices=["paper"])
-    parser.add_argument("--case", default="ieee123_3mg")
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--case", default="ieee123_3mg", help="a case name or a case folder")
+    parser.add_argument("--seeds", type=cli.positive_int, default=3)
     parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--n-envs", type=int, default=256)
-    parser.add_argument("--total-steps", type=int, default=1_000_000)
-    parser.add_argument("--updates-per-iteration", type=int, default=4)
-    parser.add_argument("--cases", type=int, default=600, help="test cases per trained policy")
-    parser.add_argument("--chunk", type=int, default=50)
+    parser.add_argument("--n-envs", type=cli.positive_int, default=256)
+    parser.add_argument("--total-steps", type=cli.positive_int, default=1_000_000)
+    parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4)
+    parser.add_argument("--cases", type=cli.positive_int, default=600, help="test cases per trained policy")
+    parser.add_argument("--chunk", type=cli.positive_int, default=50)
     parser.add_argument("--out", type=Path, default=Path("experiments"))
     args = parser.parse_args(argv)
+    if args.total_steps < args.n_envs:
+        parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
     env, params = make(args.case)
     names = env.microgrid_names
-    args.out.mkdir(parents=True, exist_ok=True)
+    cli.output_folder(args.out, "--out")
     scenarios = env.config.test_attacks.sample(args.cases)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     curves, finals = [], []
-    for mode in MODES:
+    for mode in COMPARED:
         config = TrainConfig(
-            mode=mode,
+            **MODES[mode],
             n_envs=args.n_envs,
             total_env_steps=args.total_steps,
             updates_per_iteration=args.updates_per_iteration,

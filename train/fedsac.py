@@ -1,23 +1,38 @@
 """Train the microgrid agents with FedSAC (or decentralized / centralized SAC) on the JAX environment.
 
-    python -m train.fedsac --n-envs 256 [--mode fed|decentralized|centralized] [--total-steps N]
-                           [--seed S] [--out ckpt/] [--resume]
+    python -m train.fedsac --n-envs 256 [--learners per_agent|central] [--aggregator none|mean]
+                           [--fed-start 100] [--fed-every 10] [--twin-fraction 0.5]
+                           [--total-steps N] [--seed S] [--out ckpt/] [--resume]
+
+A method is a choice of learners (one per microgrid, or one central learner on everything) and of the
+aggregator that combines the per-agent critics after ``--fed-start`` updates and every ``--fed-every``
+updates; clipped double-Q serves the first ``--twin-fraction`` of the updates. ``--mode`` names the paper's
+methods (explicit flags override its values):
+
+    --mode fed            = --learners per_agent --aggregator mean --twin-fraction 0.5 (the default)
+    --mode decentralized  = --learners per_agent --aggregator none --twin-fraction 1
+    --mode centralized    = --learners central   --aggregator none --twin-fraction 1
 
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
-agents' mean episode returns and losses to ``OUT/progress.csv`` and to TensorBoard (``OUT/tb``), and every
-``--checkpoint-every`` iterations it saves the whole train state (orbax, ``OUT/checkpoints``). ``--resume``
-continues the newest complete checkpoint in ``OUT`` exactly as the uninterrupted run would have; its
-configuration comes from the checkpoint.
+agents' mean episode returns, losses and the share of solves that did not converge to ``OUT/progress.csv``
+and to TensorBoard (``OUT/tb``); past ``--max-nonconverged`` of them it stops. Every ``--checkpoint-every``
+iterations it saves the whole train state (orbax, ``OUT/checkpoints``). ``--resume`` continues the newest
+complete checkpoint in ``OUT`` exactly as the uninterrupted run would have; its configuration comes from
+the checkpoint: a larger ``--total-steps`` extends the run, any other training flag that differs from the
+checkpoint's is ignored, with one line saying so.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import flax
 import jax
@@ -25,53 +40,146 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from jaxmg.env.environment import make
-from jaxmg.errors import DataError
+from jaxmg import cli
+from jaxmg.env.environment import load_env_config, make
+from jaxmg.errors import UsageError
 from jaxmg.grid.case import load_case
+from jaxmg.rl.aggregators import AGGREGATORS
 from jaxmg.rl.sac import SACConfig
-from jaxmg.rl.trainer import MODES, IterationMetrics, TrainConfig, Trainer
+from jaxmg.rl.trainer import (
+    LEARNERS,
+    MODES,
+    IterationMetrics,
+    TrainConfig,
+    Trainer,
+    check_solves,
+    nonconverged_share,
+)
 from train import checkpoint as ckpt
 
-CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes"]
+CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes", "nonconverged"]
+DEFAULT_CASE = "ieee123_3mg"
+DEFAULT_MODE = "fed"
+
+# argparse dest -> TrainConfig field ("sac.x" for SACConfig's): the flags a checkpoint's config answers.
+CONFIG_FLAGS = {
+    "learners": "learners",
+    "aggregator": "aggregator",
+    "n_envs": "n_envs",
+    "total_steps": "total_env_steps",
+    "updates_per_iteration": "updates_per_iteration",
+    "random_steps": "random_env_steps",
+    "buffer_size": "buffer_size",
+    "fed_start": "fed_start",
+    "fed_every": "fed_every",
+    "twin_fraction": "twin_fraction",
+    "max_nonconverged": "max_nonconverged_fraction",
+    "batch_size": "sac.batch_size",
+    "learning_rate": "sac.learning_rate",
+    "initial_alpha": "sac.initial_alpha",
+}
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--case", default="ieee123_3mg")
-    parser.add_argument("--n-envs", type=int, default=256, help="environments stepped together (default 256)")
-    parser.add_argument("--mode", choices=MODES, default="fed")
-    parser.add_argument("--total-steps", type=int, default=1_000_000, help="env-steps over all environments")
-    parser.add_argument("--updates-per-iteration", type=int, default=4, help="gradient steps per iteration")
-    parser.add_argument("--random-steps", type=int, default=10_240, help="env-steps of uniform random actions first")
-    parser.add_argument("--buffer-size", type=int, default=1_000_000)
-    parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--learning-rate", type=float, default=3e-4)
-    parser.add_argument("--initial-alpha", type=float, default=1.0)
+def fraction(text: str) -> float:
+    """An argparse type: a number in [0, 1]."""
+    value = cli.finite_float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
+
+
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__, allow_abbrev=False)
+    parser.add_argument("--case", default=DEFAULT_CASE, help="a case name or a case folder (default ieee123_3mg)")
+    parser.add_argument("--n-envs", type=cli.positive_int, default=256, help="environments stepped together")
+    parser.add_argument("--mode", choices=tuple(MODES), help="the paper's methods by name (default fed)")
+    parser.add_argument("--learners", choices=LEARNERS, help="one learner per microgrid, or one central learner")
+    parser.add_argument("--aggregator", choices=tuple(AGGREGATORS), help="how the per-agent critics are combined")
+    parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
+    parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")
+    parser.add_argument("--twin-fraction", type=fraction, help="share of the updates with clipped double-Q")
+    parser.add_argument("--total-steps", type=cli.positive_int, default=1_000_000, help="env-steps over all envs")
+    parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4, help="gradient steps per it")
+    parser.add_argument("--random-steps", type=cli.non_negative_int, default=10_240, help="uniform-action steps first")
+    parser.add_argument("--buffer-size", type=cli.positive_int, default=1_000_000)
+    parser.add_argument("--batch-size", type=cli.positive_int, default=256)
+    parser.add_argument("--learning-rate", type=cli.positive_float, default=3e-4)
+    parser.add_argument("--initial-alpha", type=cli.positive_float, default=1.0)
+    parser.add_argument(
+        "--max-nonconverged", type=fraction, default=0.01, help="share of failed solves in a chunk that stops training"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("ckpt"), help="output folder (default ckpt/)")
     parser.add_argument("--resume", action="store_true", help="continue the newest checkpoint in --out")
-    parser.add_argument("--chunk", type=int, default=50, help="iterations per jitted call and log row")
-    parser.add_argument("--checkpoint-every", type=int, default=500, help="iterations between checkpoints")
+    parser.add_argument("--chunk", type=cli.positive_int, default=50, help="iterations per jitted call and log row")
+    parser.add_argument("--checkpoint-every", type=cli.positive_int, default=500, help="iterations between checkpoints")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The flags, checked together; ``given`` holds the dests the command line set explicitly."""
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    flags = {token.split("=", 1)[0] for token in argv if token.startswith("--")}
+    args.given = {a.dest for a in parser._actions if flags & set(a.option_strings)}
+    if args.total_steps < args.n_envs:
+        parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
+    return args
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    preset = MODES[args.mode or DEFAULT_MODE]
+    chosen = {k: preset[k] if getattr(args, k) is None else getattr(args, k) for k in preset}
     return TrainConfig(
-        mode=args.mode,
+        **chosen,
         n_envs=args.n_envs,
         total_env_steps=args.total_steps,
         updates_per_iteration=args.updates_per_iteration,
         random_env_steps=args.random_steps,
         buffer_size=args.buffer_size,
+        fed_start=args.fed_start,
+        fed_every=args.fed_every,
+        max_nonconverged_fraction=args.max_nonconverged,
         sac=SACConfig(batch_size=args.batch_size, learning_rate=args.learning_rate, initial_alpha=args.initial_alpha),
     )
 
 
-def log_row(metrics: IterationMetrics, names: list[str]) -> dict[str, float]:
+def _field(config: TrainConfig, path: str) -> Any:
+    value: Any = config
+    for name in path.split("."):
+        value = getattr(value, name)
+    return value
+
+
+def resumed_config(saved: TrainConfig, args: argparse.Namespace) -> tuple[TrainConfig, list[str]]:
+    """The checkpoint's config, extended by a larger explicit ``--total-steps``, and one note per explicit
+    flag whose value differs from the checkpoint's and is therefore ignored."""
+    requested = config_from_args(args)
+    given = set(args.given) | ({"learners", "aggregator", "twin_fraction"} if "mode" in args.given else set())
+    notes = []
+    for dest, path in CONFIG_FLAGS.items():
+        old, new = _field(saved, path), _field(requested, path)
+        if dest not in given or old == new:
+            continue
+        if dest == "total_steps" and new > old:
+            notes.append(
+                f"note: --total-steps {new} extends the run from {old} env-steps "
+                f"(clipped double-Q now for the first {saved.twin_fraction:g} of the longer run's updates)"
+            )
+            # The replay buffer keeps its slots (its capacity follows the total for short runs).
+            capacity = min(saved.buffer_size, max(old, saved.n_envs))
+            saved = dataclasses.replace(saved, total_env_steps=new, buffer_size=capacity)
+        else:
+            notes.append(f"note: --{dest.replace('_', '-')} {new} ignored: the checkpoint's run has {old}")
+    return saved, notes
+
+
+def log_row(metrics: IterationMetrics, names: list[str], n_envs: int) -> dict[str, float]:
     finished = np.asarray(metrics.finished_return).sum(axis=0)
     episodes = float(np.asarray(metrics.finished_episodes).sum())
-    row = {"episodes": episodes}
+    row = {"episodes": episodes, "nonconverged": nonconverged_share(metrics, n_envs)}
     for k, name in enumerate(names):
         row[f"return_{name}"] = float(finished[k] / episodes) if episodes else float("nan")
         row[f"critic_loss_{name}"] = float(np.asarray(metrics.critic_loss)[-1, k])
@@ -79,42 +187,50 @@ def log_row(metrics: IterationMetrics, names: list[str]) -> dict[str, float]:
     return row
 
 
+def last_finite(shown: dict[str, float], row: dict[str, float]) -> dict[str, float]:
+    """The progress bar's returns: each learner's newest finite mean return (a chunk in which no episode
+    ended logs NaN, which would hide the last known value)."""
+    return {n: row[f"return_{n}"] if np.isfinite(row[f"return_{n}"]) else old for n, old in shown.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+    return cli.run(lambda: train(parse_args(argv)))
+
+
+def train(args: argparse.Namespace) -> int:
     out: Path = args.out
-    try:
-        case = load_case(args.case)
-    except DataError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
     start_step = None
-    try:
-        if args.resume:
-            start_step, record = ckpt.latest_record(out)
+    if args.resume:
+        start_step, record = ckpt.latest_record(out)
+        if "case" in args.given:
+            source = args.case
+            case = load_case(source)
             ckpt.check_record(record, case, out)
-            config = ckpt.config_from_json(record["config"])
-            seed = record["seed"]
         else:
-            if (out / "checkpoints").exists() and any((out / "checkpoints").iterdir()):
-                raise ckpt.CheckpointError(f"{out} already holds checkpoints: pass --resume or another --out")
-            config, seed = config_from_args(args), args.seed
-    except (ckpt.CheckpointError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+            source = record.get("case_folder", record["case"])
+            case = ckpt.recorded_case(record, out)
+        config, notes = resumed_config(ckpt.config_from_json(record["config"]), args)
+        if "seed" in args.given and args.seed != record["seed"]:
+            notes.append(f"note: --seed {args.seed} ignored: the checkpoint's run has {record['seed']}")
+        for note in notes:
+            print(note, file=sys.stderr)
+        seed = record["seed"]
+    else:
+        if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+            raise UsageError(f"--out {out}: already holds checkpoints: pass --resume or another --out")
+        source = args.case
+        case = load_case(source)
+        config, seed = config_from_args(args), args.seed
+    load_env_config(case)  # a bad environment file is reported before a folder is made for the run
+    cli.output_folder(out, "--out")
     env, params = make(case)
     trainer = Trainer(env, config)
     names = list(env.microgrid_names) if trainer.n_learners > 1 else ["central"]
-    state = trainer.init(jax.random.PRNGKey(seed), params)
+    state = trainer.init(jax.random.key(seed), params)
     if start_step is not None:
-        try:
-            state = ckpt.restore(out, start_step, state)
-        except ckpt.CheckpointError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 2
-    out.mkdir(parents=True, exist_ok=True)
+        state = ckpt.restore(out, start_step, state)
     record = {
-        "case": case.name,
-        "case_fingerprint": ckpt.case_fingerprint(case),
+        **ckpt.case_record(case, source),
         "config": ckpt.config_to_json(config),
         "seed": seed,
         "git_revision": ckpt.git_revision(),
@@ -132,44 +248,48 @@ def main(argv: list[str] | None = None) -> int:
     fields = CSV_FIELDS + [f"{kind}_{n}" for n in names for kind in ("return", "critic_loss", "alpha")]
     run = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
     total = config.iterations
-    with (
-        (out / "progress.csv").open("w", newline="") as handle,
-        tqdm(
-            total=total, initial=first, unit="it", disable=args.quiet, desc=f"{config.mode} x{config.n_envs} envs"
-        ) as bar,
-    ):
-        table = csv.DictWriter(handle, fieldnames=fields)
-        table.writeheader()
-        table.writerows([{k: r[k] for k in fields} for r in rows])
-        iteration = first
-        while iteration < total:
-            n = min(args.chunk, total - iteration, args.checkpoint_every - iteration % args.checkpoint_every)
-            tick = time.perf_counter()
-            state, metrics = run(state, params, n)
-            iteration = int(state.iteration)
-            wall += time.perf_counter() - tick
-            row = {
-                "iteration": iteration,
-                "env_steps": iteration * config.n_envs,
-                "updates": int(state.updates),
-                "wall_s": round(wall, 3),
-                **log_row(metrics, names),
-            }
-            table.writerow(row)
-            handle.flush()
-            for key, value in row.items():
-                if key not in ("iteration", "episodes") and np.isfinite(value):
-                    writer.add_scalar(
-                        key.replace("_", "/", 1) if key.startswith(("return", "critic", "alpha")) else key,
-                        value,
-                        iteration,
-                    )
-            bar.update(n)
-            bar.set_postfix({f"R {n_}": f"{row[f'return_{n_}']:.2f}" for n_ in names})
-            if iteration % args.checkpoint_every == 0 or iteration == total:
-                ckpt.save(checkpoints, state, {**record, "iteration": iteration})
-    writer.close()
-    checkpoints.close()
+    shown = {n: math.nan for n in names}
+    description = f"{config.learners}+{config.aggregator} x{config.n_envs} envs"
+    try:
+        with (
+            (out / "progress.csv").open("w", newline="") as handle,
+            tqdm(total=total, initial=first, unit="it", disable=args.quiet, desc=description) as bar,
+        ):
+            table = csv.DictWriter(handle, fieldnames=fields, restval="")
+            table.writeheader()
+            table.writerows([{k: r.get(k, "") for k in fields} for r in rows])
+            iteration = first
+            while iteration < total:
+                n = min(args.chunk, total - iteration, args.checkpoint_every - iteration % args.checkpoint_every)
+                tick = time.perf_counter()
+                state, metrics = run(state, params, n)
+                iteration = int(state.iteration)
+                wall += time.perf_counter() - tick
+                row = {
+                    "iteration": iteration,
+                    "env_steps": iteration * config.n_envs,
+                    "updates": int(state.updates),
+                    "wall_s": round(wall, 3),
+                    **log_row(metrics, names, config.n_envs),
+                }
+                table.writerow(row)
+                handle.flush()
+                for key, value in row.items():
+                    if key not in ("iteration", "episodes") and np.isfinite(value):
+                        writer.add_scalar(
+                            key.replace("_", "/", 1) if key.startswith(("return", "critic", "alpha")) else key,
+                            value,
+                            iteration,
+                        )
+                check_solves(row["nonconverged"], config, iteration)
+                bar.update(n)
+                shown = last_finite(shown, row)
+                bar.set_postfix({f"R {n_}": f"{shown[n_]:.2f}" for n_ in names})
+                if iteration % args.checkpoint_every == 0 or iteration == total:
+                    ckpt.save(checkpoints, state, {**record, "iteration": iteration})
+    finally:
+        writer.close()
+        checkpoints.close()
     print(
         f"trained {total} iterations ({total * config.n_envs} env-steps, {int(state.updates)} updates per agent)"
         f" in {wall:.0f} s of compute; checkpoint {out / 'checkpoints'}"
@@ -182,7 +302,7 @@ def _read_rows(path: Path, until: int) -> list[dict[str, float]]:
     if until == 0 or not path.is_file():
         return []
     with path.open() as handle:
-        rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(handle)]
+        rows = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(handle)]
     return [r for r in rows if r["iteration"] <= until]
 
 

@@ -6,32 +6,48 @@ axis). The update-to-data ratio is therefore ``updates_per_iteration / n_envs`` 
 env-step: with many environments the loop is bound by gradient steps (~200 per second for three agents on
 two CPU cores), so a few updates per iteration keep both the physics and the learners busy.
 
-Modes: ``fed`` (FedSAC: critics and target critics averaged over agents after ``fed_start`` updates and
-every ``fed_every`` updates; clipped double-Q for the first half of the updates, one critic afterwards),
-``decentralized`` (the same agents, no averaging) and ``centralized`` (one agent, all observations, all
-actions, the global reward: the privacy-violating upper reference).
+Two independent choices make a method. ``learners``: ``per_agent`` (one learner per microgrid, on its own
+observations, action and reward) or ``central`` (one learner, all observations, all actions, the global
+reward: the privacy-violating upper reference). ``aggregator``: how the per-agent critics and target
+critics are combined after ``fed_start`` updates and every ``fed_every`` updates, by name from
+``jaxmg.rl.aggregators.AGGREGATORS``. Clipped double-Q is used for the first ``twin_fraction`` of the
+updates and one critic afterwards. ``MODES`` names the paper's three methods as such choices.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from jaxmg.env.environment import EnvParams, EnvState, MicrogridEnv
-from jaxmg.rl.aggregators import fedsac_round, is_aggregation_step
+from jaxmg.errors import RunError
+from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, is_aggregation_step
 from jaxmg.rl.normalization import RunningStats, init_stats, normalize, update_stats
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
 
-MODES = ("fed", "decentralized", "centralized")
+LEARNERS = ("per_agent", "central")
+# The paper's methods. Decentralized and centralized SAC are plain SAC: clipped double-Q throughout.
+MODES: dict[str, dict[str, Any]] = {
+    "fed": {"learners": "per_agent", "aggregator": "mean", "twin_fraction": 0.5},
+    "decentralized": {"learners": "per_agent", "aggregator": "none", "twin_fraction": 1.0},
+    "centralized": {"learners": "central", "aggregator": "none", "twin_fraction": 1.0},
+}
+
+
+class SolveFailureError(RunError):
+    """Too many of the environment's solves did not converge for the training to mean anything."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    mode: str = "fed"
+    learners: str = "per_agent"
+    aggregator: str = "mean"
     n_envs: int = 256
     total_env_steps: int = 1_000_000
     updates_per_iteration: int = 4
@@ -39,16 +55,26 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     fed_start: int = 100
     fed_every: int = 10
-    twin_fraction: float = 0.5  # clipped double-Q for this fraction of the updates (FedSAC only)
+    twin_fraction: float = 0.5  # clipped double-Q for this fraction of the updates, one critic afterwards
+    max_nonconverged_fraction: float = 0.01  # of the solves of a logged chunk, before training stops
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.n_envs < 1 or self.total_env_steps < self.n_envs:
-            raise ValueError(
-                f"need n_envs >= 1 and total_env_steps >= n_envs, got {self.n_envs}, {self.total_env_steps}"
-            )
+        if self.learners not in LEARNERS:
+            raise ValueError(f"learners must be one of {LEARNERS}, got {self.learners!r}")
+        if self.aggregator not in AGGREGATORS:
+            raise ValueError(f"aggregator must be one of {tuple(AGGREGATORS)}, got {self.aggregator!r}")
+        for name in ("n_envs", "updates_per_iteration", "buffer_size", "fed_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("random_env_steps", "fed_start"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+        for name in ("twin_fraction", "max_nonconverged_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.total_env_steps < self.n_envs:
+            raise ValueError(f"total_env_steps {self.total_env_steps} is less than one step of n_envs {self.n_envs}")
 
     @property
     def iterations(self) -> int:
@@ -80,6 +106,26 @@ class IterationMetrics:
     actor_loss: jax.Array
     alpha: jax.Array
     entropy: jax.Array
+    nonconverged: jax.Array  # () how many environment steps ended in a solve that did not converge
+
+
+def nonconverged_share(metrics: IterationMetrics, n_envs: int) -> float:
+    """The share of the solves of a chunk of iterations (``metrics`` stacked over them) that failed."""
+    failed = np.asarray(metrics.nonconverged)
+    return float(failed.sum()) / (failed.size * n_envs)
+
+
+def check_solves(share: float, config: TrainConfig, iteration: int) -> None:
+    """Raise ``SolveFailureError`` when a chunk's share of failed solves is past the config's threshold.
+
+    A failed solve ends its episode with the last good voltages, so a few are harmless; many mean the
+    agents learn from a grid that the model no longer describes.
+    """
+    if share > config.max_nonconverged_fraction:
+        raise SolveFailureError(
+            f"iteration {iteration}: {share:.2%} of the solves did not converge in the last chunk, more than "
+            f"max_nonconverged_fraction {config.max_nonconverged_fraction:.2%}"
+        )
 
 
 @dataclass(frozen=True)
@@ -89,7 +135,7 @@ class Trainer:
 
     @property
     def centralized(self) -> bool:
-        return self.config.mode == "centralized"
+        return self.config.learners == "central"
 
     @property
     def n_learners(self) -> int:
@@ -161,7 +207,7 @@ class Trainer:
         exploring = state.iteration * config.n_envs < config.random_env_steps
         action = jnp.where(exploring, uniform, policy)
 
-        next_obs, env_state, reward, terminated, truncated, _ = jax.vmap(env.step_env, in_axes=(0, 0, None))(
+        next_obs, env_state, reward, terminated, truncated, info = jax.vmap(env.step_env, in_axes=(0, 0, None))(
             state.env_state, action, params
         )
         done = terminated | truncated
@@ -192,13 +238,12 @@ class Trainer:
             sample_key, step_key = jax.random.split(key)
             batch = sample(buffer, sample_key, config.sac.batch_size)
             batch = batch.replace(obs=normalize(stats, batch.obs), next_obs=normalize(stats, batch.next_obs))
-            twin = (config.mode != "fed") | (updates < config.twin_fraction * config.total_updates)
+            twin = updates < config.twin_fraction * config.total_updates
             keys = jax.random.split(step_key, n_learners)
             agents, metrics = jax.vmap(self.sac.update, in_axes=(0, 1, 0, None))(agents, batch, keys, twin)
-            if config.mode == "fed":
-                averaged = fedsac_round(agents)
-                aggregate = is_aggregation_step(updates + 1, config.fed_start, config.fed_every)
-                agents = jax.tree_util.tree_map(lambda a, b: jnp.where(aggregate, a, b), averaged, agents)
+            aggregated = aggregate_critics(agents, AGGREGATORS[config.aggregator])
+            aggregate = is_aggregation_step(updates + 1, config.fed_start, config.fed_every)
+            agents = jax.tree_util.tree_map(lambda a, b: jnp.where(aggregate, a, b), aggregated, agents)
             return (agents, updates + 1), metrics
 
         learning = ~exploring
@@ -226,6 +271,7 @@ class Trainer:
             actor_loss=last["actor_loss"],
             alpha=last["alpha"],
             entropy=last["entropy"],
+            nonconverged=jnp.sum(~info["converged"]),
         )
 
     def run(self, state: TrainState, params: EnvParams, iterations: int) -> tuple[TrainState, IterationMetrics]:
@@ -233,4 +279,14 @@ class Trainer:
         return jax.lax.scan(lambda s, _: self.iterate(s, params), state, None, length=iterations)
 
 
-__all__ = ["MODES", "IterationMetrics", "TrainConfig", "TrainState", "Trainer"]
+__all__ = [
+    "LEARNERS",
+    "MODES",
+    "IterationMetrics",
+    "SolveFailureError",
+    "TrainConfig",
+    "TrainState",
+    "Trainer",
+    "check_solves",
+    "nonconverged_share",
+]
