@@ -6,6 +6,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from jaxmg.env.attacks import scenarios
@@ -63,3 +64,38 @@ def test_trajectory_gradients_match_finite_differences(env64):
         print(f"d loss / d {name}: grad {grad:.8e}, finite difference {fd:.8e}")
         assert grad == pytest.approx(fd, rel=1e-3), name
         assert abs(grad) > 1e-8, f"{name}: a vanishing gradient proves nothing"
+
+
+def test_reward_gradient_at_zero_actions_is_finite_and_matches_central_differences(env64):
+    """At zero actions every pre-attack deviation is 0: the norm in the reward must not turn that into NaN."""
+    env, params = env64
+    with jax.enable_x64(True):
+        scenario = scenarios(gfm=[1], dv=[-0.04], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
+        scenario = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, scenario)
+
+        def episode_return(actions):
+            def replay(obs, k):
+                return actions[k], k + 1
+
+            return jnp.sum(run_episode(env, params, scenario, replay, jnp.int32(0)).reward)
+
+        def first_reward(action):
+            _, state = env.reset_to(scenario, params)
+            return jnp.sum(env.step_env(state, action, params)[2])
+
+        zeros = jnp.zeros((STEPS, env.n_agents), jnp.float64)
+        grad = jax.jit(jax.grad(episode_return))(zeros)
+        step_grad = jax.jit(jax.grad(first_reward))(zeros[0])
+        loss = jax.jit(episode_return)
+        eps = 1e-6
+        basis = jnp.eye(zeros.size, dtype=jnp.float64).reshape(-1, *zeros.shape)
+        fd = jnp.stack([(loss(eps * e) - loss(-eps * e)) / (2 * eps) for e in basis]).reshape(zeros.shape)
+        grad, step_grad, fd = np.asarray(grad), np.asarray(step_grad), np.asarray(fd)
+    assert np.all(np.isfinite(grad)) and np.all(np.isfinite(step_grad))
+    # Before the attack the reward is -c |u|: its central difference at 0 is 0, and so is the env's derivative.
+    np.testing.assert_array_equal(step_grad, 0.0)
+    for k in (0, 2, 5, STEPS - 2):
+        print(f"d return / d action[{k}]: grad {[f'{g:+.8e}' for g in grad[k].tolist()]}")
+        print(f"              central difference {[f'{g:+.8e}' for g in fd[k].tolist()]}")
+    assert np.max(np.abs(grad)) > 1e-3, "the attack makes the early actions matter"
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6)

@@ -149,3 +149,17 @@ def test_vmap_over_emfs_and_gfl_set_points(islanded_network, islanded_steady):
     assert bool(jnp.all(solutions.converged))
     v = jax.vmap(lambda i, s: pf.magnitude(pf.node_voltages(islanded_network, i, s)))(batch, solutions)
     assert bool(jnp.all(v[1] > v[0])) and bool(jnp.all(v[2] > v[1]))
+
+
+def test_gradient_through_a_solve_that_did_not_converge_is_nan(standard_network):
+    def loss(load_scale, max_iter):
+        inputs = pf.nominal_inputs(standard_network).replace(load_scale=load_scale)
+        solution = pf.solve(standard_network, inputs, max_iter=max_iter)
+        return jnp.sum(solution.branch_voltage**2), solution.converged
+
+    scale = jnp.float32(1.0)
+    grad_one, converged_one = jax.grad(loss, has_aux=True)(scale, 1)
+    grad_full, converged_full = jax.grad(loss, has_aux=True)(scale, pf.DEFAULT_MAX_ITER)
+    assert not bool(converged_one) and bool(converged_full)
+    assert bool(jnp.isnan(grad_one)), "a gradient at a point that is not the solution must not pass for one"
+    assert bool(jnp.isfinite(grad_full)) and float(grad_full) != 0.0

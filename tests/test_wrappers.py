@@ -34,3 +34,18 @@ def test_pettingzoo_env_passes_parallel_api_test(env_and_params):
     observations, _ = env.reset(seed=1)
     assert sorted(observations) == ["MG1", "MG2", "MG3"]
     assert observations["MG2"].shape == (10,)
+
+
+def test_a_nan_action_ends_the_wrapped_episode_with_finite_numbers(env_and_params):
+    gym_env = MicrogridGymEnv(*env_and_params)
+    gym_env.reset(seed=0)
+    obs, reward, terminated, truncated, info = gym_env.step(np.array([np.nan, 0.0, 0.1], np.float32))
+    assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+    assert terminated and not truncated and not info["action_valid"]
+
+    zoo = MicrogridParallelEnv(*env_and_params)
+    zoo.reset(seed=0)
+    observations, rewards, terminations, _, _ = zoo.step({"MG1": 0.0, "MG2": np.nan, "MG3": 0.0})
+    assert all(np.all(np.isfinite(o)) for o in observations.values())
+    assert all(np.isfinite(r) for r in rewards.values())
+    assert all(terminations.values()) and zoo.agents == []

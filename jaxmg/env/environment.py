@@ -12,7 +12,9 @@ Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the 
 voltages is outside ``+-band`` of its pre-attack value, else 0. The global reward is the sum over agents.
 
 ``step`` resets automatically when an episode ends (``truncated`` after ``episode_steps``, or
-``terminated`` if a network solve failed, which the info reports and which never feeds NaN to a learner).
+``terminated`` if a network solve failed or an action was not finite, which the info reports as
+``converged`` and ``action_valid``; neither ever feeds NaN to a learner: a failed solve keeps the last valid
+voltages, a non-finite action is applied as no correction).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmSta
 from jaxmg.env.attacks import (
     AttackScenario,
     TestDistribution,
+    attack_started,
     parse_attack_pool,
     parse_test_distribution,
     set_point_offsets,
@@ -213,7 +216,10 @@ class MicrogridEnv:
         """One control interval without the automatic reset."""
         chex.assert_shape(action, (self.n_agents,))
         config = self.config
-        action = jnp.clip(action, -1.0, 1.0)
+        # A non-finite action is a failed step: the physics runs without that agent's correction, so nothing
+        # non-finite enters the state, the observation or the reward, and the episode terminates.
+        action_valid = jnp.all(jnp.isfinite(action))
+        action = jnp.where(jnp.isfinite(action), jnp.clip(action, -1.0, 1.0), 0.0)
         device, outputs, warm, status = advance(
             params.model, state.device, state.outputs, state.warm, self.set_points(state, action, params)
         )
@@ -222,7 +228,7 @@ class MicrogridEnv:
         voltage = jnp.where(ok, voltage, state.voltage)
         time_step = state.time_step + 1
         t_end = time_step * config.control_interval_s
-        attacked = t_end > state.scenario.start_s + 0.5 * config.integration_step_s
+        attacked = attack_started(state.scenario, t_end, config.integration_step_s)
         reward = self.reward(voltage, action, attacked, params)
         next_state = EnvState(
             device=device,
@@ -242,18 +248,28 @@ class MicrogridEnv:
             "gfm_q": outputs.q,
             "attacked": attacked,
             "converged": ok,
+            "action_valid": action_valid,
+            "action": action,
             "max_iterations": status.max_iterations,
             "time_s": t_end,
         }
-        return self.observe(next_state, params), next_state, reward, ~ok, truncated, info
+        terminated = ~(ok & action_valid)
+        return self.observe(next_state, params), next_state, reward, terminated, truncated, info
 
     def reward(self, voltage: jax.Array, action: jax.Array, attacked: jax.Array, params: EnvParams) -> jax.Array:
         """Paper eq. (6), per agent: (n_agents,)."""
         deviation = voltage - params.v_steady
         outside = jnp.any(jnp.abs(voltage / params.v_steady - 1.0) > params.band, axis=(1, 2))
-        bus_norm = jnp.sqrt(jnp.sum(deviation**2, axis=-1))
+        squared = jnp.sum(deviation**2, axis=-1)
+        # The norm's derivative at a zero deviation is 0 / 0 (NaN, and NaN * 0 = NaN even on the branch the
+        # ``where`` below discards): take the root only of a positive sum. Its value is unchanged.
+        positive = squared > 0
+        bus_norm = jnp.where(positive, jnp.sqrt(jnp.where(positive, squared, 1.0)), 0.0)
         voltage_penalty = params.voltage_weight * jnp.sum(bus_norm, axis=-1)
-        invalid_action = params.invalid_action_weight * jnp.abs(action * params.v_correction_scale)
+        correction = action * params.v_correction_scale
+        # JAX differentiates |u| at 0 as 1: a gradient that calls moving away from no correction an improvement.
+        # The symmetric derivative there, 0 (what central differences see), keeps zero actions stationary.
+        invalid_action = params.invalid_action_weight * jnp.where(correction != 0, jnp.abs(correction), 0.0)
         return jnp.where(attacked, jnp.where(outside, -voltage_penalty, 0.0), -invalid_action)
 
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:

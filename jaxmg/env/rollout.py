@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 from flax import struct
 
 from jaxmg.env.attacks import AttackScenario
@@ -15,7 +14,7 @@ class Trajectory:
     """One episode, time-major: every field has a leading axis of ``episode_steps``."""
 
     obs: jax.Array  # (T, n_agents, obs) the observation the action was chosen from
-    action: jax.Array  # (T, n_agents)
+    action: jax.Array  # (T, n_agents) the action applied: clipped, a non-finite one as 0
     reward: jax.Array  # (T, n_agents)
     voltage: jax.Array  # (T, n_agents, 3, 3) at the end of each interval, pu
     frequency: jax.Array  # (T, n_gfm) per unit
@@ -33,7 +32,7 @@ def run_episode(env: MicrogridEnv, params: EnvParams, scenario: AttackScenario, 
         next_obs, state, reward, _, _, info = env.step_env(state, action, params)
         record = Trajectory(
             obs=obs,
-            action=jnp.clip(action, -1.0, 1.0),
+            action=info["action"],
             reward=reward,
             voltage=info["voltage"],
             frequency=info["frequency"],

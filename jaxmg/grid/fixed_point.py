@@ -3,7 +3,8 @@
 The forward pass iterates to a tolerance inside ``lax.while_loop`` (so it stops early, and under ``vmap`` it
 runs until every batch member has converged). The backward pass does not differentiate through the
 iterations: it solves the adjoint fixed point ``lam = g + (df/dx)^T lam`` at the solution, which is exact for
-a converged solve and costs about as many iterations as the forward pass.
+a converged solve and costs about as many iterations as the forward pass. The gradient through a solve that
+did not converge (``max_iter`` reached, or a NaN residual) is NaN in every leaf of ``theta``.
 """
 
 from __future__ import annotations
@@ -53,17 +54,26 @@ def solve_fixed_point(f: Callable[[Any, Any], Any], theta: Any, x0: Any, tol: fl
 
 def _forward(f, theta, x0, tol, max_iter):
     result = solve_fixed_point(f, theta, x0, tol, max_iter)
-    return result, (result.value, theta)
+    # A NaN residual fails the comparison too.
+    return result, (result.value, theta, result.residual <= tol)
+
+
+def _poison(tree: Any, keep: jax.Array) -> Any:
+    return jax.tree_util.tree_map(
+        lambda leaf: jnp.where(keep, leaf, jnp.nan) if jnp.issubdtype(leaf.dtype, jnp.inexact) else leaf, tree
+    )
 
 
 def _backward(f, tol, max_iter, saved, cotangent: FixedPointResult):
-    x_star, theta = saved
+    x_star, theta, converged = saved
     _, vjp_x = jax.vjp(lambda x: f(x, theta), x_star)
     g = cotangent.value
     adjoint, _, _ = _iterate(lambda lam: jax.tree_util.tree_map(jnp.add, g, vjp_x(lam)[0]), g, tol, max_iter)
     _, vjp_theta = jax.vjp(lambda th: f(x_star, th), theta)
     (theta_bar,) = vjp_theta(adjoint)
-    return theta_bar, jax.tree_util.tree_map(jnp.zeros_like, x_star)
+    # The implicit function theorem holds only at a fixed point: anywhere else it gives a finite number that
+    # means nothing, so a solve that did not converge gives a NaN gradient, which no optimizer mistakes for one.
+    return _poison(theta_bar, converged), jax.tree_util.tree_map(jnp.zeros_like, x_star)
 
 
 solve_fixed_point.defvjp(_forward, _backward)
