@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller, no_control
+from jaxmg.grid.case import load_case, network_data_root
+from train import checkpoint as ckpt
 from train.evaluate import RECOVERY_STEPS, recovered, rollouts
 
 
@@ -28,6 +32,7 @@ def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):
     assert np.abs(ratio[first_judged:] - 1).max() <= float(params.band)
 
 
+@pytest.mark.slow
 def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_params, capsys, train_args):
     import train.evaluate as evaluate
     from train.fedsac import main as train_main
@@ -46,3 +51,86 @@ def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_para
         assert (tmp_path / "report" / png).stat().st_size > 10_000
     assert "recovered" in capsys.readouterr().out
     assert jnp.isfinite(summary["controller"]["reward_global"]["mean"])
+
+
+def _tree(folder):
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    return lines[0]
+
+
+def test_evaluate_refuses_bad_input_in_one_line_and_writes_nothing(tmp_path, capsys):
+    from train.evaluate import main
+
+    run = tmp_path / "run"
+    (run / "checkpoints" / "200").mkdir(parents=True)  # a run's layout; the step folder's content is not read
+    (run / "progress.csv").write_text("")
+    before = _tree(tmp_path)
+    cases = [
+        (["--policy", str(run), "--cases", "0"], "--cases"),
+        (["--policy", str(run), "--cases", "-1"], "--cases"),
+        (["--policy", str(run / "progress.csv")], "not a folder"),
+        (["--policy", str(tmp_path)], "not a training run"),
+        (["--policy", str(run / "checkpoints")], "not a training run"),
+        (["--policy", str(run / "checkpoints" / "200")], "not a training run"),
+        (["--policy", str(run), "--out", "/proc/jaxmg_x"], "--out /proc/jaxmg_x: cannot create the folder"),
+        (["--policy", str(run), "--out", str(run / "progress.csv" / "x")], "cannot create the folder"),
+    ]
+    for argv, expected in cases:
+        assert main(argv) == 2, argv
+        line = _one_line_error(capsys)
+        assert expected in line and "resum" not in line, line
+    assert _tree(tmp_path) == before  # no checkpoints/ or evaluation/ folder appeared anywhere
+
+
+def _own_case(tmp_path):
+    """network_data/ieee123_3mg copied beside its feeder, renamed and edited (lighter loads)."""
+    root = tmp_path / "data"
+    shutil.copytree(network_data_root() / "ieee123", root / "ieee123")
+    shutil.copytree(network_data_root() / "ieee123_3mg", root / "my_case")
+    toml = root / "my_case" / "case.toml"
+    text = toml.read_text()
+    assert 'name = "ieee123_3mg"' in text and "scale = 0.8" in text
+    toml.write_text(text.replace('name = "ieee123_3mg"', 'name = "my_case"').replace("scale = 0.8", "scale = 0.78", 1))
+    return root / "my_case"
+
+
+def test_a_run_records_its_own_case_folder_and_finds_it_again(tmp_path):
+    folder = _own_case(tmp_path)
+    case = load_case(folder)
+    record = ckpt.case_record(case, str(folder))
+    assert record["case"] == "my_case" and record["case_folder"] == str(folder.resolve())
+    assert ckpt.recorded_case(record, tmp_path).folder == folder
+    assert "case_folder" not in ckpt.case_record(load_case("ieee123_3mg"), "ieee123_3mg")  # by name: found by name
+    toml = folder / "case.toml"
+    toml.write_text(toml.read_text().replace("scale = 0.78", "scale = 0.77", 1))
+    with pytest.raises(ckpt.CheckpointError, match="data fingerprint"):
+        ckpt.recorded_case(record, tmp_path)
+    shutil.rmtree(folder)  # the folder is gone and the name is unknown to the network-data root
+    with pytest.raises(ckpt.CheckpointError, match="cannot be loaded"):
+        ckpt.recorded_case(record, tmp_path)
+
+
+@pytest.mark.slow
+def test_a_users_own_case_trains_evaluates_and_runs_experiments(tmp_path, monkeypatch, capsys):
+    import train.experiments as experiments
+    from train.evaluate import main as evaluate_main
+    from train.fedsac import main as train_main
+
+    folder = _own_case(tmp_path)
+    monkeypatch.chdir(tmp_path)  # evaluation finds the case from the record, not from a relative path
+    policy = tmp_path / "policy"
+    tiny = ["--n-envs", "4", "--total-steps", "80", "--random-steps", "40", "--batch-size", "16", "--quiet"]
+    assert train_main([*tiny, "--case", str(folder), "--out", str(policy)]) == 0
+    assert evaluate_main(["--policy", str(policy), "--cases", "4"]) == 0
+    summary = json.loads((policy / "evaluation" / "summary.json").read_text())
+    assert summary["cases"] == 4 and 0.0 <= summary["controller"]["recovery_rate"] <= 1.0
+    argv = ["paper", "--case", str(folder), "--seeds", "1", "--n-envs", "4", "--total-steps", "80"]
+    assert experiments.main([*argv, "--cases", "2", "--chunk", "20", "--out", str(tmp_path / "paper")]) == 0
+    assert (tmp_path / "paper" / "final.csv").is_file()

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import csv
 
+import pytest
 
+
+@pytest.mark.slow
 def test_paper_experiment_writes_curves_finals_and_figures(tmp_path, monkeypatch, env_and_params):
     import train.experiments as experiments
 
@@ -26,3 +29,15 @@ def test_paper_experiment_writes_curves_finals_and_figures(tmp_path, monkeypatch
     assert set(curves[0]) == {"mode", "seed", "iteration", "env_steps", "return_MG1", "return_MG2", "return_MG3"}
     for png in ("fig2a_fedsac_seeds.png", "fig2b_fed_vs_decentralized.png"):
         assert (out / png).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "flags", [["--seeds", "0"], ["--cases", "-1"], ["--chunk", "0"], ["--n-envs", "8", "--total-steps", "4"]]
+)
+def test_a_bad_flag_gets_one_line(flags, tmp_path, capsys):
+    import train.experiments as experiments
+
+    assert experiments.main(["paper", *flags, "--out", str(tmp_path / "paper")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: argument {flags[0]}" if len(flags) == 2 else "error: --")
+    assert "Traceback" not in err and not (tmp_path / "paper").exists()
