@@ -1,8 +1,9 @@
 """GridLAB-D and HELICS: the GLM export loads and steps in the gridlabd wheel, agrees with the JAX model, a short
 co-simulation closes the loop through the owners' policy federates, and no process outlives a case.
 
-These run the real wheels (gridlabd 6, helics 3) on loopback; each GridLAB-D step is ~20-35 ms of wall time,
-so the simulated spans are kept to a few tenths of a second.
+The ``cosim`` tests run the real wheels (gridlabd 6, helics 3) on loopback; each GridLAB-D step is ~20-35 ms of
+wall time, so the simulated spans are kept to a few tenths of a second, except the Pset replay's (``slow``: its
+P-f droop needs two whole seconds of GridLAB-D's clock).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import jax
 import numpy as np
 import pytest
 
+from jaxmg.env.attacks import scenarios
 from jaxmg.rl.normalization import RunningStats
 from validate.cosim.orchestrator import CosimError, run_case
 from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
@@ -58,6 +60,20 @@ def _alive(pid: int) -> bool:
 
 def _pids(folder: Path) -> list[int]:
     return [int(line.split()[0]) for line in (folder / "pids.txt").read_text().splitlines()]
+
+
+def _left_behind(pids: list[int]) -> list[int]:
+    """Live processes among ``pids`` and in their process groups (each child leads a session of its own)."""
+    left = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            pid, rest = stat.read_text().split(" (", 1)
+        except OSError:
+            continue
+        fields = rest.rsplit(") ", 1)[1].split()
+        if (int(pid) in pids or int(fields[2]) in pids) and fields[0] != "Z":
+            left.append(int(pid))
+    return left
 
 
 def _owner_policies(folder: Path) -> list[Path]:
@@ -139,6 +155,7 @@ def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_
 # --- GridLAB-D ---
 
 
+@pytest.mark.cosim
 def test_the_glm_loads_steps_and_starts_at_the_jax_steady_state(tmp_path, islanded_case):
     from validate.gridlabd.jax_reference import gfm_terminal_phasors
 
@@ -166,6 +183,7 @@ np.savez({str(tmp_path / "obs.npz")!r}, v=obs.terminal_voltage, f=obs.gfm_freque
     assert np.abs(obs["v"][[0, 3, 6]] - np.abs(gfm_terminal_phasors(islanded_case))).max() < 5e-3
 
 
+@pytest.mark.cosim
 def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):
     owners = _owner_policies(tmp_path)
     progress = []
@@ -189,6 +207,7 @@ def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):
     assert not [pid for pid in _pids(tmp_path / "case") if _alive(pid)]
 
 
+@pytest.mark.cosim
 def test_a_case_past_its_time_limit_leaves_no_process(tmp_path):
     owners = _owner_policies(tmp_path)
     with pytest.raises(CosimError, match="limit"):
@@ -200,6 +219,7 @@ def test_a_case_past_its_time_limit_leaves_no_process(tmp_path):
     assert not (tmp_path / "slow.npz").exists()
 
 
+@pytest.mark.cosim
 def test_ctrl_c_leaves_no_process(tmp_path):
     owners = _owner_policies(tmp_path)
     _spec(episode_steps=40).write(tmp_path / "spec.json")
@@ -231,3 +251,62 @@ run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_pat
     assert len(pids) == 5
     time.sleep(0.5)
     assert not [pid for pid in pids if _alive(pid)]
+
+
+@pytest.mark.cosim
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGHUP], ids=["SIGKILL", "SIGHUP"])
+def test_killing_the_orchestrator_mid_case_leaves_no_process(tmp_path, signum):
+    owners = _owner_policies(tmp_path)
+    _spec(episode_steps=40).write(tmp_path / "spec.json")
+    # The script installs what the CLI (python -m validate.gridlabd) installs.
+    script = f"""
+from pathlib import Path
+from validate.cosim.orchestrator import interrupt_on_termination, run_case
+from validate.cosim.protocol import CaseSpec
+interrupt_on_termination()
+run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_path / "kill.npz")!r}),
+         owner_policies=[Path(p) for p in {[str(p) for p in owners]!r}], timeout_s=300)
+"""
+    orchestrator = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE, text=True)
+    pids_file = tmp_path / "kill" / "pids.txt"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not pids_file.exists() or len(pids_file.read_text().splitlines()) < 5):
+        time.sleep(0.2)
+    time.sleep(3.0)  # the federates are connecting or stepping
+    orchestrator.send_signal(signum)
+    try:
+        _, stderr = orchestrator.communicate(timeout=60)
+    finally:
+        if orchestrator.poll() is None:
+            orchestrator.kill()
+    if signum == signal.SIGHUP:  # handled like a Ctrl-C, not the default death
+        assert "Terminated: SIGHUP" in stderr, stderr[-2000:]
+    pids = _pids(tmp_path / "kill")
+    assert len(pids) == 5  # broker, GridLAB-D, three owners
+    deadline = time.monotonic() + 5.0
+    while _left_behind(pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _left_behind(pids)
+
+
+@pytest.mark.cosim
+@pytest.mark.slow
+def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_path, env_and_params):
+    from validate.gridlabd.jax_reference import set_point_schedule, trace
+
+    _, params = env_and_params
+    model = params.model
+    attack = dict(gfm=1, dv=0.0, dp=0.1, start_s=0.1, duration_s=5.0)  # +0.1 pu on GFM 4's Pset, no control
+    # GridLAB-D's P-f droop moves only at whole seconds of its clock (validate/README.md): the 1 s warm-up
+    # crosses one, to settle before the attack, and the episode the next, 0.99 s in.
+    result = run_case(_spec(**attack, episode_steps=11, warmup_s=1.0), tmp_path / "pset.npz", timeout_s=900)
+    jax_trace = trace(model, set_point_schedule(model, 55, scenarios(**{k: [v] for k, v in attack.items()}).take(0)))
+    jax_pre, jax_settled = np.asarray(model.steady_outputs.p, np.float64), jax_trace.gfm_p[-1]
+    gld_pre, gld_settled = result["interval_p"][0], result["interval_p"][-1]
+    np.set_printoptions(precision=4, suppress=True)
+    print(f"\nGFM P change, pu of rating (GFM 1, 4, 7): JAX {jax_settled - jax_pre}, GridLAB-D {gld_settled - gld_pre}")
+    print(f"settled GFM P: JAX {jax_settled}, GridLAB-D {gld_settled}")
+    assert jax_settled[1] - jax_pre[1] > 0.05 and gld_settled[1] - gld_pre[1] > 0.05  # the attack reached both
+    # Within the fidelity report's settled bounds (P within 0.7 % of rating there): 1 % of rating.
+    np.testing.assert_allclose(gld_settled, jax_settled, atol=0.01)
+    np.testing.assert_allclose(gld_settled - gld_pre, jax_settled - jax_pre, atol=0.01)

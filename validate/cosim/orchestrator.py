@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import os
 import queue
-import shutil
 import signal
 import socket
 import subprocess
@@ -76,15 +75,14 @@ class ProcessGroup:
     def start(self, name: str, argv: list[str], *, stdout=None) -> subprocess.Popen:
         log = open(self.folder / f"{name}.log", "w")  # noqa: SIM115 - closed in __exit__
         self._logs.append(log)
-        # PR_SET_PDEATHSIG fires when the *thread* that started the child ends: each case's processes are
-        # started and killed by the one thread that runs the case, which outlives them.
+        # The kernel ties a child's death to the thread that started it: each case's processes are started
+        # and killed by the one thread that runs the case, which outlives them.
         process = subprocess.Popen(
-            argv,
+            die_with_parent(argv),
             stdout=log if stdout is None else stdout,
             stderr=log,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            preexec_fn=die_with_parent(os.getpid()),
             env=os.environ | {"PYTHONUNBUFFERED": "1"},
             text=True,
         )
@@ -112,10 +110,16 @@ class ProcessGroup:
 
 
 def _broker_executable() -> str:
-    found = shutil.which("helics_broker", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]]))
-    if found is None:
-        raise CosimError("helics_broker not found: install the helics wheel (pip install helics)")
-    return found
+    """The broker binary itself. The ``helics_broker`` that the wheel puts on PATH is a Python script that runs
+    the binary as a child of its own, so a kill of the script's process would leave the broker running."""
+    try:
+        from helics.bin import BIN_DIR
+    except ImportError:
+        raise CosimError("helics_broker not found: install the helics wheel (pip install helics)") from None
+    path = Path(BIN_DIR) / "helics_broker"
+    if not path.is_file():
+        raise CosimError(f"{path}: the helics wheel has no helics_broker binary there")
+    return str(path)
 
 
 def run_case(

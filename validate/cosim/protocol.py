@@ -9,13 +9,11 @@ GridLAB-D federate reads the answers before it simulates the interval. Its stdou
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
 import os
 import signal
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -90,26 +88,30 @@ class CaseSpec:
         return float(grid[on[0]]), float(grid[on[-1] + 1])
 
 
-def _prctl() -> Callable[..., int]:
-    return ctypes.CDLL(None, use_errno=True).prctl
+# Run in a bare interpreter between the orchestrator and the command it starts: it has Linux SIGKILL this
+# process when its parent dies (the setting survives the exec), checks that the parent is still the one that
+# started it (it may have died before the request took effect), then becomes the command, same PID.
+_EXEC_DYING_WITH_PARENT = (
+    "import ctypes, os, sys\n"
+    f"ctypes.CDLL(None, use_errno=True).prctl({_PR_SET_PDEATHSIG}, {int(signal.SIGKILL)}, 0, 0, 0)\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    os._exit(1)\n"
+    "os.execvp(sys.argv[2], sys.argv[2:])\n"
+)
 
 
-def die_with_parent(parent_pid: int) -> Callable[[], None]:
-    """A ``preexec_fn`` that has Linux SIGKILL the child when ``parent_pid``'s thread that started it dies.
+def die_with_parent(argv: list[str]) -> list[str]:
+    """The command line that runs ``argv`` and is killed by the kernel (SIGKILL) when this process dies.
 
-    It runs in the child between fork and exec, so it covers foreign executables (the HELICS broker) and the
-    federates' seconds of imports alike; the setting survives the exec. Elsewhere than Linux it does nothing.
+    It serves foreign executables (the HELICS broker) and the Python federates alike, from their first
+    instruction on. The kernel ties a child to the *thread* that started it: start it from a thread that
+    outlives it. A wrapper process rather than a ``preexec_fn``: a ``preexec_fn`` runs Python in a child forked
+    from a multithreaded parent (the replay holds JAX's threads), which can deadlock. Linux only; elsewhere
+    ``argv`` as it is.
     """
     if not sys.platform.startswith("linux"):
-        return lambda: None
-    prctl = _prctl()  # loaded before the fork: the child only calls it
-
-    def preexec() -> None:
-        prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        if os.getppid() != parent_pid:  # the parent died before the request took effect
-            os._exit(1)
-
-    return preexec
+        return list(argv)
+    return [sys.executable, "-S", "-c", _EXEC_DYING_WITH_PARENT, str(os.getpid()), *argv]
 
 
 __all__ = [
