@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from benchmarks.env_throughput import measure
-from jaxmg.env.environment import make
+from jaxmg.env.attacks import AttackScenario
+from jaxmg.env.environment import MicrogridEnv, make
 from validate.cosim.orchestrator import run_case
 from validate.cosim.protocol import CaseSpec
 from validate.gridlabd.replay import WARMUP_S
@@ -26,17 +27,13 @@ from validate.gridlabd.replay import WARMUP_S
 INTERVAL_S = 0.1
 
 
-def gridlabd_episode(env, seconds: float) -> dict[str, float]:
-    """Wall time of one no-control GridLAB-D episode: total, and the episode without load and warm-up."""
-    pool_gfm, dv, start = 0, -0.05, 1.0  # the first attack of the training pool
+def gridlabd_episode(env: MicrogridEnv, attack: AttackScenario, seconds: float) -> dict[str, float]:
+    """Wall time of one no-control GridLAB-D episode of ``attack``: total, and the episode without load and
+    warm-up."""
     steps = round(seconds / env.config.control_interval_s)
     spec = CaseSpec(
         case=env.config.case_name,
-        gfm=pool_gfm,
-        dv=dv,
-        dp=0.0,
-        start_s=start,
-        duration_s=10.0,
+        **{field: getattr(attack, field).item() for field in ("gfm", "dv", "dp", "start_s", "duration_s")},
         episode_steps=steps,
         control_interval_s=env.config.control_interval_s,
         jax_step_s=env.config.integration_step_s,
@@ -69,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     env, params = make(args.case)
-    gld = gridlabd_episode(env, args.seconds)
+    gld = gridlabd_episode(env, params.scenarios.take(0), args.seconds)
     interval = env.config.control_interval_s
     rows = [("GridLAB-D, 1 episode (1 ms steps)", gld["sim_s_per_wall_s"])]
     for n in sorted({1, args.n_envs}):

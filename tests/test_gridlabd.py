@@ -8,6 +8,7 @@ P-f droop needs two whole seconds of GridLAB-D's clock).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -23,7 +24,7 @@ from jaxmg.env.attacks import scenarios
 from jaxmg.rl.normalization import RunningStats
 from validate.cosim.orchestrator import CosimError, run_case
 from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
-from validate.cosim.protocol import CaseSpec
+from validate.cosim.protocol import CaseSpec, SpecError
 from validate.gridlabd.glm_export import export_glm
 from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
 
@@ -120,6 +121,24 @@ def test_attacks_switch_on_at_the_jax_integration_step():
     # The environment applies an attack from the 20 ms step nearest its instant; GridLAB-D must too.
     assert _spec(start_s=0.505).attack_window()[0] == pytest.approx(0.5)
     assert _spec(start_s=0.515).attack_window()[0] == pytest.approx(0.52)
+
+
+def test_a_case_spec_carries_the_whole_scenario_and_refuses_an_incomplete_file(tmp_path):
+    spec = _spec(gfm=1, dv=0.0, dp=0.1)
+    spec.write(tmp_path / "spec.json")
+    assert CaseSpec.read(tmp_path / "spec.json") == spec
+    assert spec.topic_widths() == [9, 9, 9]
+    (tmp_path / "old.json").write_text((tmp_path / "spec.json").read_text().replace('"dp"', '"dq"'))
+    with pytest.raises(SpecError, match=r"old\.json: field \['dp'\] is missing or unknown"):
+        CaseSpec.read(tmp_path / "old.json")
+
+
+def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_path):
+    path = _owner_policies(tmp_path)[0]
+    policy = OwnerPolicy.load(path)
+    dataclasses.replace(policy, inverters=(0, 1)).save(tmp_path / "short.npz")
+    with pytest.raises(PolicyFileError, match=r"short\.npz: field 'inverters' = \[0, 1\] gives 7 observations"):
+        OwnerPolicy.load(tmp_path / "short.npz")
 
 
 def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_params):
