@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.environment import GFM_SLOT, EnvParams, MicrogridEnv
 from jaxmg.env.rollout import Trajectory
 
 
@@ -33,13 +33,13 @@ def gfm_bus_voltages(
     axes = np.atleast_1d(axes)
     for a, ax in enumerate(axes):
         for label, trajectory, style in series:
-            voltage = np.concatenate([steady[None], np.asarray(trajectory.voltage)])[:, a, 0]
+            voltage = np.concatenate([steady[None], np.asarray(trajectory.voltage)])[:, a, GFM_SLOT]
             for p, phase in enumerate("ABC"):
                 name = f"phase {phase}" if len(series) == 1 else f"{phase}, {label}"
                 ax.plot(time, voltage[:, p], style, color=f"C{p}", label=name)
         for p in range(3):
             for factor in (1 - band, 1 + band):
-                ax.axhline(steady[a, 0, p] * factor, color=f"C{p}", linestyle="--", linewidth=0.7)
+                ax.axhline(steady[a, GFM_SLOT, p] * factor, color=f"C{p}", linestyle="--", linewidth=0.7)
         ax.axvline(attack_s, color="k", linestyle=":", linewidth=1, label="attack")
         ax.set_ylabel(f"{bus_labels[a]}\n|V| [pu]")
         ax.grid(alpha=0.3)

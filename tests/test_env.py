@@ -16,7 +16,7 @@ from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.environment import load_env_config
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import DataError
-from jaxmg.grid.case import load_case, network_data_root
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case, network_data_root
 
 
 def _episode(env, params, scenario, policy=None, carry=None):
@@ -25,8 +25,8 @@ def _episode(env, params, scenario, policy=None, carry=None):
     return jax.jit(lambda s, c: run_episode(env, params, s, policy, c))(scenario, carry)
 
 
-def _attack(gfm: int, dv: float, start: float = 1.0, duration: float = 100.0):
-    return scenarios(gfm=[gfm], dv=[dv], dp=[0.0], start_s=[start], duration_s=[duration]).take(0)
+def _attack(gfm_index: int, dv: float, start: float = 1.0, duration: float = 100.0):
+    return scenarios(gfm=[gfm_index], dv=[dv], dp=[0.0], start_s=[start], duration_s=[duration]).take(0)
 
 
 def test_no_attack_no_action_stays_at_the_steady_state(env_and_params):
@@ -43,21 +43,21 @@ def _outside(env, params, trajectory) -> np.ndarray:
     return np.any(np.abs(ratio - 1.0) > float(params.band), axis=-1)
 
 
-@pytest.mark.parametrize("gfm", [0, 1, 2])
-def test_a_5pct_attack_leaves_the_band_and_an_integral_correction_restores_it(env_and_params, gfm):
+@pytest.mark.parametrize("gfm_index", [0, 1, 2])
+def test_a_5pct_attack_leaves_the_band_and_an_integral_correction_restores_it(env_and_params, gfm_index):
     env, params = env_and_params
-    scenario = _attack(gfm, -0.05)
+    scenario = _attack(gfm_index, -0.05)
     first_after = round(1.0 / env.config.control_interval_s)  # index of the step ending just after t_a
     outside = _outside(env, params, _episode(env, params, scenario))
     assert not outside[:first_after].any()
     assert outside[first_after + 1 :].all(), "the uncontrolled attack must keep voltages out of the band"
 
-    agent = env.agent_gfm.index(gfm)
+    agent = env.agent_gfm_index.index(gfm_index)
     policy, carry = integral_controller(env, params, agents=(agent,))
     controlled = _outside(env, params, _episode(env, params, scenario, policy, carry))
     recovered_by = first_after + 10
     assert not controlled[recovered_by:].any(), f"integral control on agent {agent} must restore the band"
-    print(f"GFM position {gfm}: out of band at steps {np.flatnonzero(controlled).tolist()} with integral control")
+    print(f"GFM position {gfm_index}: out of band at steps {np.flatnonzero(controlled).tolist()} with integral control")
 
 
 def test_reward_is_paper_eq6(env_and_params):
@@ -163,12 +163,12 @@ def test_test_distribution_is_reproducible_in_range_and_apart_from_the_pool(env_
 def test_a_bad_environment_file_names_file_field_and_value(tmp_path, old, new, field):
     root = tmp_path / "network_data"
     shutil.copytree(network_data_root(), root)
-    path = root / "ieee123_3mg" / "environment.toml"
+    path = root / DEFAULT_ISLANDED_CASE / "environment.toml"
     text = path.read_text()
     assert old in text
     path.write_text(text.replace(old, new, 1))
     with pytest.raises(DataError) as error:
-        load_env_config(load_case(root / "ieee123_3mg"))
+        load_env_config(load_case(root / DEFAULT_ISLANDED_CASE))
     message = str(error.value)
     assert "environment.toml" in message and field in message
 

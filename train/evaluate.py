@@ -151,7 +151,7 @@ def evaluate(args: argparse.Namespace) -> int:
         params,
         [("no controller", without, ":"), ("trained agents", with_agents, "-")],
         float(scenarios.start_s[median]),
-        [f"bus {gfm_numbers[g]}" for g in env.agent_gfm],
+        [f"bus {gfm_numbers[g]}" for g in env.agent_gfm_index],
         out / "bus_voltages.png",
     )
     c, u = summary["controller"], summary["no_controller"]

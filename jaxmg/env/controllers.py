@@ -31,15 +31,17 @@ def integral_controller(
     env: MicrogridEnv, params: EnvParams, *, gain: float = 0.8, agents: tuple[int, ...] | None = None
 ) -> tuple[Policy, jax.Array]:
     """Integral correction on each agent in ``agents`` (all by default); returns (policy, initial carry)."""
-    enabled = jnp.zeros(env.n_agents).at[jnp.array(agents if agents is not None else range(env.n_agents))].set(1.0)
+    dtype = params.v_steady.dtype
+    chosen = jnp.array(agents if agents is not None else range(env.n_agents))
+    enabled = jnp.zeros(env.n_agents, dtype).at[chosen].set(1.0)
+    gfm_bus = env.gfm_observation_slice
 
     def policy(obs: jax.Array, correction: jax.Array):
-        # The first three observations of an agent are its GFM bus's phases (its first inverter).
-        error = 1.0 - jnp.mean(obs[:, :3], axis=-1)
+        error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
         correction = jnp.clip(correction + enabled * gain * error / params.v_correction_scale, -1.0, 1.0)
         return correction, correction
 
-    return policy, jnp.zeros(env.n_agents, params.v_steady.dtype)
+    return policy, jnp.zeros(env.n_agents, dtype)
 
 
 __all__ = ["Policy", "integral_controller", "no_control"]

@@ -1,8 +1,8 @@
 """The multi-agent attack environment: pure ``reset``/``step`` functions in the gymnax style.
 
-One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes the 9 phase-voltage
-magnitudes at its three inverter buses (its GFM's bus first) divided by their pre-attack steady-state
-values (and, by default, its previous action), and acts on its GFM's voltage set-point:
+One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes the phase-voltage
+magnitudes at its inverter buses (its GFM's bus first, then its GFLs in inverter order) divided by their
+pre-attack steady-state values (and, by default, its previous action), and acts on its GFM's voltage set-point:
 ``V_res = action * v_correction_scale_pu``, ``action`` in [-1, 1]. One env step is one control interval
 of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack,
 drawn at reset from ``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
@@ -10,6 +10,14 @@ drawn at reset from ``EnvParams.scenarios`` (the training pool, or any table suc
 Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the end of the interval:
 ``-c |V_res|`` while ``t <= t_a``; afterwards ``-Q sum_bus ||V_bus - V_bus,ss||_2`` if any of its phase
 voltages is outside ``+-band`` of its pre-attack value, else 0. The global reward is the sum over agents.
+
+Shapes come from the case's agent-to-inverter map, and stay static when microgrids hold different numbers of
+inverters: every agent's voltages are padded to the largest microgrid's, ``max_inverters_per_agent`` buses of
+three phases. A padded bus reads exactly its steady state (ratio 1, deviation 0), so it adds nothing to the
+reward, and ``observation_mask`` marks the real entries. Padding, rather than one observation size per
+agent, keeps the agents stacked on one axis, which is what ``vmap``, the per-agent learners and the
+parameter-averaging aggregators need; a policy that must not see the padding drops it with the mask. With
+three inverters everywhere (the default case) there is no padding: (3 agents, 9 + 1).
 
 ``step`` resets automatically when an episode ends (``truncated`` after ``episode_steps``, or
 ``terminated`` if a network solve failed or an action was not finite, which the info reports as
@@ -40,9 +48,12 @@ from jaxmg.env.attacks import (
     set_point_offsets,
 )
 from jaxmg.errors import DataError
-from jaxmg.grid.case import Case, load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
+from jaxmg.grid.tables import PHASES
 
 CONFIG_FILE = "environment.toml"
+# Where ``make`` lists each agent's GFM among its inverters; its observation's GFM-bus phases follow.
+GFM_SLOT = 0
 
 
 @dataclass(frozen=True)
@@ -123,7 +134,7 @@ class EnvParams:
 
     model: Model
     scenarios: AttackScenario  # (K,) the attacks ``reset`` draws from, uniformly
-    v_steady: jax.Array  # (n_agents, 3, 3) pre-attack terminal magnitudes: agent, bus, phase
+    v_steady: jax.Array  # (n_agents, max_inverters_per_agent, 3) pre-attack terminal magnitudes, 1 where padded
     v_correction_scale: jax.Array  # pu per unit of action
     invalid_action_weight: jax.Array
     voltage_weight: jax.Array
@@ -138,7 +149,7 @@ class EnvState:
     scenario: AttackScenario  # this episode's attack
     time_step: jax.Array  # int32: control steps taken
     previous_action: jax.Array  # (n_agents,) the action in force
-    voltage: jax.Array  # (n_agents, 3, 3) last observed terminal magnitudes, pu
+    voltage: jax.Array  # (n_agents, max_inverters_per_agent, 3) last observed terminal magnitudes, pu
 
 
 @dataclass(frozen=True)
@@ -146,17 +157,48 @@ class MicrogridEnv:
     """The environment's static structure; its methods are pure and ``jit``/``vmap``-able."""
 
     config: EnvConfig
-    agent_inverters: tuple[tuple[int, ...], ...]  # per agent: its inverters' positions in inverter order
-    agent_gfm: tuple[int, ...]  # per agent: its GFM's position among the GFMs
+    agent_inverters: tuple[tuple[int, ...], ...]  # per agent: its inverters' positions in inverter order, GFM first
+    agent_gfm_index: tuple[int, ...]  # per agent: its GFM's position among the GFMs
     microgrid_names: tuple[str, ...]
 
     @property
     def n_agents(self) -> int:
-        return len(self.agent_gfm)
+        return len(self.agent_gfm_index)
+
+    @property
+    def max_inverters_per_agent(self) -> int:
+        return max(len(members) for members in self.agent_inverters)
+
+    @property
+    def agent_observed_phases(self) -> tuple[int, ...]:
+        """Per agent: how many of its observed phase voltages are real (the rest of the width is padding)."""
+        return tuple(len(PHASES) * len(members) for members in self.agent_inverters)
+
+    @property
+    def observed_phases_per_agent(self) -> int:
+        """The padded width of every agent's voltages in its observation."""
+        return len(PHASES) * self.max_inverters_per_agent
+
+    @property
+    def gfm_observation_slice(self) -> slice:
+        """The entries of an agent's observation that are its GFM bus's phases A, B, C."""
+        return slice(len(PHASES) * GFM_SLOT, len(PHASES) * (GFM_SLOT + 1))
+
+    @property
+    def inverter_mask(self) -> np.ndarray:
+        """(n_agents, max_inverters_per_agent) bool: which voltage slots are real inverters."""
+        return np.arange(self.max_inverters_per_agent)[None, :] < np.array([[len(m)] for m in self.agent_inverters])
+
+    @property
+    def observation_mask(self) -> np.ndarray:
+        """(n_agents, observation_size) bool: the real entries of each agent's observation."""
+        voltages = np.repeat(self.inverter_mask, len(PHASES), axis=-1)
+        extra = np.ones((self.n_agents, self.observation_size - self.observed_phases_per_agent), bool)
+        return np.concatenate([voltages, extra], axis=-1)
 
     @property
     def observation_size(self) -> int:
-        return 9 + int(self.config.observe_previous_action)
+        return self.observed_phases_per_agent + int(self.config.observe_previous_action)
 
     @property
     def action_size(self) -> int:
@@ -201,7 +243,7 @@ class MicrogridEnv:
         n = self.config.steps_per_interval
         dt = self.config.integration_step_s
         correction = jnp.clip(action, -1.0, 1.0) * params.v_correction_scale
-        v_res = jnp.zeros(model.n_gfm, correction.dtype).at[jnp.array(self.agent_gfm)].set(correction)
+        v_res = jnp.zeros(model.n_gfm, correction.dtype).at[jnp.array(self.agent_gfm_index)].set(correction)
         time = (state.time_step * n + jnp.arange(n)) * dt
         dv, dp = set_point_offsets(state.scenario, time, dt, model.n_gfm)
         nominal = model.nominal_set_points()
@@ -223,7 +265,7 @@ class MicrogridEnv:
         device, outputs, warm, status = advance(
             params.model, state.device, state.outputs, state.warm, self.set_points(state, action, params)
         )
-        voltage = outputs.terminal_voltage[jnp.array(self.agent_inverters)]
+        voltage = self.agent_voltages(outputs.terminal_voltage, params)
         ok = status.converged & jnp.all(jnp.isfinite(voltage))
         voltage = jnp.where(ok, voltage, state.voltage)
         time_step = state.time_step + 1
@@ -256,6 +298,11 @@ class MicrogridEnv:
         terminated = ~(ok & action_valid)
         return self.observe(next_state, params), next_state, reward, terminated, truncated, info
 
+    def agent_voltages(self, terminal_voltage: jax.Array, params: EnvParams) -> jax.Array:
+        """(n_inverters, 3) terminal magnitudes -> (n_agents, max_inverters_per_agent, 3), padding at steady state."""
+        gathered = terminal_voltage[jnp.asarray(_padded(self.agent_inverters))]
+        return jnp.where(jnp.asarray(self.inverter_mask)[..., None], gathered, params.v_steady)
+
     def reward(self, voltage: jax.Array, action: jax.Array, attacked: jax.Array, params: EnvParams) -> jax.Array:
         """Paper eq. (6), per agent: (n_agents,)."""
         deviation = voltage - params.v_steady
@@ -273,46 +320,60 @@ class MicrogridEnv:
         return jnp.where(attacked, jnp.where(outside, -voltage_penalty, 0.0), -invalid_action)
 
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """(n_agents, observation_size): V / V_ss at the agent's 9 phases [, its previous action]."""
-        normalized = (state.voltage / params.v_steady).reshape(self.n_agents, 9)
+        """(n_agents, observation_size): V / V_ss at the agent's (padded) phases [, its previous action]."""
+        normalized = (state.voltage / params.v_steady).reshape(self.n_agents, self.observed_phases_per_agent)
         if self.config.observe_previous_action:
             return jnp.concatenate([normalized, state.previous_action[:, None]], axis=-1)
         return normalized
 
 
+def _padded(agent_inverters: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """(n_agents, max_inverters_per_agent) gather indices; a padded slot repeats the agent's GFM (masked)."""
+    width = max(len(members) for members in agent_inverters)
+    return np.array([members + (members[GFM_SLOT],) * (width - len(members)) for members in agent_inverters])
+
+
 def make(
-    case: str | Case = "ieee123_3mg", *, dtype: jnp.dtype = jnp.float32, solve_tol: float | None = None
+    case: str | Path | Case = DEFAULT_ISLANDED_CASE,
+    *,
+    dtype: jnp.dtype = jnp.float32,
+    solve_tol: float | None = None,
 ) -> tuple[MicrogridEnv, EnvParams]:
-    """The environment of an islanded case and its default parameters (the training attack pool)."""
+    """The environment of an islanded case and its default parameters (the training attack pool).
+
+    One agent per microgrid of ``inverters.csv``; each needs exactly one GFM (the one it acts on) and may hold
+    any number of GFLs.
+    """
     case = load_case(case) if isinstance(case, str | Path) else case
     config, pool = load_env_config(case)
     extra = {} if solve_tol is None else {"solve_tol": solve_tol}
     model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
     microgrids = sorted({inv.microgrid for inv in case.inverters})
-    agent_inverters, agent_gfm = [], []
+    agent_inverters, agent_gfm_index = [], []
     gfm_numbers = [g.number for g in case.gfms]
     for mg in microgrids:
-        # The agent's GFM bus first, then its GFLs in inverter order.
+        # The agent's GFM bus first (GFM_SLOT), then its GFLs in inverter order.
         members = [k for k, inv in enumerate(case.inverters) if inv.microgrid == mg]
         members.sort(key=lambda k: case.inverters[k].kind != "gfm")
-        if len(members) != 3:
+        gfms = [case.inverters[k].number for k in members if case.inverters[k].kind == "gfm"]
+        if len(gfms) != 1:
             raise DataError(
-                case.folder / "inverters.csv", None, "microgrid", mg, "an agent observes exactly 3 inverters"
+                case.folder / "inverters.csv", None, "microgrid", mg, f"needs exactly one GFM, has {len(gfms)}"
             )
         agent_inverters.append(tuple(members))
-        gfms = [case.inverters[k].number for k in members if case.inverters[k].kind == "gfm"]
-        agent_gfm.append(gfm_numbers.index(gfms[0]))
+        agent_gfm_index.append(gfm_numbers.index(gfms[0]))
     env = MicrogridEnv(
         config=config,
         agent_inverters=tuple(agent_inverters),
-        agent_gfm=tuple(agent_gfm),
+        agent_gfm_index=tuple(agent_gfm_index),
         microgrid_names=tuple(case.microgrid_names.get(mg, f"MG{mg}") for mg in microgrids),
     )
+    steady = model.steady_outputs.terminal_voltage[_padded(env.agent_inverters)]
     cast = jnp.asarray
     params = EnvParams(
         model=model,
         scenarios=jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if leaf.dtype != jnp.int32 else leaf, pool),
-        v_steady=model.steady_outputs.terminal_voltage[np.array(agent_inverters)],
+        v_steady=jnp.where(env.inverter_mask[..., None], steady, jnp.ones((), steady.dtype)),
         v_correction_scale=cast(config.v_correction_scale_pu, dtype),
         invalid_action_weight=cast(config.invalid_action_weight, dtype),
         voltage_weight=cast(config.voltage_weight, dtype),
@@ -322,6 +383,7 @@ def make(
 
 
 __all__ = [
+    "GFM_SLOT",
     "EnvConfig",
     "EnvParams",
     "EnvState",

@@ -16,7 +16,7 @@ class Trajectory:
     obs: jax.Array  # (T, n_agents, obs) the observation the action was chosen from
     action: jax.Array  # (T, n_agents) the action applied: clipped, a non-finite one as 0
     reward: jax.Array  # (T, n_agents)
-    voltage: jax.Array  # (T, n_agents, 3, 3) at the end of each interval, pu
+    voltage: jax.Array  # (T, n_agents, max_inverters_per_agent, 3) at the end of each interval, pu
     frequency: jax.Array  # (T, n_gfm) per unit
     attacked: jax.Array  # (T,)
     converged: jax.Array  # (T,)

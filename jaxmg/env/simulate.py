@@ -24,7 +24,7 @@ from jaxmg.env.attacks import AttackScenario, scenarios
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import DataError, UsageError
-from jaxmg.grid.case import load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 
 ATTACK_FIELDS = {"gfm", "dv", "dp", "t", "duration"}
 NON_NEGATIVE_FIELDS = {"t", "duration"}
@@ -89,6 +89,7 @@ def describe(scenario: AttackScenario, gfm_numbers: tuple[int, ...]) -> str:
 
 def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz: float) -> str:
     ratio = np.asarray(trajectory.voltage / params.v_steady)
+    real = env.inverter_mask
     reward = np.asarray(trajectory.reward)
     freq = np.asarray(trajectory.frequency)
     converged = np.asarray(trajectory.converged)
@@ -100,7 +101,7 @@ def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz
         t = (k + 1) * env.config.control_interval_s
         cells = [f"{k + 1:4d}", f"{t:5.2f}"]
         cells += [
-            f"{ratio[k, a].min():.4f}..{ratio[k, a].max():.4f}".rjust(len(f"{n} V/Vss min..max"))
+            f"{ratio[k, a][real[a]].min():.4f}..{ratio[k, a][real[a]].max():.4f}".rjust(len(f"{n} V/Vss min..max"))
             for a, n in enumerate(names)
         ]
         # A failed step's reward is computed from the last valid voltages: a number that means nothing.
@@ -133,7 +134,7 @@ def failure(env: MicrogridEnv, converged: np.ndarray) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--case", default="ieee123_3mg", help="an islanded case of network_data/")
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="an islanded case of network_data/")
     parser.add_argument("--attack", help="gfm=N,dv=PU,t=S[,dp=PU,duration=S]; default: a test-distribution case")
     parser.add_argument("--seed", type=int, default=0, help="which test case to draw when --attack is not given")
     parser.add_argument("--controller", choices=["none", "integral"], default="none")
@@ -163,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     print(title)
     print(report(env, params, trajectory, case.base.frequency_hz))
     if args.plot:
-        labels = [f"bus {gfm_numbers[g]} (node {case.gfms[g].node})" for g in env.agent_gfm]
+        labels = [f"bus {gfm_numbers[g]} (node {case.gfms[g].node})" for g in env.agent_gfm_index]
         plots.gfm_bus_voltages(env, params, [("", trajectory, "-")], float(scenario.start_s), labels, args.plot, title)
         print(f"wrote {args.plot}")
     converged = np.asarray(trajectory.converged)

@@ -27,6 +27,8 @@ from jaxmg.grid.tables import (
 
 TAP_STEP_PU = 0.00625
 MAX_TAP = 16
+# The paper's three networked microgrids: what every command and ``jaxmg.env.environment.make`` use by default.
+DEFAULT_ISLANDED_CASE = "ieee123_3mg"
 
 
 def network_data_root() -> Path:
@@ -346,4 +348,13 @@ def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inve
     return tuple(sorted(inverters, key=lambda inv: inv.number))
 
 
-__all__ = ["PHASES", "TAP_STEP_PU", "Base", "Case", "Inverter", "load_case", "network_data_root"]
+__all__ = [
+    "DEFAULT_ISLANDED_CASE",
+    "PHASES",
+    "TAP_STEP_PU",
+    "Base",
+    "Case",
+    "Inverter",
+    "load_case",
+    "network_data_root",
+]

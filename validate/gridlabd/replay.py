@@ -278,7 +278,7 @@ def replay(args) -> int:
     plot_histogram(rewards["agents"], rewards["none"], out / "reward_histogram.png")
     median = int(np.argsort(rewards["agents"])[len(rows) // 2])
     gld_params = params.replace(v_steady=results[f"case{median:03d}_agents"]["v_pre"])
-    labels = [f"bus {case.gfms[g].number}" for g in env.agent_gfm]
+    labels = [f"bus {case.gfms[g].number}" for g in env.agent_gfm_index]
     plots.gfm_bus_voltages(
         env,
         gld_params,

@@ -1,9 +1,10 @@
-"""A ``gymnasium.Env`` over one episode at a time: the centralized view of the three-agent environment.
+"""A ``gymnasium.Env`` over one episode at a time: the centralized view of the multi-agent environment.
 
-Observation: every agent's observation, concatenated (agent-major, float32; voltage ratios bounded to
-[0, 2]). Action: one correction per
-agent in [-1, 1]. Reward: the global reward (the sum over agents). Each ``reset`` draws an attack from the
-training pool with the env's seeded NumPy generator, or takes ``options={"scenario": AttackScenario}``.
+Observation: every agent's observation, concatenated (agent-major, float32 as Gymnasium's spaces are; voltage
+ratios bounded to [0, 2]; ``env.observation_mask`` marks the padding of a smaller microgrid). Action: one
+correction per agent in [-1, 1]. Reward: the global reward (the sum over agents). Each ``reset`` draws an
+attack from the training pool with the env's seeded NumPy generator, or takes
+``options={"scenario": AttackScenario}``.
 """
 
 from __future__ import annotations
@@ -17,12 +18,15 @@ import numpy as np
 
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.wrappers import agent_observation_bounds, episode_scenario
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 
 
 class MicrogridGymEnv(gymnasium.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
-    def __init__(self, env: MicrogridEnv | None = None, params: EnvParams | None = None, case: str = "ieee123_3mg"):
+    def __init__(
+        self, env: MicrogridEnv | None = None, params: EnvParams | None = None, case: str = DEFAULT_ISLANDED_CASE
+    ):
         if (env is None) != (params is None):
             raise ValueError("pass both env and params, or neither")
         self.env, self.params = make(case) if env is None else (env, params)
@@ -43,7 +47,7 @@ class MicrogridGymEnv(gymnasium.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        action = jnp.asarray(np.asarray(action, np.float32).reshape(self.env.n_agents))
+        action = jnp.asarray(np.asarray(action, self.params.v_steady.dtype).reshape(self.env.n_agents))
         obs, self._state, reward, terminated, truncated, info = self._step(self._state, action, self.params)
         info = {key: np.asarray(value) for key, value in info.items()}
         info["agent_rewards"] = np.asarray(reward)

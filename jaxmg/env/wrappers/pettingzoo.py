@@ -1,7 +1,8 @@
 """A PettingZoo ``ParallelEnv``: the three microgrid owners as agents, each with its own observation.
 
-Agents are named after their microgrids (``MG1``, ``MG2``, ``MG3``). Each observes its 9 normalized phase
-voltages (and its previous action) and returns one correction in [-1, 1]; each receives its own reward.
+Agents are named after their microgrids (``MG1``, ``MG2``, ``MG3``). Each observes its normalized phase
+voltages, padded to the largest microgrid's (and its previous action), and returns one correction in [-1, 1];
+each receives its own reward.
 """
 
 from __future__ import annotations
@@ -16,12 +17,15 @@ from pettingzoo import ParallelEnv
 
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.wrappers import agent_observation_bounds, episode_scenario
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 
 
 class MicrogridParallelEnv(ParallelEnv):
     metadata: ClassVar[dict[str, Any]] = {"name": "jaxmg_microgrids_v0", "render_modes": []}
 
-    def __init__(self, env: MicrogridEnv | None = None, params: EnvParams | None = None, case: str = "ieee123_3mg"):
+    def __init__(
+        self, env: MicrogridEnv | None = None, params: EnvParams | None = None, case: str = DEFAULT_ISLANDED_CASE
+    ):
         if (env is None) != (params is None):
             raise ValueError("pass both env and params, or neither")
         self.env, self.params = make(case) if env is None else (env, params)
@@ -56,7 +60,10 @@ class MicrogridParallelEnv(ParallelEnv):
         if missing:
             raise KeyError(f"no action for agents {sorted(missing)}")
         action = jnp.asarray(
-            np.array([np.asarray(actions[a], np.float32).reshape(-1)[0] for a in self.possible_agents], np.float32)
+            np.array(
+                [np.asarray(actions[a], np.float64).reshape(-1)[0] for a in self.possible_agents],
+                self.params.v_steady.dtype,
+            )
         )
         obs, self._state, reward, terminated, truncated, info = self._step(self._state, action, self.params)
         reward = np.asarray(reward)
