@@ -15,8 +15,10 @@ Modelling (per unit, line-to-neutral voltage base ``kv_ll / sqrt(3)``, per-phase
   leakage impedance; a switch on the same segment gates it. A delta secondary has no path to ground, so a
   grounding admittance of ``FLOATING_DELTA_SHUNT_PU`` per phase fixes its zero-sequence voltage at zero.
 * Capacitors and constant-impedance loads are constant admittances folded into the matrix. Constant-power
-  and constant-current loads, and grid-following inverters, are non-linear *branch* injections: a wye branch
-  is one node-phase, a delta branch a phase pair.
+  and constant-current loads, and grid-following inverters, are non-linear injections
+  (:class:`NonlinearInjection`): a wye one sits on one node-phase, a delta one across a phase pair. The maps
+  and the solver call the voltage across an injection's terminals its *branch voltage* (``branch_*``,
+  ``n_branches``): a shunt branch to ground or between phases, never a line.
 * Sources: a stiff source fixes its node's phase voltages (slack); a grid-forming inverter is an internal
   EMF behind its filter impedance, i.e. a Norton shunt plus an injection linear in the EMF.
 
@@ -47,8 +49,9 @@ NodePhase = tuple[str, str]
 
 
 @dataclass(frozen=True)
-class Branch:
-    """A non-linear injection: ``kind`` 'PQ' or 'I'; ``phases`` one phase (wye) or two (delta, from-to)."""
+class NonlinearInjection:
+    """A load or GFL whose current depends on its voltage: ``kind`` 'PQ' or 'I'; ``phases`` one phase (wye) or
+    two (delta, from-to)."""
 
     node: str
     phases: str
@@ -74,7 +77,7 @@ class NetworkInfo:
     node_phases: tuple[NodePhase, ...]
     node_phase_index: dict[NodePhase, int]
     base_kv: dict[str, float]  # node -> line-to-line voltage base, kV
-    branches: tuple[Branch, ...]
+    injections: tuple[NonlinearInjection, ...]  # in branch-voltage order
     sources: tuple[SourceTerminal, ...]
     gfl_numbers: tuple[int, ...]
     deenergized_nodes: tuple[str, ...]
@@ -100,7 +103,7 @@ class Network:
     node_from_branch: jax.Array  # (2 N, 2 n_b)
     source_current_from_source: jax.Array  # (2 n_src, 2 n_src)
     source_current_from_branch: jax.Array  # (2 n_src, 2 n_b)
-    load_s_nominal: jax.Array  # (2, n_load_branches) consumed power at nominal voltage
+    load_s_nominal: jax.Array  # (2, n_load_injections) consumed power at nominal voltage
     branch_is_current: jax.Array  # (n_b,) 1 for constant-current, 0 for constant-power
     branch_v_nominal: jax.Array  # (n_b,)
     nominal_source: jax.Array  # (2, n_src) stiff-source phasors, or balanced 1 pu EMFs
@@ -453,7 +456,7 @@ def build_network(case: Case) -> Network:
                 k = index[(cap.node, p)]
                 y_full[k, k] += 1j * kvar / case.base.kva_per_phase
 
-    branches: list[Branch] = []
+    injections: list[NonlinearInjection] = []
     scale = case.load_scale
     for load in case.feeder.loads:
         if load.node not in energized:
@@ -465,13 +468,13 @@ def build_network(case: Case) -> Network:
             phases = PHASES[k] if load.connection == "wye" else PHASES[k] + PHASES[(k + 1) % 3]
             v_nominal = 1.0 if load.connection == "wye" else np.sqrt(3.0)
             if load.kind == "Z":
-                _stamp_branch_admittance(y_full, index, load.node, phases, np.conj(s) / v_nominal**2)
+                _stamp_load_admittance(y_full, index, load.node, phases, np.conj(s) / v_nominal**2)
             else:
-                branches.append(Branch(load.node, phases, load.kind, s, v_nominal))
-    n_load_branches = len(branches)
+                injections.append(NonlinearInjection(load.node, phases, load.kind, s, v_nominal))
+    n_load_injections = len(injections)
     for inv in case.gfls:
         for p in PHASES:
-            branches.append(Branch(inv.node, p, "PQ", 0j, 1.0))
+            injections.append(NonlinearInjection(inv.node, p, "PQ", 0j, 1.0))
 
     # Merge switch- and regulator-joined node-phases; T maps reduced voltages to full ones.
     root_of = _merge_factors(links, node_phases, source_nodes)
@@ -491,11 +494,11 @@ def build_network(case: Case) -> Network:
         else:
             t_other[row, other_col[root]] = factor
 
-    incidence = np.zeros((len(branches), n_full))
-    for k, branch in enumerate(branches):
-        incidence[k, index[(branch.node, branch.phases[0])]] = 1.0
-        if len(branch.phases) == 2:
-            incidence[k, index[(branch.node, branch.phases[1])]] = -1.0
+    incidence = np.zeros((len(injections), n_full))
+    for k, injection in enumerate(injections):
+        incidence[k, index[(injection.node, injection.phases[0])]] = 1.0
+        if len(injection.phases) == 2:
+            incidence[k, index[(injection.node, injection.phases[1])]] = -1.0
 
     # A delta secondary floats: ground it weakly so its zero-sequence voltage is defined (zero).
     for xfm in transformers:
@@ -540,7 +543,7 @@ def build_network(case: Case) -> Network:
         node_phases=full,
         node_phase_index=index,
         base_kv=bases,
-        branches=tuple(branches),
+        injections=tuple(injections),
         sources=tuple(sources),
         gfl_numbers=tuple(inv.number for inv in case.gfls),
         deenergized_nodes=deenergized,
@@ -554,9 +557,9 @@ def build_network(case: Case) -> Network:
         node_from_branch=jnp.asarray(complex_block(node_from_branch), f32),
         source_current_from_source=jnp.asarray(complex_block(current_from_source), f32),
         source_current_from_branch=jnp.asarray(complex_block(current_from_branch), f32),
-        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in branches[:n_load_branches]])), f32),
-        branch_is_current=jnp.asarray([b.kind == "I" for b in branches], f32),
-        branch_v_nominal=jnp.asarray([b.v_nominal for b in branches], f32),
+        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in injections[:n_load_injections]])), f32),
+        branch_is_current=jnp.asarray([b.kind == "I" for b in injections], f32),
+        branch_v_nominal=jnp.asarray([b.v_nominal for b in injections], f32),
         nominal_source=jnp.asarray(split(nominal_source), f32),
         nominal_gfl_power=jnp.asarray(
             split(np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)),
@@ -571,7 +574,7 @@ def _sorted_nodes(nodes: set[str]) -> list[str]:
     return sorted(nodes, key=lambda n: (not n.isdigit(), int(n) if n.isdigit() else 0, n))
 
 
-def _stamp_branch_admittance(y: np.ndarray, index, node: str, phases: str, admittance: complex) -> None:
+def _stamp_load_admittance(y: np.ndarray, index, node: str, phases: str, admittance: complex) -> None:
     a = index[(node, phases[0])]
     y[a, a] += admittance
     if len(phases) == 2:
