@@ -45,7 +45,8 @@ def test_a_nan_action_ends_the_wrapped_episode_with_finite_numbers(env_and_param
 
     zoo = MicrogridParallelEnv(*env_and_params)
     zoo.reset(seed=0)
-    observations, rewards, terminations, _, _ = zoo.step({"MG1": 0.0, "MG2": np.nan, "MG3": 0.0})
+    observations, rewards, terminations, _, infos = zoo.step({"MG1": 0.0, "MG2": np.nan, "MG3": 0.0})
     assert all(np.all(np.isfinite(o)) for o in observations.values())
+    assert not infos["MG1"]["action_valid"]
     assert all(np.isfinite(r) for r in rewards.values())
     assert all(terminations.values()) and zoo.agents == []

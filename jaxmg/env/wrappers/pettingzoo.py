@@ -68,7 +68,11 @@ class MicrogridParallelEnv(ParallelEnv):
         obs, self._state, reward, terminated, truncated, info = self._step(self._state, action, self.params)
         reward = np.asarray(reward)
         done_t, done_tr = bool(terminated), bool(truncated)
-        shared = {"global_reward": float(info["global_reward"]), "converged": bool(info["converged"])}
+        shared = {
+            "global_reward": float(info["global_reward"]),
+            "converged": bool(info["converged"]),
+            "action_valid": bool(info["action_valid"]),
+        }
         agents = self.agents
         result = (
             self._per_agent(obs),
