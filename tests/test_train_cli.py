@@ -44,7 +44,8 @@ def _state(folder: Path, step: int, env_and_params):
     env, params = env_and_params
     _, record = ckpt.latest_record(folder)
     trainer = Trainer(env, ckpt.config_from_json(record["config"]))
-    return ckpt.restore(folder, step, trainer.init(jax.random.key(0), params))
+    state = ckpt.restore(folder, step, trainer.init(jax.random.key(0), params))
+    return state.replace(key=jax.random.key_data(state.key))  # typed keys have no NumPy view
 
 
 @pytest.mark.slow
