@@ -1,2 +1,2 @@
-"""The dynamics layer: inverter parameters (``devices``) and the GFM/GFL state model with its integrator
-(``model``)."""
+"""The dynamics layer: the GFM/GFL state model and its integrator (``model``), with the inverter
+parameters of :mod:`jaxmg.grid.devices`."""

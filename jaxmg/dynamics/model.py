@@ -41,9 +41,9 @@ import numpy as np
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from jaxmg.dynamics.devices import GridFollowingParams, GridFormingParams, grid_following_params, grid_forming_params
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
+from jaxmg.grid.devices import GridFollowingParams, GridFormingParams, grid_following_params, grid_forming_params
 from jaxmg.grid.network import Network, build_network
 from jaxmg.grid.steady_state import emf_phasors, solve_islanded, terminal_power
 

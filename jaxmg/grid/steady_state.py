@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg.dynamics.devices import grid_forming_params
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
+from jaxmg.grid.devices import grid_forming_params
 from jaxmg.grid.network import Network
 
 

@@ -45,9 +45,9 @@ def solve(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", args.x64)
     import jax.numpy as jnp
 
-    from jaxmg.dynamics.devices import grid_forming_params
     from jaxmg.grid import powerflow as pf
     from jaxmg.grid.case import load_case
+    from jaxmg.grid.devices import grid_forming_params
     from jaxmg.grid.network import build_network, unsplit
     from jaxmg.grid.powerflow.summary import summarize
     from jaxmg.grid.steady_state import gfm_terminal_quantities, gfm_terminal_rows, solve_islanded
