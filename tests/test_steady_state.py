@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.dynamics.devices import grid_forming_params
 from jaxmg.grid import powerflow as pf
+from jaxmg.grid.devices import grid_forming_params
 from jaxmg.grid.steady_state import gfm_terminal_quantities, gfm_terminal_rows
 
 
