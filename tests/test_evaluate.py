@@ -131,6 +131,6 @@ def test_a_users_own_case_trains_evaluates_and_runs_experiments(tmp_path, monkey
     assert evaluate_main(["--policy", str(policy), "--cases", "4"]) == 0
     summary = json.loads((policy / "evaluation" / "summary.json").read_text())
     assert summary["cases"] == 4 and 0.0 <= summary["controller"]["recovery_rate"] <= 1.0
-    argv = ["paper", "--case", str(folder), "--seeds", "1", "--n-envs", "4", "--total-steps", "80"]
+    argv = ["paper", "--case", str(folder), "--seeds", "1", "--n-envs", "4", "--total-steps", "160"]
     assert experiments.main([*argv, "--cases", "2", "--chunk", "20", "--out", str(tmp_path / "paper")]) == 0
     assert (tmp_path / "paper" / "final.csv").is_file()

@@ -41,3 +41,12 @@ def test_a_bad_flag_gets_one_line(flags, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"error: argument {flags[0]}" if len(flags) == 2 else "error: --")
     assert "Traceback" not in err and not (tmp_path / "paper").exists()
+
+
+def test_a_run_too_short_for_one_episode_is_refused(tmp_path, monkeypatch, capsys, env_and_params):
+    import train.experiments as experiments
+
+    monkeypatch.setattr(experiments, "make", lambda case: env_and_params)
+    assert experiments.main(["paper", "--n-envs", "4", "--total-steps", "80", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --total-steps 80:") and "need at least 160" in err and err.count("\n") == 1

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from jaxmg import cli
 from jaxmg.env.environment import make
+from jaxmg.errors import UsageError
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
 from train import checkpoint as ckpt
 from train.evaluate import policy_fn, rollouts, summarize
@@ -128,6 +129,11 @@ def paper(argv: list[str] | None) -> int:
     if args.total_steps < args.n_envs:
         parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
     env, params = make(args.case)
+    if args.total_steps // args.n_envs < env.config.episode_steps:  # no episode would end: no curve to draw
+        raise UsageError(
+            f"--total-steps {args.total_steps}: with --n-envs {args.n_envs} no {env.config.episode_steps}-step "
+            f"episode ends; need at least {env.config.episode_steps * args.n_envs}"
+        )
     names = env.microgrid_names
     cli.output_folder(args.out, "--out")
     scenarios = env.config.test_attacks.sample(args.cases)
