@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -76,8 +77,9 @@ def output_folder(path: Path, flag: str) -> Path:
     """Create ``path`` (and its parents) for writing, or raise a one-line :class:`UsageError` naming ``flag``."""
     try:
         path.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise UsageError(f"{flag} {path}: cannot create the folder ({error.strerror or error})") from None
+    except (OSError, ValueError) as error:  # ValueError: an embedded NUL
+        why = getattr(error, "strerror", None) or error
+        raise UsageError(f"{flag} {path}: cannot create the folder ({why})") from None
     if not path.is_dir():
         raise UsageError(f"{flag} {path}: not a folder")
     return path
@@ -86,9 +88,52 @@ def output_folder(path: Path, flag: str) -> Path:
 def output_file(path: Path, flag: str) -> Path:
     """Make sure the folder of the file ``path`` exists, or raise a one-line :class:`UsageError`."""
     output_folder(path.parent, flag)
-    if path.is_dir():
+    if _exists(path, flag) and path.is_dir():
         raise UsageError(f"{flag} {path}: is a folder, not a file")
     return path
+
+
+def _exists(path: Path, flag: str) -> bool:
+    try:
+        return path.exists()
+    except (OSError, ValueError) as error:  # a name too long, an embedded NUL
+        raise UsageError(f"{flag} {path}: not a usable path ({error})") from None
+
+
+def check_output_folder(path: Path, flag: str) -> Path:
+    """Check, without creating anything, that :func:`output_folder` could make ``path``: it is a folder, or
+    its nearest existing parent is a writable folder. Else raise a one-line :class:`UsageError`.
+
+    ``parse_args`` calls this (it writes nothing); the command's work calls :func:`output_folder`, which
+    still reports what a read-only check cannot foresee (``/proc/x``).
+    """
+    if _exists(path, flag):
+        if not path.is_dir():
+            raise UsageError(f"{flag} {path}: not a folder")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise UsageError(f"{flag} {path}: cannot write in the folder (permission denied)")
+        return path
+    parent = path.parent
+    while not _exists(parent, flag) and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"{flag} {path}: cannot create the folder ({parent} is not a folder)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: cannot create the folder (permission denied in {parent})")
+    return path
+
+
+def check_output_file(path: Path, flag: str) -> Path:
+    """The read-only counterpart of :func:`output_file` (see :func:`check_output_folder`)."""
+    if _exists(path, flag) and path.is_dir():
+        raise UsageError(f"{flag} {path}: is a folder, not a file")
+    check_output_folder(path.parent, flag)
+    return path
+
+
+def one_line(text: str) -> str:
+    """``text`` with its line breaks and other unprintable characters escaped, as ``repr`` writes them."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 def run(body: Callable[[], int]) -> int:
@@ -99,8 +144,8 @@ def run(body: Callable[[], int]) -> int:
     """
     try:
         return body()
-    except InputError as error:
-        print(f"error: {error}", file=sys.stderr)
+    except InputError as error:  # one line, whatever the input held (argparse repeats unknown tokens raw)
+        print(f"error: {one_line(str(error))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except RunError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -112,8 +157,11 @@ def run(body: Callable[[], int]) -> int:
 
 __all__ = [
     "ArgumentParser",
+    "check_output_file",
+    "check_output_folder",
     "finite_float",
     "non_negative_int",
+    "one_line",
     "output_file",
     "output_folder",
     "positive_float",

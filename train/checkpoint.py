@@ -83,12 +83,24 @@ def manager(folder: Path) -> ocp.CheckpointManager:
     )
 
 
+def check_run_folder(folder: Path, flag: str | None = None) -> Path:
+    """``folder`` if it is a training run (a folder with ``checkpoints/``), read-only; else a one-line
+    :class:`CheckpointError` that starts with ``flag`` when one is given."""
+    where = f"{flag} {folder}" if flag else f"{folder}"
+    try:
+        is_folder, has_checkpoints = folder.is_dir(), (folder / "checkpoints").is_dir()
+    except OSError as error:  # a name too long
+        raise CheckpointError(f"{where}: not a usable path ({error})") from None
+    if not is_folder:
+        raise CheckpointError(f"{where}: not a folder (a training run is a folder with checkpoints/)")
+    if not has_checkpoints:
+        raise CheckpointError(f"{where}: not a training run (no checkpoints/ folder)")
+    return folder
+
+
 def _reader(folder: Path) -> ocp.CheckpointManager:
     """The checkpoints of an existing training folder, read-only: a wrong folder is left as it was."""
-    if not folder.is_dir():
-        raise CheckpointError(f"{folder}: not a folder (a training run is a folder with checkpoints/)")
-    if not (folder / "checkpoints").is_dir():
-        raise CheckpointError(f"{folder}: not a training run (no checkpoints/ folder)")
+    check_run_folder(folder)
     return ocp.CheckpointManager(folder.resolve() / "checkpoints", options=ocp.CheckpointManagerOptions(create=False))
 
 
