@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -107,16 +108,24 @@ def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path)
     plt.close(fig)
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
+def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--policy", type=Path, required=True, help="a training output folder (with checkpoints/)")
     parser.add_argument("--cases", type=cli.positive_int, default=600)
     parser.add_argument("--seed", type=int, help="test-case seed (default: the test distribution's own)")
     parser.add_argument("--out", type=Path, help="where to write the report (default: POLICY/evaluation)")
-    return parser.parse_args(argv)
+    return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without writing anything: the policy is a training run, the report folder can be made."""
+    args = build_parser().parse_args(argv)
+    ckpt.check_run_folder(args.policy, "--policy")
+    cli.check_output_folder(args.out or args.policy / "evaluation", "--out")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     return cli.run(lambda: evaluate(parse_args(argv)))
 
 

@@ -10,9 +10,11 @@ chunk, then evaluates every trained policy on the held-out test attacks. Writes 
 
 from __future__ import annotations
 
+import argparse
 import csv
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -22,6 +24,7 @@ from tqdm import tqdm
 from jaxmg import cli
 from jaxmg.env.environment import make
 from jaxmg.errors import UsageError
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
 from train import checkpoint as ckpt
 from train.evaluate import policy_fn, rollouts, summarize
@@ -109,14 +112,14 @@ def write_csv(path: Path, rows: list[dict]) -> None:
     temporary.replace(path)
 
 
-def main(argv: list[str] | None = None) -> int:
-    return cli.run(lambda: paper(argv))
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: paper(parse_args(argv)))
 
 
-def paper(argv: list[str] | None) -> int:
+def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("experiment", choices=["paper"])
-    parser.add_argument("--case", default="ieee123_3mg", help="a case name or a case folder")
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
     parser.add_argument("--seeds", type=cli.positive_int, default=3)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--n-envs", type=cli.positive_int, default=256)
@@ -125,9 +128,21 @@ def paper(argv: list[str] | None) -> int:
     parser.add_argument("--cases", type=cli.positive_int, default=600, help="test cases per trained policy")
     parser.add_argument("--chunk", type=cli.positive_int, default=50)
     parser.add_argument("--out", type=Path, default=Path("experiments"))
-    args = parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked together without writing anything."""
+    args = build_parser().parse_args(argv)
     if args.total_steps < args.n_envs:
-        parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
+        raise UsageError(
+            f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments"
+        )
+    cli.check_output_folder(args.out, "--out")
+    return args
+
+
+def paper(args: argparse.Namespace) -> int:
     env, params = make(args.case)
     if args.total_steps // args.n_envs < env.config.episode_steps:  # no episode would end: no curve to draw
         raise UsageError(

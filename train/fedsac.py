@@ -31,6 +31,7 @@ import dataclasses
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,7 @@ from tqdm import tqdm
 from jaxmg import cli
 from jaxmg.env.environment import load_env_config, make
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from jaxmg.rl.aggregators import AGGREGATORS
 from jaxmg.rl.sac import SACConfig
 from jaxmg.rl.trainer import (
@@ -58,7 +59,6 @@ from jaxmg.rl.trainer import (
 from train import checkpoint as ckpt
 
 CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes", "nonconverged"]
-DEFAULT_CASE = "ieee123_3mg"
 DEFAULT_MODE = "fed"
 
 # argparse dest -> TrainConfig field ("sac.x" for SACConfig's): the flags a checkpoint's config answers.
@@ -90,7 +90,9 @@ def fraction(text: str) -> float:
 
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__, allow_abbrev=False)
-    parser.add_argument("--case", default=DEFAULT_CASE, help="a case name or a case folder (default ieee123_3mg)")
+    parser.add_argument(
+        "--case", default=DEFAULT_ISLANDED_CASE, help=f"a case name or a case folder (default {DEFAULT_ISLANDED_CASE})"
+    )
     parser.add_argument("--n-envs", type=cli.positive_int, default=256, help="environments stepped together")
     parser.add_argument("--mode", choices=tuple(MODES), help="the paper's methods by name (default fed)")
     parser.add_argument("--learners", choices=LEARNERS, help="one learner per microgrid, or one central learner")
@@ -117,8 +119,8 @@ def build_parser() -> cli.ArgumentParser:
     return parser
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    """The flags, checked together; ``given`` holds the dests the command line set explicitly."""
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked together (writing nothing); ``given`` holds the dests the command line set explicitly."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
@@ -126,6 +128,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args.given = {a.dest for a in parser._actions if flags & set(a.option_strings)}
     if args.total_steps < args.n_envs:
         parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
+    cli.check_output_folder(args.out, "--out")
     return args
 
 
@@ -193,7 +196,7 @@ def last_finite(shown: dict[str, float], row: dict[str, float]) -> dict[str, flo
     return {n: row[f"return_{n}"] if np.isfinite(row[f"return_{n}"]) else old for n, old in shown.items()}
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     return cli.run(lambda: train(parse_args(argv)))
 
 
