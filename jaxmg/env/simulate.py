@@ -1,6 +1,6 @@
 """Run one attack episode of the three-microgrid environment and report it.
 
-    python -m jaxmg.env.simulate --case ieee123_3mg --attack gfm=1,dv=-0.05,t=1.0 --plot episode.png
+    python -m jaxmg.env.simulate [--case CASE] --attack gfm=1,dv=-0.05,t=1.0 --plot episode.png
 
 Prints, per control step, the time, each microgrid's lowest and highest phase voltage relative to its
 pre-attack value, the per-agent rewards and the GFM frequencies; ``--plot`` draws the phase voltages of
@@ -13,17 +13,18 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from jaxmg import plots
+from jaxmg import cli, plots
 from jaxmg.env import controllers
 from jaxmg.env.attacks import AttackScenario, scenarios
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.rollout import Trajectory, run_episode
-from jaxmg.errors import DataError, UsageError
+from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 
 ATTACK_FIELDS = {"gfm", "dv", "dp", "t", "duration"}
@@ -31,8 +32,9 @@ NON_NEGATIVE_FIELDS = {"t", "duration"}
 UNTIL_THE_END_S = 1e6  # the default duration: past any episode's end
 
 
-def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
-    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0]`` -> one scenario (duration: to the episode's end).
+def attack_fields(text: str) -> tuple[int, dict[str, float]]:
+    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0]`` -> the inverter number and the checked values, read
+    without the case (duration: to the episode's end).
 
     Each value is checked as it is read, so a bad value is named even when other fields are missing.
     """
@@ -53,6 +55,12 @@ def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
         number = int(fields["gfm"])
     except ValueError:
         raise UsageError(f"--attack: gfm={fields['gfm']}: must be an inverter number") from None
+    return number, values
+
+
+def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
+    """``--attack``'s text -> one scenario of the case whose grid-forming inverters are ``gfm_numbers``."""
+    number, values = attack_fields(text)
     if number not in gfm_numbers:
         raise UsageError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
     scenario = scenarios(
@@ -132,29 +140,41 @@ def failure(env: MicrogridEnv, converged: np.ndarray) -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="an islanded case of network_data/")
     parser.add_argument("--attack", help="gfm=N,dv=PU,t=S[,dp=PU,duration=S]; default: a test-distribution case")
     parser.add_argument("--seed", type=int, default=0, help="which test case to draw when --attack is not given")
     parser.add_argument("--controller", choices=["none", "integral"], default="none")
     parser.add_argument("--plot", type=Path, help="write the GFM-bus voltages to this PNG")
-    args = parser.parse_args(argv)
-    try:
-        case = load_case(args.case)
-        env, params = make(case)
-    except (DataError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without the case and without writing anything (the attack's inverter is checked
+    against the case once it is loaded)."""
+    args = build_parser().parse_args(argv)
+    if args.attack is not None:
+        attack_fields(args.attack)
+    if args.plot is not None:
+        cli.check_output_file(args.plot, "--plot")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: simulate(parse_args(argv)))
+
+
+def simulate(args: argparse.Namespace) -> int:
+    case = load_case(args.case)
+    env, params = make(case)
     gfm_numbers = tuple(g.number for g in case.gfms)
     if args.attack:
-        try:
-            scenario = parse_attack(args.attack, gfm_numbers)
-        except ValueError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 2
+        scenario = parse_attack(args.attack, gfm_numbers)
     else:
         scenario = env.config.test_attacks.sample(1, seed=args.seed).take(0)
+    if args.plot:
+        cli.output_file(args.plot, "--plot")  # before the episode: a folder that cannot be made ends it now
     if args.controller == "integral":
         policy, carry = controllers.integral_controller(env, params)
     else:
