@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from jaxmg import cli
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 
 
 def rollout_fn(env: MicrogridEnv, params: EnvParams, n_envs: int, steps: int):
@@ -54,13 +55,17 @@ def measure(env: MicrogridEnv, params: EnvParams, n_envs: int, steps: int, seed:
     return {"n_envs": n_envs, "compile_s": compile_s, "steps_per_s": n_envs * steps / elapsed, "seconds": elapsed}
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--n-envs", type=cli.positive_int, default=256, help="largest batch of environments")
     parser.add_argument("--steps", type=cli.positive_int, default=200, help="env-steps per environment per measurement")
-    parser.add_argument("--case", default="ieee123_3mg")
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE)
     parser.add_argument("--seed", type=cli.non_negative_int, default=0)
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

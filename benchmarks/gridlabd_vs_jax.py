@@ -13,13 +13,17 @@ Keep the machine otherwise idle: GridLAB-D uses one core, JAX all of them.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from benchmarks.env_throughput import measure
+from jaxmg import cli
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import MicrogridEnv, make
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from validate.cosim.orchestrator import run_case
 from validate.cosim.protocol import CaseSpec
 from validate.gridlabd.replay import WARMUP_S
@@ -57,14 +61,27 @@ def gridlabd_episode(env: MicrogridEnv, attack: AttackScenario, seconds: float) 
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=4.0, help="episode seconds on GridLAB-D (default 4)")
-    parser.add_argument("--n-envs", type=int, default=256, help="the JAX batch (default 256)")
-    parser.add_argument("--steps", type=int, default=200, help="JAX env-steps per environment per measurement")
-    parser.add_argument("--case", default="ieee123_3mg")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=cli.positive_float, default=4.0, help="episode seconds on GridLAB-D")
+    parser.add_argument("--n-envs", type=cli.positive_int, default=256, help="the JAX batch (default 256)")
+    parser.add_argument(
+        "--steps", type=cli.positive_int, default=200, help="JAX env-steps per environment per measurement"
+    )
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE)
+    parser.add_argument("--seed", type=cli.non_negative_int, default=0)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: benchmark(parse_args(argv)))
+
+
+def benchmark(args: argparse.Namespace) -> int:
     env, params = make(args.case)
     gld = gridlabd_episode(env, params.scenarios.take(0), args.seconds)
     interval = env.config.control_interval_s
@@ -79,7 +96,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'engine':<40} {'sim s / wall s':>15} {'vs GridLAB-D':>13}")
     for name, rate in rows:
         print(f"{name:<40} {rate:>15,.3f} {rate / rows[0][1]:>12,.0f}x")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

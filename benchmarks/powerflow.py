@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from jaxmg import cli
+from jaxmg.errors import UsageError
 
 
 def _rate(fn, seconds: float) -> tuple[float, int]:
@@ -63,7 +64,9 @@ def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
 
     case = load_case(case_name)
     if case.islanded:
-        raise SystemExit("the OpenDSS benchmark runs on the grid-connected case (islanded EMFs come from JAX)")
+        raise UsageError(
+            f"--case {case_name}: the OpenDSS benchmark runs on a grid-connected case (islanded EMFs come from JAX)"
+        )
     circuit = compile_opendss(export_dss(case))
     circuit.Solution.Tolerance = tolerance
     rng = np.random.default_rng(0)
@@ -78,7 +81,7 @@ def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
     return rate
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(
         prog="python -m benchmarks.powerflow",
         description="Batched JAX power-flow solves per second vs OpenDSS solves per second, same case, same run.",
@@ -86,7 +89,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--case", default="ieee123", help="grid-connected case to time (default ieee123)")
     parser.add_argument("--batch", type=cli.positive_int, default=256, help="large batch size (default 256)")
     parser.add_argument("--seconds", type=cli.positive_float, default=3.0, help="timing window per measurement")
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

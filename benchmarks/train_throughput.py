@@ -11,11 +11,15 @@ centralized Gymnasium view. stable-baselines3 and torch are optional: ``pip inst
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from collections.abc import Sequence
 
 import jax
 
+from jaxmg import cli
 from jaxmg.env.environment import make
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer
 
 
@@ -77,14 +81,26 @@ def sb3_throughput(env, params, steps: int, seed: int) -> dict[str, float] | Non
     return {"env_steps_per_s": steps / elapsed, "updates_per_s": steps / elapsed, "env_steps": steps}
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=8192, help="env-steps measured for each trainer")
-    parser.add_argument("--n-envs", type=int, default=256)
-    parser.add_argument("--updates-per-iteration", type=int, default=4)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    env, params = make()
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
+    parser.add_argument("--steps", type=cli.positive_int, default=8192, help="env-steps measured for each trainer")
+    parser.add_argument("--n-envs", type=cli.positive_int, default=256)
+    parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4)
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
+    parser.add_argument("--seed", type=cli.non_negative_int, default=0)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: benchmark(parse_args(argv)))
+
+
+def benchmark(args: argparse.Namespace) -> int:
+    env, params = make(args.case)
     ours = jax_throughput(env, params, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
     theirs = sb3_throughput(env, params, args.steps, args.seed)
     print(f"{'trainer':<44} {'env-steps/s':>12} {'grad steps/s':>13}")
@@ -97,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     if theirs is None:
         print("stable-baselines3 not installed: pip install stable-baselines3")
-        return
+        return 0
     print(
         f"{'stable-baselines3 SAC, gymnasium wrapper, 1 env':<44} "
         f"{theirs['env_steps_per_s']:>12,.0f} {theirs['updates_per_s']:>13,.0f}"
@@ -106,7 +122,8 @@ def main(argv: list[str] | None = None) -> None:
         f"ratio jaxmg / stable-baselines3: env-steps {ours['env_steps_per_s'] / theirs['env_steps_per_s']:.0f}x, "
         f"gradient steps {ours['updates_per_s'] / theirs['updates_per_s']:.1f}x (jaxmg updates 3 agents per step)"
     )
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -16,7 +16,7 @@ import numpy as np
 from jaxmg import cli
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(
         prog="python -m jaxmg.grid.powerflow",
         description=(
@@ -31,7 +31,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--case", default="ieee123", help="case folder under network_data/ (ieee123, ieee123_3mg)")
     parser.add_argument("--format", choices=("csv", "table"), default="table", help="node-phase output format")
     parser.add_argument("--x64", action="store_true", help="solve in float64 (default float32)")
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
