@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from jaxmg.grid.case import load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from jaxmg.grid.network import build_network
 
 
@@ -15,7 +15,7 @@ def standard_case():
 
 @pytest.fixture(scope="session")
 def islanded_case():
-    return load_case("ieee123_3mg")
+    return load_case(DEFAULT_ISLANDED_CASE)
 
 
 @pytest.fixture(scope="session")
@@ -64,4 +64,4 @@ def train_args() -> list[str]:
 def env_and_params():
     from jaxmg.env.environment import make
 
-    return make("ieee123_3mg")
+    return make(DEFAULT_ISLANDED_CASE)

@@ -146,7 +146,7 @@ def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_
 
     env, params = env_and_params
     trainer = Trainer(env, TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16))
-    state = trainer.init(jax.random.PRNGKey(3), params)
+    state = trainer.init(jax.random.key(3), params)
     rng = np.random.default_rng(1)
     stats = RunningStats(
         count=jax.numpy.asarray(50.0),
@@ -158,7 +158,7 @@ def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_
     assert [p.name for p in paths] == ["MG1.npz", "MG2.npz", "MG3.npz"]
     obs = (1.0 + 0.03 * rng.normal(size=(5, 3, 10))).astype(np.float32)
     expected = np.asarray(
-        trainer.policy_action(state.agents, state.stats, jax.numpy.asarray(obs), jax.random.PRNGKey(0), True)
+        trainer.policy_action(state.agents, state.stats, jax.numpy.asarray(obs), jax.random.key(0), True)
     )
     owners = [OwnerPolicy.load(p) for p in paths]
     actual = np.array([[owners[a].action(obs[k, a]) for a in range(3)] for k in range(5)])
