@@ -26,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxmg.errors import RunError
 from validate.cosim.protocol import PROGRESS, CaseSpec, die_with_parent
 
 HELICS_TIMEOUT_S = 60.0
 
 
-class CosimError(RuntimeError):
+class CosimError(RunError):
     """A replay case failed: a process exited with an error, or the case ran past its time limit."""
 
 

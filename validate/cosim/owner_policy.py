@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxmg.env.environment import MicrogridEnv
+from jaxmg.errors import InputError
 from jaxmg.rl.normalization import CLIP
 from jaxmg.rl.trainer import Trainer, TrainState
 from validate.cosim.protocol import PHASES_PER_INVERTER
@@ -25,7 +26,7 @@ FORMAT = "jaxmg-owner-policy-2"
 NORMALIZE_EPS = 1e-8  # the epsilon of jaxmg.rl.normalization.normalize
 
 
-class PolicyFileError(ValueError):
+class PolicyFileError(InputError):
     """An owner policy file is missing, of another format, or inconsistent."""
 
 

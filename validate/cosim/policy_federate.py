@@ -13,28 +13,39 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from jaxmg import cli
+from jaxmg.errors import RunError
 from validate.cosim.helics_io import ValueFederate
-from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, observation
+from validate.cosim.owner_policy import OwnerPolicy, observation
 from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("policy", type=Path, help="this owner's policy file (<MG>.npz)")
     parser.add_argument("--broker", required=True, help="HELICS broker address, e.g. tcp://127.0.0.1:23500")
-    parser.add_argument("--steps", type=int, required=True, help="control intervals in the episode")
-    parser.add_argument("--interval", type=float, required=True, help="control interval, s")
-    parser.add_argument("--timeout", type=float, default=60.0, help="HELICS connection timeout, s")
-    args = parser.parse_args(argv)
-    try:
-        policy = OwnerPolicy.load(args.policy)
-    except PolicyFileError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    parser.add_argument("--steps", type=cli.positive_int, required=True, help="control intervals in the episode")
+    parser.add_argument("--interval", type=cli.positive_float, required=True, help="control interval, s")
+    parser.add_argument("--timeout", type=cli.positive_float, default=60.0, help="HELICS connection timeout, s")
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags; the policy file is read (and checked) by :func:`serve`."""
+    return build_parser().parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: serve(parse_args(argv)))
+
+
+def serve(args: argparse.Namespace) -> int:
+    policy = OwnerPolicy.load(args.policy)  # a bad file: PolicyFileError, one line
     mg = policy.microgrid
     with ValueFederate(f"owner_{mg}", args.broker, args.timeout) as fed:
         voltage_in = fed.subscribe(f"gridlabd/{mg}/voltage")
@@ -48,10 +59,10 @@ def main(argv: list[str] | None = None) -> int:
                 if fed.updated(voltage_in):
                     break
             else:
-                raise RuntimeError(f"{mg}: no voltages for the interval at {n * args.interval:.3f} s")
+                raise RunError(f"{mg}: no voltages for the interval at {n * args.interval:.3f} s")
             voltage = np.asarray(fed.get_vector(voltage_in), np.float64)
             if voltage.shape != (policy.voltage_width,):
-                raise RuntimeError(
+                raise RunError(
                     f"{mg}: gridlabd/{mg}/voltage carried {voltage.size} values, its policy observes "
                     f"{policy.voltage_width} (inverters {list(policy.inverters)})"
                 )

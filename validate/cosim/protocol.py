@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from jaxmg.errors import InputError
+
 HANDSHAKE_S = 1e-3
 HANDSHAKE_TRIES = 40  # handshake times per interval (40 ms of HELICS time, inside the 100 ms interval)
 PROGRESS = "PROGRESS"
@@ -27,7 +29,7 @@ PHASES_PER_INVERTER = 3  # an owner observes every phase of each of its inverter
 _PR_SET_PDEATHSIG = 1
 
 
-class SpecError(ValueError):
+class SpecError(InputError):
     """A case spec file that cannot be read."""
 
 

@@ -20,10 +20,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from jaxmg import cli
 from validate.cosim.helics_io import ValueFederate
 from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, PROGRESS, CaseSpec
 
@@ -160,12 +162,27 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("spec", type=Path, help="the case (JSON, written by validate.cosim.orchestrator)")
     parser.add_argument("out", type=Path, help="where to write the episode's arrays (npz)")
-    args = parser.parse_args(argv)
-    result = run(CaseSpec.read(args.spec), args.out.with_suffix("") / "gridlabd")
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The arguments, checked without writing anything; ``spec`` holds the case spec read from its file."""
+    args = build_parser().parse_args(argv)
+    cli.check_output_file(args.out, "out")
+    args.spec = CaseSpec.read(args.spec)  # a missing or bad file: SpecError, one line
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: simulate(parse_args(argv)))
+
+
+def simulate(args: argparse.Namespace) -> int:
+    result = run(args.spec, args.out.with_suffix("") / "gridlabd")
     tmp = args.out.with_name(args.out.name + ".tmp.npz")
     np.savez(tmp, **result)
     tmp.replace(args.out)

@@ -1,7 +1,7 @@
 """Replay trained policies on GridLAB-D over HELICS, and measure how closely the JAX model follows GridLAB-D.
 
     python -m validate.gridlabd --policy ckpt/ [--cases 4] [--workers 2] [--out DIR] [--seed S]
-    python -m validate.gridlabd --fidelity [--case ieee123_3mg] [--workers 2] [--out DIR]
+    python -m validate.gridlabd --fidelity [--case CASE] [--workers 2] [--out DIR]
 
 Replay: the test attacks of ``train.evaluate`` (same distribution, seed and recovery rule) run on GridLAB-D
 twice, with every owner's policy federate and without a controller, and in JAX with the same policy. Writes
@@ -14,10 +14,9 @@ Fidelity: each no-control attack of the training pool on GridLAB-D beside the JA
 voltage in the steady state before the attack and in the settled state after it, the GFM P, Q and frequency,
 and the observed voltages' trajectories (RMS difference). Writes ``fidelity.json`` and ``fidelity.png``.
 
-GridLAB-D runs 1 ms steps at ~35 ms of wall time each on this feeder (one core per case), so a 4 s episode
-with its 1 s warm-up takes ~3 minutes. Measured on 2 cores with 2 workers: ``--cases 10`` (20 episodes)
-31 minutes, so the default ``--cases 4`` ~12; ``--fidelity`` 10 minutes. An interrupted report resumes:
-cases already run with the same settings are read back from ``cases/``.
+GridLAB-D runs 1 ms steps, one core per case, so a replay takes minutes per case; the README's measured
+table has the wall times. An interrupted report resumes: cases already run with the same settings are read
+back from ``cases/``.
 """
 
 from __future__ import annotations
@@ -30,13 +29,17 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
 
+from jaxmg import cli
+from jaxmg.errors import UsageError
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from jaxmg.provenance import git_revision
-from validate.cosim.orchestrator import CosimError, Terminated, interrupt_on_termination, run_case
+from validate.cosim.orchestrator import Terminated, interrupt_on_termination, run_case
 from validate.cosim.protocol import CaseSpec, SpecError
 
 WARMUP_S = 1.0
@@ -205,15 +208,11 @@ def replay(args) -> int:
     from jaxmg.env.controllers import no_control
     from train import checkpoint as ckpt
     from train.evaluate import load_trained, plot_histogram, policy_fn, recovered, recovered_mask, rollouts
-    from validate.cosim.owner_policy import PolicyFileError, export_owner_policies
+    from validate.cosim.owner_policy import export_owner_policies
 
-    try:
-        case, env, params, trainer, state, step = load_trained(args.policy)
-        out = args.out or args.policy / "gridlabd"
-        owners = export_owner_policies(env, trainer, state, out / "owners")
-    except (ckpt.CheckpointError, PolicyFileError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    case, env, params, trainer, state, step = load_trained(args.policy)
+    out = cli.output_folder(args.out or args.policy / "gridlabd", "--out")
+    owners = export_owner_policies(env, trainer, state, out / "owners")
     scenarios = env.config.test_attacks.sample(args.cases, seed=args.seed)
     rows = _scenario_rows(scenarios)
     controlled_jax = rollouts(env, params, scenarios, *policy_fn(trainer, state))
@@ -364,7 +363,7 @@ def fidelity(args) -> int:
     case = load_case(args.case)
     env, params = make(case)
     pool = _scenario_rows(params.scenarios)
-    out = args.out or Path("fidelity")
+    out = cli.output_folder(args.out or Path("fidelity"), "--out")
     interval = env.config.control_interval_s
     node_phases = list(build_network(case).info.node_phases)
     jobs, settle_times = [], []
@@ -470,26 +469,44 @@ def _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, path: Pat
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--policy", type=Path, help="a training output folder (with checkpoints/) to replay")
     parser.add_argument("--fidelity", action="store_true", help="compare JAX and GridLAB-D on the training pool")
-    parser.add_argument("--case", default="ieee123_3mg", help="case for --fidelity (a replay uses its checkpoint's)")
-    parser.add_argument("--cases", type=int, default=4, help="test attacks to replay (each runs twice)")
-    parser.add_argument("--workers", type=int, default=2, help="GridLAB-D cases run at once (one core each)")
+    parser.add_argument(
+        "--case", default=DEFAULT_ISLANDED_CASE, help="case for --fidelity (a replay uses its checkpoint's)"
+    )
+    parser.add_argument("--cases", type=cli.positive_int, default=4, help="test attacks to replay (each runs twice)")
+    parser.add_argument(
+        "--workers", type=cli.positive_int, default=2, help="GridLAB-D cases run at once (one core each)"
+    )
     parser.add_argument("--seed", type=int, help="test-case seed (default: the test distribution's own)")
     parser.add_argument("--out", type=Path, help="report folder (default: POLICY/gridlabd, or fidelity/)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked together without writing anything."""
+    args = build_parser().parse_args(argv)
     if args.fidelity == (args.policy is not None):
-        parser.error("give either --policy DIR (replay) or --fidelity")
-    if args.cases < 1 or args.workers < 1:
-        parser.error("--cases and --workers must be at least 1")
+        raise UsageError("give either --policy DIR (replay) or --fidelity")
+    if args.policy is not None:
+        from train.checkpoint import check_run_folder
+
+        check_run_folder(args.policy, "--policy")
+    cli.check_output_folder(args.out or (args.policy / "gridlabd" if args.policy else Path("fidelity")), "--out")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: work(parse_args(argv)))
+
+
+def work(args: argparse.Namespace) -> int:
+    """Replay or fidelity; SIGINT, SIGHUP and SIGTERM stop every running case and end with 128 + signum."""
     interrupt_on_termination()
     try:
         return fidelity(args) if args.fidelity else replay(args)
-    except CosimError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt as interrupt:
         signum = interrupt.signum if isinstance(interrupt, Terminated) else signal.SIGINT
         print(

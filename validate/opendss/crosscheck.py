@@ -12,11 +12,14 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from jaxmg import cli
+from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case, load_case
 from jaxmg.grid.tables import PHASES
 from validate.opendss.export import export_dss
@@ -121,23 +124,43 @@ def _compare(case: Case, *, x64: bool) -> Comparison:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(
         prog="python -m validate.opendss",
         description="Export a network_data case to OpenDSS, solve it with dss-python, and compare every "
         "node-phase voltage with the JAX power flow.",
     )
     parser.add_argument("--case", default="ieee123", help="case folder under network_data/ (default: ieee123)")
     parser.add_argument("--x64", action="store_true", help="solve the JAX side in float64 (default float32)")
-    parser.add_argument("--worst", type=int, default=5, help="list the N node-phases that differ most")
+    parser.add_argument("--worst", type=cli.non_negative_int, default=5, help="list the N node-phases that differ most")
     parser.add_argument("--dss-out", type=Path, help="also write the exported DSS model to this file")
-    args = parser.parse_args(argv)
+    return parser
 
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without writing anything."""
+    args = build_parser().parse_args(argv)
+    if args.dss_out is not None:
+        cli.check_output_file(args.dss_out, "--dss-out")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: crosscheck(parse_args(argv)))
+
+
+def crosscheck(args: argparse.Namespace) -> int:
     case = load_case(args.case)
     if args.dss_out:
         if case.islanded:
-            parser.error("--dss-out is for grid-connected cases (an islanded export needs solved EMFs)")
-        args.dss_out.write_text(export_dss(case))
+            raise UsageError(
+                f"--dss-out {args.dss_out}: for grid-connected cases (an islanded export needs solved EMFs)"
+            )
+        cli.output_file(args.dss_out, "--dss-out")
+        try:
+            args.dss_out.write_text(export_dss(case))
+        except OSError as error:
+            raise UsageError(f"--dss-out {args.dss_out}: cannot write the file ({error.strerror or error})") from None
     result = compare(case, x64=args.x64)
     s = result.summary()
     print(
