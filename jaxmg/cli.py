@@ -33,6 +33,16 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         raise UsageError(message)
 
+    def parse_known_args(self, args=None, namespace=None):
+        namespace, extras = super().parse_known_args(args, namespace)
+        # Python 3.11's argparse turns a '--' given as a one-value argument's value into an empty list.
+        for action in self._actions:
+            if action.nargs is None and action.default != [] and getattr(namespace, action.dest, None) == []:
+                if action.option_strings:
+                    self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
+                self.error(f"the following arguments are required: {action.dest}")
+        return namespace, extras
+
 
 def _integer(text: str, minimum: int) -> int:
     try:
