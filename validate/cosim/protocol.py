@@ -37,7 +37,7 @@ class SpecError(InputError):
 class CaseSpec:
     """One replay case: the case, its whole attack scenario, the episode timing and, if controlled, HELICS."""
 
-    case: str
+    case: str  # the case's folder, resolved (a user's own case loads from anywhere), or a name of the data root
     gfm: int  # attacked GFM, position among the GFMs
     dv: float  # Vset offset, pu
     dp: float  # Pset offset, pu of rating

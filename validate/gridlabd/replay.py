@@ -37,7 +37,7 @@ import numpy as np
 
 from jaxmg import cli
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case
 from jaxmg.provenance import git_revision
 from validate.cosim.orchestrator import Terminated, interrupt_on_termination, run_case
 from validate.cosim.protocol import CaseSpec, SpecError
@@ -146,9 +146,9 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
         return {key: data[key] for key in data.files}
 
 
-def _spec(case_name: str, env, scenario: dict, episode_steps: int, **extra) -> CaseSpec:
+def _spec(case: Case, env, scenario: dict, episode_steps: int, **extra) -> CaseSpec:
     return CaseSpec(
-        case=case_name,
+        case=str(case.folder.resolve()),
         gfm=int(scenario["gfm"]),
         dv=float(scenario["dv"]),
         dp=float(scenario["dp"]),
@@ -221,8 +221,8 @@ def replay(args) -> int:
     jobs = []
     digest = hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
     for k, row in enumerate(rows):
-        jobs.append((f"case{k:03d}_agents", _spec(case.name, env, row, steps, policy_digest=digest), owners))
-        jobs.append((f"case{k:03d}_none", _spec(case.name, env, row, steps), None))
+        jobs.append((f"case{k:03d}_agents", _spec(case, env, row, steps, policy_digest=digest), owners))
+        jobs.append((f"case{k:03d}_none", _spec(case, env, row, steps), None))
     results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay")
     interval = env.config.control_interval_s
     band = float(params.band)
@@ -371,7 +371,7 @@ def fidelity(args) -> int:
         settled = row["start_s"] + min(SETTLE_S, row["duration_s"] - interval)
         steps = math.ceil(settled / interval - 1e-9)
         settle_times.append(steps * interval)
-        spec = _spec(case.name, env, row, steps, snapshot_times_s=(0.0, steps * interval))
+        spec = _spec(case, env, row, steps, snapshot_times_s=(0.0, steps * interval))
         jobs.append((f"pool{k}", spec, None))
     results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D fidelity")
     v_pre_jax, steady = steady_node_voltages(case)
