@@ -23,7 +23,7 @@ def _random_scenarios(n: int, seed: int):
     start[snapped] = rng.integers(0, 400, snapped.sum()) * rng.choice([0.01, 0.001], snapped.sum())
     duration[snapped] = rng.integers(0, 400, snapped.sum()) * rng.choice([0.01, 0.001], snapped.sum())
     return scenarios(
-        gfm=rng.integers(0, N_GFM, n),
+        gfm_index=rng.integers(0, N_GFM, n),
         dv=rng.uniform(-0.1, 0.1, n),
         dp=rng.uniform(-0.2, 0.2, n),
         start_s=start,
@@ -38,7 +38,7 @@ def test_the_numpy_twin_gives_exactly_the_jax_offsets(grid_s):
     offsets = jax.jit(jax.vmap(lambda s: set_point_offsets(s, time_s, DT, N_GFM)))
     dv_jax, dp_jax = (np.asarray(x) for x in offsets(table))
     times = np.asarray(time_s)
-    fields = {f: np.asarray(getattr(table, f)) for f in ("gfm", "dv", "dp", "start_s", "duration_s")}
+    fields = {f: np.asarray(getattr(table, f)) for f in ("gfm_index", "dv", "dp", "start_s", "duration_s")}
     switched = 0
     for k in range(N_SCENARIOS):
         scenario = table.replace(**{f: v[k] for f, v in fields.items()})
@@ -53,7 +53,7 @@ def test_the_numpy_twin_gives_exactly_the_jax_offsets(grid_s):
 def test_an_attack_switches_at_the_integration_step_nearest_its_instant():
     time_s = np.arange(100) * 1e-3  # GridLAB-D's 1 ms steps
     for start, on in ((0.005, 0.0), (0.015, 0.02), (0.031, 0.04)):
-        attack = scenarios(gfm=[1], dv=[0.05], dp=[0.1], start_s=[start], duration_s=[0.04]).take(0)
+        attack = scenarios(gfm_index=[1], dv=[0.05], dp=[0.1], start_s=[start], duration_s=[0.04]).take(0)
         dv, dp = set_point_offsets_numpy(attack, time_s, DT, N_GFM)
         active = np.flatnonzero(dv[:, 1])
         assert time_s[active[0]] == pytest.approx(on)

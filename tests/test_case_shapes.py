@@ -67,7 +67,7 @@ def test_the_integral_controller_runs_on_uneven_microgrids(uneven):
     env, params = uneven
     policy, carry = integral_controller(env, params)
     for gfm in range(3):
-        scenario = scenarios(gfm=[gfm], dv=[-0.05], dp=[0.0], start_s=[1.0], duration_s=[100.0]).take(0)
+        scenario = scenarios(gfm_index=[gfm], dv=[-0.05], dp=[0.0], start_s=[1.0], duration_s=[100.0]).take(0)
         trajectory = jax.jit(lambda s, c: run_episode(env, params, s, policy, c))(scenario, carry)
         assert bool(jnp.all(trajectory.converged))
         assert bool(jnp.all(jnp.isfinite(trajectory.reward))) and bool(jnp.all(jnp.isfinite(trajectory.obs)))

@@ -68,7 +68,7 @@ def test_attack_settles_at_the_droop_steady_state(env_and_params, islanded_case,
     """A persistent -5 % Vset attack settles where Newton's method on the droop equations puts it."""
     env, params = env_and_params
     policy, carry = no_control(env)
-    scenario = scenarios(gfm=[0], dv=[-0.05], dp=[0.0], start_s=[1.0], duration_s=[100.0]).take(0)
+    scenario = scenarios(gfm_index=[0], dv=[-0.05], dp=[0.0], start_s=[1.0], duration_s=[100.0]).take(0)
     trajectory = jax.jit(lambda s: run_episode(env, params, s, policy, carry))(scenario)
     settled = np.asarray(trajectory.voltage[-1])
 
@@ -137,7 +137,7 @@ def test_a_pset_offset_is_shared_by_the_frequency_droop(env_and_params):
     env, params = env_and_params
     policy, carry = no_control(env)
     dp = 0.1
-    scenario = scenarios(gfm=[0], dv=[0.0], dp=[dp], start_s=[0.5], duration_s=[100.0]).take(0)
+    scenario = scenarios(gfm_index=[0], dv=[0.0], dp=[dp], start_s=[0.5], duration_s=[100.0]).take(0)
     trajectory = jax.jit(lambda s: run_episode(env, params, s, policy, carry))(scenario)
     assert bool(jnp.all(trajectory.converged))
     m_p = float(params.model.gfm.m_p[0])
@@ -154,7 +154,7 @@ def test_the_w_method_agrees_with_an_explicit_reference_integrator(env_and_param
 
     env, params = env_and_params
     model = params.model
-    scenario = scenarios(gfm=[2], dv=[-0.05], dp=[0.0], start_s=[0.1], duration_s=[100.0]).take(0)
+    scenario = scenarios(gfm_index=[2], dv=[-0.05], dp=[0.0], start_s=[0.1], duration_s=[100.0]).take(0)
     policy, carry = no_control(env)
     steps = 8
     short = dataclasses.replace(env, config=dataclasses.replace(env.config, episode_steps=steps))

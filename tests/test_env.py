@@ -26,7 +26,7 @@ def _episode(env, params, scenario, policy=None, carry=None):
 
 
 def _attack(gfm_index: int, dv: float, start: float = 1.0, duration: float = 100.0):
-    return scenarios(gfm=[gfm_index], dv=[dv], dp=[0.0], start_s=[start], duration_s=[duration]).take(0)
+    return scenarios(gfm_index=[gfm_index], dv=[dv], dp=[0.0], start_s=[start], duration_s=[duration]).take(0)
 
 
 def test_no_attack_no_action_stays_at_the_steady_state(env_and_params):
@@ -143,7 +143,7 @@ def test_test_distribution_is_reproducible_in_range_and_apart_from_the_pool(env_
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     magnitude = np.abs(np.asarray(first.dv))
     assert magnitude.min() >= dist.dv_magnitude[0] and magnitude.max() <= dist.dv_magnitude[1]
-    assert set(np.asarray(first.gfm).tolist()) == set(dist.gfms)
+    assert set(np.asarray(first.gfm_index).tolist()) == set(dist.gfm_indices)
     assert 0.3 < np.mean(np.asarray(first.dv) > 0) < 0.7
     start = np.asarray(first.start_s)
     assert start.min() >= dist.start_s[0] and start.max() <= dist.start_s[1]

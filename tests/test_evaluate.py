@@ -19,7 +19,7 @@ from train.evaluate import RECOVERY_STEPS, recovered, rollouts
 def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):
     env, params = env_and_params
     cases = scenarios(
-        gfm=[0, 0, 1], dv=[-0.05, -0.05, 0.0], dp=[0.0] * 3, start_s=[1.0, 1.0, 1.0], duration_s=[100.0] * 3
+        gfm_index=[0, 0, 1], dv=[-0.05, -0.05, 0.0], dp=[0.0] * 3, start_s=[1.0, 1.0, 1.0], duration_s=[100.0] * 3
     )
     uncontrolled = rollouts(env, params, cases, *no_control(env))
     controlled = rollouts(env, params, cases, *integral_controller(env, params))

@@ -25,7 +25,7 @@ def env64(islanded_case):
 
 def _loss_fn(env, params):
     def loss(dv, actions, m_q_scale):
-        scenario = scenarios(gfm=[1], dv=[0.0], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
+        scenario = scenarios(gfm_index=[1], dv=[0.0], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
         scenario = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, scenario)
         scenario = scenario.replace(dv=dv)
         model = params.model
@@ -70,7 +70,7 @@ def test_reward_gradient_at_zero_actions_is_finite_and_matches_central_differenc
     """At zero actions every pre-attack deviation is 0: the norm in the reward must not turn that into NaN."""
     env, params = env64
     with jax.enable_x64(True):
-        scenario = scenarios(gfm=[1], dv=[-0.04], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
+        scenario = scenarios(gfm_index=[1], dv=[-0.04], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
         scenario = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, scenario)
 
         def episode_return(actions):

@@ -34,7 +34,7 @@ AGENTS = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
 def _spec(**overrides) -> CaseSpec:
     values = dict(
         case="ieee123_3mg",
-        gfm=0,
+        gfm_index=0,
         dv=-0.05,
         dp=0.0,
         start_s=0.1,
@@ -124,7 +124,7 @@ def test_attacks_switch_on_at_the_jax_integration_step():
 
 
 def test_a_case_spec_carries_the_whole_scenario_and_refuses_an_incomplete_file(tmp_path):
-    spec = _spec(gfm=1, dv=0.0, dp=0.1)
+    spec = _spec(gfm_index=1, dv=0.0, dp=0.1)
     spec.write(tmp_path / "spec.json")
     assert CaseSpec.read(tmp_path / "spec.json") == spec
     assert spec.topic_widths() == [9, 9, 9]
@@ -315,7 +315,7 @@ def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_p
 
     _, params = env_and_params
     model = params.model
-    attack = dict(gfm=1, dv=0.0, dp=0.1, start_s=0.1, duration_s=5.0)  # +0.1 pu on GFM 4's Pset, no control
+    attack = dict(gfm_index=1, dv=0.0, dp=0.1, start_s=0.1, duration_s=5.0)  # +0.1 pu on GFM 4's Pset, no control
     # GridLAB-D's P-f droop moves only at whole seconds of its clock (validate/README.md): the 1 s warm-up
     # crosses one, to settle before the attack, and the episode the next, 0.99 s in.
     result = run_case(_spec(**attack, episode_steps=11, warmup_s=1.0), tmp_path / "pset.npz", timeout_s=900)

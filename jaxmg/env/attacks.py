@@ -23,7 +23,7 @@ from jaxmg.errors import DataError
 class AttackScenario:
     """One attack, or a table of them (every field with the same leading axis)."""
 
-    gfm: jax.Array  # int32: which GFM, as its position among the case's GFMs (0 for inverter 1)
+    gfm_index: jax.Array  # int32: which GFM, as its position among the case's GFMs (0 for inverter 1)
     dv: jax.Array  # Vset offset, pu
     dp: jax.Array  # Pset offset, pu of rating
     start_s: jax.Array
@@ -34,7 +34,7 @@ class AttackScenario:
         return self.start_s + self.duration_s
 
     def __len__(self) -> int:
-        return int(np.shape(self.gfm)[0])
+        return int(np.shape(self.gfm_index)[0])
 
     def take(self, index: jax.Array) -> AttackScenario:
         return jax.tree_util.tree_map(lambda leaf: leaf[index], self)
@@ -45,7 +45,7 @@ class TestDistribution:
     """Uniform ranges of the held-out test attacks."""
 
     seed: int
-    gfms: tuple[int, ...]  # positions among the GFMs
+    gfm_indices: tuple[int, ...]  # positions among the GFMs
     dv_magnitude: tuple[float, float]
     dp_magnitude: tuple[float, float]
     start_s: tuple[float, float]
@@ -56,7 +56,7 @@ class TestDistribution:
         rng = np.random.default_rng(self.seed if seed is None else seed)
         sign = rng.choice([-1.0, 1.0], n)
         return scenarios(
-            gfm=rng.choice(np.array(self.gfms), n),
+            gfm_index=rng.choice(np.array(self.gfm_indices), n),
             dv=sign * rng.uniform(*self.dv_magnitude, n),
             dp=sign * rng.uniform(*self.dp_magnitude, n),
             start_s=rng.uniform(*self.start_s, n),
@@ -64,11 +64,11 @@ class TestDistribution:
         )
 
 
-def scenarios(*, gfm, dv, dp, start_s, duration_s) -> AttackScenario:
+def scenarios(*, gfm_index, dv, dp, start_s, duration_s) -> AttackScenario:
     """A table of attacks from array-likes (GFM positions as integers), float32."""
     f32 = jnp.float32
     return AttackScenario(
-        gfm=jnp.asarray(np.asarray(gfm), jnp.int32),
+        gfm_index=jnp.asarray(np.asarray(gfm_index), jnp.int32),
         dv=jnp.asarray(np.asarray(dv), f32),
         dp=jnp.asarray(np.asarray(dp), f32),
         start_s=jnp.asarray(np.asarray(start_s), f32),
@@ -79,7 +79,7 @@ def scenarios(*, gfm, dv, dp, start_s, duration_s) -> AttackScenario:
 class Scenario(Protocol):
     """What the set-point rule reads of an attack: an :class:`AttackScenario` or a co-simulation case spec."""
 
-    gfm: Any
+    gfm_index: Any
     dv: Any
     dp: Any
     start_s: Any
@@ -103,7 +103,7 @@ def set_point_offsets(scenario: Scenario, time_s: jax.Array, dt: float, n_gfm: i
     step_start = jnp.floor(time_s / dt + _GRID_SLACK) * dt
     end_s = scenario.start_s + scenario.duration_s
     active = (step_start >= scenario.start_s - 0.5 * dt) & (step_start < end_s - 0.5 * dt)
-    target = (jnp.arange(n_gfm) == scenario.gfm)[None, :] & active[:, None]
+    target = (jnp.arange(n_gfm) == scenario.gfm_index)[None, :] & active[:, None]
     return jnp.where(target, scenario.dv, 0.0), jnp.where(target, scenario.dp, 0.0)
 
 
@@ -118,7 +118,7 @@ def set_point_offsets_numpy(
     half = step_start.dtype.type(0.5 * dt)
     end_s = start_s + duration_s
     active = (step_start >= start_s - half) & (step_start < end_s - half)
-    target = (np.arange(n_gfm) == scenario.gfm)[None, :] & active[:, None]
+    target = (np.arange(n_gfm) == scenario.gfm_index)[None, :] & active[:, None]
     zero = np.zeros((), np.asarray(scenario.dv).dtype)
     return np.where(target, np.asarray(scenario.dv), zero), np.where(target, np.asarray(scenario.dp), zero)
 
@@ -174,8 +174,8 @@ def parse_attack_pool(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: 
                 _number(entry, "duration_s", path, where, minimum=0.0),
             )
         )
-    gfm, dv, dp, start, duration = zip(*rows, strict=True)
-    return scenarios(gfm=gfm, dv=dv, dp=dp, start_s=start, duration_s=duration)
+    gfm_index, dv, dp, start, duration = zip(*rows, strict=True)
+    return scenarios(gfm_index=gfm_index, dv=dv, dp=dp, start_s=start, duration_s=duration)
 
 
 def parse_test_distribution(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: Path) -> TestDistribution:
@@ -190,7 +190,7 @@ def parse_test_distribution(data: dict[str, Any], gfm_numbers: tuple[int, ...], 
         raise DataError(path, None, "test_attacks.gfms", numbers, "must be a non-empty list of GFM numbers")
     return TestDistribution(
         seed=seed,
-        gfms=tuple(_gfm_position(n, gfm_numbers, path, "test_attacks.gfms") for n in numbers),
+        gfm_indices=tuple(_gfm_position(n, gfm_numbers, path, "test_attacks.gfms") for n in numbers),
         dv_magnitude=_range(table, "dv_magnitude", path),
         dp_magnitude=_range(table, "dp_magnitude", path),
         start_s=_range(table, "start_s", path),

@@ -208,7 +208,7 @@ class MicrogridEnv:
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """Start an episode at the pre-attack steady state with an attack drawn from ``params.scenarios``."""
-        index = jax.random.randint(key, (), 0, params.scenarios.gfm.shape[0])
+        index = jax.random.randint(key, (), 0, params.scenarios.gfm_index.shape[0])
         return self.reset_to(params.scenarios.take(index), params)
 
     def reset_to(self, scenario: AttackScenario, params: EnvParams) -> tuple[jax.Array, EnvState]:

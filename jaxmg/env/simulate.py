@@ -64,7 +64,7 @@ def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
     if number not in gfm_numbers:
         raise UsageError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
     scenario = scenarios(
-        gfm=[gfm_numbers.index(number)],
+        gfm_index=[gfm_numbers.index(number)],
         dv=[values["dv"]],
         dp=[values["dp"]],
         start_s=[values["t"]],
@@ -90,7 +90,8 @@ def describe(scenario: AttackScenario, gfm_numbers: tuple[int, ...]) -> str:
     end = float(scenario.end_s)
     until = "the end" if end >= UNTIL_THE_END_S else f"{end:.2f} s"
     return (
-        f"GFM {gfm_numbers[int(scenario.gfm)]}: Vset {float(scenario.dv):+.4f} pu, Pset {float(scenario.dp):+.4f} pu"
+        f"GFM {gfm_numbers[int(scenario.gfm_index)]}: Vset {float(scenario.dv):+.4f} pu,"
+        f" Pset {float(scenario.dp):+.4f} pu"
         f" from {float(scenario.start_s):.2f} s to {until}"
     )
 

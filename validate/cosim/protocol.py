@@ -38,7 +38,7 @@ class CaseSpec:
     """One replay case: the case, its whole attack scenario, the episode timing and, if controlled, HELICS."""
 
     case: str  # the case's folder, resolved (a user's own case loads from anywhere), or a name of the data root
-    gfm: int  # attacked GFM, position among the GFMs
+    gfm_index: int  # attacked GFM, position among the GFMs (a spec written as `gfm` before the rename is refused)
     dv: float  # Vset offset, pu
     dp: float  # Pset offset, pu of rating
     start_s: float
@@ -83,8 +83,8 @@ class CaseSpec:
 
         dt = self.jax_step_s
         grid = np.arange(int(np.ceil((self.start_s + self.duration_s) / dt)) + 2) * dt
-        marker, _ = set_point_offsets_numpy(dataclasses.replace(self, dv=1.0), grid, dt, self.gfm + 1)
-        on = np.flatnonzero(marker[:, self.gfm])
+        marker, _ = set_point_offsets_numpy(dataclasses.replace(self, dv=1.0), grid, dt, self.gfm_index + 1)
+        on = np.flatnonzero(marker[:, self.gfm_index])
         if on.size == 0:
             return float("nan"), float("nan")
         return float(grid[on[0]]), float(grid[on[-1] + 1])

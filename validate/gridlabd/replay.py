@@ -138,7 +138,7 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
         return None
     try:
         earlier = dataclasses.replace(CaseSpec.read(spec_path), helics=None)
-    except SpecError:  # written by an older version: run the case again
+    except SpecError:  # written by an older version (no `dp`, or `gfm` for `gfm_index`): run the case again
         return None
     if earlier != dataclasses.replace(spec, helics=None):
         return None
@@ -149,7 +149,7 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
 def _spec(case: Case, env, scenario: dict, episode_steps: int, **extra) -> CaseSpec:
     return CaseSpec(
         case=str(case.folder.resolve()),
-        gfm=int(scenario["gfm"]),
+        gfm_index=int(scenario["gfm_index"]),
         dv=float(scenario["dv"]),
         dp=float(scenario["dp"]),
         start_s=float(scenario["start_s"]),
@@ -172,9 +172,9 @@ def _scenario(row: dict):
 
 
 def _scenario_rows(scenarios) -> list[dict]:
-    fields = ("gfm", "dv", "dp", "start_s", "duration_s")
+    fields = ("gfm_index", "dv", "dp", "start_s", "duration_s")
     arrays = {f: np.asarray(getattr(scenarios, f)) for f in fields}
-    return [{f: arrays[f][k].item() for f in fields} for k in range(len(arrays["gfm"]))]
+    return [{f: arrays[f][k].item() for f in fields} for k in range(len(arrays["gfm_index"]))]
 
 
 # --- replay --------------------------------------------------------------------------------------------
@@ -320,7 +320,7 @@ def _attacked_case(case, scenario: dict):
     """``case`` with the attacked GFM's nominal Vset and Pset moved by the attack's offsets: its settled state is
     a droop steady state."""
     inverters = list(case.inverters)
-    target = case.gfms[scenario["gfm"]]
+    target = case.gfms[scenario["gfm_index"]]
     k = inverters.index(target)
     inverters[k] = dataclasses.replace(
         target,
@@ -450,7 +450,7 @@ def _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, path: Pat
     axes[0].set_ylabel("GLD - JAX\n[pu]")
     axes[0].set_title(f"pre-attack steady state, {len(v_pre_jax)} node-phases", fontsize=9)
     for k, (ax, row) in enumerate(zip(axes[1:], pool, strict=True)):
-        gfm = case.gfms[row["gfm"]]
+        gfm = case.gfms[row["gfm_index"]]
         position = [inv.number for inv in case.inverters].index(gfm.number)
         ref = traces[k]
         gld = results[f"pool{k}"]
