@@ -146,8 +146,10 @@ def _gfm_position(number: Any, gfm_numbers: tuple[int, ...], path: Path, where: 
     return gfm_numbers.index(number)
 
 
-def _range(table: dict[str, Any], key: str, path: Path, *, minimum: float = 0.0) -> tuple[float, float]:
-    where = f"test_attacks.{key}"
+def _range(
+    table: dict[str, Any], key: str, path: Path, *, minimum: float = 0.0, section: str = "test_attacks"
+) -> tuple[float, float]:
+    where = f"{section}.{key}"
     value = table.get(key)
     if not isinstance(value, list) or len(value) != 2:
         raise DataError(path, None, where, value, "must be a [low, high] pair")
@@ -178,33 +180,84 @@ def parse_attack_pool(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: 
     return scenarios(gfm_index=gfm_index, dv=dv, dp=dp, start_s=start, duration_s=duration)
 
 
-def parse_test_distribution(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: Path) -> TestDistribution:
-    table = data.get("test_attacks")
+def parse_test_distribution(
+    data: dict[str, Any], gfm_numbers: tuple[int, ...], path: Path, *, section: str = "test_attacks"
+) -> TestDistribution:
+    """The ranges of ``data[section]`` (a table of ``seed``, ``gfms`` and the four ``[low, high]`` ranges)."""
+    table = data.get(section)
     if not isinstance(table, dict):
-        raise DataError(path, None, "test_attacks", None, "missing section")
+        raise DataError(path, None, section, None, "missing section")
     seed = table.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise DataError(path, None, "test_attacks.seed", seed, "must be a non-negative integer")
+        raise DataError(path, None, f"{section}.seed", seed, "must be a non-negative integer")
     numbers = table.get("gfms")
     if not isinstance(numbers, list) or not numbers:
-        raise DataError(path, None, "test_attacks.gfms", numbers, "must be a non-empty list of GFM numbers")
+        raise DataError(path, None, f"{section}.gfms", numbers, "must be a non-empty list of GFM numbers")
     return TestDistribution(
         seed=seed,
-        gfm_indices=tuple(_gfm_position(n, gfm_numbers, path, "test_attacks.gfms") for n in numbers),
-        dv_magnitude=_range(table, "dv_magnitude", path),
-        dp_magnitude=_range(table, "dp_magnitude", path),
-        start_s=_range(table, "start_s", path),
-        duration_s=_range(table, "duration_s", path),
+        gfm_indices=tuple(_gfm_position(n, gfm_numbers, path, f"{section}.gfms") for n in numbers),
+        **{
+            key: _range(table, key, path, section=section)
+            for key in ("dv_magnitude", "dp_magnitude", "start_s", "duration_s")
+        },
     )
+
+
+@dataclass(frozen=True)
+class TestFamily:
+    """One family of the evaluation suite: held-out attacks from its own seed, and the faults of its episodes.
+
+    ``faults`` maps the environment's fault settings (see :mod:`jaxmg.env.environment`) to their values; the
+    environment checks them, so that this module stays the attacks' alone.
+    """
+
+    name: str
+    attacks: TestDistribution
+    cases: int
+    faults: tuple[tuple[str, float], ...]
+
+
+def parse_test_families(data: dict[str, Any], gfm_numbers: tuple[int, ...], path: Path) -> tuple[TestFamily, ...]:
+    """``[test_families.<name>]`` tables: each takes the keys of ``[test_attacks]`` (a key left out keeps that
+    table's value, except ``seed``, which every family must give, and no two may share), ``cases`` and an
+    optional ``faults`` table of numbers."""
+    families = data.get("test_families", {})
+    if not isinstance(families, dict):
+        raise DataError(path, None, "test_families", None, "must be a table of [test_families.<name>] tables")
+    base = data.get("test_attacks", {})
+    parsed, seeds = [], {}
+    for name, table in families.items():
+        section = f"test_families.{name}"
+        if not isinstance(table, dict):
+            raise DataError(path, None, section, table, "must be a table")
+        if "seed" not in table:
+            raise DataError(path, None, f"{section}.seed", None, "missing: every family draws from its own seed")
+        cases = table.get("cases")
+        if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
+            raise DataError(path, None, f"{section}.cases", cases, "must be a positive integer")
+        faults = table.get("faults", {})
+        if not isinstance(faults, dict):
+            raise DataError(path, None, f"{section}.faults", faults, "must be a table of numbers")
+        for key in faults:
+            _number(faults, key, path, f"{section}.faults")
+        merged = {**base, **{k: v for k, v in table.items() if k not in ("cases", "faults")}}
+        attacks = parse_test_distribution({section: merged}, gfm_numbers, path, section=section)
+        if attacks.seed in seeds:
+            raise DataError(path, None, f"{section}.seed", attacks.seed, f"already the seed of {seeds[attacks.seed]}")
+        seeds[attacks.seed] = section
+        parsed.append(TestFamily(name, attacks, cases, tuple((k, float(v)) for k, v in sorted(faults.items()))))
+    return tuple(parsed)
 
 
 __all__ = [
     "AttackScenario",
     "Scenario",
     "TestDistribution",
+    "TestFamily",
     "attack_started",
     "parse_attack_pool",
     "parse_test_distribution",
+    "parse_test_families",
     "scenarios",
     "set_point_offsets",
     "set_point_offsets_numpy",
