@@ -23,6 +23,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "train.fedsac",
         "train.evaluate",
         "train.experiments",
+        "train.tune_baselines",
         "benchmarks.train_throughput",
         "validate.gridlabd",
         "validate.gridlabd.federate",

@@ -27,6 +27,7 @@ MODULES = (
     "train.fedsac",
     "train.evaluate",
     "train.experiments",
+    "train.tune_baselines",
     "validate.opendss.crosscheck",
     "validate.gridlabd.replay",
     "validate.gridlabd.federate",

@@ -4,6 +4,15 @@
 ``u <- u + gain (1 - mean(V / V_ss)) / scale``, the textbook secondary voltage control. It shows that
 the action space can cancel an attack, and it is the yardstick a learned policy should beat (it needs no
 knowledge of the attack, but it reacts only to its own bus).
+
+``consensus_controller``: the distributed secondary voltage control of the literature on islanded
+microgrids (distributed-averaging integral control): the same integral of the own bus's error plus a
+consensus term that pulls each correction towards its neighbours' over the communication graph of the tie
+lines, :func:`microgrid_adjacency`.
+
+:func:`batch_rollouts` rolls one controller family over a grid of gains and a batch of attacks in one
+``vmap`` (the gains are traced, so a whole grid is one compiled program); the tuning that scores it with
+the project's recovery rule is ``python -m train.tune_baselines``.
 """
 
 from __future__ import annotations
@@ -12,8 +21,14 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.rollout import Trajectory, run_episode
+from jaxmg.errors import DataError
+from jaxmg.grid.case import Case
+from jaxmg.grid.network import build_network
 
 Policy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
@@ -44,4 +59,119 @@ def integral_controller(
     return policy, jnp.zeros(env.n_agents, dtype)
 
 
-__all__ = ["Policy", "integral_controller", "no_control"]
+def microgrid_of_node(case: Case) -> dict[str, int]:
+    """Microgrid number of every energized node: the islands left when the case's tie switches open, each
+    named by the microgrid of the GFM inside it (the partition :func:`jaxmg.grid.network.build_network`
+    computes and checks: one GFM per island, no node in none, every inverter in its own microgrid)."""
+    return dict(build_network(case).info.microgrid_of_node)
+
+
+def tie_adjacency(tie_switches: tuple[str, ...], membership: dict[str, int], microgrids: tuple[int, ...]) -> np.ndarray:
+    """(n, n) symmetric 0/1 adjacency between ``microgrids`` (in that order): ``i ~ j`` when a tie switch
+    ``"a-b"`` has node ``a`` in one and node ``b`` in the other. Pure; no self-loops."""
+    position = {mg: k for k, mg in enumerate(microgrids)}
+    adjacency = np.zeros((len(microgrids), len(microgrids)))
+    for tie in tie_switches:
+        a, b = tie.split("-")
+        i, j = membership.get(a), membership.get(b)
+        if i is None or j is None or i == j or i not in position or j not in position:
+            continue  # a tie inside one microgrid, or to a part without an agent, carries no message
+        adjacency[position[i], position[j]] = adjacency[position[j], position[i]] = 1.0
+    return adjacency
+
+
+def microgrid_adjacency(case: Case, env: MicrogridEnv) -> np.ndarray:
+    """(n_agents, n_agents) communication graph of the agents: two agents talk when a tie switch of
+    ``case.toml`` (``[microgrids] tie_switches``) joins their microgrids. Agent ``a``'s microgrid is its
+    GFM's, and a tie's microgrids are those of its two nodes in :func:`microgrid_of_node`."""
+    if not case.tie_switches:
+        raise DataError(case.folder / "case.toml", None, "microgrids.tie_switches", None, "none: no graph")
+    microgrids = tuple(case.gfms[g].microgrid for g in env.agent_gfm_index)
+    return tie_adjacency(case.tie_switches, microgrid_of_node(case), microgrids)
+
+
+def consensus_controller(
+    env: MicrogridEnv,
+    params: EnvParams,
+    adjacency: np.ndarray | jax.Array,
+    *,
+    error_gain: float | jax.Array,
+    consensus_gain: float | jax.Array,
+) -> tuple[Policy, jax.Array]:
+    """Distributed consensus secondary voltage control; returns (policy, initial carry: the corrections).
+
+    Each agent ``i`` integrates its own GFM bus's voltage error and the disagreement with its neighbours'
+    corrections over the tie lines' communication graph ``a_ij`` (:func:`microgrid_adjacency`)::
+
+        u_i <- clip(u_i + error_gain (1 - mean V_i / V_ss,i) / scale + consensus_gain sum_j a_ij (u_j - u_i), -1, 1)
+
+    in action units (``scale = params.v_correction_scale``); ``consensus_gain = 0`` is
+    :func:`integral_controller` with ``gain = error_gain``, bit for bit. The neighbours' corrections are the
+    ones they applied at the previous step (what a secondary-control link carries); the policy keeps them
+    in its carry, the observation needs nothing more.
+
+    Why consensus helps: with a local integral alone, each GFM must cancel its own attack by itself, within
+    its own ``+-scale`` authority, and it trusts only its own sensor. With the consensus term, (1) an
+    attacked GFM's neighbours share the correction burden: their corrections are pulled towards the
+    attacked one's, so they push voltage into the tie lines from their side and the attacked microgrid
+    needs less authority of its own (a -5 % attack on GFM 4 of the default case ends with GFM 4 at about
+    half the correction the local integral needs, its neighbours taking the rest); (2) a microgrid whose own
+    sensor is spoofed (or whose controller is fed a false error) is pulled back by its neighbours, whose
+    corrections do not follow the false error. With local integrals alone, the spoofed owner winds its
+    correction to the limit and its neighbours wind theirs the other way to hold their own buses (a
+    circulating reactive flow through the ties that only the action limit stops); with consensus the
+    corrections settle, small, and the spoofed microgrid stays where its neighbours hold it.
+    The price is the classical one of distributed averaging: at equilibrium ``error_gain e / scale =
+    consensus_gain L u`` (``L`` the graph Laplacian), so only the errors' sum is driven to zero, not each
+    one; a single attacked GFM keeps a residual error of roughly ``(consensus_gain / error_gain) (L d)_i``
+    for an attack ``d``. The gains are tuned (``python -m train.tune_baselines``) so that this residual
+    stays inside the band.
+
+    The gains may be traced (a ``vmap`` over a grid of them, :func:`batch_rollouts`).
+    """
+    dtype = params.v_steady.dtype
+    a = jnp.asarray(adjacency, dtype)
+    if a.shape != (env.n_agents, env.n_agents):
+        raise ValueError(f"adjacency must be ({env.n_agents}, {env.n_agents}), got {a.shape}")
+    enabled = jnp.ones(env.n_agents, dtype)
+    gfm_bus = env.gfm_observation_slice
+
+    def policy(obs: jax.Array, correction: jax.Array):
+        error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
+        local = correction + enabled * error_gain * error / params.v_correction_scale  # integral_controller's
+        disagreement = a @ correction - jnp.sum(a, axis=1) * correction  # sum_j a_ij (u_j - u_i)
+        correction = jnp.clip(local + consensus_gain * disagreement, -1.0, 1.0)
+        return correction, correction
+
+    return policy, jnp.zeros(env.n_agents, dtype)
+
+
+def batch_rollouts(
+    env: MicrogridEnv,
+    params: EnvParams,
+    make_policy: Callable[[jax.Array], tuple[Policy, jax.Array]],
+    gains: jax.Array,
+    scenarios: AttackScenario,
+) -> Trajectory:
+    """Every row of ``gains`` (G, k) against every attack of ``scenarios`` (C,): ``make_policy(row) ->
+    (policy, carry)`` builds the controller; ``jax.vmap(run_episode)`` over both, one ``jit``. The
+    trajectory's fields have leading axes (G, C, T)."""
+
+    def one(row: jax.Array, scenario: AttackScenario) -> Trajectory:
+        policy, carry = make_policy(row)
+        return run_episode(env, params, scenario, policy, carry)
+
+    over_cases = jax.vmap(one, in_axes=(None, 0))
+    return jax.jit(jax.vmap(over_cases, in_axes=(0, None)))(jnp.asarray(gains, params.v_steady.dtype), scenarios)
+
+
+__all__ = [
+    "Policy",
+    "batch_rollouts",
+    "consensus_controller",
+    "integral_controller",
+    "microgrid_adjacency",
+    "microgrid_of_node",
+    "no_control",
+    "tie_adjacency",
+]
