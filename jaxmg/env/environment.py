@@ -23,6 +23,29 @@ three inverters everywhere (the default case) there is no padding: (3 agents, 9 
 ``terminated`` if a network solve failed or an action was not finite, which the info reports as
 ``converged`` and ``action_valid``; neither ever feeds NaN to a learner: a failed solve keeps the last valid
 voltages, a non-finite action is applied as no correction).
+
+Faults (``EnvParams.faults``, a :class:`Faults`; all off by default, and then every number is the same as
+without them). Every field is per agent, so one agent's sensors or link can fail alone, and every field is a
+leaf, so a batch of environments can each carry its own faults (``vmap`` over ``params.faults``, see
+``faults_in_axes``). Their randomness comes from ``EnvState.key``, a typed PRNG key drawn at reset and split
+every step, so ``step_env`` stays pure and an episode is reproducible from its reset key.
+
+- Measurement faults act on what an agent observes, its V / V_ss (pu), and only on its real buses:
+  Gaussian ``noise_std`` (pu, independent per phase and step), a constant ``bias`` (pu), ``spoof_offset``
+  (pu, false data on all the agent's sensors from ``spoof_start_s`` on), ``stuck_start_s`` (from then on the
+  observation stays frozen at the last one delivered), ``dropout_prob`` (each step, with that probability,
+  the agent gets its previous, stale observation again). A reading is the true ratio plus noise, bias and
+  spoofing; dropout and a stuck sensor then hold the previous observation instead. The reset observation is
+  a fresh reading (noise, bias, spoofing on at ``t = 0``, nothing to hold). The previous action in the
+  observation is the agent's own memory and stays exact.
+- Communication faults act between an owner and its GFM: ``correction_delay`` (control steps, 0 to
+  ``MAX_CORRECTION_DELAY``: the GFM receives the action sent that many steps ago, no correction before
+  the first one arrives) and ``correction_drop_prob`` (each step, with that probability, the correction
+  due is lost and the GFM keeps the last one it received). ``info["applied_correction"]`` is the
+  correction the GFMs applied (pu).
+- The reward is computed on the true voltages, and its invalid-action penalty on the action the agent
+  sent (the paper's ``|V_res|`` of the agent's action), not on what a faulty link delivered: faults change
+  what the agent sees and what its GFM does, never the score's definition.
 """
 
 from __future__ import annotations
@@ -54,6 +77,9 @@ from jaxmg.grid.tables import PHASES
 CONFIG_FILE = "environment.toml"
 # Where ``make`` lists each agent's GFM among its inverters; its observation's GFM-bus phases follow.
 GFM_SLOT = 0
+# The longest delay of a correction on its way to the GFM, in control steps (the state's buffer holds this many
+# past actions besides the current one).
+MAX_CORRECTION_DELAY = 3
 
 
 @dataclass(frozen=True)
@@ -129,6 +155,45 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
 
 
 @struct.dataclass
+class Faults:
+    """Measurement and communication faults, per agent (every field ``(n_agents,)``); see the module docstring."""
+
+    noise_std: jax.Array  # pu of V / V_ss: Gaussian noise on every observed phase voltage, drawn each step
+    bias: jax.Array  # pu of V / V_ss: a constant offset on every observed phase voltage
+    stuck_start_s: jax.Array  # s: observations after this time stay frozen at the last one delivered (inf: never)
+    dropout_prob: jax.Array  # probability per step that the agent gets its previous (stale) observation again
+    spoof_offset: jax.Array  # pu of V / V_ss: false data added to the agent's observed voltages ...
+    spoof_start_s: jax.Array  # s: ... from this time on (inf: never)
+    correction_delay: jax.Array  # int32, control steps (0..MAX_CORRECTION_DELAY): age of the action the GFM receives
+    correction_drop_prob: jax.Array  # probability per step that the correction is lost (the GFM keeps the last one)
+
+    @classmethod
+    def none(cls, n_agents: int, dtype: jnp.dtype = jnp.float32) -> Faults:
+        """No fault at all: the environment behaves, to the bit, as without faults."""
+        zeros = jnp.zeros(n_agents, dtype)
+        never = jnp.full(n_agents, jnp.inf, dtype)
+        return cls(
+            noise_std=zeros,
+            bias=zeros,
+            stuck_start_s=never,
+            dropout_prob=zeros,
+            spoof_offset=zeros,
+            spoof_start_s=never,
+            correction_delay=jnp.zeros(n_agents, jnp.int32),
+            correction_drop_prob=zeros,
+        )
+
+    def check(self, n_agents: int) -> None:
+        """Shapes and dtypes, at the boundary (values are not checked: they may be traced)."""
+        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        chex.assert_shape(list(fields.values()), (n_agents,))
+        chex.assert_type(self.correction_delay, jnp.int32)
+        for name, value in fields.items():
+            if name != "correction_delay" and not jnp.issubdtype(jnp.asarray(value).dtype, jnp.floating):
+                raise TypeError(f"Faults.{name} must be floating point, is {jnp.asarray(value).dtype}")
+
+
+@struct.dataclass
 class EnvParams:
     """Everything ``reset``/``step`` read that is not static; batch or differentiate any leaf."""
 
@@ -139,6 +204,32 @@ class EnvParams:
     invalid_action_weight: jax.Array
     voltage_weight: jax.Array
     band: jax.Array
+    faults: Faults  # measurement and communication faults (all off by default): ``with_faults`` replaces them
+
+
+def with_faults(params: EnvParams, faults: Faults | None = None, **fields: Any) -> EnvParams:
+    """``params`` with ``faults`` (default: its current ones) and then the given fields replaced; scalars are
+    broadcast to every agent, e.g. ``with_faults(params, noise_std=0.002, correction_delay=1)``."""
+    faults = params.faults if faults is None else faults
+    n_agents = params.v_steady.shape[0]
+    dtype = params.v_steady.dtype
+    unknown = set(fields) - set(Faults.__dataclass_fields__)
+    if unknown:
+        raise TypeError(f"Faults has no field {sorted(unknown)}")
+    cast = {
+        name: jnp.broadcast_to(jnp.asarray(value, jnp.int32 if name == "correction_delay" else dtype), (n_agents,))
+        for name, value in fields.items()
+    }
+    faults = faults.replace(**cast)
+    faults.check(n_agents)
+    return params.replace(faults=faults)
+
+
+def faults_in_axes(params: EnvParams, axis: int = 0) -> EnvParams:
+    """``in_axes`` for ``vmap`` over a batch of ``params`` that differ only in their faults."""
+    return jax.tree_util.tree_map(lambda _: None, params).replace(
+        faults=jax.tree_util.tree_map(lambda _: axis, params.faults)
+    )
 
 
 @struct.dataclass
@@ -148,8 +239,12 @@ class EnvState:
     warm: WarmStart
     scenario: AttackScenario  # this episode's attack
     time_step: jax.Array  # int32: control steps taken
-    previous_action: jax.Array  # (n_agents,) the action in force
-    voltage: jax.Array  # (n_agents, max_inverters_per_agent, 3) last observed terminal magnitudes, pu
+    previous_action: jax.Array  # (n_agents,) the action the agent sent last
+    voltage: jax.Array  # (n_agents, max_inverters_per_agent, 3) last true terminal magnitudes, pu
+    key: jax.Array  # typed PRNG key of the faults' randomness, split every step
+    observed: jax.Array  # (n_agents, max_inverters_per_agent, 3) V / V_ss as last observed, faults included
+    sent_actions: jax.Array  # (n_agents, MAX_CORRECTION_DELAY + 1) the actions sent, newest first
+    applied_action: jax.Array  # (n_agents,) the action whose correction the GFM holds (what reached it)
 
 
 @dataclass(frozen=True)
@@ -209,19 +304,30 @@ class MicrogridEnv:
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """Start an episode at the pre-attack steady state with an attack drawn from ``params.scenarios``."""
         index = jax.random.randint(key, (), 0, params.scenarios.gfm_index.shape[0])
-        return self.reset_to(params.scenarios.take(index), params)
+        return self.reset_to(params.scenarios.take(index), params, jax.random.fold_in(_typed_key(key), 1))
 
-    def reset_to(self, scenario: AttackScenario, params: EnvParams) -> tuple[jax.Array, EnvState]:
-        """Start an episode with a given attack."""
+    def reset_to(
+        self, scenario: AttackScenario, params: EnvParams, key: jax.Array | None = None
+    ) -> tuple[jax.Array, EnvState]:
+        """Start an episode with a given attack; ``key`` seeds the faults' randomness (default: a fixed key)."""
+        params.faults.check(self.n_agents)
         model = params.model
+        key = jax.random.key(0) if key is None else _typed_key(key)
+        key, reading_key = jax.random.split(key)
+        ratio = params.v_steady / params.v_steady
+        zeros = jnp.zeros(self.n_agents, params.v_steady.dtype)
         state = EnvState(
             device=model.steady_state,
             outputs=model.steady_outputs,
             warm=model.steady_warm,
             scenario=scenario,
             time_step=jnp.int32(0),
-            previous_action=jnp.zeros(self.n_agents, params.v_steady.dtype),
+            previous_action=zeros,
             voltage=params.v_steady,
+            key=key,
+            observed=self.measure(ratio, ratio, reading_key, jnp.zeros((), ratio.dtype), params, hold=False),
+            sent_actions=jnp.zeros((self.n_agents, MAX_CORRECTION_DELAY + 1), zeros.dtype),
+            applied_action=zeros,
         )
         return self.observe(state, params), state
 
@@ -238,7 +344,8 @@ class MicrogridEnv:
         return jnp.where(done, reset_obs, obs), next_state, reward, terminated, truncated, info
 
     def set_points(self, state: EnvState, action: jax.Array, params: EnvParams) -> SetPoints:
-        """The GFM set-points of each integration step of the coming interval (leading axis)."""
+        """The GFM set-points of each integration step of the coming interval (leading axis); ``action`` is the
+        one the GFMs apply (what reached them)."""
         model = params.model
         n = self.config.steps_per_interval
         dt = self.config.integration_step_s
@@ -262,8 +369,10 @@ class MicrogridEnv:
         # non-finite enters the state, the observation or the reward, and the episode terminates.
         action_valid = jnp.all(jnp.isfinite(action))
         action = jnp.where(jnp.isfinite(action), jnp.clip(action, -1.0, 1.0), 0.0)
+        key, reading_key, drop_key = jax.random.split(state.key, 3)
+        sent_actions, applied_action = self.deliver(state, action, drop_key, params)
         device, outputs, warm, status = advance(
-            params.model, state.device, state.outputs, state.warm, self.set_points(state, action, params)
+            params.model, state.device, state.outputs, state.warm, self.set_points(state, applied_action, params)
         )
         voltage = self.agent_voltages(outputs.terminal_voltage, params)
         ok = status.converged & jnp.all(jnp.isfinite(voltage))
@@ -271,7 +380,9 @@ class MicrogridEnv:
         time_step = state.time_step + 1
         t_end = time_step * config.control_interval_s
         attacked = attack_started(state.scenario, t_end, config.integration_step_s)
+        # The reward sees the true voltages and the action the agent sent (module docstring).
         reward = self.reward(voltage, action, attacked, params)
+        ratio = voltage / params.v_steady
         next_state = EnvState(
             device=device,
             outputs=outputs,
@@ -280,6 +391,10 @@ class MicrogridEnv:
             time_step=time_step,
             previous_action=action,
             voltage=voltage,
+            key=key,
+            observed=self.measure(ratio, state.observed, reading_key, t_end, params, hold=True),
+            sent_actions=sent_actions,
+            applied_action=applied_action,
         )
         truncated = time_step >= config.episode_steps
         info = {
@@ -292,6 +407,7 @@ class MicrogridEnv:
             "converged": ok,
             "action_valid": action_valid,
             "action": action,
+            "applied_correction": applied_action * params.v_correction_scale,
             "max_iterations": status.max_iterations,
             "time_s": t_end,
         }
@@ -319,12 +435,57 @@ class MicrogridEnv:
         invalid_action = params.invalid_action_weight * jnp.where(correction != 0, jnp.abs(correction), 0.0)
         return jnp.where(attacked, jnp.where(outside, -voltage_penalty, 0.0), -invalid_action)
 
+    def deliver(
+        self, state: EnvState, action: jax.Array, key: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, jax.Array]:
+        """The communication faults: (the actions sent, newest first, with ``action`` pushed; the action each GFM
+        applies this interval), after ``correction_delay`` and ``correction_drop_prob``."""
+        faults = params.faults
+        sent = jnp.concatenate([action[:, None], state.sent_actions[:, :-1]], axis=1)
+        delay = jnp.clip(faults.correction_delay, 0, MAX_CORRECTION_DELAY)
+        arrived = jnp.take_along_axis(sent, delay[:, None], axis=1)[:, 0]
+        dropped = jax.random.uniform(key, (self.n_agents,), faults.correction_drop_prob.dtype) < (
+            faults.correction_drop_prob
+        )
+        return sent, jnp.where(dropped, state.applied_action, arrived)
+
+    def measure(
+        self,
+        ratio: jax.Array,
+        previous: jax.Array,
+        key: jax.Array,
+        time_s: jax.Array,
+        params: EnvParams,
+        *,
+        hold: bool,
+    ) -> jax.Array:
+        """The measurement faults: what the agents observe of the true ``ratio`` V / V_ss at ``time_s``, given
+        their ``previous`` observation (held on dropout or a stuck sensor when ``hold``), real buses only."""
+        faults = params.faults
+        noise_key, dropout_key = jax.random.split(key)
+        dt = self.config.integration_step_s
+        per_agent = (slice(None), None, None)
+        spoof = jnp.where(time_s > faults.spoof_start_s - 0.5 * dt, faults.spoof_offset, 0.0)
+        noise = faults.noise_std[per_agent] * jax.random.normal(noise_key, ratio.shape, ratio.dtype)
+        reading = ratio + noise + faults.bias[per_agent] + spoof[per_agent]
+        if hold:
+            stale = jax.random.uniform(dropout_key, (self.n_agents,), faults.dropout_prob.dtype) < faults.dropout_prob
+            stuck = time_s > faults.stuck_start_s + 0.5 * dt
+            reading = jnp.where((stale | stuck)[per_agent], previous, reading)
+        return jnp.where(jnp.asarray(self.inverter_mask)[..., None], reading, ratio)
+
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """(n_agents, observation_size): V / V_ss at the agent's (padded) phases [, its previous action]."""
-        normalized = (state.voltage / params.v_steady).reshape(self.n_agents, self.observed_phases_per_agent)
+        """(n_agents, observation_size): V / V_ss at the agent's (padded) phases as observed (measurement faults
+        included) [, its previous action]."""
+        normalized = state.observed.reshape(self.n_agents, self.observed_phases_per_agent)
         if self.config.observe_previous_action:
             return jnp.concatenate([normalized, state.previous_action[:, None]], axis=-1)
         return normalized
+
+
+def _typed_key(key: jax.Array) -> jax.Array:
+    """A typed PRNG key from a typed or a raw (uint32) one."""
+    return key if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else jax.random.wrap_key_data(key)
 
 
 def _padded(agent_inverters: tuple[tuple[int, ...], ...]) -> np.ndarray:
@@ -378,16 +539,21 @@ def make(
         invalid_action_weight=cast(config.invalid_action_weight, dtype),
         voltage_weight=cast(config.voltage_weight, dtype),
         band=cast(config.band, dtype),
+        faults=Faults.none(env.n_agents, dtype),
     )
     return env, params
 
 
 __all__ = [
     "GFM_SLOT",
+    "MAX_CORRECTION_DELAY",
     "EnvConfig",
     "EnvParams",
     "EnvState",
+    "Faults",
     "MicrogridEnv",
+    "faults_in_axes",
     "load_env_config",
     "make",
+    "with_faults",
 ]

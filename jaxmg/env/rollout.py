@@ -14,7 +14,7 @@ class Trajectory:
     """One episode, time-major: every field has a leading axis of ``episode_steps``."""
 
     obs: jax.Array  # (T, n_agents, obs) the observation the action was chosen from
-    action: jax.Array  # (T, n_agents) the action applied: clipped, a non-finite one as 0
+    action: jax.Array  # (T, n_agents) the action the agent sent: clipped, a non-finite one as 0
     reward: jax.Array  # (T, n_agents)
     voltage: jax.Array  # (T, n_agents, max_inverters_per_agent, 3) at the end of each interval, pu
     frequency: jax.Array  # (T, n_gfm) per unit
@@ -22,9 +22,17 @@ class Trajectory:
     converged: jax.Array  # (T,)
 
 
-def run_episode(env: MicrogridEnv, params: EnvParams, scenario: AttackScenario, policy, policy_state) -> Trajectory:
-    """Roll one whole episode in ``lax.scan`` (no reset): ``policy(obs, policy_state) -> (action, policy_state)``."""
-    obs, state = env.reset_to(scenario, params)
+def run_episode(
+    env: MicrogridEnv,
+    params: EnvParams,
+    scenario: AttackScenario,
+    policy,
+    policy_state,
+    key: jax.Array | None = None,
+) -> Trajectory:
+    """Roll one whole episode in ``lax.scan`` (no reset): ``policy(obs, policy_state) -> (action, policy_state)``;
+    ``key`` seeds the randomness of ``params.faults`` (see ``MicrogridEnv.reset_to``)."""
+    obs, state = env.reset_to(scenario, params, key)
 
     def body(carry, _):
         obs, state, policy_state = carry
