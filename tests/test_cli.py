@@ -24,6 +24,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "train.evaluate",
         "train.experiments",
         "train.tune_baselines",
+        "train.benchmark",
         "benchmarks.train_throughput",
         "validate.gridlabd",
         "validate.gridlabd.federate",

@@ -28,6 +28,7 @@ MODULES = (
     "train.evaluate",
     "train.experiments",
     "train.tune_baselines",
+    "train.benchmark",
     "validate.opendss.crosscheck",
     "validate.gridlabd.replay",
     "validate.gridlabd.federate",

@@ -65,9 +65,11 @@ from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmSta
 from jaxmg.env.attacks import (
     AttackScenario,
     TestDistribution,
+    TestFamily,
     attack_started,
     parse_attack_pool,
     parse_test_distribution,
+    parse_test_families,
     set_point_offsets,
 )
 from jaxmg.errors import DataError
@@ -96,6 +98,7 @@ class EnvConfig:
     voltage_weight: float
     band: float
     test_attacks: TestDistribution
+    test_families: tuple[TestFamily, ...]  # the evaluation suite's held-out families (train.benchmark)
 
     @property
     def steps_per_interval(self) -> int:
@@ -150,7 +153,13 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
         voltage_weight=_positive(reward, "voltage_weight", path, "reward"),
         band=band,
         test_attacks=parse_test_distribution(data, gfm_numbers, path),
+        test_families=parse_test_families(data, gfm_numbers, path),
     )
+    for family in config.test_families:
+        for name, value in family.faults:
+            if name not in Faults.__dataclass_fields__:
+                known = sorted(Faults.__dataclass_fields__)
+                raise DataError(path, None, f"test_families.{family.name}.faults.{name}", value, f"not one of {known}")
     return config, parse_attack_pool(data, gfm_numbers, path)
 
 

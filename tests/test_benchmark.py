@@ -1,0 +1,68 @@
+"""The evaluation suite (``python -m train.benchmark``): its figures on rollouts whose answers are known, the
+normalised score, and the command end to end on a few cases."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import pytest
+
+from jaxmg.env.attacks import scenarios
+from jaxmg.env.controllers import integral_controller, no_control
+from train import benchmark
+from train.evaluate import rollouts
+
+
+def test_the_score_is_zero_for_no_control_one_for_perfect_and_skips_families_survived_without_control():
+    table = {
+        "hard": {"no control": {"recovery_rate": 0.2}, "a": {"recovery_rate": 1.0}, "b": {"recovery_rate": 0.6}},
+        "easy": {"no control": {"recovery_rate": 1.0}, "a": {"recovery_rate": 1.0}, "b": {"recovery_rate": 0.0}},
+    }
+    assert benchmark.normalised_scores(table) == {"no control": 0.0, "a": 1.0, "b": pytest.approx(0.5)}
+
+
+def test_figures_on_an_attack_without_control_and_with_the_integral_controller(env_and_params):
+    env, params = env_and_params
+    attack = scenarios(gfm_index=[1, 1], dv=[-0.05, 0.005], dp=[0.0, 0.0], start_s=[1.0, 1.0], duration_s=[10.0, 10.0])
+    none = benchmark.family_metrics(env, params, rollouts(env, params, attack, *no_control(env)), attack, 60.0)
+    integral = benchmark.family_metrics(
+        env, params, rollouts(env, params, attack, *integral_controller(env, params)), attack, 60.0
+    )
+    # Without control the -5 % attack never comes back (outside the band from shortly after 1 s to the end),
+    # the +0.5 % one never leaves it.
+    assert none["recovery_rate"] == 0.5 and none["never_reenter_rate"] == 0.5
+    assert 2.5 <= none["time_outside_band_s"] * 2 <= 3.0
+    assert none["steps_to_reenter_band"] == 0.0  # only the small attack re-enters, at once
+    assert integral["recovery_rate"] == 1.0 and integral["never_reenter_rate"] == 0.0
+    assert integral["time_outside_band_s"] < none["time_outside_band_s"] / 5
+    # The mean over the cases of each case's largest deviation: the -5 % attack's lies outside the band and
+    # below the attack itself, the +0.5 % one's inside the band.
+    assert 0.005 < none["max_abs_dv_pu"] < 0.03 and integral["max_abs_dv_pu"] < none["max_abs_dv_pu"]
+    assert none["max_frequency_deviation_hz"] >= 0.0
+    assert none["mean_abs_action_before_attack"] == 0.0 and none["converged"]
+
+
+@pytest.mark.slow
+def test_the_suite_writes_its_table_and_heat_map(tmp_path):
+    out = tmp_path / "suite"
+    assert benchmark.main(["--cases", "2", "--out", str(out)]) == 0
+    report = json.loads((out / "suite.json").read_text())
+    assert set(report["table"]) >= {"shipped", "noise_0p5_delay_1", "withdrawn"}
+    for rows in report["table"].values():
+        assert next(iter(rows)) == "no control" and len(rows) == 3
+    assert report["normalised_score"]["no control"] in (0.0, None)
+    assert (out / "suite.md").read_text().count("\n| ") >= len(report["table"]) + 1
+    assert (out / "suite_recovery.png").stat().st_size > 1000
+    assert jax.tree_util.tree_leaves(report["families"])
+
+
+def test_bad_baselines_and_policy_are_refused_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "baselines.json"
+    bad.write_text(json.dumps({"integral": {"gain": -1}, "consensus": {"error_gain": 1, "consensus_gain": 0}}))
+    assert benchmark.main(["--baselines", str(bad), "--out", str(tmp_path / "s")]) == 2
+    assert capsys.readouterr().err.strip().startswith("error: --baselines")
+    assert benchmark.main(["--policy", str(bad), "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --policy")
+    assert not (tmp_path / "s").exists()

@@ -1,0 +1,243 @@
+"""The evaluation suite: every held-out family of a case, for every controller, in one table.
+
+    python -m train.benchmark [--policy ckpt/ ...] [--baselines baselines.json] [--cases N] [--out suite/]
+
+The families are the case's ``[test_families.<name>]`` tables (``environment.toml``): each draws its
+attacks from a seed of its own, never a training or tuning seed. The controllers are the grid without
+control, the local integral controller (its gain from ``--baselines``, the file ``train.tune_baselines``
+writes from training draws, else the defaults), the distributed consensus controller (likewise) and
+each trained policy given with ``--policy``. Per family
+and controller the suite reports the recovery rate (the paper's rule: inside the band from 10 control steps
+after the attack to the episode's end, which also judges an attack withdrawn inside the episode after its
+withdrawal), the mean global episode reward, the time outside the band after the attack, the control steps
+until the band is re-entered for good, the largest voltage deviation, the largest frequency deviation and
+the mean |action| before the attack (corrections nothing called for). One normalised score per controller
+is the mean over families of ``(recovery - recovery without control) / (1 - recovery without control)``:
+0 is no control, 1 is perfect (a family that the grid survives without control does not count).
+
+Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of the recovery rates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from jaxmg import cli
+from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency, no_control
+from jaxmg.env.environment import EnvParams, MicrogridEnv, make, with_faults
+from jaxmg.env.rollout import Trajectory
+from jaxmg.errors import UsageError
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
+from train import checkpoint as ckpt
+from train.evaluate import RECOVERY_STEPS, load_trained, policy_fn, recovered, rollouts
+
+# Gains used when no --baselines file is given: the integral controller's default, and the same error gain
+# with a small consensus term (train.tune_baselines picks both from training draws).
+DEFAULT_GAINS = {"integral": {"gain": 0.8}, "consensus": {"error_gain": 0.8, "consensus_gain": 0.1}}
+
+
+def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, scenarios, base_hz: float) -> dict:
+    """The suite's figures for one family and controller, from its rollouts (a failed solve is never a success)."""
+    interval = env.config.control_interval_s
+    ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, inverters, 3)
+    inside = np.all(np.abs(ratio - 1.0) <= float(params.band), axis=(2, 3, 4))  # (cases, T)
+    time = (np.arange(inside.shape[1]) + 1) * interval
+    after = time[None, :] > np.asarray(scenarios.start_s)[:, None]
+    outside_after = ~inside & after
+    # The first step from which every later observation is inside the band (T if it never settles inside).
+    settled_from = inside.shape[1] - np.argmax(np.cumsum(~inside[:, ::-1], axis=1) > 0, axis=1)
+    settled_from = np.where(np.all(inside, axis=1), 0, settled_from)
+    attack_step = np.floor(np.asarray(scenarios.start_s) / interval).astype(int)
+    reenters = settled_from < inside.shape[1]
+    deviation = np.where(after[:, :, None, None, None], np.abs(ratio - 1.0), 0.0).max(axis=(1, 2, 3, 4))
+    frequency = np.abs(np.asarray(trajectory.frequency) - 1.0).max(axis=(1, 2)) * base_hz
+    total = np.asarray(trajectory.reward).sum(axis=(1, 2))
+    before = np.asarray(trajectory.attacked) == 0
+    action = np.abs(np.asarray(trajectory.action))
+    steps_to_band = np.maximum(settled_from - attack_step, 0)[reenters]
+    return {
+        "recovery_rate": float(recovered(env, params, trajectory, scenarios).mean()),
+        "mean_reward": float(total.mean()),
+        "time_outside_band_s": float(outside_after.sum(axis=1).mean() * interval),
+        "steps_to_reenter_band": float(steps_to_band.mean()) if steps_to_band.size else None,
+        "never_reenter_rate": float(1.0 - reenters.mean()),
+        "max_abs_dv_pu": float(deviation.mean()),
+        "max_frequency_deviation_hz": float(frequency.mean()),
+        "mean_abs_action_before_attack": float(action[before].mean()) if before.any() else 0.0,
+        "converged": bool(np.all(np.asarray(trajectory.converged))),
+    }
+
+
+def normalised_scores(table: dict[str, dict[str, dict]], baseline: str = "no control") -> dict[str, float | None]:
+    """Per controller: the mean over families of its recovery gain over no control, as a share of what was
+    left to gain. A family the grid survives without control does not count; None if no family counts."""
+    scores: dict[str, list[float]] = {}
+    for rows in table.values():
+        floor = rows[baseline]["recovery_rate"]
+        if floor >= 1.0:
+            continue
+        for name, row in rows.items():
+            scores.setdefault(name, []).append((row["recovery_rate"] - floor) / (1.0 - floor))
+    names = next(iter(table.values())).keys() if table else ()
+    return {name: (float(np.mean(scores[name])) if name in scores else None) for name in names}
+
+
+def markdown(table: dict[str, dict[str, dict]], scores: dict[str, float | None], header: str) -> str:
+    lines = [f"# Evaluation suite: {header}", ""]
+    controllers = list(next(iter(table.values())).keys())
+    lines.append("| family | " + " | ".join(controllers) + " |")
+    lines.append("|---" * (len(controllers) + 1) + "|")
+    for family, rows in table.items():
+        cells = []
+        for name in controllers:
+            row = rows[name]
+            steps = row["steps_to_reenter_band"]
+            cells.append(
+                f"{row['recovery_rate']:.1%} rec, {row['time_outside_band_s']:.2f} s out, "
+                f"{'-' if steps is None else f'{steps:.1f}'} steps, r {row['mean_reward']:.2f}"
+            )
+        lines.append(f"| {family} | " + " | ".join(cells) + " |")
+    lines.append("| **normalised score** | " + " | ".join(_score(scores[c]) for c in controllers) + " |")
+    lines += [
+        "",
+        "Cells: recovery rate, mean time outside the band after the attack, mean control steps from the attack "
+        "until the band is re-entered for good (over the cases that re-enter), mean global episode reward.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _score(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def plot_heatmap(table: dict[str, dict[str, dict]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    families = list(table)
+    controllers = list(next(iter(table.values())).keys())
+    rates = np.array([[table[f][c]["recovery_rate"] * 100 for c in controllers] for f in families])
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(controllers), 1.2 + 0.5 * len(families)))
+    image = ax.imshow(rates, cmap="RdYlGn", vmin=0, vmax=100, aspect="auto")
+    for i in range(len(families)):
+        for j in range(len(controllers)):
+            ax.text(j, i, f"{rates[i, j]:.0f}", ha="center", va="center", fontsize=9)
+    ax.set_xticks(range(len(controllers)), controllers, rotation=20, ha="right", fontsize=8)
+    ax.set_yticks(range(len(families)), families, fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.colorbar(image, ax=ax, label="recovered test attacks [%]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
+    parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="the case, when no --policy gives one")
+    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
+    parser.add_argument("--cases", type=cli.positive_int, help="cases per family (default: each family's own)")
+    parser.add_argument("--out", type=Path, default=Path("suite"), help="report folder (default suite/)")
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without writing anything."""
+    args = build_parser().parse_args(argv)
+    for policy in args.policy:
+        ckpt.check_run_folder(policy, "--policy")
+    args.gains = _gains(args.baselines)
+    cli.check_output_folder(args.out, "--out")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: benchmark(parse_args(argv)))
+
+
+def _gains(path: Path | None) -> dict[str, dict[str, float]]:
+    """The baselines' gains: from train.tune_baselines's JSON, else :data:`DEFAULT_GAINS`."""
+    if path is None:
+        return DEFAULT_GAINS
+    try:
+        data = json.loads(path.read_text())
+        gains = {name: {key: data[name][key] for key in keys} for name, keys in DEFAULT_GAINS.items()}
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise UsageError(f"--baselines {path}: not a train.tune_baselines file ({error!r})") from None
+    for name, values in gains.items():
+        for key, value in values.items():
+            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
+                raise UsageError(f"--baselines {path}: {name}.{key} {value!r} must be a non-negative number")
+    return gains
+
+
+def benchmark(args: argparse.Namespace) -> int:
+    out = cli.output_folder(args.out, "--out")
+    trained = [(policy, *load_trained(policy)) for policy in args.policy]
+    if trained:
+        _, case, env, params, *_ = trained[0]
+        if any(run[1].folder.resolve() != case.folder.resolve() for run in trained):
+            raise UsageError("--policy: the runs were trained on different cases; a suite compares one case")
+    else:
+        case = load_case(args.case)
+        env, params = make(case)
+    families = env.config.test_families
+    if not families:
+        raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
+    integral, consensus = args.gains["integral"], args.gains["consensus"]
+    controllers = {
+        "no control": no_control(env),
+        f"integral (k {integral['gain']:g})": integral_controller(env, params, gain=integral["gain"]),
+        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g})": consensus_controller(
+            env, params, microgrid_adjacency(case, env), **consensus
+        ),
+    }
+    for policy, _, _, _, trainer, state, _ in trained:
+        controllers[f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"] = policy_fn(
+            trainer, state
+        )
+    table: dict[str, dict[str, dict]] = {}
+    for family in families:
+        family_params = with_faults(params, **dict(family.faults))
+        scenarios = family.attacks.sample(args.cases or family.cases)
+        table[family.name] = {
+            name: family_metrics(
+                env,
+                family_params,
+                rollouts(env, family_params, scenarios, *controller),
+                scenarios,
+                case.base.frequency_hz,
+            )
+            for name, controller in controllers.items()
+        }
+        best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
+        print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
+    scores = normalised_scores(table)
+    header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
+    report = {
+        "case": case.name,
+        "families": {
+            f.name: {"seed": f.attacks.seed, "cases": args.cases or f.cases, "faults": dict(f.faults)} for f in families
+        },
+        "table": table,
+        "normalised_score": scores,
+        "git_revision": ckpt.git_revision(),
+    }
+    ckpt.write_json(out / "suite.json", report)
+    (out / "suite.md").write_text(markdown(table, scores, header))
+    plot_heatmap(table, out / "suite_recovery.png", f"{case.name}: recovery per family and controller")
+    print(markdown(table, scores, header))
+    print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}, {out / 'suite_recovery.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
