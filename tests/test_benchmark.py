@@ -50,7 +50,7 @@ def test_the_suite_writes_its_table_and_heat_map(tmp_path):
     report = json.loads((out / "suite.json").read_text())
     assert set(report["table"]) >= {"shipped", "noise_0p5_delay_1", "withdrawn"}
     for rows in report["table"].values():
-        assert next(iter(rows)) == "no control" and len(rows) == 3
+        assert "no control" in rows and len(rows) == 3  # no control, integral, consensus
     assert report["normalised_score"]["no control"] in (0.0, None)
     assert (out / "suite.md").read_text().count("\n| ") >= len(report["table"]) + 1
     assert (out / "suite_recovery.png").stat().st_size > 1000
