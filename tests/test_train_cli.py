@@ -45,7 +45,11 @@ def _state(folder: Path, step: int, env_and_params):
     _, record = ckpt.latest_record(folder)
     trainer = Trainer(env, ckpt.config_from_json(record["config"]))
     state = ckpt.restore(folder, step, trainer.init(jax.random.key(0), params))
-    return state.replace(key=jax.random.key_data(state.key))  # typed keys have no NumPy view
+    # Typed keys (the trainer's, and each environment's in its state) have no NumPy view: compare their data.
+    return jax.tree_util.tree_map(
+        lambda leaf: jax.random.key_data(leaf) if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key) else leaf,
+        state,
+    )
 
 
 @pytest.mark.slow
