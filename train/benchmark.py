@@ -35,7 +35,7 @@ from jaxmg.env.rollout import Trajectory
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from train import checkpoint as ckpt
-from train.evaluate import RECOVERY_STEPS, load_trained, policy_fn, recovered, rollouts
+from train.evaluate import RECOVERY_STEPS, inside_band, load_trained, policy_fn, recovered, rollouts
 
 # Gains used when no --baselines file is given: the integral controller's default, and the same error gain
 # with a small consensus term (train.tune_baselines picks both from training draws).
@@ -46,7 +46,7 @@ def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory,
     """The suite's figures for one family and controller, from its rollouts (a failed solve is never a success)."""
     interval = env.config.control_interval_s
     ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, inverters, 3)
-    inside = np.all(np.abs(ratio - 1.0) <= float(params.band), axis=(2, 3, 4))  # (cases, T)
+    inside = inside_band(ratio, float(params.band))  # (cases, T)
     time = (np.arange(inside.shape[1]) + 1) * interval
     after = time[None, :] > np.asarray(scenarios.start_s)[:, None]
     outside_after = ~inside & after

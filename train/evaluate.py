@@ -32,10 +32,15 @@ from train import checkpoint as ckpt
 RECOVERY_STEPS = 10
 
 
+def inside_band(ratio: np.ndarray, band: float) -> np.ndarray:
+    """(cases, T) bool from V/V_ss ``ratio`` (cases, T, ...): every observed phase within +-``band``."""
+    return np.all(np.abs(ratio - 1.0) <= band, axis=tuple(range(2, ratio.ndim)))
+
+
 def recovered_mask(ratio: np.ndarray, start_s: np.ndarray, interval_s: float, band: float) -> np.ndarray:
     """(cases,) bool from V/V_ss ``ratio`` (cases, T, ...) observed at the end of each interval: inside
     +-``band`` at every observation from ``RECOVERY_STEPS`` intervals after the attack instant ``start_s``."""
-    inside = np.all(np.abs(ratio - 1.0) <= band, axis=tuple(range(2, ratio.ndim)))
+    inside = inside_band(ratio, band)
     time = (np.arange(inside.shape[1]) + 1) * interval_s
     judged = time[None, :] >= np.asarray(start_s)[:, None] + RECOVERY_STEPS * interval_s
     return np.all(inside | ~judged, axis=1)
