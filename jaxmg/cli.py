@@ -83,6 +83,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {text!r}")
+    return value
+
+
 def output_folder(path: Path, flag: str) -> Path:
     """Create ``path`` (and its parents) for writing, or raise a one-line :class:`UsageError` naming ``flag``."""
     try:

@@ -183,41 +183,40 @@ def benchmark(args: argparse.Namespace) -> int:
     out = cli.output_folder(args.out, "--out")
     trained = [(policy, *load_trained(policy)) for policy in args.policy]
     if trained:
-        _, case, env, params, *_ = trained[0]
+        case = trained[0][1]
         if any(run[1].folder.resolve() != case.folder.resolve() for run in trained):
             raise UsageError("--policy: the runs were trained on different cases; a suite compares one case")
     else:
         case = load_case(args.case)
-        env, params = make(case)
+    # The baselines send absolute corrections: they run in the case's own environment; a trained policy runs
+    # in the environment it was trained in (its action mode).
+    env, params = make(case, action_mode="absolute")
     families = env.config.test_families
     if not families:
         raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
     integral, consensus = args.gains["integral"], args.gains["consensus"]
     controllers = {
-        "no control": no_control(env),
-        f"integral (k {integral['gain']:g})": integral_controller(env, params, gain=integral["gain"]),
-        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g})": consensus_controller(
-            env, params, microgrid_adjacency(case, env), **consensus
+        "no control": (env, params, no_control(env)),
+        f"integral (k {integral['gain']:g})": (env, params, integral_controller(env, params, gain=integral["gain"])),
+        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g})": (
+            env,
+            params,
+            consensus_controller(env, params, microgrid_adjacency(case, env), **consensus),
         ),
     }
-    for policy, _, _, _, trainer, state, _ in trained:
-        controllers[f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"] = policy_fn(
-            trainer, state
-        )
+    for policy, _, policy_env, policy_params, trainer, state, _ in trained:
+        name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
+        controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))
     table: dict[str, dict[str, dict]] = {}
     for family in families:
-        family_params = with_faults(params, **dict(family.faults))
         scenarios = family.attacks.sample(args.cases or family.cases)
-        table[family.name] = {
-            name: family_metrics(
-                env,
-                family_params,
-                rollouts(env, family_params, scenarios, *controller),
-                scenarios,
-                case.base.frequency_hz,
+        table[family.name] = {}
+        for name, (controller_env, controller_params, controller) in controllers.items():
+            family_params = with_faults(controller_params, **dict(family.faults))
+            trajectory = rollouts(controller_env, family_params, scenarios, *controller)
+            table[family.name][name] = family_metrics(
+                controller_env, family_params, trajectory, scenarios, case.base.frequency_hz
             )
-            for name, controller in controllers.items()
-        }
         best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
         print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
     scores = normalised_scores(table)

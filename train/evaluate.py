@@ -26,7 +26,7 @@ from jaxmg.env.controllers import no_control
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.grid.case import Case
-from jaxmg.rl.trainer import Trainer, TrainState
+from jaxmg.rl.trainer import Trainer, TrainState, make_trainer
 from train import checkpoint as ckpt
 
 RECOVERY_STEPS = 10
@@ -58,8 +58,8 @@ def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, 
     (raises CheckpointError). The case comes from the folder the run recorded, so a user's own case works."""
     step, record = ckpt.latest_record(policy)
     case = ckpt.recorded_case(record, policy)
-    env, params = make(case)
-    trainer = Trainer(env, ckpt.config_from_json(record["config"]))
+    trainer, params = make_trainer(case, ckpt.config_from_json(record["config"]))
+    env = trainer.env
     state = ckpt.restore(policy, step, trainer.init(jax.random.key(0), params))
     return case, env, params, trainer, state, step
 

@@ -1,6 +1,6 @@
 """Train the microgrid agents with FedSAC (or decentralized / centralized SAC) on the JAX environment.
 
-    python -m train.fedsac --n-envs 256 [--learners per_agent|central] [--aggregator none|mean]
+    python -m train.fedsac --n-envs 256 [--preset robust|paper] [--learners per_agent|central] [--aggregator none|mean]
                            [--fed-start 100] [--fed-every 10] [--twin-fraction 0.5]
                            [--total-steps N] [--seed S] [--out ckpt/] [--resume]
 
@@ -12,6 +12,15 @@ methods (explicit flags override its values):
     --mode fed            = --learners per_agent --aggregator mean --twin-fraction 0.5 (the default)
     --mode decentralized  = --learners per_agent --aggregator none --twin-fraction 1
     --mode centralized    = --learners central   --aggregator none --twin-fraction 1
+
+What the agents face and see is a second, orthogonal choice, ``--preset`` (explicit flags override it):
+
+    --preset robust  = --action-mode incremental --observation-scaling band --tracking-weight 10 --randomize
+                       --no-actor-sees-correction
+                       (the default: randomised attacks and faults, see jaxmg.env.training)
+    --preset paper   = --action-mode absolute --observation-scaling running --tracking-weight 0 --no-randomize
+                       --actor-sees-correction
+                       (the paper's pool in a fault-free grid)
 
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
@@ -42,7 +51,7 @@ import optax
 from tqdm import tqdm
 
 from jaxmg import cli
-from jaxmg.env.environment import load_env_config, make
+from jaxmg.env.environment import ACTION_MODES, load_env_config
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from jaxmg.rl.aggregators import AGGREGATORS
@@ -50,16 +59,19 @@ from jaxmg.rl.sac import SACConfig
 from jaxmg.rl.trainer import (
     LEARNERS,
     MODES,
+    OBSERVATION_SCALINGS,
+    PRESETS,
     IterationMetrics,
     TrainConfig,
-    Trainer,
     check_solves,
+    make_trainer,
     nonconverged_share,
 )
 from train import checkpoint as ckpt
 
 CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes", "nonconverged"]
 DEFAULT_MODE = "fed"
+DEFAULT_PRESET = "robust"
 
 # argparse dest -> TrainConfig field ("sac.x" for SACConfig's): the flags a checkpoint's config answers.
 CONFIG_FLAGS = {
@@ -74,6 +86,12 @@ CONFIG_FLAGS = {
     "fed_every": "fed_every",
     "twin_fraction": "twin_fraction",
     "max_nonconverged": "max_nonconverged_fraction",
+    "action_mode": "action_mode",
+    "observation_scaling": "observation_scaling",
+    "reward_margin": "reward_margin",
+    "tracking_weight": "tracking_weight",
+    "actor_sees_correction": "actor_sees_correction",
+    "randomize": "randomize",
     "batch_size": "sac.batch_size",
     "learning_rate": "sac.learning_rate",
     "initial_alpha": "sac.initial_alpha",
@@ -88,6 +106,14 @@ def fraction(text: str) -> float:
     return value
 
 
+def margin(text: str) -> float:
+    """An argparse type: a reward margin in [0, 0.01) pu."""
+    value = cli.finite_float(text)
+    if not 0.0 <= value < 0.01:
+        raise argparse.ArgumentTypeError(f"must be in [0, 0.01) pu, got {text!r}")
+    return value
+
+
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__, allow_abbrev=False)
     parser.add_argument(
@@ -97,6 +123,27 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--mode", choices=tuple(MODES), help="the paper's methods by name (default fed)")
     parser.add_argument("--learners", choices=LEARNERS, help="one learner per microgrid, or one central learner")
     parser.add_argument("--aggregator", choices=tuple(AGGREGATORS), help="how the per-agent critics are combined")
+    parser.add_argument(
+        "--preset", choices=tuple(PRESETS), help=f"what the agents face and see, by name (default {DEFAULT_PRESET})"
+    )
+    parser.add_argument("--action-mode", choices=ACTION_MODES, help="absolute corrections or increments of them")
+    parser.add_argument("--observation-scaling", choices=OBSERVATION_SCALINGS, help="running statistics or the band")
+    parser.add_argument("--reward-margin", type=margin, help="pu by which the training reward's band is narrower")
+    parser.add_argument(
+        "--tracking-weight", type=cli.non_negative_float, help="per pu: training penalty on deviations inside the band"
+    )
+    parser.add_argument(
+        "--actor-sees-correction",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="whether the actor observes its previous correction (the critics always do)",
+    )
+    parser.add_argument(
+        "--randomize",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="train on the case's training families and fault ranges",
+    )
     parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
     parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")
     parser.add_argument("--twin-fraction", type=fraction, help="share of the updates with clipped double-Q")
@@ -133,8 +180,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    preset = MODES[args.mode or DEFAULT_MODE]
-    chosen = {k: preset[k] if getattr(args, k) is None else getattr(args, k) for k in preset}
+    chosen = {}
+    for preset in (MODES[args.mode or DEFAULT_MODE], PRESETS[args.preset or DEFAULT_PRESET]):
+        chosen |= {k: preset[k] if getattr(args, k) is None else getattr(args, k) for k in preset}
     return TrainConfig(
         **chosen,
         n_envs=args.n_envs,
@@ -161,6 +209,7 @@ def resumed_config(saved: TrainConfig, args: argparse.Namespace) -> tuple[TrainC
     flag whose value differs from the checkpoint's and is therefore ignored."""
     requested = config_from_args(args)
     given = set(args.given) | ({"learners", "aggregator", "twin_fraction"} if "mode" in args.given else set())
+    given |= set(PRESETS[DEFAULT_PRESET]) if "preset" in args.given else set()
     notes = []
     for dest, path in CONFIG_FLAGS.items():
         old, new = _field(saved, path), _field(requested, path)
@@ -226,8 +275,8 @@ def train(args: argparse.Namespace) -> int:
         config, seed = config_from_args(args), args.seed
     load_env_config(case)  # a bad environment file is reported before a folder is made for the run
     cli.output_folder(out, "--out")
-    env, params = make(case)
-    trainer = Trainer(env, config)
+    trainer, params = make_trainer(case, config)
+    env = trainer.env
     names = list(env.microgrid_names) if trainer.n_learners > 1 else ["central"]
     state = trainer.init(jax.random.key(seed), params)
     if start_step is not None:

@@ -3,13 +3,21 @@
 One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes the phase-voltage
 magnitudes at its inverter buses (its GFM's bus first, then its GFLs in inverter order) divided by their
 pre-attack steady-state values (and, by default, its previous action), and acts on its GFM's voltage set-point:
-``V_res = action * v_correction_scale_pu``, ``action`` in [-1, 1]. One env step is one control interval
+``V_res = u * v_correction_scale_pu`` with ``u`` in [-1, 1]. In the ``absolute`` action mode (the paper's)
+``u`` is the action; in the ``incremental`` mode the action ``a`` in [-1, 1] moves it,
+``u_t = clip(u_{t-1} + action_increment * a, -1, 1)``: the owner keeps an integrator, so holding a correction
+that cancels a persistent offset needs no exact output, and a small action means a small change. Everywhere
+below "the action (sent)" is ``u``, the correction the owner sends (its previous one is what it observes).
+One env step is one control interval
 of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack,
 drawn at reset from ``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
 
 Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the end of the interval:
 ``-c |V_res|`` while ``t <= t_a``; afterwards ``-Q sum_bus ||V_bus - V_bus,ss||_2`` if any of its phase
-voltages is outside ``+-band`` of its pre-attack value, else 0. The global reward is the sum over agents.
+voltages is outside ``+-band`` of its pre-attack value, else 0 (or, with ``EnvParams.tracking_weight`` > 0, a
+training variant, ``-tracking_weight sum_bus ||V_bus - V_bus,ss||_2``: a reward that keeps pulling the
+voltage to its set value inside the band, so that a policy does not settle at the band's edge, where a
+meter's noise carries it out). The global reward is the sum over agents.
 
 Shapes come from the case's agent-to-inverter map, and stay static when microgrids hold different numbers of
 inverters: every agent's voltages are padded to the largest microgrid's, ``max_inverters_per_agent`` buses of
@@ -50,6 +58,7 @@ every step, so ``step_env`` stays pure and an episode is reproducible from its r
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,6 +91,8 @@ GFM_SLOT = 0
 # The longest delay of a correction on its way to the GFM, in control steps (the state's buffer holds this many
 # past actions besides the current one).
 MAX_CORRECTION_DELAY = 3
+# "absolute": the action is the correction (the paper's); "incremental": the action moves the correction.
+ACTION_MODES = ("absolute", "incremental")
 
 
 @dataclass(frozen=True)
@@ -94,6 +105,8 @@ class EnvConfig:
     episode_steps: int
     v_correction_scale_pu: float
     observe_previous_action: bool
+    action_mode: str  # one of ACTION_MODES: what an action means (module docstring)
+    action_increment: float  # "incremental": the largest change of the correction per step, share of full scale
     invalid_action_weight: float
     voltage_weight: float
     band: float
@@ -138,6 +151,12 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
     observe = action.get("observe_previous_action")
     if not isinstance(observe, bool):
         raise DataError(path, None, "action.observe_previous_action", observe, "must be true or false")
+    mode = action.get("mode", "absolute")
+    if mode not in ACTION_MODES:
+        raise DataError(path, None, "action.mode", mode, f"must be one of {list(ACTION_MODES)}")
+    increment = _positive(action, "increment", path, "action") if "increment" in action else 1.0
+    if increment > 1:
+        raise DataError(path, None, "action.increment", increment, "is a share of the full correction: at most 1")
     band = _positive(reward, "band", path, "reward")
     if band >= 1:
         raise DataError(path, None, "reward.band", band, "is a fraction of the voltage: must be below 1")
@@ -149,6 +168,8 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
         episode_steps=episode_steps,
         v_correction_scale_pu=_positive(action, "v_correction_scale_pu", path, "action"),
         observe_previous_action=observe,
+        action_mode=mode,
+        action_increment=increment,
         invalid_action_weight=_positive(reward, "invalid_action_weight", path, "reward"),
         voltage_weight=_positive(reward, "voltage_weight", path, "reward"),
         band=band,
@@ -213,6 +234,7 @@ class EnvParams:
     invalid_action_weight: jax.Array
     voltage_weight: jax.Array
     band: jax.Array
+    tracking_weight: jax.Array  # per pu: after the attack, the penalty on deviations inside the band (0: the paper's)
     faults: Faults  # measurement and communication faults (all off by default): ``with_faults`` replaces them
 
 
@@ -308,6 +330,17 @@ class MicrogridEnv:
     def action_size(self) -> int:
         return 1
 
+    def observation_reference(self, params: EnvParams) -> tuple[jax.Array, jax.Array]:
+        """(shift, scale), each (n_agents, observation_size): an observation's voltages less 1 in units of the
+        band, its previous action as it is. A fixed normalisation that keeps the physical meaning of every
+        entry (one unit = the band) and so magnifies no noise, unlike a variance learnt from clean data."""
+        n_voltages = self.observed_phases_per_agent
+        shape = (self.n_agents, self.observation_size)
+        index = jnp.arange(self.observation_size)
+        shift = jnp.broadcast_to(jnp.where(index < n_voltages, 1.0, 0.0), shape).astype(params.v_steady.dtype)
+        scale = jnp.broadcast_to(jnp.where(index < n_voltages, params.band, 1.0), shape).astype(params.v_steady.dtype)
+        return shift, scale
+
     # --- reset ---
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
@@ -378,6 +411,9 @@ class MicrogridEnv:
         # non-finite enters the state, the observation or the reward, and the episode terminates.
         action_valid = jnp.all(jnp.isfinite(action))
         action = jnp.where(jnp.isfinite(action), jnp.clip(action, -1.0, 1.0), 0.0)
+        if config.action_mode == "incremental":
+            # The owner's integrator: the correction it sends moves by at most ``action_increment`` per step.
+            action = jnp.clip(state.previous_action + config.action_increment * action, -1.0, 1.0)
         key, reading_key, drop_key = jax.random.split(state.key, 3)
         sent_actions, applied_action = self.deliver(state, action, drop_key, params)
         device, outputs, warm, status = advance(
@@ -442,7 +478,8 @@ class MicrogridEnv:
         # JAX differentiates |u| at 0 as 1: a gradient that calls moving away from no correction an improvement.
         # The symmetric derivative there, 0 (what central differences see), keeps zero actions stationary.
         invalid_action = params.invalid_action_weight * jnp.where(correction != 0, jnp.abs(correction), 0.0)
-        return jnp.where(attacked, jnp.where(outside, -voltage_penalty, 0.0), -invalid_action)
+        tracking_penalty = params.tracking_weight * jnp.sum(bus_norm, axis=-1)
+        return jnp.where(attacked, jnp.where(outside, -voltage_penalty, -tracking_penalty), -invalid_action)
 
     def deliver(
         self, state: EnvState, action: jax.Array, key: jax.Array, params: EnvParams
@@ -508,14 +545,19 @@ def make(
     *,
     dtype: jnp.dtype = jnp.float32,
     solve_tol: float | None = None,
+    action_mode: str | None = None,
 ) -> tuple[MicrogridEnv, EnvParams]:
     """The environment of an islanded case and its default parameters (the training attack pool).
 
     One agent per microgrid of ``inverters.csv``; each needs exactly one GFM (the one it acts on) and may hold
-    any number of GFLs.
+    any number of GFLs. ``action_mode`` overrides the case's ``[action] mode``.
     """
     case = load_case(case) if isinstance(case, str | Path) else case
     config, pool = load_env_config(case)
+    if action_mode is not None:
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
+        config = dataclasses.replace(config, action_mode=action_mode)
     extra = {} if solve_tol is None else {"solve_tol": solve_tol}
     model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
     microgrids = sorted({inv.microgrid for inv in case.inverters})
@@ -548,12 +590,14 @@ def make(
         invalid_action_weight=cast(config.invalid_action_weight, dtype),
         voltage_weight=cast(config.voltage_weight, dtype),
         band=cast(config.band, dtype),
+        tracking_weight=jnp.zeros((), dtype),
         faults=Faults.none(env.n_agents, dtype),
     )
     return env, params
 
 
 __all__ = [
+    "ACTION_MODES",
     "GFM_SLOT",
     "MAX_CORRECTION_DELAY",
     "EnvConfig",

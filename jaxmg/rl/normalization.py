@@ -1,4 +1,6 @@
-"""Running mean and variance of observations, per agent and per feature (Chan et al.'s parallel update)."""
+"""Observation normalisation: a running mean and variance per agent and feature (Chan et al.'s parallel
+update), or fixed statistics (``fixed_stats``) that do not follow the data, so that measurement noise is
+never magnified by a small observed variance."""
 
 from __future__ import annotations
 
@@ -20,6 +22,11 @@ def init_stats(shape: tuple[int, ...]) -> RunningStats:
     return RunningStats(count=jnp.zeros(()), mean=jnp.zeros(shape), m2=jnp.zeros(shape))
 
 
+def fixed_stats(shift: jax.Array, scale: jax.Array) -> RunningStats:
+    """Statistics that normalise ``obs`` to ``(obs - shift) / scale`` (to within ``eps``); not to be updated."""
+    return RunningStats(count=jnp.ones(()), mean=jnp.asarray(shift), m2=jnp.asarray(scale) ** 2)
+
+
 def update_stats(stats: RunningStats, batch: jax.Array) -> RunningStats:
     """Merge a batch (leading axis) of observations into the statistics."""
     n = jnp.asarray(batch.shape[0], stats.mean.dtype)
@@ -39,4 +46,4 @@ def normalize(stats: RunningStats, obs: jax.Array, eps: float = 1e-8) -> jax.Arr
     return jnp.clip((obs - stats.mean) / jnp.sqrt(variance + eps), -CLIP, CLIP)
 
 
-__all__ = ["RunningStats", "init_stats", "normalize", "update_stats"]
+__all__ = ["RunningStats", "fixed_stats", "init_stats", "normalize", "update_stats"]

@@ -48,6 +48,12 @@ class SAC:
     config: SACConfig
     obs_size: int
     action_size: int
+    # Multiplies the (normalised) observation before the actor sees it; the critics see all of it. A zero hides an
+    # entry from the policy alone (an asymmetric actor-critic). None: the actor sees everything.
+    actor_mask: tuple[float, ...] | None = None
+
+    def actor_obs(self, obs: jax.Array) -> jax.Array:
+        return obs if self.actor_mask is None else obs * jnp.asarray(self.actor_mask, obs.dtype)
 
     @property
     def actor_net(self) -> Actor:
@@ -79,13 +85,13 @@ class SAC:
         )
 
     def act(self, agent: AgentState, obs: jax.Array, key: jax.Array, deterministic: bool = False) -> jax.Array:
-        mean, log_std = self.actor_net.apply(agent.actor, obs)
+        mean, log_std = self.actor_net.apply(agent.actor, self.actor_obs(obs))
         if deterministic:
             return jnp.tanh(mean)
         return sample_action(mean, log_std, key)[0]
 
     def _policy(self, actor: dict, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mean, log_std = self.actor_net.apply(actor, obs)
+        mean, log_std = self.actor_net.apply(actor, self.actor_obs(obs))
         return sample_action(mean, log_std, key)
 
     @staticmethod

@@ -24,19 +24,44 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxmg.env.environment import EnvParams, EnvState, MicrogridEnv
+from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, MicrogridEnv, faults_in_axes, make
+from jaxmg.env.training import TrainingDistribution, load_training_distribution
+from jaxmg.grid.case import Case
 from jaxmg.errors import RunError
 from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, is_aggregation_step
-from jaxmg.rl.normalization import RunningStats, init_stats, normalize, update_stats
+from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
 
 LEARNERS = ("per_agent", "central")
+# "running": a running mean and variance (the paper's); "band": V / V_ss - 1 in units of the band, fixed.
+OBSERVATION_SCALINGS = ("running", "band")
 # The paper's methods. Decentralized and centralized SAC are plain SAC: clipped double-Q throughout.
 MODES: dict[str, dict[str, Any]] = {
     "fed": {"learners": "per_agent", "aggregator": "mean", "twin_fraction": 0.5},
     "decentralized": {"learners": "per_agent", "aggregator": "none", "twin_fraction": 1.0},
     "centralized": {"learners": "central", "aggregator": "none", "twin_fraction": 1.0},
+}
+# What the agents face and how they see it, orthogonal to the method. "paper": the paper's setting (its pool,
+# no faults, absolute actions, running normalisation); "robust": randomised attacks and faults, incremental
+# actions, observations in units of the band, and a reward that tracks the voltage inside the band too.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "action_mode": "absolute",
+        "observation_scaling": "running",
+        "randomize": False,
+        "reward_margin": 0.0,
+        "tracking_weight": 0.0,
+        "actor_sees_correction": True,
+    },
+    "robust": {
+        "action_mode": "incremental",
+        "observation_scaling": "band",
+        "randomize": True,
+        "reward_margin": 0.0,
+        "tracking_weight": 10.0,
+        "actor_sees_correction": False,
+    },
 }
 
 
@@ -57,6 +82,15 @@ class TrainConfig:
     fed_every: int = 10
     twin_fraction: float = 0.5  # clipped double-Q for this fraction of the updates, one critic afterwards
     max_nonconverged_fraction: float = 0.01  # of the solves of a logged chunk, before training stops
+    action_mode: str = "absolute"  # jaxmg.env.environment.ACTION_MODES: what the agents' action means
+    observation_scaling: str = "running"  # OBSERVATION_SCALINGS
+    reward_margin: float = 0.0  # pu of V / V_ss: the training reward's band is this much narrower
+    tracking_weight: float = 0.0  # per pu: the training reward's penalty on deviations inside the band (env docs)
+    # Whether the actor sees the previous correction in its observation (the critics always do). Hidden, with
+    # incremental actions, the policy can only move the correction as a function of the voltages: an integral
+    # controller with a learnt, nonlinear gain, which cannot jump to a level and stop there.
+    actor_sees_correction: bool = True
+    randomize: bool = False  # train on the case's training families and fault ranges (jaxmg.env.training)
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
@@ -73,6 +107,14 @@ class TrainConfig:
         for name in ("twin_fraction", "max_nonconverged_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+        if self.observation_scaling not in OBSERVATION_SCALINGS:
+            raise ValueError(f"observation_scaling must be one of {OBSERVATION_SCALINGS}, got {self.observation_scaling!r}")
+        if not 0.0 <= self.reward_margin < 0.01:
+            raise ValueError(f"reward_margin must be in [0, 0.01) pu, got {self.reward_margin}")
+        if not self.tracking_weight >= 0.0:
+            raise ValueError(f"tracking_weight must not be negative, got {self.tracking_weight}")
         if self.total_env_steps < self.n_envs:
             raise ValueError(f"total_env_steps {self.total_env_steps} is less than one step of n_envs {self.n_envs}")
 
@@ -91,6 +133,7 @@ class TrainState:
     buffer: ReplayBuffer
     stats: RunningStats
     env_state: EnvState  # batched over n_envs
+    env_faults: Faults  # batched over n_envs: each running episode's faults (all off unless randomised)
     obs: jax.Array  # (n_envs, n_env_agents, obs)
     key: jax.Array
     iteration: jax.Array  # int32
@@ -130,8 +173,20 @@ def check_solves(share: float, config: TrainConfig, iteration: int) -> None:
 
 @dataclass(frozen=True)
 class Trainer:
+    """The training loop of one method. ``training`` is the case's training distribution, which a
+    ``randomize`` config needs (``make_trainer`` builds both from a case)."""
+
     env: MicrogridEnv
     config: TrainConfig
+    training: TrainingDistribution | None = None
+
+    def __post_init__(self):
+        if self.config.randomize and self.training is None:
+            raise ValueError("a randomize config needs the case's training distribution (use make_trainer)")
+        if self.config.action_mode != self.env.config.action_mode:
+            raise ValueError(
+                f"the config's action_mode {self.config.action_mode!r} is not the env's {self.env.config.action_mode!r}"
+            )
 
     @property
     def centralized(self) -> bool:
@@ -142,10 +197,20 @@ class Trainer:
         return 1 if self.centralized else self.env.n_agents
 
     @property
+    def actor_mask(self) -> tuple[float, ...] | None:
+        """The SAC actor's input mask of one learner (None: it sees its whole observation)."""
+        env = self.env
+        if self.config.actor_sees_correction or not env.config.observe_previous_action:
+            return None
+        agent = [1.0] * env.observed_phases_per_agent + [0.0]
+        return tuple(agent * (env.n_agents if self.centralized else 1))
+
+    @property
     def sac(self) -> SAC:
         if self.centralized:
-            return SAC(self.config.sac, self.env.n_agents * self.env.observation_size, self.env.n_agents)
-        return SAC(self.config.sac, self.env.observation_size, self.env.action_size)
+            env = self.env
+            return SAC(self.config.sac, env.n_agents * env.observation_size, env.n_agents, self.actor_mask)
+        return SAC(self.config.sac, self.env.observation_size, self.env.action_size, self.actor_mask)
 
     # --- views between the environment's agents and the learners ---
 
@@ -169,13 +234,47 @@ class Trainer:
         act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k, deterministic), in_axes=(0, 1, 0), out_axes=1)
         return self.env_action(act(agents, learner_obs, keys))
 
+    # --- the training environment ---
+
+    def training_params(self, params: EnvParams) -> EnvParams:
+        """What the agents train on: with ``randomize`` the training attacks in place of the pool; the
+        reward's band narrowed by ``reward_margin`` and its ``tracking_weight`` (the recovery rule keeps the
+        case's band and the paper's reward)."""
+        if self.config.randomize:
+            params = self.training.params(params)
+        tracking = jnp.asarray(self.config.tracking_weight, params.tracking_weight.dtype)
+        return params.replace(band=params.band - self.config.reward_margin, tracking_weight=tracking)
+
+    def draw_faults(self, key: jax.Array, params: EnvParams) -> Faults:
+        """(n_envs,) episodes' faults: drawn from the training ranges, else the params' own for every env."""
+        n = self.config.n_envs
+        if self.config.randomize:
+            keys = jax.random.split(key, n)
+            return jax.vmap(lambda k: self.training.faults.sample(k, self.env.n_agents, params.v_steady.dtype))(keys)
+        return jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (n, *leaf.shape)), params.faults)
+
+    def _batched(self, params: EnvParams, faults: Faults) -> tuple[EnvParams, EnvParams]:
+        """``params`` carrying one row of faults per env, and the ``in_axes`` that ``vmap`` needs for it."""
+        return params.replace(faults=faults), faults_in_axes(params)
+
+    def initial_stats(self, shape: tuple[int, ...], params: EnvParams) -> RunningStats:
+        if self.config.observation_scaling == "running":
+            return init_stats(shape)
+        shift, scale = self.env.observation_reference(params)
+        return fixed_stats(self.learner_obs(shift), self.learner_obs(scale))
+
     # --- init and one iteration ---
 
     def init(self, key: jax.Array, params: EnvParams) -> TrainState:
         config, sac = self.config, self.sac
+        case_params, params = params, self.training_params(params)
         agent_key, reset_key, key = jax.random.split(key, 3)
         agents = jax.vmap(sac.init)(jax.random.split(agent_key, self.n_learners))
-        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(reset_key, config.n_envs), params)
+        env_faults = self.draw_faults(jax.random.fold_in(reset_key, 1), params)
+        batched, axes = self._batched(params, env_faults)
+        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, axes))(
+            jax.random.split(reset_key, config.n_envs), batched
+        )
         learner = self.learner_obs(obs[0])
         example = Transition(
             obs=learner,
@@ -188,8 +287,9 @@ class Trainer:
         state = TrainState(
             agents=agents,
             buffer=init_buffer(capacity, example),
-            stats=init_stats(learner.shape),
+            stats=self.initial_stats(learner.shape, case_params),
             env_state=env_state,
+            env_faults=env_faults,
             obs=obs,
             key=key,
             iteration=jnp.int32(0),
@@ -201,18 +301,28 @@ class Trainer:
 
     def iterate(self, state: TrainState, params: EnvParams) -> tuple[TrainState, IterationMetrics]:
         config, env = self.config, self.env
+        params = self.training_params(params)
         key, action_key, random_key, reset_key, update_key = jax.random.split(state.key, 5)
         policy = self.policy_action(state.agents, state.stats, state.obs, action_key)
         uniform = jax.random.uniform(random_key, policy.shape, minval=-1.0, maxval=1.0)
         exploring = state.iteration * config.n_envs < config.random_env_steps
         action = jnp.where(exploring, uniform, policy)
 
-        next_obs, env_state, reward, terminated, truncated, info = jax.vmap(env.step_env, in_axes=(0, 0, None))(
-            state.env_state, action, params
+        batched, axes = self._batched(params, state.env_faults)
+        next_obs, env_state, reward, terminated, truncated, info = jax.vmap(env.step_env, in_axes=(0, 0, axes))(
+            state.env_state, action, batched
         )
         done = terminated | truncated
-        reset_obs, reset_state = jax.vmap(env.reset, in_axes=(0, None))(
-            jax.random.split(reset_key, config.n_envs), params
+        # The episodes that start now draw their faults first; the reset reads them (its first observation).
+        new_faults = self.draw_faults(jax.random.fold_in(reset_key, 1), params)
+        env_faults = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old),
+            new_faults,
+            state.env_faults,
+        )
+        batched, axes = self._batched(params, env_faults)
+        reset_obs, reset_state = jax.vmap(env.reset, in_axes=(0, axes))(
+            jax.random.split(reset_key, config.n_envs), batched
         )
 
         def select(reset, kept):
@@ -229,7 +339,7 @@ class Trainer:
             done=jnp.broadcast_to(terminated[:, None], (config.n_envs, n_learners)).astype(jnp.float32),
         )
         buffer = add(state.buffer, transition)
-        stats = update_stats(state.stats, transition.next_obs)
+        stats = update_stats(state.stats, transition.next_obs) if config.observation_scaling == "running" else state.stats
         episode_return = state.episode_return + learner_reward
         finished = done.astype(jnp.float32)[:, None]
 
@@ -257,6 +367,7 @@ class Trainer:
             buffer=buffer,
             stats=stats,
             env_state=jax.tree_util.tree_map(select, reset_state, env_state),
+            env_faults=env_faults,
             obs=select(reset_obs, next_obs),
             key=key,
             iteration=state.iteration + 1,
@@ -279,8 +390,18 @@ class Trainer:
         return jax.lax.scan(lambda s, _: self.iterate(s, params), state, None, length=iterations)
 
 
+def make_trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
+    """The trainer of ``config`` on ``case``, with the environment its action mode needs, and the env's
+    default parameters (the trainer derives its training parameters from them)."""
+    env, params = make(case, action_mode=config.action_mode)
+    training = load_training_distribution(case, env.config) if config.randomize else None
+    return Trainer(env, config, training), params
+
+
 __all__ = [
     "LEARNERS",
+    "OBSERVATION_SCALINGS",
+    "PRESETS",
     "MODES",
     "IterationMetrics",
     "SolveFailureError",
@@ -288,5 +409,6 @@ __all__ = [
     "TrainState",
     "Trainer",
     "check_solves",
+    "make_trainer",
     "nonconverged_share",
 ]
