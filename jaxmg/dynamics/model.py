@@ -68,10 +68,21 @@ class DeviceState:
 
 @struct.dataclass
 class SetPoints:
-    """The GFMs' total set-points (nominal + correction + attack), before the limiter."""
+    """The time-varying inputs of an integration step: the GFMs' total set-points (nominal + correction +
+    attack, before the limiter), and the operating conditions the devices do not control.
+
+    ``load_scale`` multiplies the case's constant-power and constant-current loads (``PowerFlowInputs.
+    load_scale``; the constant-impedance loads are folded into the network's admittances and stay as they
+    are) and ``gfl_scale`` each GFL's ``S_set`` (P and Q alike: a change of its primary resource or dispatch).
+    ``None`` (the default) is the case's own value, 1, computed exactly as before these inputs existed, so
+    every caller that gives only ``v_set``/``p_set`` gets the same numbers to the bit (and an explicit 1
+    does too: ``x * 1.0 == x``).
+    """
 
     v_set: jax.Array  # (n_gfm,) per unit
     p_set: jax.Array  # (n_gfm,) per unit of rating
+    load_scale: jax.Array | None = None  # () load level, 1 = the case's
+    gfl_scale: jax.Array | None = None  # (n_gfl,) multiplies each GFL's S_set, 1 = its set-point
 
 
 @struct.dataclass
@@ -137,10 +148,16 @@ class Model:
     def nominal_set_points(self) -> SetPoints:
         return SetPoints(v_set=self.gfm.v_set, p_set=self.gfm.p_set)
 
+    def gfl_power_set(self, set_points: SetPoints) -> jax.Array:
+        """(2, n_gfl) the GFLs' P + jQ set-points under ``set_points.gfl_scale``."""
+        if set_points.gfl_scale is None:
+            return self.gfl.s_set
+        return self.gfl.s_set * set_points.gfl_scale
+
 
 def limited(model: Model, set_points: SetPoints) -> SetPoints:
-    """The set-point limiter: what the droops see."""
-    return SetPoints(
+    """The set-point limiter: what the droops see (the load and GFL inputs pass unchanged)."""
+    return set_points.replace(
         v_set=jnp.clip(set_points.v_set, model.gfm.v_set_min, model.gfm.v_set_max),
         p_set=jnp.clip(set_points.p_set, model.gfm.p_set_min, model.gfm.p_set_max),
     )
@@ -161,16 +178,16 @@ def frequency(model: Model, state: DeviceState, set_points: SetPoints) -> jax.Ar
 
 
 def network_inputs(model: Model, state: DeviceState, set_points: SetPoints) -> pf.PowerFlowInputs:
-    return _network_inputs(state, emf_magnitude(model, state, set_points))
+    return _network_inputs(state, emf_magnitude(model, state, set_points), set_points.load_scale)
 
 
-def _network_inputs(state: DeviceState, emf: jax.Array) -> pf.PowerFlowInputs:
+def _network_inputs(state: DeviceState, emf: jax.Array, load_scale: jax.Array | None = None) -> pf.PowerFlowInputs:
     # Angles are taken about their mean: the network solution is invariant to a common rotation, and this
     # keeps consecutive solutions (the warm starts) aligned while the islanded frequency drifts.
     angle = state.angle - jnp.mean(state.angle)
     return pf.PowerFlowInputs(
         source=emf_phasors(emf, angle),
-        load_scale=jnp.ones((), state.angle.dtype),
+        load_scale=jnp.ones((), state.angle.dtype) if load_scale is None else jnp.asarray(load_scale),
         gfl_power=state.gfl_current,
     )
 
@@ -186,10 +203,11 @@ def solve_network(
 
     The solve starts from a first-order prediction, the last solution moved by the steady-state
     sensitivity of the branch voltages to the inputs; from there it usually converges in one iteration.
+    The prediction does not see ``set_points.load_scale``: the step a load changes takes a few iterations more.
     """
     net = model.network
     emf = emf_magnitude(model, state, set_points)
-    inputs = _network_inputs(state, emf)
+    inputs = _network_inputs(state, emf, set_points.load_scale)
     stacked = _stacked_inputs(inputs)
     guess = warm.branch_voltage + (model.branch_sensitivity @ (stacked - warm.inputs)).reshape(2, -1)
     solution = pf.solve(net, inputs, guess, tol=model.info.solve_tol)
@@ -235,7 +253,7 @@ def derivative(model: Model, state: DeviceState, set_points: SetPoints, outputs:
         p_meas=(outputs.p - state.p_meas) / gfm.t_p,
         q_meas=(outputs.q - state.q_meas) / gfm.t_q,
         v_meas=(jnp.mean(terminal_gfm, axis=-1) - state.v_meas) / gfm.t_v,
-        gfl_current=(model.gfl.s_set / v_gfl - state.gfl_current) / model.gfl.t_current,
+        gfl_current=(model.gfl_power_set(set_points) / v_gfl - state.gfl_current) / model.gfl.t_current,
     )
 
 
@@ -268,6 +286,9 @@ def advance(
     model: Model, state: DeviceState, outputs: Outputs, warm: WarmStart, set_points: SetPoints
 ) -> tuple[DeviceState, Outputs, WarmStart, StepStatus]:
     """Integrate over ``n`` steps, set-points given per step (leading axis ``n``), inside one ``lax.scan``.
+
+    Every input of :class:`SetPoints` is per step: ``v_set``, ``p_set`` (n, n_gfm), and, when given,
+    ``load_scale`` (n,) and ``gfl_scale`` (n, n_gfl), so a load or GFL step switches on at an integration step.
 
     ``outputs`` and ``warm`` are the network solution at ``state`` (from the previous interval, or the
     model's steady state). Returns the final state, the outputs and warm start there, and the status over
