@@ -72,6 +72,7 @@ from jaxmg.env.attacks import (
     parse_test_families,
     set_point_offsets,
 )
+from jaxmg.env.events import BenignEvent, event_inputs
 from jaxmg.errors import DataError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.grid.tables import PHASES
@@ -82,6 +83,10 @@ GFM_SLOT = 0
 # The longest delay of a correction on its way to the GFM, in control steps (the state's buffer holds this many
 # past actions besides the current one).
 MAX_CORRECTION_DELAY = 3
+# --- benign events (jaxmg.env.events) ---
+# ``reset`` draws the episode's event with ``fold_in(reset key, EVENT_STREAM)``: a stream of its own, so the
+# attack's index and the faults' key are drawn exactly as before events existed.
+EVENT_STREAM = 0x6576656E  # "even"
 
 
 @dataclass(frozen=True)
@@ -214,6 +219,9 @@ class EnvParams:
     voltage_weight: jax.Array
     band: jax.Array
     faults: Faults  # measurement and communication faults (all off by default): ``with_faults`` replaces them
+    # (E,) benign events ``reset`` draws from, uniformly and independently of the attack (jaxmg.env.events);
+    # the default, one row "no event", leaves every number as it was.
+    events: BenignEvent = struct.field(default_factory=lambda: BenignEvent.none(1))
 
 
 def with_faults(params: EnvParams, faults: Faults | None = None, **fields: Any) -> EnvParams:
@@ -254,6 +262,7 @@ class EnvState:
     observed: jax.Array  # (n_agents, max_inverters_per_agent, 3) V / V_ss as last observed, faults included
     sent_actions: jax.Array  # (n_agents, MAX_CORRECTION_DELAY + 1) the actions sent, newest first
     applied_action: jax.Array  # (n_agents,) the action whose correction the GFM holds (what reached it)
+    event: BenignEvent = struct.field(default_factory=BenignEvent.none)  # this episode's benign event
 
 
 @dataclass(frozen=True)
@@ -313,12 +322,19 @@ class MicrogridEnv:
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """Start an episode at the pre-attack steady state with an attack drawn from ``params.scenarios``."""
         index = jax.random.randint(key, (), 0, params.scenarios.gfm_index.shape[0])
-        return self.reset_to(params.scenarios.take(index), params, jax.random.fold_in(_typed_key(key), 1))
+        event_key = jax.random.fold_in(_typed_key(key), EVENT_STREAM)
+        event = params.events.take(jax.random.randint(event_key, (), 0, params.events.gfl_index.shape[0]))
+        return self.reset_to(params.scenarios.take(index), params, jax.random.fold_in(_typed_key(key), 1), event)
 
     def reset_to(
-        self, scenario: AttackScenario, params: EnvParams, key: jax.Array | None = None
+        self,
+        scenario: AttackScenario,
+        params: EnvParams,
+        key: jax.Array | None = None,
+        event: BenignEvent | None = None,
     ) -> tuple[jax.Array, EnvState]:
-        """Start an episode with a given attack; ``key`` seeds the faults' randomness (default: a fixed key)."""
+        """Start an episode with a given attack; ``key`` seeds the faults' randomness (default: a fixed key);
+        ``event`` is its benign event (default: none)."""
         params.faults.check(self.n_agents)
         model = params.model
         key = jax.random.key(0) if key is None else _typed_key(key)
@@ -337,6 +353,7 @@ class MicrogridEnv:
             observed=self.measure(ratio, ratio, reading_key, jnp.zeros((), ratio.dtype), params, hold=False),
             sent_actions=jnp.zeros((self.n_agents, MAX_CORRECTION_DELAY + 1), zeros.dtype),
             applied_action=zeros,
+            event=BenignEvent.none(dtype=params.v_steady.dtype) if event is None else event,
         )
         return self.observe(state, params), state
 
@@ -363,9 +380,12 @@ class MicrogridEnv:
         time = (state.time_step * n + jnp.arange(n)) * dt
         dv, dp = set_point_offsets(state.scenario, time, dt, model.n_gfm)
         nominal = model.nominal_set_points()
+        load_scale, gfl_scale = event_inputs(state.event, time, dt, model.gfl.t_current.shape[0])  # benign events
         return SetPoints(
             v_set=nominal.v_set + v_res + dv,
             p_set=jnp.broadcast_to(nominal.p_set, (n, model.n_gfm)) + dp,
+            load_scale=load_scale.astype(dv.dtype),
+            gfl_scale=gfl_scale.astype(dv.dtype),
         )
 
     def step_env(
@@ -404,6 +424,7 @@ class MicrogridEnv:
             observed=self.measure(ratio, state.observed, reading_key, t_end, params, hold=True),
             sent_actions=sent_actions,
             applied_action=applied_action,
+            event=state.event,
         )
         truncated = time_step >= config.episode_steps
         info = {
@@ -549,11 +570,13 @@ def make(
         voltage_weight=cast(config.voltage_weight, dtype),
         band=cast(config.band, dtype),
         faults=Faults.none(env.n_agents, dtype),
+        events=BenignEvent.none(1, dtype),
     )
     return env, params
 
 
 __all__ = [
+    "EVENT_STREAM",
     "GFM_SLOT",
     "MAX_CORRECTION_DELAY",
     "EnvConfig",

@@ -1,4 +1,4 @@
-"""Whole episodes of the environment in one ``lax.scan``: a fixed attack, a controller, no reset."""
+"""Whole episodes of the environment in one ``lax.scan``: a fixed attack (and benign event), a controller, no reset."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from flax import struct
 
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.events import BenignEvent
 
 
 @struct.dataclass
@@ -29,10 +30,12 @@ def run_episode(
     policy,
     policy_state,
     key: jax.Array | None = None,
+    event: BenignEvent | None = None,
 ) -> Trajectory:
     """Roll one whole episode in ``lax.scan`` (no reset): ``policy(obs, policy_state) -> (action, policy_state)``;
-    ``key`` seeds the randomness of ``params.faults`` (see ``MicrogridEnv.reset_to``)."""
-    obs, state = env.reset_to(scenario, params, key)
+    ``key`` seeds the randomness of ``params.faults``, ``event`` is the episode's benign event (default: none;
+    see ``MicrogridEnv.reset_to``)."""
+    obs, state = env.reset_to(scenario, params, key, event)
 
     def body(carry, _):
         obs, state, policy_state = carry
