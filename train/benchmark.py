@@ -15,6 +15,13 @@ the mean |action| before the attack (corrections nothing called for). One normal
 is the mean over families of ``(recovery - recovery without control) / (1 - recovery without control)``:
 0 is no control, 1 is perfect (a family that the grid survives without control does not count).
 
+Benign families (``[benign_families.<name>]``, :mod:`jaxmg.env.events`): episodes without any attack, only
+a load step or a GFL output step that the droops absorb inside the band by themselves. Every correction
+there is unnecessary (the paper's invalid-action penalty charges it), so per family and controller the
+suite reports the unnecessary-action rate (the share of episodes in which the correction ever exceeds
+:data:`UNNECESSARY_CORRECTION_PU`), the mean |correction| and the mean global episode reward, in a table
+of its own (``benign`` in ``suite.json``, a second table in ``suite.md``).
+
 Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of the recovery rates).
 """
 
@@ -26,12 +33,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxmg import cli
 from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency, no_control
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make, with_faults
-from jaxmg.env.rollout import Trajectory
+from jaxmg.env.events import BenignFamily, load_benign_families, never_attacked
+from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from train import checkpoint as ckpt
@@ -72,6 +81,76 @@ def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory,
         "mean_abs_action_before_attack": float(action[before].mean()) if before.any() else 0.0,
         "converged": bool(np.all(np.asarray(trajectory.converged))),
     }
+
+
+# --- benign families: the unnecessary-action rate ---------------------------------------------------------
+
+# A correction counts as an action when its magnitude exceeds this, pu: a tenth of the +-1 % band. Below it a
+# correction cannot move a bus by more than about a tenth of the band (the GFM's Vset moves its own bus at most
+# one for one), and it is under 2 % of an agent's +-6 % authority: the idle jitter of a policy (the FedSAC
+# agents' mean |action| before an attack is 0.0117 of the scale, 7e-4 pu) stays below it, a reaction does not.
+UNNECESSARY_CORRECTION_PU = 1e-3
+
+
+def benign_rollouts(env: MicrogridEnv, params: EnvParams, events, policy, carry) -> Trajectory:
+    """Episodes with the benign ``events`` (a table) and no attack at all, one per event, one ``jit``."""
+    attacks = never_attacked(len(events), params.v_steady.dtype)
+    run = jax.vmap(lambda attack, event: run_episode(env, params, attack, policy, carry, event=event))
+    return jax.jit(run)(attacks, events)
+
+
+def benign_metrics(params: EnvParams, trajectory: Trajectory, threshold: float = UNNECESSARY_CORRECTION_PU) -> dict:
+    """The figures of one benign family and controller, from its rollouts. The correction is the sent action
+    times the scale: a benign family has no communication fault, so it is also what the GFM applied."""
+    correction = np.abs(np.asarray(trajectory.action)) * float(params.v_correction_scale)  # (cases, T, agents)
+    ratio = np.asarray(trajectory.voltage / params.v_steady)
+    return {
+        "unnecessary_action_rate": float((correction.max(axis=(1, 2)) > threshold).mean()),
+        "mean_abs_correction_pu": float(correction.mean()),
+        "mean_reward": float(np.asarray(trajectory.reward).sum(axis=(1, 2)).mean()),
+        "outside_band_rate": float((~inside_band(ratio, float(params.band))).any(axis=1).mean()),
+        "converged": bool(np.all(np.asarray(trajectory.converged))),
+    }
+
+
+def benign_table(
+    env: MicrogridEnv, params: EnvParams, controllers: dict, families: Sequence[BenignFamily], cases: int | None
+) -> dict[str, dict[str, dict]]:
+    """{family: {controller: :func:`benign_metrics`}} over the benign families, ``cases`` each (default: the
+    family's own)."""
+    table: dict[str, dict[str, dict]] = {}
+    for family in families:
+        events = family.events.sample(cases or family.cases)
+        table[family.name] = {
+            name: benign_metrics(params, benign_rollouts(env, params, events, *controller))
+            for name, controller in controllers.items()
+        }
+        rates = ", ".join(f"{n} {r['unnecessary_action_rate']:.0%}" for n, r in table[family.name].items())
+        print(f"{family.name} (benign): unnecessary actions {rates}", flush=True)
+    return table
+
+
+def benign_markdown(table: dict[str, dict[str, dict]]) -> str:
+    """The benign families' table of ``suite.md`` (empty when the case has none)."""
+    if not table:
+        return ""
+    controllers = list(next(iter(table.values())).keys())
+    lines = ["", "## Benign events (no attack): unnecessary actions", ""]
+    lines.append("| family | " + " | ".join(controllers) + " |")
+    lines.append("|---" * (len(controllers) + 1) + "|")
+    for family, rows in table.items():
+        cells = [
+            f"{r['unnecessary_action_rate']:.1%} act, {r['mean_abs_correction_pu']:.2e} pu, r {r['mean_reward']:.3f}"
+            for r in (rows[name] for name in controllers)
+        ]
+        lines.append(f"| {family} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"Cells: share of episodes in which the correction ever exceeds {UNNECESSARY_CORRECTION_PU:g} pu (a tenth "
+        "of the band), mean |correction| over steps and agents, mean global episode reward (every correction is "
+        "charged as invalid: no attack ever starts).",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def normalised_scores(table: dict[str, dict[str, dict]], baseline: str = "no control") -> dict[str, float | None]:
@@ -221,6 +300,8 @@ def benchmark(args: argparse.Namespace) -> int:
         best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
         print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
     scores = normalised_scores(table)
+    benign_families = load_benign_families(case)
+    benign = benign_table(env, params, controllers, benign_families, args.cases)
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
     report = {
         "case": case.name,
@@ -229,12 +310,17 @@ def benchmark(args: argparse.Namespace) -> int:
         },
         "table": table,
         "normalised_score": scores,
+        "benign": {
+            "threshold_pu": UNNECESSARY_CORRECTION_PU,
+            "families": {f.name: {"seed": f.events.seed, "cases": args.cases or f.cases} for f in benign_families},
+            "table": benign,
+        },
         "git_revision": ckpt.git_revision(),
     }
     ckpt.write_json(out / "suite.json", report)
-    (out / "suite.md").write_text(markdown(table, scores, header))
+    (out / "suite.md").write_text(markdown(table, scores, header) + benign_markdown(benign))
     plot_heatmap(table, out / "suite_recovery.png", f"{case.name}: recovery per family and controller")
-    print(markdown(table, scores, header))
+    print(markdown(table, scores, header) + benign_markdown(benign))
     print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}, {out / 'suite_recovery.png'}")
     return 0
 

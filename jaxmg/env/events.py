@@ -106,9 +106,7 @@ def event_inputs_numpy(event: Any, time_s: np.ndarray, dt: float, n_gfl: int) ->
     that runs no JAX; computed in the precision of ``time_s`` and the event's fields."""
     one = np.asarray(event.load_step).dtype.type(1.0)
     load, _ = set_point_offsets_numpy(_as_step(0, event.load_step, event.load_start_s), time_s, dt, 1)
-    gfl, _ = set_point_offsets_numpy(
-        _as_step(event.gfl_index, event.gfl_step, event.gfl_start_s), time_s, dt, n_gfl
-    )
+    gfl, _ = set_point_offsets_numpy(_as_step(event.gfl_index, event.gfl_step, event.gfl_start_s), time_s, dt, n_gfl)
     return one + load[:, 0], one + gfl
 
 
@@ -175,9 +173,7 @@ def _range(table: dict[str, Any], key: str, path: Path, section: str, *, upper: 
     return float(value[0]), float(value[1])
 
 
-def parse_benign_families(
-    data: dict[str, Any], gfl_numbers: tuple[int, ...], path: Path
-) -> tuple[BenignFamily, ...]:
+def parse_benign_families(data: dict[str, Any], gfl_numbers: tuple[int, ...], path: Path) -> tuple[BenignFamily, ...]:
     """``[benign_families.<name>]`` tables: ``seed`` (its own, shared with no other benign family), ``cases``,
     ``gfls`` (GFL inverter numbers; default all), and the ``[low, high]`` ranges ``load_step``,
     ``load_start_s``, ``gfl_step``, ``gfl_start_s`` (a step left out is 0). A step's magnitude stays below 1:
@@ -207,9 +203,9 @@ def parse_benign_families(
             raise DataError(path, None, f"{section}.gfls", numbers, "must be a non-empty list of GFL numbers")
         for number in numbers:
             if number not in gfl_numbers:
-                raise DataError(
-                    path, None, f"{section}.gfls", number, f"not a grid-following inverter; those are {list(gfl_numbers)}"
-                )
+                known = list(gfl_numbers)
+                why = f"not a grid-following inverter; those are {known}"
+                raise DataError(path, None, f"{section}.gfls", number, why)
         distribution = BenignDistribution(
             seed=seed,
             load_step=_range(table, "load_step", path, section, upper=1.0),
