@@ -14,6 +14,14 @@ Fidelity: each no-control attack of the training pool on GridLAB-D beside the JA
 voltage in the steady state before the attack and in the settled state after it, the GFM P, Q and frequency,
 and the observed voltages' trajectories (RMS difference). Writes ``fidelity.json`` and ``fidelity.png``.
 
+Benign events (load and GFL output steps, :mod:`jaxmg.env.events`, the suite's benign families) are not
+replayed: the exported GLM holds the loads as fixed ZIP ``load`` objects and the GFLs' ``Pref``/``Qref`` as
+constants, and the federate publishes voltages and writes only the GFMs' set-points. Replaying them takes
+either a GridLAB-D ``player`` per load (its ``constant_power_A/B/C`` scaled from the event's instant, written
+from :func:`jaxmg.env.events.event_inputs_numpy` on the 1 ms grid) or the federate setting the loads'
+``constant_power_X`` and the GFLs' ``Pref``/``Qref`` at the switching step, as it sets the attacked Vset now;
+until then the unnecessary-action rate is measured on the JAX model only.
+
 GridLAB-D runs 1 ms steps, one core per case, so a replay takes minutes per case; the README's measured
 table has the wall times. An interrupted report resumes: cases already run with the same settings are read
 back from ``cases/``.
