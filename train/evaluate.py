@@ -23,7 +23,7 @@ import numpy as np
 from jaxmg import cli, plots
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.controllers import no_control
-from jaxmg.env.environment import EnvParams, MicrogridEnv, make
+from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.grid.case import Case
 from jaxmg.rl.trainer import Trainer, TrainState, make_trainer

@@ -26,8 +26,8 @@ from flax import struct
 
 from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, MicrogridEnv, faults_in_axes, make
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
-from jaxmg.grid.case import Case
 from jaxmg.errors import RunError
+from jaxmg.grid.case import Case
 from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, is_aggregation_step
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
@@ -110,7 +110,9 @@ class TrainConfig:
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.observation_scaling not in OBSERVATION_SCALINGS:
-            raise ValueError(f"observation_scaling must be one of {OBSERVATION_SCALINGS}, got {self.observation_scaling!r}")
+            raise ValueError(
+                f"observation_scaling must be one of {OBSERVATION_SCALINGS}, got {self.observation_scaling!r}"
+            )
         if not 0.0 <= self.reward_margin < 0.01:
             raise ValueError(f"reward_margin must be in [0, 0.01) pu, got {self.reward_margin}")
         if not self.tracking_weight >= 0.0:
@@ -339,7 +341,9 @@ class Trainer:
             done=jnp.broadcast_to(terminated[:, None], (config.n_envs, n_learners)).astype(jnp.float32),
         )
         buffer = add(state.buffer, transition)
-        stats = update_stats(state.stats, transition.next_obs) if config.observation_scaling == "running" else state.stats
+        stats = (
+            update_stats(state.stats, transition.next_obs) if config.observation_scaling == "running" else state.stats
+        )
         episode_return = state.episode_return + learner_reward
         finished = done.astype(jnp.float32)[:, None]
 
@@ -400,9 +404,9 @@ def make_trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
 
 __all__ = [
     "LEARNERS",
+    "MODES",
     "OBSERVATION_SCALINGS",
     "PRESETS",
-    "MODES",
     "IterationMetrics",
     "SolveFailureError",
     "TrainConfig",
