@@ -4,8 +4,9 @@ One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes t
 magnitudes at its inverter buses (its GFM's bus first, then its GFLs in inverter order) divided by their
 pre-attack steady-state values (and, by default, its previous action), and acts on its GFM's voltage set-point:
 ``V_res = action * v_correction_scale_pu``, ``action`` in [-1, 1]. One env step is one control interval
-of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack,
-drawn at reset from ``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
+of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack (on
+one GFM or several at once, :mod:`jaxmg.env.attacks`), drawn at reset from ``EnvParams.scenarios`` (the
+training pool, or any table such as the test cases).
 
 Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the end of the interval:
 ``-c |V_res|`` while ``t <= t_a``; afterwards ``-Q sum_bus ||V_bus - V_bus,ss||_2`` if any of its phase
@@ -99,6 +100,9 @@ class EnvConfig:
     band: float
     test_attacks: TestDistribution
     test_families: tuple[TestFamily, ...]  # the evaluation suite's held-out families (train.benchmark)
+    # +-Hz around the nominal frequency that a family judged by "voltage_and_frequency" must return inside
+    # (``[evaluation] frequency_band_hz``; None when the case gives none, and then no family may ask for it)
+    frequency_band_hz: float | None = None
 
     @property
     def steps_per_interval(self) -> int:
@@ -142,6 +146,20 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
     if band >= 1:
         raise DataError(path, None, "reward.band", band, "is a fraction of the voltage: must be below 1")
     gfm_numbers = tuple(g.number for g in case.gfms)
+    families = parse_test_families(data, gfm_numbers, path)
+    frequency_band_hz = None
+    if "evaluation" in data:
+        evaluation = _section(data, "evaluation", path)
+        frequency_band_hz = _positive(evaluation, "frequency_band_hz", path, "evaluation")
+    for family in families:
+        if family.criterion == "voltage_and_frequency" and frequency_band_hz is None:
+            raise DataError(
+                path,
+                None,
+                f"test_families.{family.name}.criterion",
+                family.criterion,
+                "needs [evaluation] frequency_band_hz",
+            )
     config = EnvConfig(
         case_name=case.name,
         control_interval_s=interval,
@@ -153,7 +171,8 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
         voltage_weight=_positive(reward, "voltage_weight", path, "reward"),
         band=band,
         test_attacks=parse_test_distribution(data, gfm_numbers, path),
-        test_families=parse_test_families(data, gfm_numbers, path),
+        test_families=families,
+        frequency_band_hz=frequency_band_hz,
     )
     for family in config.test_families:
         for name, value in family.faults:
@@ -312,7 +331,7 @@ class MicrogridEnv:
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """Start an episode at the pre-attack steady state with an attack drawn from ``params.scenarios``."""
-        index = jax.random.randint(key, (), 0, params.scenarios.gfm_index.shape[0])
+        index = jax.random.randint(key, (), 0, params.scenarios.dv.shape[0])
         return self.reset_to(params.scenarios.take(index), params, jax.random.fold_in(_typed_key(key), 1))
 
     def reset_to(
