@@ -37,7 +37,7 @@ def gridlabd_episode(env: MicrogridEnv, attack: AttackScenario, seconds: float) 
     steps = round(seconds / env.config.control_interval_s)
     spec = CaseSpec(
         case=env.config.case_name,
-        **{field: getattr(attack, field).item() for field in ("gfm_index", "dv", "dp", "start_s", "duration_s")},
+        **CaseSpec.attack_fields(attack),
         episode_steps=steps,
         control_interval_s=env.config.control_interval_s,
         jax_step_s=env.config.integration_step_s,

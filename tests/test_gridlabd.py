@@ -31,14 +31,16 @@ from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
 AGENTS = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
 
 
-def _spec(**overrides) -> CaseSpec:
+def _spec(attack=None, **overrides) -> CaseSpec:
+    """A spec of ``attack`` (an AttackScenario), or of a one-GFM step given by ``gfm_index``, ``dv``, ``dp``,
+    ``start_s`` and ``duration_s`` overrides (default: -5 % on GFM 1 at 0.1 s)."""
+    step = dict(gfm_index=0, dv=-0.05, dp=0.0, start_s=0.1, duration_s=5.0)
+    step |= {key: overrides.pop(key) for key in list(overrides) if key in step}
+    if attack is None:
+        attack = scenarios(**{key: [value] for key, value in step.items()}).take(0)
     values = dict(
         case="ieee123_3mg",
-        gfm_index=0,
-        dv=-0.05,
-        dp=0.0,
-        start_s=0.1,
-        duration_s=5.0,
+        **CaseSpec.attack_fields(attack),
         episode_steps=3,
         control_interval_s=0.1,
         jax_step_s=0.02,
@@ -329,3 +331,55 @@ def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_p
     # Within the fidelity report's settled bounds (P within 0.7 % of rating there): 1 % of rating.
     np.testing.assert_allclose(gld_settled, jax_settled, atol=0.01)
     np.testing.assert_allclose(gld_settled - gld_pre, jax_settled - jax_pre, atol=0.01)
+
+
+@pytest.mark.cosim
+@pytest.mark.slow
+def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax(tmp_path, env_and_params):
+    from jaxmg.env.attacks import per_gfm
+    from validate.gridlabd.jax_reference import set_point_schedule, trace
+
+    _, params = env_and_params
+    model = params.model
+    # GFM 1: a -3 % Vset step at 0.1 s; GFM 4: +4 % reached over a 0.4 s ramp from 0.2 s; GFM 7 untouched; no
+    # control. The 1 s warm-up settles GridLAB-D before the attack, as in the Pset replay.
+    attack = per_gfm(
+        attacked=[True, True, False],
+        dv=[-0.03, 0.04, 0.0],
+        dp=[0.0, 0.0, 0.0],
+        start_s=[0.1, 0.2, 0.0],
+        duration_s=[5.0, 5.0, 0.0],
+        ramp_s=[0.0, 0.4, 0.0],
+    )
+    result = run_case(_spec(attack, episode_steps=11, warmup_s=1.0), tmp_path / "coordinated.npz", timeout_s=900)
+    jax_trace = trace(model, set_point_schedule(model, 55, attack))
+    per_interval = round(0.1 / model.info.dt)
+    jax_v = jax_trace.terminal_voltage[per_interval - 1 :: per_interval][:, AGENTS]  # (11, agents, 3, 3)
+    gld_v = result["interval_voltage"]
+    jax_pre, gld_pre = np.asarray(model.steady_outputs.terminal_voltage)[AGENTS], result["v_pre"]
+    np.set_printoptions(precision=4, suppress=True)
+    gap_v = np.abs(gld_v[-1] - jax_v[-1])
+    gap_p = np.abs(result["interval_p"][-1] - jax_trace.gfm_p[-1])
+    gap_q = np.abs(result["interval_q"][-1] - jax_trace.gfm_q[-1])
+    print(
+        f"\nsettled GFM-bus |V| change (GFM 1, 4, 7, phase mean): JAX {(jax_v[-1] - jax_pre)[:, 0].mean(-1)}, "
+        f"GridLAB-D {(gld_v[-1] - gld_pre)[:, 0].mean(-1)}"
+    )
+    print(
+        f"mid-ramp (0.4 s) GFM 4 bus |V| change: JAX {(jax_v[3] - jax_pre)[1, 0].mean():.4f}, "
+        f"GridLAB-D {(gld_v[3] - gld_pre)[1, 0].mean():.4f}"
+    )
+    print(
+        f"settled max |dV| over the 27 observed phases {gap_v.max():.2e} pu; GFM P JAX {jax_trace.gfm_p[-1]}, "
+        f"GridLAB-D {result['interval_p'][-1]} (max gap {gap_p.max():.2e}); Q max gap {gap_q.max():.2e}"
+    )
+    # Both engines saw the coordinated attack: GFM 1's bus down, GFM 4's up, each by most of its offset.
+    for engine_v, pre in ((jax_v, jax_pre), (gld_v, gld_pre)):
+        change = (engine_v[-1] - pre)[:, 0].mean(-1)
+        assert change[0] < -0.01 and change[1] > 0.015
+        # The ramp, not a step: at 0.4 s GFM 4's bus has moved less than two thirds of its settled change.
+        assert 0.0 < (engine_v[3] - pre)[1, 0].mean() < 2 / 3 * change[1]
+    # Within the fidelity report's settled bounds (|dV| <= 0.45 % over every node-phase, P within 0.7 % and Q
+    # within 0.1 % of rating): 0.5 % of voltage, 1 % of rating, as the Pset replay's.
+    assert gap_v.max() < 0.005
+    assert gap_p.max() < 0.01 and gap_q.max() < 0.01

@@ -8,12 +8,19 @@ control, the local integral controller (its gain from ``--baselines``, the file 
 writes from training draws, else the defaults), the distributed consensus controller (likewise) and
 each trained policy given with ``--policy``. Per family
 and controller the suite reports the recovery rate (the paper's rule: inside the band from 10 control steps
-after the attack to the episode's end, which also judges an attack withdrawn inside the episode after its
-withdrawal), the mean global episode reward, the time outside the band after the attack, the control steps
-until the band is re-entered for good, the largest voltage deviation, the largest frequency deviation and
-the mean |action| before the attack (corrections nothing called for). One normalised score per controller
-is the mean over families of ``(recovery - recovery without control) / (1 - recovery without control)``:
-0 is no control, 1 is perfect (a family that the grid survives without control does not count).
+after the attack, a coordinated attack's first, to the episode's end, which also judges an attack withdrawn
+inside the episode after its withdrawal; a family with ``criterion = "voltage_and_frequency"`` must also bring
+every GFM's frequency inside ``[evaluation] frequency_band_hz``), the mean global episode reward, the time
+outside the band after the attack, the control steps until the band is re-entered for good, the largest
+voltage deviation, the largest frequency deviation and the mean |action| before the attack (corrections
+nothing called for). One normalised score per controller is the mean over families of ``(recovery - recovery
+without control) / (1 - recovery without control)``: 0 is no control, 1 is perfect (a family that the grid
+survives without control does not count, nor one out of every controller's reach, below).
+
+Every controller here acts on the GFMs' Vset alone (the agents' action, the baselines' corrections). A family
+that falsifies Pset and is judged by its frequency is out of their reach: a Pset offset moves the frequency
+through the P-f droop, which no Vset correction cancels without leaving the voltage band. The report lists
+those families (``vset_out_of_reach``) beside their figures.
 
 Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of the recovery rates).
 """
@@ -35,25 +42,38 @@ from jaxmg.env.rollout import Trajectory
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from train import checkpoint as ckpt
-from train.evaluate import RECOVERY_STEPS, inside_band, load_trained, policy_fn, recovered, rollouts
+from train.evaluate import RECOVERY_STEPS, criterion_inside, inside_band, load_trained, policy_fn, recovered, rollouts
 
 # Gains used when no --baselines file is given: the integral controller's default, and the same error gain
 # with a small consensus term (train.tune_baselines picks both from training draws).
 DEFAULT_GAINS = {"integral": {"gain": 0.8}, "consensus": {"error_gain": 0.8, "consensus_gain": 0.1}}
 
 
-def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, scenarios, base_hz: float) -> dict:
-    """The suite's figures for one family and controller, from its rollouts (a failed solve is never a success)."""
+def family_metrics(
+    env: MicrogridEnv,
+    params: EnvParams,
+    trajectory: Trajectory,
+    scenarios,
+    base_hz: float,
+    criterion: str = "voltage",
+) -> dict:
+    """The suite's figures for one family and controller, from its rollouts (a failed solve is never a success).
+    ``criterion`` is the family's: with ``"voltage_and_frequency"`` "inside the band" means the voltage band and
+    the frequency band alike, for the recovery rate and the time-outside and re-entry figures."""
     interval = env.config.control_interval_s
     ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, inverters, 3)
     inside = inside_band(ratio, float(params.band))  # (cases, T)
+    also = criterion_inside(env, trajectory, criterion, base_hz)
+    if also is not None:
+        inside = inside & also
     time = (np.arange(inside.shape[1]) + 1) * interval
-    after = time[None, :] > np.asarray(scenarios.start_s)[:, None]
+    first_start = np.asarray(scenarios.first_start_s)
+    after = time[None, :] > first_start[:, None]
     outside_after = ~inside & after
     # The first step from which every later observation is inside the band (T if it never settles inside).
     settled_from = inside.shape[1] - np.argmax(np.cumsum(~inside[:, ::-1], axis=1) > 0, axis=1)
     settled_from = np.where(np.all(inside, axis=1), 0, settled_from)
-    attack_step = np.floor(np.asarray(scenarios.start_s) / interval).astype(int)
+    attack_step = np.floor(first_start / interval).astype(int)
     reenters = settled_from < inside.shape[1]
     deviation = np.where(after[:, :, None, None, None], np.abs(ratio - 1.0), 0.0).max(axis=(1, 2, 3, 4))
     frequency = np.abs(np.asarray(trajectory.frequency) - 1.0).max(axis=(1, 2)) * base_hz
@@ -62,7 +82,7 @@ def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory,
     action = np.abs(np.asarray(trajectory.action))
     steps_to_band = np.maximum(settled_from - attack_step, 0)[reenters]
     return {
-        "recovery_rate": float(recovered(env, params, trajectory, scenarios).mean()),
+        "recovery_rate": float(recovered(env, params, trajectory, scenarios, criterion, base_hz).mean()),
         "mean_reward": float(total.mean()),
         "time_outside_band_s": float(outside_after.sum(axis=1).mean() * interval),
         "steps_to_reenter_band": float(steps_to_band.mean()) if steps_to_band.size else None,
@@ -74,13 +94,22 @@ def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory,
     }
 
 
-def normalised_scores(table: dict[str, dict[str, dict]], baseline: str = "no control") -> dict[str, float | None]:
+def out_of_vset_reach(family) -> bool:
+    """Whether ``family`` (a :class:`jaxmg.env.attacks.TestFamily`) is beyond every Vset-only controller: its
+    attacks offset Pset and its criterion judges the frequency (module docstring)."""
+    return family.criterion == "voltage_and_frequency" and family.attacks.dp_magnitude[1] > 0.0
+
+
+def normalised_scores(
+    table: dict[str, dict[str, dict]], baseline: str = "no control", skip: Sequence[str] = ()
+) -> dict[str, float | None]:
     """Per controller: the mean over families of its recovery gain over no control, as a share of what was
-    left to gain. A family the grid survives without control does not count; None if no family counts."""
+    left to gain. A family the grid survives without control does not count, nor one in ``skip`` (out of every
+    controller's reach); None if no family counts."""
     scores: dict[str, list[float]] = {}
-    for rows in table.values():
+    for family, rows in table.items():
         floor = rows[baseline]["recovery_rate"]
-        if floor >= 1.0:
+        if floor >= 1.0 or family in skip:
             continue
         for name, row in rows.items():
             scores.setdefault(name, []).append((row["recovery_rate"] - floor) / (1.0 - floor))
@@ -88,7 +117,9 @@ def normalised_scores(table: dict[str, dict[str, dict]], baseline: str = "no con
     return {name: (float(np.mean(scores[name])) if name in scores else None) for name in names}
 
 
-def markdown(table: dict[str, dict[str, dict]], scores: dict[str, float | None], header: str) -> str:
+def markdown(
+    table: dict[str, dict[str, dict]], scores: dict[str, float | None], header: str, out_of_reach: Sequence[str] = ()
+) -> str:
     lines = [f"# Evaluation suite: {header}", ""]
     controllers = list(next(iter(table.values())).keys())
     lines.append("| family | " + " | ".join(controllers) + " |")
@@ -109,6 +140,12 @@ def markdown(table: dict[str, dict[str, dict]], scores: dict[str, float | None],
         "Cells: recovery rate, mean time outside the band after the attack, mean control steps from the attack "
         "until the band is re-entered for good (over the cases that re-enter), mean global episode reward.",
     ]
+    if out_of_reach:
+        lines += [
+            "",
+            f"Out of every Vset-only controller's reach (Pset attacks judged by their frequency; left out of the "
+            f"normalised score): {', '.join(out_of_reach)}.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -215,26 +252,40 @@ def benchmark(args: argparse.Namespace) -> int:
                 rollouts(env, family_params, scenarios, *controller),
                 scenarios,
                 case.base.frequency_hz,
+                family.criterion,
             )
             for name, controller in controllers.items()
         }
         best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
         print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
-    scores = normalised_scores(table)
+    out_of_reach = [f.name for f in families if out_of_vset_reach(f)]
+    scores = normalised_scores(table, skip=out_of_reach)
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
+    if env.config.frequency_band_hz is not None:
+        header += f" (and +-{env.config.frequency_band_hz:g} Hz where a family's criterion says so)"
     report = {
         "case": case.name,
         "families": {
-            f.name: {"seed": f.attacks.seed, "cases": args.cases or f.cases, "faults": dict(f.faults)} for f in families
+            f.name: {
+                "seed": f.attacks.seed,
+                "cases": args.cases or f.cases,
+                "faults": dict(f.faults),
+                "shape": f.attacks.shape,
+                "attacked_gfms": f.attacks.attacked_gfms,
+                "criterion": f.criterion,
+            }
+            for f in families
         },
+        "frequency_band_hz": env.config.frequency_band_hz,
+        "vset_out_of_reach": out_of_reach,
         "table": table,
         "normalised_score": scores,
         "git_revision": ckpt.git_revision(),
     }
     ckpt.write_json(out / "suite.json", report)
-    (out / "suite.md").write_text(markdown(table, scores, header))
+    (out / "suite.md").write_text(markdown(table, scores, header, out_of_reach))
     plot_heatmap(table, out / "suite_recovery.png", f"{case.name}: recovery per family and controller")
-    print(markdown(table, scores, header))
+    print(markdown(table, scores, header, out_of_reach))
     print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}, {out / 'suite_recovery.png'}")
     return 0
 

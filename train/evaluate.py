@@ -2,11 +2,12 @@
 
     python -m train.evaluate --policy ckpt/ [--cases 600] [--seed S] [--out DIR]
 
-A case is *recovered* when, from 10 control steps after the attack instant until the episode ends, every
-observed phase voltage stays inside +-band (1 %) of its pre-attack value. Writes ``summary.json``
-(recovery rates, reward statistics, mean |action| before the attack) and the paper's figures as PNG: the
-histogram of test rewards (Fig. 3a) and the bus 1, 4, 7 voltages with and without the controller and the
-safety band (Figs. 3b, 4), for the case with the median controlled reward.
+A case is *recovered* when, from 10 control steps after the attack instant (a coordinated attack's first one)
+until the episode ends, every observed phase voltage stays inside +-band (1 %) of its pre-attack value (and,
+for a family judged by ``voltage_and_frequency``, every GFM's frequency inside +-``frequency_band_hz``).
+Writes ``summary.json`` (recovery rates, reward statistics, mean |action| before the attack) and the paper's
+figures as PNG: the histogram of test rewards (Fig. 3a) and the bus 1, 4, 7 voltages with and without the
+controller and the safety band (Figs. 3b, 4), for the case with the median controlled reward.
 """
 
 from __future__ import annotations
@@ -37,19 +38,55 @@ def inside_band(ratio: np.ndarray, band: float) -> np.ndarray:
     return np.all(np.abs(ratio - 1.0) <= band, axis=tuple(range(2, ratio.ndim)))
 
 
-def recovered_mask(ratio: np.ndarray, start_s: np.ndarray, interval_s: float, band: float) -> np.ndarray:
+def frequency_inside_band(frequency_pu: np.ndarray, base_hz: float, band_hz: float) -> np.ndarray:
+    """(cases, T) bool from per-unit GFM frequencies (cases, T, n_gfm): every GFM within +-``band_hz`` of nominal."""
+    return np.all(np.abs(np.asarray(frequency_pu) - 1.0) * base_hz <= band_hz, axis=-1)
+
+
+def recovered_mask(
+    ratio: np.ndarray, start_s: np.ndarray, interval_s: float, band: float, also_inside: np.ndarray | None = None
+) -> np.ndarray:
     """(cases,) bool from V/V_ss ``ratio`` (cases, T, ...) observed at the end of each interval: inside
-    +-``band`` at every observation from ``RECOVERY_STEPS`` intervals after the attack instant ``start_s``."""
+    +-``band`` at every observation from ``RECOVERY_STEPS`` intervals after the attack instant ``start_s`` (a
+    coordinated attack's first one); ``also_inside`` (cases, T), if given, must hold there too (a frequency band)."""
     inside = inside_band(ratio, band)
+    if also_inside is not None:
+        inside = inside & also_inside
     time = (np.arange(inside.shape[1]) + 1) * interval_s
     judged = time[None, :] >= np.asarray(start_s)[:, None] + RECOVERY_STEPS * interval_s
     return np.all(inside | ~judged, axis=1)
 
 
-def recovered(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, scenario: AttackScenario) -> np.ndarray:
-    """(cases,) bool: the recovery rule on JAX rollouts (a case whose solve failed is not recovered)."""
+def criterion_inside(
+    env: MicrogridEnv, trajectory: Trajectory, criterion: str = "voltage", base_hz: float | None = None
+) -> np.ndarray | None:
+    """(cases, T) bool: what ``criterion`` judges besides the voltage band (None for ``"voltage"``); the frequency
+    band is the case's ``[evaluation] frequency_band_hz``, around ``base_hz``."""
+    if criterion == "voltage":
+        return None
+    if criterion != "voltage_and_frequency" or env.config.frequency_band_hz is None or base_hz is None:
+        raise ValueError(f"criterion {criterion!r} needs the case's frequency band and base frequency")
+    return frequency_inside_band(np.asarray(trajectory.frequency), base_hz, env.config.frequency_band_hz)
+
+
+def recovered(
+    env: MicrogridEnv,
+    params: EnvParams,
+    trajectory: Trajectory,
+    scenario: AttackScenario,
+    criterion: str = "voltage",
+    base_hz: float | None = None,
+) -> np.ndarray:
+    """(cases,) bool: the recovery rule on JAX rollouts (a case whose solve failed is not recovered), judged by
+    ``criterion`` (``"voltage"``, or ``"voltage_and_frequency"`` with the case's base frequency ``base_hz``)."""
     ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, 3, 3)
-    inside = recovered_mask(ratio, np.asarray(scenario.start_s), env.config.control_interval_s, float(params.band))
+    inside = recovered_mask(
+        ratio,
+        np.asarray(scenario.first_start_s),
+        env.config.control_interval_s,
+        float(params.band),
+        criterion_inside(env, trajectory, criterion, base_hz),
+    )
     return inside & np.all(np.asarray(trajectory.converged), axis=1)
 
 
@@ -164,7 +201,7 @@ def evaluate(args: argparse.Namespace) -> int:
         env,
         params,
         [("no controller", without, ":"), ("trained agents", with_agents, "-")],
-        float(scenarios.start_s[median]),
+        float(scenarios.first_start_s[median]),
         [f"bus {gfm_numbers[g]}" for g in env.agent_gfm_index],
         out / "bus_voltages.png",
     )

@@ -1,11 +1,17 @@
 """Run one attack episode of the three-microgrid environment and report it.
 
     python -m jaxmg.env.simulate [--case CASE] --attack gfm=1,dv=-0.05,t=1.0 --plot episode.png
+    python -m jaxmg.env.simulate --attack gfm=1,dv=-0.03,t=0.8 --attack gfm=4,dv=0.04,t=1.2,ramp=1.5
 
 Prints, per control step, the time, each microgrid's lowest and highest phase voltage relative to its
 pre-attack value, the per-agent rewards and the GFM frequencies; ``--plot`` draws the phase voltages of
 the GFM buses (inverters 1, 4, 7) with the +-band. Without ``--attack`` one case of the test distribution
 is drawn with ``--seed``. ``--controller integral`` applies the hand-written integral correction.
+
+``--attack`` may be given once per attacked GFM (a coordinated attack), each with its own values: ``gfm`` (the
+inverter number), ``dv`` (Vset offset, pu), ``t`` (its instant, s), and optionally ``dp`` (Pset offset, pu of
+rating), ``duration`` (s; default to the episode's end), ``ramp`` (s over which the offset rises from 0; default
+0, a step) and ``period`` (s, an on/off square wave; default 0, constant).
 """
 
 from __future__ import annotations
@@ -21,25 +27,25 @@ import numpy as np
 
 from jaxmg import cli, plots
 from jaxmg.env import controllers
-from jaxmg.env.attacks import AttackScenario, scenarios
+from jaxmg.env.attacks import AttackScenario, per_gfm
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 
-ATTACK_FIELDS = {"gfm", "dv", "dp", "t", "duration"}
-NON_NEGATIVE_FIELDS = {"t", "duration"}
+ATTACK_FIELDS = {"gfm", "dv", "dp", "t", "duration", "ramp", "period"}
+NON_NEGATIVE_FIELDS = {"t", "duration", "ramp", "period"}
 UNTIL_THE_END_S = 1e6  # the default duration: past any episode's end
 
 
 def attack_fields(text: str) -> tuple[int, dict[str, float]]:
-    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0]`` -> the inverter number and the checked values, read
-    without the case (duration: to the episode's end).
+    """``gfm=1,dv=-0.05,t=1.0[,dp=0,duration=2.0,ramp=0,period=0]`` -> the inverter number and the checked
+    values, read without the case (duration: to the episode's end).
 
     Each value is checked as it is read, so a bad value is named even when other fields are missing.
     """
     fields: dict[str, str] = {}
-    values: dict[str, float] = {"dp": 0.0, "duration": UNTIL_THE_END_S}
+    values: dict[str, float] = {"dp": 0.0, "duration": UNTIL_THE_END_S, "ramp": 0.0, "period": 0.0}
     for item in text.split(","):
         key, sep, value = item.partition("=")
         key = key.strip()
@@ -58,19 +64,25 @@ def attack_fields(text: str) -> tuple[int, dict[str, float]]:
     return number, values
 
 
-def parse_attack(text: str, gfm_numbers: tuple[int, ...]) -> AttackScenario:
-    """``--attack``'s text -> one scenario of the case whose grid-forming inverters are ``gfm_numbers``."""
-    number, values = attack_fields(text)
-    if number not in gfm_numbers:
-        raise UsageError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
-    scenario = scenarios(
-        gfm_index=[gfm_numbers.index(number)],
-        dv=[values["dv"]],
-        dp=[values["dp"]],
-        start_s=[values["t"]],
-        duration_s=[values["duration"]],
-    )
-    return scenario.take(0)
+def parse_attack(texts: str | Sequence[str], gfm_numbers: tuple[int, ...]) -> AttackScenario:
+    """``--attack``'s texts (one per attacked GFM) -> one scenario of the case whose grid-forming inverters are
+    ``gfm_numbers``."""
+    texts = [texts] if isinstance(texts, str) else list(texts)
+    n = len(gfm_numbers)
+    attacked = np.zeros(n, bool)
+    fields = {key: np.zeros(n) for key in ("dv", "dp", "start_s", "duration_s", "ramp_s", "period_s")}
+    for text in texts:
+        number, values = attack_fields(text)
+        if number not in gfm_numbers:
+            raise UsageError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
+        k = gfm_numbers.index(number)
+        if attacked[k]:
+            raise UsageError(f"--attack: gfm={number} is attacked twice; give each GFM one --attack")
+        attacked[k] = True
+        for key, name in (("dv", "dv"), ("dp", "dp"), ("start_s", "t"), ("duration_s", "duration")):
+            fields[key][k] = values[name]
+        fields["ramp_s"][k], fields["period_s"][k] = values["ramp"], values["period"]
+    return per_gfm(attacked=attacked, **fields)
 
 
 def _attack_number(key: str, text: str) -> float:
@@ -87,13 +99,21 @@ def _attack_number(key: str, text: str) -> float:
 
 
 def describe(scenario: AttackScenario, gfm_numbers: tuple[int, ...]) -> str:
-    end = float(scenario.end_s)
-    until = "the end" if end >= UNTIL_THE_END_S else f"{end:.2f} s"
-    return (
-        f"GFM {gfm_numbers[int(scenario.gfm_index)]}: Vset {float(scenario.dv):+.4f} pu,"
-        f" Pset {float(scenario.dp):+.4f} pu"
-        f" from {float(scenario.start_s):.2f} s to {until}"
-    )
+    parts = []
+    for k in np.flatnonzero(np.asarray(scenario.attacked)):
+        end = float(scenario.end_s[k])
+        until = "the end" if end >= UNTIL_THE_END_S else f"{end:.2f} s"
+        shape = ""
+        if float(scenario.ramp_s[k]) > 0:
+            shape += f", ramp {float(scenario.ramp_s[k]):.2f} s"
+        if float(scenario.period_s[k]) > 0:
+            shape += f", on/off period {float(scenario.period_s[k]):.2f} s"
+        parts.append(
+            f"GFM {gfm_numbers[k]}: Vset {float(scenario.dv[k]):+.4f} pu,"
+            f" Pset {float(scenario.dp[k]):+.4f} pu"
+            f" from {float(scenario.start_s[k]):.2f} s to {until}{shape}"
+        )
+    return "; ".join(parts) if parts else "none"
 
 
 def report(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory, base_hz: float) -> str:
@@ -144,7 +164,12 @@ def failure(env: MicrogridEnv, converged: np.ndarray) -> str:
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="an islanded case of network_data/")
-    parser.add_argument("--attack", help="gfm=N,dv=PU,t=S[,dp=PU,duration=S]; default: a test-distribution case")
+    parser.add_argument(
+        "--attack",
+        action="append",
+        help="gfm=N,dv=PU,t=S[,dp=PU,duration=S,ramp=S,period=S], once per attacked GFM; "
+        "default: a test-distribution case",
+    )
     parser.add_argument("--seed", type=int, default=0, help="which test case to draw when --attack is not given")
     parser.add_argument("--controller", choices=["none", "integral"], default="none")
     parser.add_argument("--plot", type=Path, help="write the GFM-bus voltages to this PNG")
@@ -155,8 +180,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The flags, checked without the case and without writing anything (the attack's inverter is checked
     against the case once it is loaded)."""
     args = build_parser().parse_args(argv)
-    if args.attack is not None:
-        attack_fields(args.attack)
+    for text in args.attack or ():
+        attack_fields(text)
     if args.plot is not None:
         cli.check_output_file(args.plot, "--plot")
     return args
@@ -186,7 +211,8 @@ def simulate(args: argparse.Namespace) -> int:
     print(report(env, params, trajectory, case.base.frequency_hz))
     if args.plot:
         labels = [f"bus {gfm_numbers[g]} (node {case.gfms[g].node})" for g in env.agent_gfm_index]
-        plots.gfm_bus_voltages(env, params, [("", trajectory, "-")], float(scenario.start_s), labels, args.plot, title)
+        start = float(scenario.first_start_s)
+        plots.gfm_bus_voltages(env, params, [("", trajectory, "-")], start, labels, args.plot, title)
         print(f"wrote {args.plot}")
     converged = np.asarray(trajectory.converged)
     if not converged.all():

@@ -38,11 +38,15 @@ class CaseSpec:
     """One replay case: the case, its whole attack scenario, the episode timing and, if controlled, HELICS."""
 
     case: str  # the case's folder, resolved (a user's own case loads from anywhere), or a name of the data root
-    gfm_index: int  # attacked GFM, position among the GFMs (a spec written as `gfm` before the rename is refused)
-    dv: float  # Vset offset, pu
-    dp: float  # Pset offset, pu of rating
-    start_s: float
-    duration_s: float
+    # The attack, per GFM (lists in the GFMs' order, :data:`jaxmg.env.attacks.ATTACK_FIELDS`): a spec written
+    # before attacks were per GFM (one `gfm_index`) is refused, and its case runs again.
+    attacked: list[bool]
+    dv: list[float]  # Vset offsets, pu
+    dp: list[float]  # Pset offsets, pu of rating
+    start_s: list[float]
+    duration_s: list[float]
+    ramp_s: list[float]  # rise times (0: a step)
+    period_s: list[float]  # on/off periods (0: constant)
     episode_steps: int
     control_interval_s: float
     jax_step_s: float  # the JAX integration step: the attack switches on at its grid, as in the environment
@@ -77,14 +81,26 @@ class CaseSpec:
         """Per owner, the values of its voltage topic: every phase of each of its inverters."""
         return [PHASES_PER_INVERTER * len(inverters) for inverters in self.agent_inverters]
 
+    @classmethod
+    def attack_fields(cls, scenario: Any) -> dict[str, list]:
+        """A spec's attack fields from one :class:`jaxmg.env.attacks.AttackScenario` (plain per-GFM lists)."""
+        from jaxmg.env.attacks import scenario_row
+
+        return scenario_row(scenario)
+
     def attack_window(self) -> tuple[float, float]:
-        """On and off instants of the attack, as the one attack rule places them on the JAX integration grid."""
+        """First on and last off instant of the attack over its GFMs, as the one attack rule places them on the
+        JAX integration grid (a ramp's or a square wave's window, not its pulses)."""
         from jaxmg.env.attacks import set_point_offsets_numpy
 
         dt = self.jax_step_s
-        grid = np.arange(int(np.ceil((self.start_s + self.duration_s) / dt)) + 2) * dt
-        marker, _ = set_point_offsets_numpy(dataclasses.replace(self, dv=1.0), grid, dt, self.gfm_index + 1)
-        on = np.flatnonzero(marker[:, self.gfm_index])
+        attacked = np.asarray(self.attacked, bool)
+        end = float(np.max(np.asarray(self.start_s) + np.asarray(self.duration_s), initial=0.0))
+        grid = np.arange(int(np.ceil(end / dt)) + 2) * dt
+        zeros = [0.0] * attacked.size
+        window = dataclasses.replace(self, dv=attacked.astype(float).tolist(), ramp_s=zeros, period_s=zeros)
+        marker, _ = set_point_offsets_numpy(window, grid, dt, attacked.size)
+        on = np.flatnonzero(np.any(marker != 0.0, axis=1))
         if on.size == 0:
             return float("nan"), float("nan")
         return float(grid[on[0]]), float(grid[on[-1] + 1])

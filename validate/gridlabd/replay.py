@@ -138,7 +138,7 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
         return None
     try:
         earlier = dataclasses.replace(CaseSpec.read(spec_path), helics=None)
-    except SpecError:  # written by an older version (no `dp`, or `gfm` for `gfm_index`): run the case again
+    except SpecError:  # written by an older version (one `gfm_index`, no per-GFM fields): run the case again
         return None
     if earlier != dataclasses.replace(spec, helics=None):
         return None
@@ -147,13 +147,11 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
 
 
 def _spec(case: Case, env, scenario: dict, episode_steps: int, **extra) -> CaseSpec:
+    from jaxmg.env.attacks import ATTACK_FIELDS
+
     return CaseSpec(
         case=str(case.folder.resolve()),
-        gfm_index=int(scenario["gfm_index"]),
-        dv=float(scenario["dv"]),
-        dp=float(scenario["dp"]),
-        start_s=float(scenario["start_s"]),
-        duration_s=float(scenario["duration_s"]),
+        **{key: list(scenario[key]) for key in ATTACK_FIELDS},
         episode_steps=episode_steps,
         control_interval_s=env.config.control_interval_s,
         jax_step_s=env.config.integration_step_s,
@@ -166,15 +164,21 @@ def _spec(case: Case, env, scenario: dict, episode_steps: int, **extra) -> CaseS
 
 def _scenario(row: dict):
     """One row of :func:`_scenario_rows` as an attack scenario (float32, as the environment holds it)."""
-    from jaxmg.env.attacks import scenarios
+    from jaxmg.env.attacks import scenario_from_row
 
-    return scenarios(**{key: [value] for key, value in row.items()}).take(0)
+    return scenario_from_row(row)
 
 
 def _scenario_rows(scenarios) -> list[dict]:
-    fields = ("gfm_index", "dv", "dp", "start_s", "duration_s")
-    arrays = {f: np.asarray(getattr(scenarios, f)) for f in fields}
-    return [{f: arrays[f][k].item() for f in fields} for k in range(len(arrays["gfm_index"]))]
+    """Per scenario of a table, its per-GFM fields as plain lists (``ATTACK_FIELDS``)."""
+    from jaxmg.env.attacks import scenario_row
+
+    return [scenario_row(scenarios.take(k)) for k in range(len(scenarios))]
+
+
+def _first_start(row: dict) -> float:
+    """A row's first attack instant over its attacked GFMs (a coordinated attack's first)."""
+    return min(s for s, on in zip(row["start_s"], row["attacked"], strict=True) if on)
 
 
 # --- replay --------------------------------------------------------------------------------------------
@@ -226,7 +230,7 @@ def replay(args) -> int:
     results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay")
     interval = env.config.control_interval_s
     band = float(params.band)
-    start = np.array([r["start_s"] for r in rows])
+    start = np.array([_first_start(r) for r in rows])
     report: dict = {}
     rewards = {}
     for mode in ("agents", "none"):
@@ -285,7 +289,7 @@ def replay(args) -> int:
             ("no controller", _GridLabDEpisode(results[f"case{median:03d}_none"]["interval_voltage"]), ":"),
             ("trained agents", _GridLabDEpisode(results[f"case{median:03d}_agents"]["interval_voltage"]), "-"),
         ],
-        rows[median]["start_s"],
+        _first_start(rows[median]),
         labels,
         out / "bus_voltages.png",
         title=f"GridLAB-D, test case {median}",
@@ -297,7 +301,7 @@ def replay(args) -> int:
             ("JAX", jax.tree_util.tree_map(lambda x: x[median], controlled_jax), ":"),
             ("GridLAB-D", _GridLabDEpisode(results[f"case{median:03d}_agents"]["interval_voltage"]), "-"),
         ],
-        rows[median]["start_s"],
+        _first_start(rows[median]),
         labels,
         out / "jax_vs_gridlabd.png",
         title=f"test case {median} with the trained agents: JAX model vs GridLAB-D",
@@ -317,16 +321,19 @@ def replay(args) -> int:
 
 
 def _attacked_case(case, scenario: dict):
-    """``case`` with the attacked GFM's nominal Vset and Pset moved by the attack's offsets: its settled state is
-    a droop steady state."""
+    """``case`` with every attacked GFM's nominal Vset and Pset moved by its full offsets: the settled state of a
+    step (or a ramp once it has risen) is a droop steady state."""
     inverters = list(case.inverters)
-    target = case.gfms[scenario["gfm_index"]]
-    k = inverters.index(target)
-    inverters[k] = dataclasses.replace(
-        target,
-        p_set_kw=target.p_set_kw + scenario["dp"] * target.rating_kva,
-        gfm=dataclasses.replace(target.gfm, v_set_pu=target.gfm.v_set_pu + scenario["dv"]),
-    )
+    for g, on in enumerate(scenario["attacked"]):
+        if not on:
+            continue
+        target = case.gfms[g]
+        k = inverters.index(target)
+        inverters[k] = dataclasses.replace(
+            target,
+            p_set_kw=target.p_set_kw + scenario["dp"][g] * target.rating_kva,
+            gfm=dataclasses.replace(target.gfm, v_set_pu=target.gfm.v_set_pu + scenario["dv"][g]),
+        )
     return dataclasses.replace(case, inverters=tuple(inverters))
 
 
@@ -368,7 +375,9 @@ def fidelity(args) -> int:
     node_phases = list(build_network(case).info.node_phases)
     jobs, settle_times = [], []
     for k, row in enumerate(pool):
-        settled = row["start_s"] + min(SETTLE_S, row["duration_s"] - interval)
+        on = [g for g, attacked in enumerate(row["attacked"]) if attacked]
+        last_rise = max(row["start_s"][g] + row["ramp_s"][g] for g in on)
+        settled = last_rise + min(SETTLE_S, min(row["duration_s"][g] for g in on) - interval)
         steps = math.ceil(settled / interval - 1e-9)
         settle_times.append(steps * interval)
         spec = _spec(case, env, row, steps, snapshot_times_s=(0.0, steps * interval))
@@ -391,7 +400,7 @@ def fidelity(args) -> int:
         stride = round(model.info.dt / (TRACE_EVERY_STEPS * 1e-3))
         gld_v = gld["trace_voltage"][stride - 1 :: stride][:n_steps]
         jax_v = jax_trace.terminal_voltage[: len(gld_v)]
-        after = jax_trace.time_s[: len(gld_v)] >= row["start_s"]
+        after = jax_trace.time_s[: len(gld_v)] >= _first_start(row)
         cases.append(
             {
                 "scenario": row,
@@ -450,17 +459,18 @@ def _plot_fidelity(case, pool, results, traces, comparable, v_pre_jax, path: Pat
     axes[0].set_ylabel("GLD - JAX\n[pu]")
     axes[0].set_title(f"pre-attack steady state, {len(v_pre_jax)} node-phases", fontsize=9)
     for k, (ax, row) in enumerate(zip(axes[1:], pool, strict=True)):
-        gfm = case.gfms[row["gfm_index"]]
+        g = row["attacked"].index(True)  # the first attacked GFM's bus
+        gfm = case.gfms[g]
         position = [inv.number for inv in case.inverters].index(gfm.number)
         ref = traces[k]
         gld = results[f"pool{k}"]
         for p, phase in enumerate("ABC"):
             ax.plot(gld["trace_time"], gld["trace_voltage"][:, position, p], color=f"C{p}", label=f"{phase} GridLAB-D")
             ax.plot(ref.time_s, ref.terminal_voltage[:, position, p], ":", color=f"C{p}", label=f"{phase} JAX")
-        ax.axvline(row["start_s"], color="k", linestyle=":", linewidth=1)
+        ax.axvline(row["start_s"][g], color="k", linestyle=":", linewidth=1)
         ax.set_ylabel(f"bus {gfm.number}\n|V| [pu]")
-        pset = f", Pset {row['dp']:+.0%}" if row["dp"] else ""
-        ax.set_title(f"GFM {gfm.number} Vset {row['dv']:+.0%}{pset} at {row['start_s']:.1f} s", fontsize=9)
+        pset = f", Pset {row['dp'][g]:+.0%}" if row["dp"][g] else ""
+        ax.set_title(f"GFM {gfm.number} Vset {row['dv'][g]:+.0%}{pset} at {row['start_s'][g]:.1f} s", fontsize=9)
         ax.grid(alpha=0.3)
     axes[1].legend(ncol=3, fontsize=6, loc="lower right")
     axes[-1].set_xlabel("time [s]")
