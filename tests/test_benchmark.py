@@ -66,3 +66,32 @@ def test_bad_baselines_and_policy_are_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --policy")
     assert not (tmp_path / "s").exists()
+
+
+def test_a_pset_attack_is_recovered_by_the_voltage_band_but_not_the_frequency_band(env_and_params):
+    from jaxmg.env.attacks import TestDistribution as Distribution
+    from jaxmg.env.attacks import TestFamily as Family
+
+    env, params = env_and_params
+    # +0.2 pu on GFM 4's Pset: the voltages stay inside the band, the frequency settles ~0.04 Hz off nominal.
+    attack = scenarios(gfm_index=[1], dv=[0.0], dp=[0.2], start_s=[1.0], duration_s=[10.0])
+    none = rollouts(env, params, attack, *no_control(env))
+    by_voltage = benchmark.family_metrics(env, params, none, attack, 60.0)
+    by_both = benchmark.family_metrics(env, params, none, attack, 60.0, "voltage_and_frequency")
+    assert by_voltage["recovery_rate"] == 1.0 and by_voltage["time_outside_band_s"] == 0.0
+    assert by_both["recovery_rate"] == 0.0 and by_both["never_reenter_rate"] == 1.0
+    assert 0.03 < by_both["max_frequency_deviation_hz"] < 0.1
+    assert by_both["time_outside_band_s"] > 2.0  # out of the frequency band from shortly after 1 s to the end
+    pset = Family(
+        "pset", Distribution(1, (0,), (0.0, 0.0), (0.1, 0.3), (0.5, 1.5), (3.5, 6.0)), 4, (), "voltage_and_frequency"
+    )
+    assert benchmark.out_of_vset_reach(pset)
+    assert not benchmark.out_of_vset_reach(Family("v", pset.attacks, 4, ()))
+    table = {
+        "hard": {"no control": {"recovery_rate": 0.2}, "a": {"recovery_rate": 1.0}},
+        "pset": {"no control": {"recovery_rate": 0.0}, "a": {"recovery_rate": 0.0}},
+    }
+    assert benchmark.normalised_scores(table, skip=["pset"]) == {"no control": 0.0, "a": 1.0}
+    assert benchmark.normalised_scores(table)["a"] == 0.5
+    text = benchmark.markdown(table, {"no control": 0.0, "a": 1.0}, "case", ["pset"])
+    assert "Out of every Vset-only controller's reach" in text and text.rstrip().endswith("pset.")

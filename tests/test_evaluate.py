@@ -134,3 +134,35 @@ def test_a_users_own_case_trains_evaluates_and_runs_experiments(tmp_path, monkey
     argv = ["paper", "--case", str(folder), "--seeds", "1", "--n-envs", "4", "--total-steps", "160"]
     assert experiments.main([*argv, "--cases", "2", "--chunk", "20", "--out", str(tmp_path / "paper")]) == 0
     assert (tmp_path / "paper" / "final.csv").is_file()
+
+
+def test_a_coordinated_attack_is_judged_from_its_first_attack_instant(env_and_params):
+    from jaxmg.env.attacks import per_gfm
+    from jaxmg.env.rollout import Trajectory
+
+    env, params = env_and_params
+    attack = per_gfm(
+        attacked=[[True, True, False]], dv=[[0.01, -0.05, 0.0]], dp=0.0, start_s=[[0.2, 2.0, 0.0]], duration_s=9.0
+    )
+    assert np.asarray(attack.first_start_s).tolist() == pytest.approx([0.2])
+    steps = env.config.episode_steps
+    voltage = np.broadcast_to(np.asarray(params.v_steady), (1, steps, *params.v_steady.shape)).copy()
+    voltage[0, 14] *= 1.02  # out of the band at 1.5 s only: 13 steps after the first attack, before the second's 10
+    trajectory = Trajectory(
+        obs=None,
+        action=None,
+        reward=None,
+        voltage=jnp.asarray(voltage),
+        frequency=jnp.ones((1, steps, 3)),
+        attacked=None,
+        converged=jnp.ones((1, steps), bool),
+    )
+    assert recovered(env, params, trajectory, attack).tolist() == [False]
+    later = attack.replace(start_s=jnp.asarray([[0.6, 2.0, 0.0]]))  # judged from 1.6 s: 1.5 s no longer counts
+    assert recovered(env, params, trajectory, later).tolist() == [True]
+    # The frequency criterion also needs every GFM's frequency inside the case's band (15 mHz around 60 Hz).
+    off = trajectory.replace(frequency=jnp.ones((1, steps, 3)).at[0, 30, 2].set(1.0 + 0.02 / 60))
+    assert recovered(env, params, off, later, "voltage_and_frequency", 60.0).tolist() == [False]
+    assert recovered(env, params, off, later, "voltage").tolist() == [True]
+    near = trajectory.replace(frequency=jnp.ones((1, steps, 3)).at[0, 30, 2].set(1.0 + 0.01 / 60))
+    assert recovered(env, params, near, later, "voltage_and_frequency", 60.0).tolist() == [True]

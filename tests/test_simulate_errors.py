@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 import jaxmg.env.simulate as simulate
@@ -46,3 +47,23 @@ def test_an_episode_whose_solves_fail_is_reported_as_failed_not_scored(capsys, m
     assert "episode failed" in captured.out and "failed" in captured.out.splitlines()[2]
     assert captured.err.startswith("error: episode failed: the network solve did not converge in 40 of 40 steps")
     assert len(captured.err.splitlines()) == 1
+
+
+def test_a_coordinated_attack_is_one_attack_flag_per_gfm_and_a_gfm_attacked_twice_is_refused(
+    capsys, monkeypatch, env_and_params
+):
+    monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
+    two = ["--attack", "gfm=1,dv=-0.03,t=0.8", "--attack", "gfm=7,dv=0.04,t=1.2,ramp=1.5,duration=2"]
+    assert simulate.main(two) == 0
+    out = capsys.readouterr().out
+    assert (
+        "GFM 1: Vset -0.0300 pu, Pset +0.0000 pu from 0.80 s to the end; "
+        "GFM 7: Vset +0.0400 pu, Pset +0.0000 pu from 1.20 s to 3.20 s, ramp 1.50 s" in out
+    )
+    scenario = simulate.parse_attack(two[1::2], (1, 4, 7))
+    assert np.asarray(scenario.attacked).tolist() == [True, False, True]
+    assert np.asarray(scenario.ramp_s).tolist() == pytest.approx([0.0, 0.0, 1.5])
+    assert simulate.main(["--attack", "gfm=1,dv=-0.03,t=0.8", "--attack", "gfm=1,dv=0.01,t=1"]) == 2
+    assert capsys.readouterr().err == "error: --attack: gfm=1 is attacked twice; give each GFM one --attack\n"
+    assert simulate.main(["--attack", "gfm=1,dv=-0.03,t=0.8,period=-1"]) == 2
+    assert capsys.readouterr().err == "error: --attack: period=-1: must not be negative\n"
