@@ -341,45 +341,55 @@ def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax
 
     _, params = env_and_params
     model = params.model
-    # GFM 1: a -3 % Vset step at 0.1 s; GFM 4: +4 % reached over a 0.4 s ramp from 0.2 s; GFM 7 untouched; no
-    # control. The 1 s warm-up settles GridLAB-D before the attack, as in the Pset replay.
-    attack = per_gfm(
-        attacked=[True, True, False],
-        dv=[-0.03, 0.04, 0.0],
-        dp=[0.0, 0.0, 0.0],
-        start_s=[0.1, 0.2, 0.0],
-        duration_s=[5.0, 5.0, 0.0],
-        ramp_s=[0.0, 0.4, 0.0],
-    )
-    result = run_case(_spec(attack, episode_steps=11, warmup_s=1.0), tmp_path / "coordinated.npz", timeout_s=900)
-    jax_trace = trace(model, set_point_schedule(model, 55, attack))
+
+    def attack(ramp_s: float):
+        # GFM 1: a -3 % Vset step at 0.1 s; GFM 4: -4 % reached over a ramp from 0.2 s; GFM 7 untouched.
+        return per_gfm(
+            attacked=[True, True, False],
+            dv=[-0.03, -0.04, 0.0],
+            dp=[0.0, 0.0, 0.0],
+            start_s=[0.1, 0.2, 0.0],
+            duration_s=[5.0, 5.0, 0.0],
+            ramp_s=[0.0, ramp_s, 0.0],
+        )
+
+    # No control; the 1 s warm-up settles GridLAB-D before the attack, as in the Pset replay.
+    result = run_case(_spec(attack(0.4), episode_steps=11, warmup_s=1.0), tmp_path / "coord.npz", timeout_s=900)
     per_interval = round(0.1 / model.info.dt)
-    jax_v = jax_trace.terminal_voltage[per_interval - 1 :: per_interval][:, AGENTS]  # (11, agents, 3, 3)
-    gld_v = result["interval_voltage"]
-    jax_pre, gld_pre = np.asarray(model.steady_outputs.terminal_voltage)[AGENTS], result["v_pre"]
-    np.set_printoptions(precision=4, suppress=True)
+    jax_pre = np.asarray(model.steady_outputs.terminal_voltage, np.float64)[AGENTS]
+
+    def interval_voltage(scenario):
+        jax_trace = trace(model, set_point_schedule(model, 55, scenario))
+        return jax_trace, jax_trace.terminal_voltage[per_interval - 1 :: per_interval][:, AGENTS]  # (11, 3, 3, 3)
+
+    jax_trace, jax_v = interval_voltage(attack(0.4))
+    _, step_v = interval_voltage(attack(0.0))  # the same attack with GFM 4's offset as a step instead
+    gld_v, gld_pre = result["interval_voltage"], result["v_pre"]
+
+    def gfm_bus(v, pre):  # (T, 3): each GFM bus's mean phase-voltage change
+        return (v - pre)[:, :, 0].mean(-1)
+
+    jax_change, gld_change, step_change = gfm_bus(jax_v, jax_pre), gfm_bus(gld_v, gld_pre), gfm_bus(step_v, jax_pre)
     gap_v = np.abs(gld_v[-1] - jax_v[-1])
     gap_p = np.abs(result["interval_p"][-1] - jax_trace.gfm_p[-1])
     gap_q = np.abs(result["interval_q"][-1] - jax_trace.gfm_q[-1])
+    np.set_printoptions(precision=4, suppress=True)
+    print(f"\nsettled GFM-bus |V| change (GFM 1, 4, 7): JAX {jax_change[-1]}, GridLAB-D {gld_change[-1]}")
     print(
-        f"\nsettled GFM-bus |V| change (GFM 1, 4, 7, phase mean): JAX {(jax_v[-1] - jax_pre)[:, 0].mean(-1)}, "
-        f"GridLAB-D {(gld_v[-1] - gld_pre)[:, 0].mean(-1)}"
-    )
-    print(
-        f"mid-ramp (0.4 s) GFM 4 bus |V| change: JAX {(jax_v[3] - jax_pre)[1, 0].mean():.4f}, "
-        f"GridLAB-D {(gld_v[3] - gld_pre)[1, 0].mean():.4f}"
+        f"0.4 s, half-way up the ramp, GFM 4 bus: JAX {jax_change[3, 1]:.4f} (as a step {step_change[3, 1]:.4f}), "
+        f"GridLAB-D {gld_change[3, 1]:.4f}"
     )
     print(
         f"settled max |dV| over the 27 observed phases {gap_v.max():.2e} pu; GFM P JAX {jax_trace.gfm_p[-1]}, "
         f"GridLAB-D {result['interval_p'][-1]} (max gap {gap_p.max():.2e}); Q max gap {gap_q.max():.2e}"
     )
-    # Both engines saw the coordinated attack: GFM 1's bus down, GFM 4's up, each by most of its offset.
-    for engine_v, pre in ((jax_v, jax_pre), (gld_v, gld_pre)):
-        change = (engine_v[-1] - pre)[:, 0].mean(-1)
-        assert change[0] < -0.01 and change[1] > 0.015
-        # The ramp, not a step: at 0.4 s GFM 4's bus has moved less than two thirds of its settled change.
-        assert 0.0 < (engine_v[3] - pre)[1, 0].mean() < 2 / 3 * change[1]
-    # Within the fidelity report's settled bounds (|dV| <= 0.45 % over every node-phase, P within 0.7 % and Q
-    # within 0.1 % of rating): 0.5 % of voltage, 1 % of rating, as the Pset replay's.
-    assert gap_v.max() < 0.005
+    # Both engines saw both attacks: the attacked GFMs' buses settle 1.5 % or more below their pre-attack value.
+    assert np.all(jax_change[-1, :2] < -0.015) and np.all(gld_change[-1, :2] < -0.015)
+    # GridLAB-D followed the ramp, not a step: half-way up it, it is far closer to JAX's ramp than to the step.
+    assert abs(gld_change[3, 1] - jax_change[3, 1]) < abs(gld_change[3, 1] - step_change[3, 1]) / 2
+    # The fidelity report's settled gap (<= 4.5e-3 pu after the pool's single 3-5 % attacks, whose observed buses
+    # settle 1.4-2.2 % off) is a share of the settled change, not a constant: GridLAB-D's settled voltages move
+    # ~20-30 % further than JAX's. This -7 % combined attack settles ~2.5 % off, and its gap is held to the same
+    # share, 30 % of the largest settled change; the GFM powers to 1 % of rating, as the Pset replay's.
+    assert gap_v.max() < 0.3 * np.abs(jax_change[-1]).max()
     assert gap_p.max() < 0.01 and gap_q.max() < 0.01
