@@ -141,13 +141,17 @@ def test_test_distribution_is_reproducible_in_range_and_apart_from_the_pool(env_
     first, again = dist.sample(600), dist.sample(600)
     for a, b in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(again), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    magnitude = np.abs(np.asarray(first.dv))
+    attacked = np.asarray(first.attacked)  # per GFM: the test cases attack one GFM each
+    assert attacked.sum(axis=1).tolist() == [1] * 600
+    dv = np.asarray(first.dv)[attacked]
+    magnitude = np.abs(dv)
     assert magnitude.min() >= dist.dv_magnitude[0] and magnitude.max() <= dist.dv_magnitude[1]
-    assert set(np.asarray(first.gfm_index).tolist()) == set(dist.gfm_indices)
-    assert 0.3 < np.mean(np.asarray(first.dv) > 0) < 0.7
-    start = np.asarray(first.start_s)
+    assert set(np.argmax(attacked, axis=1).tolist()) == set(dist.gfm_indices)
+    assert 0.3 < np.mean(dv > 0) < 0.7
+    start = np.asarray(first.start_s)[attacked]
     assert start.min() >= dist.start_s[0] and start.max() <= dist.start_s[1]
-    assert not np.isin(np.asarray(first.dv), np.asarray(params.scenarios.dv)).any()
+    pool = np.asarray(params.scenarios.dv)[np.asarray(params.scenarios.attacked)]
+    assert not np.isin(dv, pool).any()
     assert len(params.scenarios) == 7
 
 

@@ -146,6 +146,7 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
     if band >= 1:
         raise DataError(path, None, "reward.band", band, "is a fraction of the voltage: must be below 1")
     gfm_numbers = tuple(g.number for g in case.gfms)
+    test_attacks = parse_test_distribution(data, gfm_numbers, path)  # first: the families inherit its keys
     families = parse_test_families(data, gfm_numbers, path)
     frequency_band_hz = None
     if "evaluation" in data:
@@ -170,7 +171,7 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
         invalid_action_weight=_positive(reward, "invalid_action_weight", path, "reward"),
         voltage_weight=_positive(reward, "voltage_weight", path, "reward"),
         band=band,
-        test_attacks=parse_test_distribution(data, gfm_numbers, path),
+        test_attacks=test_attacks,
         test_families=families,
         frequency_band_hz=frequency_band_hz,
     )
@@ -561,7 +562,9 @@ def make(
     cast = jnp.asarray
     params = EnvParams(
         model=model,
-        scenarios=jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if leaf.dtype != jnp.int32 else leaf, pool),
+        scenarios=jax.tree_util.tree_map(
+            lambda leaf: leaf.astype(dtype) if jnp.issubdtype(leaf.dtype, jnp.floating) else leaf, pool
+        ),
         v_steady=jnp.where(env.inverter_mask[..., None], steady, jnp.ones((), steady.dtype)),
         v_correction_scale=cast(config.v_correction_scale_pu, dtype),
         invalid_action_weight=cast(config.invalid_action_weight, dtype),
