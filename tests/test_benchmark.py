@@ -93,5 +93,6 @@ def test_a_pset_attack_is_recovered_by_the_voltage_band_but_not_the_frequency_ba
     }
     assert benchmark.normalised_scores(table, skip=["pset"]) == {"no control": 0.0, "a": 1.0}
     assert benchmark.normalised_scores(table)["a"] == 0.5
-    text = benchmark.markdown(table, {"no control": 0.0, "a": 1.0}, "case", ["pset"])
+    rows = {"shipped": {"no control": by_voltage, "a": by_voltage}, "pset": {"no control": by_both, "a": by_both}}
+    text = benchmark.markdown(rows, {"no control": None, "a": None}, "case", ["pset"])
     assert "Out of every Vset-only controller's reach" in text and text.rstrip().endswith("pset.")
