@@ -194,7 +194,9 @@ _GRID_SLACK = 1e-2
 
 
 def _check_width(scenario: Scenario, n_gfm: int) -> None:
-    width = np.shape(scenario.dv)[-1] if np.ndim(scenario.dv) else None
+    """The ``attacked`` mask sets a scenario's width; its other fields broadcast against it (a scalar ``dv``
+    is then the offset of every attacked GFM)."""
+    width = np.shape(scenario.attacked)[-1] if np.ndim(scenario.attacked) else None
     if width != n_gfm:
         raise ValueError(f"the attack scenario is for {width} GFMs, the grid has {n_gfm}")
 
