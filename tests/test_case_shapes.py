@@ -88,5 +88,6 @@ def test_a_microgrid_without_its_own_gfm_is_refused(tmp_path):
     _replace(folder / "environment.toml", "gfms = [1, 4, 7]", "gfms = [1, 7]")
     environment = folder / "environment.toml"
     environment.write_text(environment.read_text().replace("gfm = 4\n", "gfm = 1\n"))
+    _replace(environment, "attacked_gfms = 3", "attacked_gfms = 2")  # a family cannot attack 3 of 2 GFMs
     with pytest.raises(DataError, match="needs exactly one GFM, has 0"):
         make(load_case(folder))
