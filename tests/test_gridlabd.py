@@ -31,14 +31,16 @@ from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
 AGENTS = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
 
 
-def _spec(**overrides) -> CaseSpec:
+def _spec(attack=None, **overrides) -> CaseSpec:
+    """A spec of ``attack`` (an AttackScenario), or of a one-GFM step given by ``gfm_index``, ``dv``, ``dp``,
+    ``start_s`` and ``duration_s`` overrides (default: -5 % on GFM 1 at 0.1 s)."""
+    step = dict(gfm_index=0, dv=-0.05, dp=0.0, start_s=0.1, duration_s=5.0)
+    step |= {key: overrides.pop(key) for key in list(overrides) if key in step}
+    if attack is None:
+        attack = scenarios(**{key: [value] for key, value in step.items()}).take(0)
     values = dict(
         case="ieee123_3mg",
-        gfm_index=0,
-        dv=-0.05,
-        dp=0.0,
-        start_s=0.1,
-        duration_s=5.0,
+        **CaseSpec.attack_fields(attack),
         episode_steps=3,
         control_interval_s=0.1,
         jax_step_s=0.02,
@@ -329,3 +331,65 @@ def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_p
     # Within the fidelity report's settled bounds (P within 0.7 % of rating there): 1 % of rating.
     np.testing.assert_allclose(gld_settled, jax_settled, atol=0.01)
     np.testing.assert_allclose(gld_settled - gld_pre, jax_settled - jax_pre, atol=0.01)
+
+
+@pytest.mark.cosim
+@pytest.mark.slow
+def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax(tmp_path, env_and_params):
+    from jaxmg.env.attacks import per_gfm
+    from validate.gridlabd.jax_reference import set_point_schedule, trace
+
+    _, params = env_and_params
+    model = params.model
+
+    def attack(ramp_s: float):
+        # GFM 1: a -3 % Vset step at 0.1 s; GFM 4: -4 % reached over a ramp from 0.2 s; GFM 7 untouched.
+        return per_gfm(
+            attacked=[True, True, False],
+            dv=[-0.03, -0.04, 0.0],
+            dp=[0.0, 0.0, 0.0],
+            start_s=[0.1, 0.2, 0.0],
+            duration_s=[5.0, 5.0, 0.0],
+            ramp_s=[0.0, ramp_s, 0.0],
+        )
+
+    # No control; the 1 s warm-up settles GridLAB-D before the attack, as in the Pset replay.
+    result = run_case(_spec(attack(0.4), episode_steps=11, warmup_s=1.0), tmp_path / "coord.npz", timeout_s=900)
+    per_interval = round(0.1 / model.info.dt)
+    jax_pre = np.asarray(model.steady_outputs.terminal_voltage, np.float64)[AGENTS]
+
+    def interval_voltage(scenario):
+        jax_trace = trace(model, set_point_schedule(model, 55, scenario))
+        return jax_trace, jax_trace.terminal_voltage[per_interval - 1 :: per_interval][:, AGENTS]  # (11, 3, 3, 3)
+
+    jax_trace, jax_v = interval_voltage(attack(0.4))
+    _, step_v = interval_voltage(attack(0.0))  # the same attack with GFM 4's offset as a step instead
+    gld_v, gld_pre = result["interval_voltage"], result["v_pre"]
+
+    def gfm_bus(v, pre):  # (T, 3): each GFM bus's mean phase-voltage change
+        return (v - pre)[:, :, 0].mean(-1)
+
+    jax_change, gld_change, step_change = gfm_bus(jax_v, jax_pre), gfm_bus(gld_v, gld_pre), gfm_bus(step_v, jax_pre)
+    gap_v = np.abs(gld_v[-1] - jax_v[-1])
+    gap_p = np.abs(result["interval_p"][-1] - jax_trace.gfm_p[-1])
+    gap_q = np.abs(result["interval_q"][-1] - jax_trace.gfm_q[-1])
+    np.set_printoptions(precision=4, suppress=True)
+    print(f"\nsettled GFM-bus |V| change (GFM 1, 4, 7): JAX {jax_change[-1]}, GridLAB-D {gld_change[-1]}")
+    print(
+        f"0.4 s, half-way up the ramp, GFM 4 bus: JAX {jax_change[3, 1]:.4f} (as a step {step_change[3, 1]:.4f}), "
+        f"GridLAB-D {gld_change[3, 1]:.4f}"
+    )
+    print(
+        f"settled max |dV| over the 27 observed phases {gap_v.max():.2e} pu; GFM P JAX {jax_trace.gfm_p[-1]}, "
+        f"GridLAB-D {result['interval_p'][-1]} (max gap {gap_p.max():.2e}); Q max gap {gap_q.max():.2e}"
+    )
+    # Both engines saw both attacks: the attacked GFMs' buses settle 1.5 % or more below their pre-attack value.
+    assert np.all(jax_change[-1, :2] < -0.015) and np.all(gld_change[-1, :2] < -0.015)
+    # GridLAB-D followed the ramp, not a step: half-way up it, it is far closer to JAX's ramp than to the step.
+    assert abs(gld_change[3, 1] - jax_change[3, 1]) < abs(gld_change[3, 1] - step_change[3, 1]) / 2
+    # The fidelity report's settled gap (<= 4.5e-3 pu after the pool's single 3-5 % attacks, whose observed buses
+    # settle 1.4-2.2 % off) is a share of the settled change, not a constant: GridLAB-D's settled voltages move
+    # ~20-30 % further than JAX's. This -7 % combined attack settles ~2.5 % off, and its gap is held to the same
+    # share, 30 % of the largest settled change; the GFM powers to 1 % of rating, as the Pset replay's.
+    assert gap_v.max() < 0.3 * np.abs(jax_change[-1]).max()
+    assert gap_p.max() < 0.01 and gap_q.max() < 0.01
