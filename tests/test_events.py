@@ -150,7 +150,7 @@ def test_an_event_switches_at_the_integration_step_nearest_its_instant():
     expected[26:, 4] = np.float32(1.0) + np.float32(-0.3)
     np.testing.assert_array_equal(np.asarray(gfl), expected)
     # The same on-steps as an attack with the same instant.
-    attack = scenarios(gfm_index=[0], dv=[1.0], dp=[0.0], start_s=[0.509], duration_s=[np.inf]).take(0)
+    attack = scenarios(gfm_index=[0], dv=[1.0], dp=[0.0], start_s=[0.509], duration_s=[np.inf], n_gfm=1).take(0)
     np.testing.assert_array_equal(np.asarray(set_point_offsets(attack, time, dt, 1)[0][:, 0]) > 0, load > 1)
     # No event: exactly 1 everywhere.
     load, gfl = event_inputs(BenignEvent.none(), time, dt, 6)

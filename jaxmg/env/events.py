@@ -83,10 +83,13 @@ def events(*, load_step, load_start_s, gfl_index, gfl_step, gfl_start_s, dtype=j
     )
 
 
-def _as_step(index: Any, size: Any, start_s: Any) -> SimpleNamespace:
-    """A persistent step as the attack rule reads a scenario: ``size`` on slot ``index`` from ``start_s`` on
-    (``duration_s`` infinite, so only the switch-on matters)."""
-    return SimpleNamespace(gfm_index=index, dv=size, dp=size, start_s=start_s, duration_s=np.inf)
+def _as_step(index: Any, size: Any, start_s: Any, n: int, xp: Any = jnp) -> SimpleNamespace:
+    """A persistent step as the attack rule reads a scenario: ``size`` on slot ``index`` of ``n`` from
+    ``start_s`` on (``duration_s`` infinite, so only the switch-on matters); ``xp`` is jax.numpy or NumPy."""
+    flat = xp.zeros_like(xp.asarray(size))  # no ramp, no pulsing, in the precision of the step's size
+    return SimpleNamespace(
+        attacked=xp.arange(n) == index, dv=size, dp=size, start_s=start_s, duration_s=np.inf, ramp_s=flat, period_s=flat
+    )
 
 
 def event_inputs(event: BenignEvent, time_s: jax.Array, dt: float, n_gfl: int) -> tuple[jax.Array, jax.Array]:
@@ -96,8 +99,9 @@ def event_inputs(event: BenignEvent, time_s: jax.Array, dt: float, n_gfl: int) -
     half a step, the rule of :func:`jaxmg.env.attacks.set_point_offsets` (called here, not repeated).
     ``jit``/``vmap``-able over the event.
     """
-    load, _ = set_point_offsets(_as_step(0, event.load_step, event.load_start_s), time_s, dt, 1)
-    gfl, _ = set_point_offsets(_as_step(event.gfl_index, event.gfl_step, event.gfl_start_s), time_s, dt, n_gfl)
+    load, _ = set_point_offsets(_as_step(0, event.load_step, event.load_start_s, 1), time_s, dt, 1)
+    gfl_step = _as_step(event.gfl_index, event.gfl_step, event.gfl_start_s, n_gfl)
+    gfl, _ = set_point_offsets(gfl_step, time_s, dt, n_gfl)
     return 1.0 + load[:, 0], 1.0 + gfl
 
 
@@ -105,8 +109,9 @@ def event_inputs_numpy(event: Any, time_s: np.ndarray, dt: float, n_gfl: int) ->
     """:func:`event_inputs` in NumPy (through :func:`jaxmg.env.attacks.set_point_offsets_numpy`), for a process
     that runs no JAX; computed in the precision of ``time_s`` and the event's fields."""
     one = np.asarray(event.load_step).dtype.type(1.0)
-    load, _ = set_point_offsets_numpy(_as_step(0, event.load_step, event.load_start_s), time_s, dt, 1)
-    gfl, _ = set_point_offsets_numpy(_as_step(event.gfl_index, event.gfl_step, event.gfl_start_s), time_s, dt, n_gfl)
+    load, _ = set_point_offsets_numpy(_as_step(0, event.load_step, event.load_start_s, 1, np), time_s, dt, 1)
+    gfl_step = _as_step(event.gfl_index, event.gfl_step, event.gfl_start_s, n_gfl, np)
+    gfl, _ = set_point_offsets_numpy(gfl_step, time_s, dt, n_gfl)
     return one + load[:, 0], one + gfl
 
 
@@ -115,7 +120,9 @@ def never_attacked(n: int, dtype: jnp.dtype = jnp.float32) -> AttackScenario:
     "before the attack", so the reward charges every correction as invalid."""
     zero = np.zeros(n)
     table = scenarios(gfm_index=np.zeros(n, int), dv=zero, dp=zero, start_s=np.full(n, np.inf), duration_s=zero)
-    return jax.tree_util.tree_map(lambda leaf: leaf if leaf.dtype == jnp.int32 else leaf.astype(dtype), table)
+    return jax.tree_util.tree_map(
+        lambda leaf: leaf.astype(dtype) if jnp.issubdtype(leaf.dtype, jnp.floating) else leaf, table
+    )
 
 
 @dataclass(frozen=True)
