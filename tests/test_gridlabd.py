@@ -205,6 +205,36 @@ np.savez({str(tmp_path / "obs.npz")!r}, v=obs.terminal_voltage, f=obs.gfm_freque
 
 
 @pytest.mark.cosim
+def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_agents(tmp_path, islanded_case):
+    """The robust preset's policy (incremental actions, an actor that does not see its correction, band-scaled
+    observations) exported to owner files: the same corrections as the environment's owner integrator."""
+    from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+    config = TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"])
+    trainer, params = make_trainer(islanded_case, config)
+    env = trainer.env
+    state = trainer.init(jax.random.key(4), params)
+    paths = export_owner_policies(env, trainer, state, tmp_path)
+    owners = [OwnerPolicy.load(p) for p in paths]
+    assert all(o.action_increment == env.config.action_increment == 0.25 for o in owners)
+    rng = np.random.default_rng(2)
+    obs = (1.0 + 0.01 * rng.normal(size=(5, 3, 10))).astype(np.float32)
+    previous = rng.uniform(-0.5, 0.5, size=(5, 3)).astype(np.float32)
+    obs[..., -1] = previous
+    action = np.asarray(
+        trainer.policy_action(state.agents, state.stats, jax.numpy.asarray(obs), jax.random.key(0), True)
+    )
+    expected = np.clip(previous + 0.25 * action, -1.0, 1.0)
+    actual = np.array([[owners[a].correction(obs[k, a], float(previous[k, a])) for a in range(3)] for k in range(5)])
+    np.testing.assert_allclose(actual, expected, atol=2e-5)
+    # The actor cannot see its correction: another previous correction changes nothing of the action.
+    moved = obs.copy()
+    moved[..., -1] = -previous
+    np.testing.assert_array_equal(
+        [owners[0].action(moved[k, 0]) for k in range(5)], [owners[0].action(obs[k, 0]) for k in range(5)]
+    )
+
+
 def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):
     owners = _owner_policies(tmp_path)
     progress = []

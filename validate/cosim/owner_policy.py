@@ -41,6 +41,16 @@ class OwnerPolicy:
     obs_std: np.ndarray  # sqrt(variance + eps), as the trainer normalizes
     v_correction_scale_pu: float
     observe_previous_action: bool
+    # 0: the action is the correction (absolute); else the most the correction moves per step (incremental mode)
+    action_increment: float = 0.0
+
+    def correction(self, observation: np.ndarray, previous: float) -> float:
+        """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
+        ``previous``: the action itself, or the previous correction moved by it (the env's action modes)."""
+        action = float(np.clip(self.action(observation), -1.0, 1.0))
+        if self.action_increment:
+            return float(np.clip(previous + self.action_increment * action, -1.0, 1.0))
+        return action
 
     @property
     def observation_size(self) -> int:
@@ -78,6 +88,7 @@ class OwnerPolicy:
             obs_std=self.obs_std,
             v_correction_scale_pu=self.v_correction_scale_pu,
             observe_previous_action=self.observe_previous_action,
+            action_increment=self.action_increment,
             **arrays,
         )
         tmp.replace(path)
@@ -111,6 +122,7 @@ class OwnerPolicy:
                 obs_std=np.asarray(data["obs_std"], np.float64),
                 v_correction_scale_pu=float(data["v_correction_scale_pu"]),
                 observe_previous_action=bool(data["observe_previous_action"]),
+                action_increment=float(data["action_increment"]) if "action_increment" in data else 0.0,
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
@@ -139,16 +151,22 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
         layers = jax.tree_util.tree_map(lambda leaf, a=agent: np.asarray(leaf[a], np.float64), state.agents.actor)
         dense = layers["params"]["MLP_0"]
         names = sorted(dense, key=lambda key: int(key.split("_")[1]))
+        kernels = [dense[k]["kernel"] for k in names]
+        if trainer.actor_mask is not None:
+            # The actor's input mask (what it may not see), folded into its first layer: the same function.
+            kernels[0] = kernels[0] * np.asarray(trainer.actor_mask, np.float64)[:, None]
+        incremental = env.config.action_mode == "incremental"
         policy = OwnerPolicy(
             microgrid=name,
             agent=agent,
             inverters=tuple(env.agent_inverters[agent]),
-            kernels=tuple(dense[k]["kernel"] for k in names),
+            kernels=tuple(kernels),
             biases=tuple(dense[k]["bias"] for k in names),
             obs_mean=np.asarray(state.stats.mean[agent], np.float64),
             obs_std=np.sqrt(variance[agent] + NORMALIZE_EPS),
             v_correction_scale_pu=float(env.config.v_correction_scale_pu),
             observe_previous_action=bool(env.config.observe_previous_action),
+            action_increment=float(env.config.action_increment) if incremental else 0.0,
         )
         path = out_dir / f"{name}.npz"
         policy.save(path)

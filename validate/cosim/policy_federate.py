@@ -68,9 +68,9 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            action = float(np.clip(policy.action(observation(voltage / v_steady, previous, policy)), -1.0, 1.0))
-            fed.send_double(correction_out, action * policy.v_correction_scale_pu)
-            previous = action
+            correction = policy.correction(observation(voltage / v_steady, previous, policy), previous)
+            fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
+            previous = correction
     return 0
 
 
