@@ -74,6 +74,36 @@ def family_metrics(env: MicrogridEnv, params: EnvParams, trajectory: Trajectory,
     }
 
 
+def family_inputs(params: EnvParams, family, cases: int | None = None) -> tuple[EnvParams, object]:
+    """A family's environment parameters (its faults) and its attacks (``cases`` of them, default its own)."""
+    return with_faults(params, **dict(family.faults)), family.attacks.sample(cases or family.cases)
+
+
+def suite_table(
+    env: MicrogridEnv, params: EnvParams, case, controllers: dict, cases: int | None = None, report: bool = False
+) -> dict[str, dict[str, dict]]:
+    """``{family: {controller: family_metrics}}`` for every family of the case and every ``(policy, carry)``
+    in ``controllers``: one policy (a ``train.evaluate.policy_fn``) on all families is ``{name: policy}``.
+    With ``report`` one line per family names its best controller."""
+    table: dict[str, dict[str, dict]] = {}
+    for family in env.config.test_families:
+        family_params, scenarios = family_inputs(params, family, cases)
+        table[family.name] = {
+            name: family_metrics(
+                env,
+                family_params,
+                rollouts(env, family_params, scenarios, *controller),
+                scenarios,
+                case.base.frequency_hz,
+            )
+            for name, controller in controllers.items()
+        }
+        if report:
+            best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
+            print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
+    return table
+
+
 def normalised_scores(table: dict[str, dict[str, dict]], baseline: str = "no control") -> dict[str, float | None]:
     """Per controller: the mean over families of its recovery gain over no control, as a share of what was
     left to gain. A family the grid survives without control does not count; None if no family counts."""
@@ -204,22 +234,7 @@ def benchmark(args: argparse.Namespace) -> int:
         controllers[f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"] = policy_fn(
             trainer, state
         )
-    table: dict[str, dict[str, dict]] = {}
-    for family in families:
-        family_params = with_faults(params, **dict(family.faults))
-        scenarios = family.attacks.sample(args.cases or family.cases)
-        table[family.name] = {
-            name: family_metrics(
-                env,
-                family_params,
-                rollouts(env, family_params, scenarios, *controller),
-                scenarios,
-                case.base.frequency_hz,
-            )
-            for name, controller in controllers.items()
-        }
-        best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
-        print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
+    table = suite_table(env, params, case, controllers, args.cases, report=True)
     scores = normalised_scores(table)
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
     report = {
