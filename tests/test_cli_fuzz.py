@@ -7,6 +7,7 @@ traceback) and never write: the folder the paths point into is unchanged after e
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import os
 import subprocess
@@ -54,7 +55,8 @@ FIXED_VALUES = (
     "ieee123",
     "ieee123_3mg",
     "--",
-    "paper",  # train.experiments' one positional choice
+    "paper",  # train.experiments' subcommands
+    "seeds",
     "gfm=1,dv=-0.05,t=1.0",
     "gfm=1,dv=nan,t=1",
     "Ωμέγα ∞ 電網",
@@ -97,6 +99,13 @@ def tokens(root: Path, options: list[str]) -> st.SearchStrategy[str]:
 def argument_lists(root: Path, parser) -> st.SearchStrategy[list[str]]:
     """Token soup, and well-formed lists (positionals, then each option with a value unless it takes none),
     which reach the checks behind the parser's own."""
+    commands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if commands:  # a command with subcommands: token soup, or a subcommand then its own lists
+        subcommands = [
+            argument_lists(root, sub).map(lambda rest, name=name: [name, *rest])
+            for name, sub in commands[0].choices.items()
+        ]
+        return st.one_of(st.lists(tokens(root, ["--"]), max_size=8), *subcommands)
     options = [s for a in parser._actions for s in a.option_strings if s not in ("-h", "--help")]
     takes_none = {s for a in parser._actions if a.nargs == 0 for s in a.option_strings}
     positionals = [a for a in parser._actions if not a.option_strings]
@@ -146,6 +155,7 @@ DATA_LOADING = [
     ("jaxmg.env.simulate",),
     ("train.fedsac", "--n-envs", "1", "--total-steps", "10"),
     ("train.experiments", "paper"),
+    ("train.experiments", "seeds"),
     ("validate.opendss",),
     ("validate.gridlabd", "--fidelity"),
     ("benchmarks.powerflow",),

@@ -1,6 +1,10 @@
 """The paper's training experiments: FedSAC over seeds (Fig. 2a) and FedSAC against decentralized SAC (Fig. 2b).
 
     python -m train.experiments paper [--seeds 3] [--total-steps N] [--n-envs 256] [--out experiments/]
+    python -m train.experiments seeds [--seeds 10] [--methods fed,decentralized,centralized] [...]
+
+``seeds`` (``train/seeds.py``, ``python -m train.experiments seeds --help``) trains every method's seeds in
+one vmapped program and reports medians over seeds on the evaluation suite; ``paper`` is described here.
 
 Trains every (mode, seed) with the same configuration, logs the per-agent mean episode reward of each
 chunk, then evaluates every trained policy on the held-out test attacks. Writes ``curves.csv``,
@@ -27,6 +31,7 @@ from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
 from train import checkpoint as ckpt
+from train import seeds as seeds_experiment
 from train.evaluate import policy_fn, rollouts, summarize
 
 COMPARED = ("fed", "decentralized")  # names of trainer.MODES
@@ -113,12 +118,22 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(lambda: paper(parse_args(argv)))
+    return cli.run(lambda: work(parse_args(argv)))
+
+
+def work(args: argparse.Namespace) -> int:
+    return seeds_experiment.run(args) if args.experiment == "seeds" else paper(args)
 
 
 def build_parser() -> cli.ArgumentParser:
-    parser = cli.ArgumentParser(description=__doc__)
-    parser.add_argument("experiment", choices=["paper"])
+    top = cli.ArgumentParser(description=__doc__)
+    commands = top.add_subparsers(dest="experiment", required=True, metavar="{paper,seeds}")
+    parser = commands.add_parser("paper", description=__doc__, help="Figs. 2a/2b: FedSAC seeds, vs decentralized")
+    seeds_experiment.add_flags(
+        commands.add_parser(
+            "seeds", description=seeds_experiment.__doc__, help="N seeds per method, vmapped", allow_abbrev=False
+        )
+    )
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
     parser.add_argument("--seeds", type=cli.positive_int, default=3)
     parser.add_argument("--first-seed", type=int, default=0)
@@ -128,12 +143,15 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--cases", type=cli.positive_int, default=600, help="test cases per trained policy")
     parser.add_argument("--chunk", type=cli.positive_int, default=50)
     parser.add_argument("--out", type=Path, default=Path("experiments"))
-    return parser
+    return top
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The flags, checked together without writing anything."""
     args = build_parser().parse_args(argv)
+    if args.experiment == "seeds":
+        seeds_experiment.check_args(args)
+        return args
     if args.total_steps < args.n_envs:
         raise UsageError(
             f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments"
