@@ -6,6 +6,11 @@ SAC trained on the Gymnasium wrapper of the same environment, for the same numbe
 The JAX figure is measured after compilation (its compile time is printed apart); stable-baselines3 runs
 its own loop (one gradient step per env-step, batch 256, 2x64 networks, the paper's learning rate) on the
 centralized Gymnasium view. stable-baselines3 and torch are optional: ``pip install stable-baselines3``.
+
+Seeds in one program (``jaxmg.rl.seeds``): the same per-seed FedSAC configuration with 1, 4 and 16 seeds
+vmapped (``--seed-counts``), aggregate env-steps/s and gradient steps/s over all seeds, each printed as a
+ratio to the 1-seed figure measured in the same run. Compile time (ahead-of-time lowering + XLA) is measured
+apart from the steady state (the second call of the compiled program).
 """
 
 from __future__ import annotations
@@ -20,18 +25,24 @@ import jax
 from jaxmg import cli
 from jaxmg.env.environment import make
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
+from jaxmg.rl.seeds import SeedTrainer, seed_keys
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer
 
 
-def jax_throughput(env, params, n_envs: int, steps: int, updates_per_iteration: int, seed: int) -> dict[str, float]:
-    iterations = max(1, steps // n_envs)
-    config = TrainConfig(
+def throughput_config(n_envs: int, iterations: int, updates_per_iteration: int) -> TrainConfig:
+    """FedSAC learning from the first iteration, long enough for two measured calls of ``iterations``."""
+    return TrainConfig(
         **MODES["fed"],
         n_envs=n_envs,
         total_env_steps=n_envs * iterations * 2,
         updates_per_iteration=updates_per_iteration,
         random_env_steps=0,
     )
+
+
+def jax_throughput(env, params, n_envs: int, steps: int, updates_per_iteration: int, seed: int) -> dict[str, float]:
+    iterations = max(1, steps // n_envs)
+    config = throughput_config(n_envs, iterations, updates_per_iteration)
     trainer = Trainer(env, config)
     run = jax.jit(trainer.run, static_argnums=2, donate_argnums=0)
     state = trainer.init(jax.random.key(seed), params)
@@ -48,6 +59,33 @@ def jax_throughput(env, params, n_envs: int, steps: int, updates_per_iteration: 
         "first_call_s": compile_and_first,
         "env_steps": n_envs * iterations,
     }
+
+
+def seeds_throughput(
+    env, params, n_seeds: int, n_envs: int, steps: int, updates_per_iteration: int, seed: int
+) -> dict[str, float]:
+    """Aggregate throughput of ``n_seeds`` vmapped seeds of the same per-seed config (``steps`` per seed)."""
+    iterations = max(1, steps // n_envs)
+    trainer = Trainer(env, throughput_config(n_envs, iterations, updates_per_iteration))
+    runner = SeedTrainer(trainer, params)
+    state = jax.block_until_ready(runner.init(seed_keys(range(seed, seed + n_seeds))))
+    runner.compiled(state, iterations)
+    state, _ = jax.block_until_ready(runner.run(state, iterations))  # first call: allocation, warm caches
+    start = time.perf_counter()
+    state, _ = jax.block_until_ready(runner.run(state, iterations))
+    elapsed = time.perf_counter() - start
+    return {
+        "env_steps_per_s": n_seeds * n_envs * iterations / elapsed,
+        "updates_per_s": n_seeds * updates_per_iteration * iterations / elapsed,
+        "compile_s": runner.compile_s,
+        "steady_s": elapsed,
+    }
+
+
+def seed_counts(text: str) -> tuple[int, ...]:
+    """An argparse type: comma-separated seed counts (1, the baseline, is always measured first)."""
+    counts = [cli.positive_int(part.strip()) for part in text.split(",")]
+    return tuple(sorted(set(counts) | {1}))
 
 
 def sb3_throughput(env, params, steps: int, seed: int) -> dict[str, float] | None:
@@ -88,6 +126,9 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
     parser.add_argument("--seed", type=cli.non_negative_int, default=0)
+    parser.add_argument(
+        "--seed-counts", type=seed_counts, default=(1, 4, 16), help="seeds vmapped together (default 1,4,16)"
+    )
     return parser
 
 
@@ -102,6 +143,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def benchmark(args: argparse.Namespace) -> int:
     env, params = make(args.case)
     ours = jax_throughput(env, params, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
+    vmapped = {
+        n: seeds_throughput(env, params, n, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
+        for n in args.seed_counts
+    }
     theirs = sb3_throughput(env, params, args.steps, args.seed)
     print(f"{'trainer':<44} {'env-steps/s':>12} {'grad steps/s':>13}")
     print(
@@ -111,6 +156,16 @@ def benchmark(args: argparse.Namespace) -> int:
     print(
         f"  (first call incl. compile {ours['first_call_s']:.1f} s; {ours['agent_updates_per_s']:,.0f} agent-updates/s)"
     )
+    one = vmapped[1]
+    print(f"\njaxmg FedSAC, seeds vmapped in one program ({args.n_envs} envs and {args.steps} env-steps per seed)")
+    print(f"{'seeds':>5} {'env-steps/s':>12} {'ratio':>6} {'grad steps/s':>13} {'ratio':>6} {'compile s':>10}")
+    for n, row in vmapped.items():
+        print(
+            f"{n:>5} {row['env_steps_per_s']:>12,.0f} {row['env_steps_per_s'] / one['env_steps_per_s']:>5.2f}x "
+            f"{row['updates_per_s']:>13,.0f} {row['updates_per_s'] / one['updates_per_s']:>5.2f}x "
+            f"{row['compile_s']:>10.1f}"
+        )
+    print("  (aggregate over all seeds, gradient steps per agent; ratios to 1 seed measured in this run)\n")
     if theirs is None:
         print("stable-baselines3 not installed: pip install stable-baselines3")
         return 0
