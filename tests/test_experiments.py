@@ -119,7 +119,7 @@ def test_the_seeds_experiment_trains_evaluates_and_draws(tmp_path, monkeypatch, 
     tiny = ["--random-steps", "80", "--batch-size", "16", "--cases", "2", "--chunk", "25", "--quiet"]
     assert experiments.main([*argv, *tiny, "--out", str(out)]) == 0
     report = json.loads((out / "seeds.json").read_text())
-    assert report["seeds"] == [0, 1] and list(report["methods"]) == ["fed", "centralized"]
+    assert report["seeds"] == [0, 1] and set(report["methods"]) == {"fed", "centralized"}  # JSON keys sorted
     fed = report["methods"]["fed"]
     assert fed["curve"]["env_steps"] == [100, 200] and len(fed["curve"]["return_per_seed"][1]) == 2
     families = set(report["no_control"])
