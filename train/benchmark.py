@@ -171,6 +171,37 @@ def benign_markdown(table: dict[str, dict[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def family_inputs(params: EnvParams, family, cases: int | None = None) -> tuple[EnvParams, object]:
+    """A family's environment parameters (its faults) and its attacks (``cases`` of them, default its own)."""
+    return with_faults(params, **dict(family.faults)), family.attacks.sample(cases or family.cases)
+
+
+def suite_table(
+    env: MicrogridEnv, params: EnvParams, case, controllers: dict, cases: int | None = None, report: bool = False
+) -> dict[str, dict[str, dict]]:
+    """``{family: {controller: family_metrics}}`` for every family of the case and every ``(policy, carry)``
+    in ``controllers``: one policy (a ``train.evaluate.policy_fn``) on all families is ``{name: policy}``.
+    With ``report`` one line per family names its best controller."""
+    table: dict[str, dict[str, dict]] = {}
+    for family in env.config.test_families:
+        family_params, scenarios = family_inputs(params, family, cases)
+        table[family.name] = {
+            name: family_metrics(
+                env,
+                family_params,
+                rollouts(env, family_params, scenarios, *controller),
+                scenarios,
+                case.base.frequency_hz,
+                family.criterion,
+            )
+            for name, controller in controllers.items()
+        }
+        if report:
+            best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
+            print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
+    return table
+
+
 def out_of_vset_reach(family) -> bool:
     """Whether ``family`` (a :class:`jaxmg.env.attacks.TestFamily`) is beyond every Vset-only controller: its
     attacks offset Pset and its criterion judges the frequency (module docstring)."""
@@ -321,18 +352,16 @@ def benchmark(args: argparse.Namespace) -> int:
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))
-    table: dict[str, dict[str, dict]] = {}
-    for family in families:
-        scenarios = family.attacks.sample(args.cases or family.cases)
-        table[family.name] = {}
-        for name, (controller_env, controller_params, controller) in controllers.items():
-            family_params = with_faults(controller_params, **dict(family.faults))
-            trajectory = rollouts(controller_env, family_params, scenarios, *controller)
-            table[family.name][name] = family_metrics(
-                controller_env, family_params, trajectory, scenarios, case.base.frequency_hz, family.criterion
-            )
-        best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
-        print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
+    # Each controller in its own environment; the families' draws are the same for all (their own seeds).
+    table: dict[str, dict[str, dict]] = {family.name: {} for family in families}
+    for name, (controller_env, controller_params, controller) in controllers.items():
+        for family, rows in suite_table(
+            controller_env, controller_params, case, {name: controller}, args.cases
+        ).items():
+            table[family].update(rows)
+    for family, rows in table.items():
+        best = max(rows.items(), key=lambda item: item[1]["recovery_rate"])
+        print(f"{family}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
     out_of_reach = [f.name for f in families if out_of_vset_reach(f)]
     scores = normalised_scores(table, skip=out_of_reach)
     benign_families = load_benign_families(case)
