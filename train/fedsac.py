@@ -91,6 +91,7 @@ CONFIG_FLAGS = {
     "reward_margin": "reward_margin",
     "tracking_weight": "tracking_weight",
     "actor_sees_correction": "actor_sees_correction",
+    "observation_history": "observation_history",
     "randomize": "randomize",
     "batch_size": "sac.batch_size",
     "learning_rate": "sac.learning_rate",
@@ -137,6 +138,9 @@ def build_parser() -> cli.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="whether the actor observes its previous correction (the critics always do)",
+    )
+    parser.add_argument(
+        "--observation-history", type=cli.positive_int, help="readings of its voltages an agent observes (default 1)"
     )
     parser.add_argument(
         "--randomize",

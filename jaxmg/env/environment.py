@@ -121,6 +121,7 @@ class EnvConfig:
     # +-Hz around the nominal frequency that a family judged by "voltage_and_frequency" must return inside
     # (``[evaluation] frequency_band_hz``; None when the case gives none, and then no family may ask for it)
     frequency_band_hz: float | None = None
+    observation_history: int = 1  # readings of V / V_ss in an observation: the newest and the ones before it
 
     @property
     def steps_per_interval(self) -> int:
@@ -304,6 +305,8 @@ class EnvState:
     observed: jax.Array  # (n_agents, max_inverters_per_agent, 3) V / V_ss as last observed, faults included
     sent_actions: jax.Array  # (n_agents, MAX_CORRECTION_DELAY + 1) the actions sent, newest first
     applied_action: jax.Array  # (n_agents,) the action whose correction the GFM holds (what reached it)
+    # (n_agents, observation_history - 1, max_inverters_per_agent, 3): the readings before ``observed``, newest first
+    past_observed: jax.Array
     event: BenignEvent = struct.field(default_factory=BenignEvent.none)  # this episode's benign event
 
 
@@ -335,6 +338,11 @@ class MicrogridEnv:
         return len(PHASES) * self.max_inverters_per_agent
 
     @property
+    def observed_voltage_width(self) -> int:
+        """The voltage entries of an observation: ``observation_history`` readings of the padded width."""
+        return self.observed_phases_per_agent * self.config.observation_history
+
+    @property
     def gfm_observation_slice(self) -> slice:
         """The entries of an agent's observation that are its GFM bus's phases A, B, C."""
         return slice(len(PHASES) * GFM_SLOT, len(PHASES) * (GFM_SLOT + 1))
@@ -347,13 +355,13 @@ class MicrogridEnv:
     @property
     def observation_mask(self) -> np.ndarray:
         """(n_agents, observation_size) bool: the real entries of each agent's observation."""
-        voltages = np.repeat(self.inverter_mask, len(PHASES), axis=-1)
-        extra = np.ones((self.n_agents, self.observation_size - self.observed_phases_per_agent), bool)
+        voltages = np.tile(np.repeat(self.inverter_mask, len(PHASES), axis=-1), self.config.observation_history)
+        extra = np.ones((self.n_agents, self.observation_size - self.observed_voltage_width), bool)
         return np.concatenate([voltages, extra], axis=-1)
 
     @property
     def observation_size(self) -> int:
-        return self.observed_phases_per_agent + int(self.config.observe_previous_action)
+        return self.observed_voltage_width + int(self.config.observe_previous_action)
 
     @property
     def action_size(self) -> int:
@@ -363,7 +371,7 @@ class MicrogridEnv:
         """(shift, scale), each (n_agents, observation_size): an observation's voltages less 1 in units of the
         band, its previous action as it is. A fixed normalisation that keeps the physical meaning of every
         entry (one unit = the band) and so magnifies no noise, unlike a variance learnt from clean data."""
-        n_voltages = self.observed_phases_per_agent
+        n_voltages = self.observed_voltage_width
         shape = (self.n_agents, self.observation_size)
         index = jnp.arange(self.observation_size)
         shift = jnp.broadcast_to(jnp.where(index < n_voltages, 1.0, 0.0), shape).astype(params.v_steady.dtype)
@@ -394,6 +402,7 @@ class MicrogridEnv:
         key, reading_key = jax.random.split(key)
         ratio = params.v_steady / params.v_steady
         zeros = jnp.zeros(self.n_agents, params.v_steady.dtype)
+        observed = self.measure(ratio, ratio, reading_key, jnp.zeros((), ratio.dtype), params, hold=False)
         state = EnvState(
             device=model.steady_state,
             outputs=model.steady_outputs,
@@ -403,9 +412,11 @@ class MicrogridEnv:
             previous_action=zeros,
             voltage=params.v_steady,
             key=key,
-            observed=self.measure(ratio, ratio, reading_key, jnp.zeros((), ratio.dtype), params, hold=False),
+            observed=observed,
             sent_actions=jnp.zeros((self.n_agents, MAX_CORRECTION_DELAY + 1), zeros.dtype),
             applied_action=zeros,
+            # Before the first step the grid has been at its steady state: every earlier reading is the first.
+            past_observed=jnp.repeat(observed[:, None], self.config.observation_history - 1, axis=1),
             event=BenignEvent.none(dtype=params.v_steady.dtype) if event is None else event,
         )
         return self.observe(state, params), state
@@ -480,6 +491,9 @@ class MicrogridEnv:
             observed=self.measure(ratio, state.observed, reading_key, t_end, params, hold=True),
             sent_actions=sent_actions,
             applied_action=applied_action,
+            past_observed=jnp.concatenate([state.observed[:, None], state.past_observed], axis=1)[
+                :, : self.config.observation_history - 1
+            ],
             event=state.event,
         )
         truncated = time_step >= config.episode_steps
@@ -563,8 +577,9 @@ class MicrogridEnv:
 
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
         """(n_agents, observation_size): V / V_ss at the agent's (padded) phases as observed (measurement faults
-        included) [, its previous action]."""
-        normalized = state.observed.reshape(self.n_agents, self.observed_phases_per_agent)
+        included), the newest reading and then the ``observation_history - 1`` before it [, its previous action]."""
+        readings = jnp.concatenate([state.observed[:, None], state.past_observed], axis=1)
+        normalized = readings.reshape(self.n_agents, self.observed_voltage_width)
         if self.config.observe_previous_action:
             return jnp.concatenate([normalized, state.previous_action[:, None]], axis=-1)
         return normalized
@@ -587,11 +602,13 @@ def make(
     dtype: jnp.dtype = jnp.float32,
     solve_tol: float | None = None,
     action_mode: str | None = None,
+    observation_history: int | None = None,
 ) -> tuple[MicrogridEnv, EnvParams]:
     """The environment of an islanded case and its default parameters (the training attack pool).
 
     One agent per microgrid of ``inverters.csv``; each needs exactly one GFM (the one it acts on) and may hold
-    any number of GFLs. ``action_mode`` overrides the case's ``[action] mode``.
+    any number of GFLs. ``action_mode`` overrides the case's ``[action] mode``; ``observation_history`` is how many
+    readings of its voltages an agent observes (1: the newest alone, the paper's).
     """
     case = load_case(case) if isinstance(case, str | Path) else case
     config, pool = load_env_config(case)
@@ -599,6 +616,10 @@ def make(
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
         config = dataclasses.replace(config, action_mode=action_mode)
+    if observation_history is not None:
+        if isinstance(observation_history, bool) or not isinstance(observation_history, int) or observation_history < 1:
+            raise ValueError(f"observation_history must be a positive integer, got {observation_history!r}")
+        config = dataclasses.replace(config, observation_history=observation_history)
     extra = {} if solve_tol is None else {"solve_tol": solve_tol}
     model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
     microgrids = sorted({inv.microgrid for inv in case.inverters})

@@ -53,6 +53,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "reward_margin": 0.0,
         "tracking_weight": 0.0,
         "actor_sees_correction": True,
+        "observation_history": 1,
     },
     "robust": {
         "action_mode": "incremental",
@@ -61,6 +62,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "reward_margin": 0.0,
         "tracking_weight": 10.0,
         "actor_sees_correction": False,
+        "observation_history": 1,
     },
 }
 
@@ -90,6 +92,7 @@ class TrainConfig:
     # incremental actions, the policy can only move the correction as a function of the voltages: an integral
     # controller with a learnt, nonlinear gain, which cannot jump to a level and stop there.
     actor_sees_correction: bool = True
+    observation_history: int = 1  # readings of its voltages an agent observes (the env's observation_history)
     randomize: bool = False  # train on the case's training families and fault ranges (jaxmg.env.training)
     sac: SACConfig = field(default_factory=SACConfig)
 
@@ -115,6 +118,8 @@ class TrainConfig:
             )
         if not 0.0 <= self.reward_margin < 0.01:
             raise ValueError(f"reward_margin must be in [0, 0.01) pu, got {self.reward_margin}")
+        if self.observation_history < 1:
+            raise ValueError(f"observation_history must be at least 1, got {self.observation_history}")
         if not self.tracking_weight >= 0.0:
             raise ValueError(f"tracking_weight must not be negative, got {self.tracking_weight}")
         if self.total_env_steps < self.n_envs:
@@ -185,6 +190,8 @@ class Trainer:
     def __post_init__(self):
         if self.config.randomize and self.training is None:
             raise ValueError("a randomize config needs the case's training distribution (use make_trainer)")
+        if self.config.observation_history != self.env.config.observation_history:
+            raise ValueError("the config's observation_history is not the env's (use make_trainer)")
         if self.config.action_mode != self.env.config.action_mode:
             raise ValueError(
                 f"the config's action_mode {self.config.action_mode!r} is not the env's {self.env.config.action_mode!r}"
@@ -204,7 +211,7 @@ class Trainer:
         env = self.env
         if self.config.actor_sees_correction or not env.config.observe_previous_action:
             return None
-        agent = [1.0] * env.observed_phases_per_agent + [0.0]
+        agent = [1.0] * env.observed_voltage_width + [0.0]
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
     @property
@@ -397,7 +404,7 @@ class Trainer:
 def make_trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
     """The trainer of ``config`` on ``case``, with the environment its action mode needs, and the env's
     default parameters (the trainer derives its training parameters from them)."""
-    env, params = make(case, action_mode=config.action_mode)
+    env, params = make(case, action_mode=config.action_mode, observation_history=config.observation_history)
     training = load_training_distribution(case, env.config) if config.randomize else None
     return Trainer(env, config, training), params
 

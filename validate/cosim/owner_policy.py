@@ -11,6 +11,7 @@ deterministic action (``tanh`` of the actor's mean) in NumPy, the same arithmeti
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +44,7 @@ class OwnerPolicy:
     observe_previous_action: bool
     # 0: the action is the correction (absolute); else the most the correction moves per step (incremental mode)
     action_increment: float = 0.0
+    observation_history: int = 1  # readings of its voltages in an observation, the newest first
 
     def correction(self, observation: np.ndarray, previous: float) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
@@ -89,6 +91,7 @@ class OwnerPolicy:
             v_correction_scale_pu=self.v_correction_scale_pu,
             observe_previous_action=self.observe_previous_action,
             action_increment=self.action_increment,
+            observation_history=self.observation_history,
             **arrays,
         )
         tmp.replace(path)
@@ -123,10 +126,11 @@ class OwnerPolicy:
                 v_correction_scale_pu=float(data["v_correction_scale_pu"]),
                 observe_previous_action=bool(data["observe_previous_action"]),
                 action_increment=float(data["action_increment"]) if "action_increment" in data else 0.0,
+                observation_history=int(data["observation_history"]) if "observation_history" in data else 1,
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
-        expected = policy.voltage_width + int(policy.observe_previous_action)
+        expected = policy.voltage_width * policy.observation_history + int(policy.observe_previous_action)
         if expected != policy.observation_size:
             raise PolicyFileError(
                 f"{path}: field 'inverters' = {list(policy.inverters)} gives {expected} observations, "
@@ -167,6 +171,7 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             v_correction_scale_pu=float(env.config.v_correction_scale_pu),
             observe_previous_action=bool(env.config.observe_previous_action),
             action_increment=float(env.config.action_increment) if incremental else 0.0,
+            observation_history=int(env.config.observation_history),
         )
         path = out_dir / f"{name}.npz"
         policy.save(path)
@@ -174,10 +179,17 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
     return paths
 
 
-def observation(voltage_ratio: np.ndarray, previous_action: float, policy: OwnerPolicy) -> np.ndarray:
-    """The owner's observation: its V/V_ss values (GFM bus first, three phases each) [and its previous action]."""
+def observation(
+    voltage_ratio: np.ndarray, previous_action: float, policy: OwnerPolicy, past: Sequence[np.ndarray] = ()
+) -> np.ndarray:
+    """The owner's observation: its V/V_ss values (GFM bus first, three phases each), then its ``past`` readings
+    (newest first; the policy's ``observation_history - 1`` of them, the first reading standing in for those
+    before the episode) [and its previous action]."""
     flat = np.asarray(voltage_ratio, np.float64).reshape(-1)
-    return np.concatenate([flat, [previous_action]]) if policy.observe_previous_action else flat
+    earlier = list(past)[: policy.observation_history - 1]
+    earlier += [earlier[-1] if earlier else flat] * (policy.observation_history - 1 - len(earlier))
+    readings = np.concatenate([flat, *(np.asarray(r, np.float64).reshape(-1) for r in earlier)])
+    return np.concatenate([readings, [previous_action]]) if policy.observe_previous_action else readings
 
 
 __all__ = ["OwnerPolicy", "PolicyFileError", "export_owner_policies", "observation"]

@@ -53,6 +53,7 @@ def serve(args: argparse.Namespace) -> int:
         fed.enter()
         v_steady = None
         previous = 0.0
+        past: list[np.ndarray] = []  # the readings before this one, newest first
         for n in range(args.steps):
             for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
                 fed.request_time(n * args.interval + k * HANDSHAKE_S)
@@ -68,9 +69,11 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            correction = policy.correction(observation(voltage / v_steady, previous, policy), previous)
+            reading = voltage / v_steady
+            correction = policy.correction(observation(reading, previous, policy, past), previous)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
             previous = correction
+            past = [reading, *past][: policy.observation_history - 1]
     return 0
 
 
