@@ -62,7 +62,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "reward_margin": 0.0,
         "tracking_weight": 10.0,
         "actor_sees_correction": False,
-        "observation_history": 1,
+        "observation_history": 3,
     },
 }
 

@@ -1,0 +1,149 @@
+"""Robust training's parts, each against what it must do: the training distribution (attack families from training
+seeds, per-episode fault ranges), incremental actions, observation history, band scaling, the tracking reward and
+the actor that does not see its correction."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmg.env.environment import make
+from jaxmg.env.training import load_training_distribution
+from jaxmg.errors import DataError
+from jaxmg.grid.case import load_case
+from jaxmg.rl.normalization import normalize
+from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+
+@pytest.fixture(scope="module")
+def case():
+    return load_case("ieee123_3mg")
+
+
+def test_training_families_come_from_training_seeds_and_follow_the_pool(case):
+    env, params = make(case)
+    training = load_training_distribution(case, env.config)
+    test_seeds = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
+    assert training.families and not {f.attacks.seed for f in training.families} & test_seeds
+    table = training.scenarios(params.scenarios)
+    n_pool = len(params.scenarios.dv)
+    assert table.dv.shape[0] == n_pool + sum(f.cases for f in training.families)
+    np.testing.assert_array_equal(np.asarray(table.dv[:n_pool]), np.asarray(params.scenarios.dv))
+    persistent = next(f for f in training.families if f.name == "persistent")
+    low, high = persistent.attacks.dv_magnitude
+    rows = np.abs(np.asarray(table.dv[n_pool : n_pool + persistent.cases])).max(axis=1)
+    assert low <= rows.min() and rows.max() <= high
+
+
+def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case):
+    env, _ = make(case)
+    faults = load_training_distribution(case, env.config).faults
+    ranges = dict(faults.ranges)
+    drawn = jax.vmap(lambda k: faults.sample(k, env.n_agents))(jax.random.split(jax.random.key(0), 4000))
+    noise = np.asarray(drawn.noise_std)
+    clean = (noise == 0) & (np.asarray(drawn.correction_delay) == 0) & (np.asarray(drawn.correction_drop_prob) == 0)
+    assert abs(clean.mean() - faults.clean_fraction) < 0.03
+    assert noise.max() <= ranges["noise_std"][1] and noise.min() >= 0.0
+    delays = np.asarray(drawn.correction_delay)[~clean]
+    assert set(np.unique(delays)) == set(
+        range(int(ranges["correction_delay"][0]), int(ranges["correction_delay"][1]) + 1)
+    )
+    assert np.all(np.isinf(np.asarray(drawn.stuck_start_s)))  # left out of the ranges: never on
+
+
+@pytest.mark.parametrize(
+    ("line", "field"),
+    [
+        ("noise_std = [0.01, 0.001]", "training_faults.noise_std"),
+        ("correction_delay = [0, 9]", "training_faults.correction_delay"),
+        ("stuck_start_s = [0, 1]", "training_faults.stuck_start_s"),
+    ],
+)
+def test_a_bad_fault_range_names_its_field(tmp_path, case, line, field):
+    folder = tmp_path / "case"
+    shutil.copytree(case.folder, folder)
+    shutil.copytree(case.folder.parent / "ieee123", tmp_path / "ieee123")
+    path = folder / "environment.toml"
+    text = path.read_text().replace("clean_fraction = 0.3", f"clean_fraction = 0.3\n{line}")
+    path.write_text(text)
+    copied = load_case(folder)
+    env, _ = make(copied)
+    with pytest.raises(DataError, match=field.replace(".", r"\.")):
+        load_training_distribution(copied, env.config)
+
+
+def test_incremental_actions_move_the_correction_by_the_increment(case):
+    env, params = make(case, action_mode="incremental")
+    increment = env.config.action_increment
+    _, state = env.reset_to(params.scenarios.take(0), params)
+    corrections = []
+    for action in ([1.0, -0.5, 0.0], [1.0, -1.0, 0.2], [1.0, 1.0, 0.0]):
+        _, state, _, _, _, info = env.step_env(state, jnp.asarray(action), params)
+        corrections.append(np.asarray(info["applied_correction"]) / float(params.v_correction_scale))
+    expected = np.cumsum([[1.0, -0.5, 0.0], [1.0, -1.0, 0.2], [1.0, 1.0, 0.0]], axis=0) * increment
+    np.testing.assert_allclose(corrections, np.clip(expected, -1.0, 1.0), atol=1e-6)
+
+
+def test_an_observation_holds_the_last_readings_newest_first(case):
+    env, params = make(case, observation_history=3)
+    width = env.observed_phases_per_agent
+    assert env.observation_size == 3 * width + 1 and env.observation_mask.shape == (3, env.observation_size)
+    obs0, state = env.reset_to(params.scenarios.take(1), params)
+    first = np.asarray(obs0[:, :width])
+    np.testing.assert_array_equal(np.asarray(obs0[:, width : 2 * width]), first)  # before t = 0: the first reading
+    readings = [first]
+    for _ in range(4):
+        obs, state, *_ = env.step_env(state, jnp.zeros(env.n_agents), params)
+        readings.insert(0, np.asarray(obs[:, :width]))
+        np.testing.assert_array_equal(np.asarray(obs[:, width : 2 * width]), readings[1])
+        np.testing.assert_array_equal(np.asarray(obs[:, 2 * width : 3 * width]), readings[2])
+
+
+def test_band_scaling_reads_deviations_in_units_of_the_band(case):
+    trainer, params = make_trainer(case, TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"]))
+    state = trainer.init(jax.random.key(0), params)
+    obs = jnp.concatenate([jnp.full((1, 3, 9), 1.005), jnp.full((1, 3, 1), 0.4)], axis=-1)
+    scaled = np.asarray(normalize(state.stats, obs))
+    np.testing.assert_allclose(scaled[..., :9], 0.5, rtol=1e-3)  # 0.5 % off is half the band
+    np.testing.assert_allclose(scaled[..., 9], 0.4, rtol=1e-6)
+
+
+def test_the_tracking_reward_charges_deviations_inside_the_band_after_the_attack_only(case):
+    env, params = make(case)
+    voltage = params.v_steady * 1.005  # inside the +-1 % band
+    action = jnp.zeros(env.n_agents)
+    paper = env.reward(voltage, action, jnp.asarray(True), params)
+    np.testing.assert_array_equal(np.asarray(paper), 0.0)
+    tracking = env.reward(voltage, action, jnp.asarray(True), params.replace(tracking_weight=jnp.float32(10.0)))
+    deviation = np.asarray(voltage - params.v_steady)
+    expected = -10.0 * np.sqrt((deviation**2).sum(-1)).sum(-1)
+    np.testing.assert_allclose(np.asarray(tracking), expected, rtol=1e-5)
+    before = env.reward(voltage, action, jnp.asarray(False), params.replace(tracking_weight=jnp.float32(10.0)))
+    np.testing.assert_array_equal(np.asarray(before), 0.0)
+
+
+def test_the_actor_without_its_correction_ignores_it_and_the_critic_does_not(case):
+    config = dataclasses.replace(TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"]))
+    trainer, params = make_trainer(case, config)
+    state = trainer.init(jax.random.key(1), params)
+    obs = 1.0 + 0.004 * jax.random.normal(jax.random.key(2), (4, 3, trainer.env.observation_size))
+    moved = obs.at[..., -1].set(0.7)
+    act = trainer.policy_action(state.agents, state.stats, obs, jax.random.key(0), True)
+    np.testing.assert_array_equal(
+        np.asarray(act), np.asarray(trainer.policy_action(state.agents, state.stats, moved, jax.random.key(0), True))
+    )
+    agent = jax.tree_util.tree_map(lambda leaf: leaf[0], state.agents)
+    q = trainer.sac.critic_net.apply(agent.critic, obs[:, 0], act[:, :1])
+    q_moved = trainer.sac.critic_net.apply(agent.critic, moved[:, 0], act[:, :1])
+    assert not np.allclose(np.asarray(q), np.asarray(q_moved))
+
+
+def test_the_paper_preset_keeps_the_papers_environment(case):
+    trainer, _ = make_trainer(case, TrainConfig(n_envs=2, total_env_steps=2, **PRESETS["paper"]))
+    assert trainer.env.config.action_mode == "absolute" and trainer.actor_mask is None and trainer.training is None
+    assert TrainConfig() == TrainConfig(**PRESETS["paper"])
