@@ -35,10 +35,14 @@ def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):
 @pytest.mark.slow
 def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_params, capsys, train_args):
     import train.evaluate as evaluate
+    from jaxmg.rl.trainer import make_trainer
     from train.fedsac import main as train_main
 
-    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
-    monkeypatch.setattr(evaluate, "make", lambda case: env_and_params)
+    def cached(case, config):  # the session's environment: its model is built once
+        return make_trainer(case, config, base=env_and_params)
+
+    monkeypatch.setattr("train.fedsac.make_trainer", cached)
+    monkeypatch.setattr(evaluate, "make_trainer", cached)
     policy = tmp_path / "policy"
     assert train_main([*train_args, "--out", str(policy)]) == 0
     assert evaluate.main(["--policy", str(policy), "--cases", "24", "--out", str(tmp_path / "report")]) == 0

@@ -206,33 +206,35 @@ np.savez({str(tmp_path / "obs.npz")!r}, v=obs.terminal_voltage, f=obs.gfm_freque
 
 @pytest.mark.cosim
 def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_agents(tmp_path, islanded_case):
-    """The robust preset's policy (incremental actions, an actor that does not see its correction, band-scaled
-    observations) exported to owner files: the same corrections as the environment's owner integrator."""
+    """The robust preset's policy (incremental actions, an actor that does not see its correction, three readings
+    per observation, band-scaled observations) exported to owner files and run as the federates run them, from
+    their own readings: the same corrections as the environment's, step by step through an attack."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+    from validate.cosim.owner_policy import observation
 
     config = TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"])
     trainer, params = make_trainer(islanded_case, config)
     env = trainer.env
     state = trainer.init(jax.random.key(4), params)
-    paths = export_owner_policies(env, trainer, state, tmp_path)
-    owners = [OwnerPolicy.load(p) for p in paths]
-    assert all(o.action_increment == env.config.action_increment == 0.25 for o in owners)
-    rng = np.random.default_rng(2)
-    obs = (1.0 + 0.01 * rng.normal(size=(5, 3, 10))).astype(np.float32)
-    previous = rng.uniform(-0.5, 0.5, size=(5, 3)).astype(np.float32)
-    obs[..., -1] = previous
-    action = np.asarray(
-        trainer.policy_action(state.agents, state.stats, jax.numpy.asarray(obs), jax.random.key(0), True)
-    )
-    expected = np.clip(previous + 0.25 * action, -1.0, 1.0)
-    actual = np.array([[owners[a].correction(obs[k, a], float(previous[k, a])) for a in range(3)] for k in range(5)])
-    np.testing.assert_allclose(actual, expected, atol=2e-5)
+    owners = [OwnerPolicy.load(p) for p in export_owner_policies(env, trainer, state, tmp_path)]
+    assert all(o.action_increment == env.config.action_increment and o.observation_history == 3 for o in owners)
+    obs, env_state = env.reset_to(params.scenarios.take(0), params)
+    width = env.observed_phases_per_agent
+    previous, past = np.zeros(env.n_agents), []
+    for _ in range(15):
+        reading = np.asarray(obs[:, :width], np.float64)
+        ours = [
+            o.correction(observation(reading[k], previous[k], o, [r[k] for r in past]), previous[k])
+            for k, o in enumerate(owners)
+        ]
+        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
+        obs, env_state, *_, info = env.step_env(env_state, action, params)
+        theirs = np.asarray(info["applied_correction"]) / float(params.v_correction_scale)
+        np.testing.assert_allclose(ours, theirs, atol=2e-5)
+        previous, past = np.asarray(ours), [reading, *past][:2]
     # The actor cannot see its correction: another previous correction changes nothing of the action.
-    moved = obs.copy()
-    moved[..., -1] = -previous
-    np.testing.assert_array_equal(
-        [owners[0].action(moved[k, 0]) for k in range(5)], [owners[0].action(obs[k, 0]) for k in range(5)]
-    )
+    x = observation(reading[0], 0.3, owners[0], [r[0] for r in past])
+    assert owners[0].action(x) == owners[0].action(np.concatenate([x[:-1], [-0.6]]))
 
 
 def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):

@@ -30,6 +30,13 @@ def _train(args: list[str], out: Path, *extra: str) -> subprocess.CompletedProce
     )
 
 
+def _cached(env_and_params):
+    """``make_trainer`` on the session's environment (its model is built once)."""
+    from jaxmg.rl.trainer import make_trainer
+
+    return lambda case, config: make_trainer(case, config, base=env_and_params)
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory, train_args):
     out = tmp_path_factory.mktemp("uninterrupted")
@@ -39,11 +46,11 @@ def uninterrupted(tmp_path_factory, train_args):
 
 
 def _state(folder: Path, step: int, env_and_params):
-    from jaxmg.rl.trainer import Trainer
+    from jaxmg.rl.trainer import make_trainer
 
-    env, params = env_and_params
     _, record = ckpt.latest_record(folder)
-    trainer = Trainer(env, ckpt.config_from_json(record["config"]))
+    config = ckpt.config_from_json(record["config"])
+    trainer, params = make_trainer(ckpt.recorded_case(record, folder), config, base=env_and_params)
     state = ckpt.restore(folder, step, trainer.init(jax.random.key(0), params))
     # Typed keys (the trainer's, and each environment's in its state) have no NumPy view: compare their data.
     return jax.tree_util.tree_map(
@@ -83,7 +90,7 @@ def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, c
     state = out / "checkpoints" / str(FINAL) / "state"
     for data in (state / "d", state / "ocdbt.process_0"):  # the array data is lost, the metadata stays
         shutil.rmtree(data)
-    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
     from train.fedsac import main
 
     assert main([*train_args, "--out", str(out), "--resume"]) == 2
@@ -133,7 +140,7 @@ def tiny_run(tmp_path_factory, env_and_params):
 
     out = tmp_path_factory.mktemp("tiny")
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr("train.fedsac.make", lambda case: env_and_params)
+        patch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
         assert main([*TINY, "--out", str(out)]) == 0
     return out
 
@@ -242,7 +249,7 @@ def test_resume_with_a_larger_total_extends_the_run(tmp_path, tiny_run, monkeypa
 
     out = tmp_path / "extended"
     shutil.copytree(tiny_run, out)
-    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
     assert main([*TINY, "--out", str(out), "--resume", "--total-steps", "120"]) == 0
     err = capsys.readouterr().err
     assert "--total-steps 120 extends the run from 80 env-steps" in err
@@ -254,7 +261,7 @@ def test_resume_with_a_larger_total_extends_the_run(tmp_path, tiny_run, monkeypa
 def test_resume_says_which_flags_it_ignores(tiny_run, monkeypatch, capsys, env_and_params):
     from train.fedsac import main
 
-    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
     flags = [*TINY, "--out", str(tiny_run), "--resume", "--batch-size", "32", "--seed", "5", "--mode", "centralized"]
     assert main(flags) == 0
     notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("note: ")]
@@ -271,7 +278,7 @@ def test_resume_says_which_flags_it_ignores(tiny_run, monkeypatch, capsys, env_a
 def test_training_stops_past_the_share_of_failed_solves(tmp_path, monkeypatch, capsys, env_and_params):
     from train.fedsac import main
 
-    monkeypatch.setattr("train.fedsac.make", lambda case: env_and_params)
+    monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
     monkeypatch.setattr("train.fedsac.nonconverged_share", lambda metrics, n_envs: 0.05)
     assert main([*TINY, "--out", str(tmp_path / "run")]) == 1
     line = _one_line_error(capsys)

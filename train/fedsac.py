@@ -16,10 +16,10 @@ methods (explicit flags override its values):
 What the agents face and see is a second, orthogonal choice, ``--preset`` (explicit flags override it):
 
     --preset robust  = --action-mode incremental --observation-scaling band --tracking-weight 10 --randomize
-                       --no-actor-sees-correction
+                       --no-actor-sees-correction --observation-history 3
                        (the default: randomised attacks and faults, see jaxmg.env.training)
     --preset paper   = --action-mode absolute --observation-scaling running --tracking-weight 0 --no-randomize
-                       --actor-sees-correction
+                       --actor-sees-correction --observation-history 1
                        (the paper's pool in a fault-free grid)
 
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every

@@ -319,7 +319,7 @@ def run(args: argparse.Namespace) -> int:
             f"--total-steps {args.total_steps}: with --n-envs {args.n_envs} no {env.config.episode_steps}-step "
             f"episode ends; need at least {env.config.episode_steps * args.n_envs}"
         )
-    trainers = {m: make_trainer(case, c)[0] for m, c in args.configs.items()}
+    trainers = {m: make_trainer(case, c, base=(env, params))[0] for m, c in args.configs.items()}
     sizes = {m: state_bytes(t, params) for m, t in trainers.items()}
     memory = _memory()
     for method, size in sizes.items():

@@ -16,6 +16,7 @@ updates and one critic afterwards. ``MODES`` names the paper's three methods as 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -401,10 +402,18 @@ class Trainer:
         return jax.lax.scan(lambda s, _: self.iterate(s, params), state, None, length=iterations)
 
 
-def make_trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
-    """The trainer of ``config`` on ``case``, with the environment its action mode needs, and the env's
-    default parameters (the trainer derives its training parameters from them)."""
-    env, params = make(case, action_mode=config.action_mode, observation_history=config.observation_history)
+def make_trainer(
+    case: Case, config: TrainConfig, base: tuple[MicrogridEnv, EnvParams] | None = None
+) -> tuple[Trainer, EnvParams]:
+    """The trainer of ``config`` on ``case``, with the environment its action mode and observation history need,
+    and the env's default parameters (the trainer derives its training parameters from them). ``base``, the
+    ``make(case)`` of the same case, saves building its model again."""
+    if base is None:
+        env, params = make(case, action_mode=config.action_mode, observation_history=config.observation_history)
+    else:
+        env, params = base
+        settings = {"action_mode": config.action_mode, "observation_history": config.observation_history}
+        env = dataclasses.replace(env, config=dataclasses.replace(env.config, **settings))
     training = load_training_distribution(case, env.config) if config.randomize else None
     return Trainer(env, config, training), params
 
