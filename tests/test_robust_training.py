@@ -57,20 +57,21 @@ def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case):
 
 
 @pytest.mark.parametrize(
-    ("line", "field"),
+    ("old", "new", "field"),
     [
-        ("noise_std = [0.01, 0.001]", "training_faults.noise_std"),
-        ("correction_delay = [0, 9]", "training_faults.correction_delay"),
-        ("stuck_start_s = [0, 1]", "training_faults.stuck_start_s"),
+        ("noise_std = [0.0, 0.006]", "noise_std = [0.01, 0.001]", "training_faults.noise_std"),
+        ("correction_delay = [1, 2]", "correction_delay = [0, 9]", "training_faults.correction_delay"),
+        ("clean_fraction = 0.3", "clean_fraction = 0.3\nstuck_start_s = [0, 1]", "training_faults.stuck_start_s"),
+        ("clean_fraction = 0.3", "clean_fraction = 1.5", "training_faults.clean_fraction"),
     ],
 )
-def test_a_bad_fault_range_names_its_field(tmp_path, case, line, field):
+def test_a_bad_fault_range_names_its_field(tmp_path, case, old, new, field):
     folder = tmp_path / "case"
     shutil.copytree(case.folder, folder)
     shutil.copytree(case.folder.parent / "ieee123", tmp_path / "ieee123")
     path = folder / "environment.toml"
-    text = path.read_text().replace("clean_fraction = 0.3", f"clean_fraction = 0.3\n{line}")
-    path.write_text(text)
+    assert old in path.read_text()
+    path.write_text(path.read_text().replace(old, new))
     copied = load_case(folder)
     env, _ = make(copied)
     with pytest.raises(DataError, match=field.replace(".", r"\.")):
@@ -101,16 +102,18 @@ def test_an_observation_holds_the_last_readings_newest_first(case):
         obs, state, *_ = env.step_env(state, jnp.zeros(env.n_agents), params)
         readings.insert(0, np.asarray(obs[:, :width]))
         np.testing.assert_array_equal(np.asarray(obs[:, width : 2 * width]), readings[1])
-        np.testing.assert_array_equal(np.asarray(obs[:, 2 * width : 3 * width]), readings[2])
+        oldest = readings[min(2, len(readings) - 1)]  # before the first reading: the first reading
+        np.testing.assert_array_equal(np.asarray(obs[:, 2 * width : 3 * width]), oldest)
 
 
 def test_band_scaling_reads_deviations_in_units_of_the_band(case):
     trainer, params = make_trainer(case, TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"]))
     state = trainer.init(jax.random.key(0), params)
-    obs = jnp.concatenate([jnp.full((1, 3, 9), 1.005), jnp.full((1, 3, 1), 0.4)], axis=-1)
+    width = trainer.env.observed_voltage_width
+    obs = jnp.concatenate([jnp.full((1, 3, width), 1.005), jnp.full((1, 3, 1), 0.4)], axis=-1)
     scaled = np.asarray(normalize(state.stats, obs))
-    np.testing.assert_allclose(scaled[..., :9], 0.5, rtol=1e-3)  # 0.5 % off is half the band
-    np.testing.assert_allclose(scaled[..., 9], 0.4, rtol=1e-6)
+    np.testing.assert_allclose(scaled[..., :width], 0.5, rtol=1e-3)  # 0.5 % off is half the band
+    np.testing.assert_allclose(scaled[..., width], 0.4, rtol=1e-6)
 
 
 def test_the_tracking_reward_charges_deviations_inside_the_band_after_the_attack_only(case):
