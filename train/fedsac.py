@@ -140,7 +140,7 @@ def build_parser() -> cli.ArgumentParser:
         help="whether the actor observes its previous correction (the critics always do)",
     )
     parser.add_argument(
-        "--observation-history", type=cli.positive_int, help="readings of its voltages an agent observes (default 1)"
+        "--observation-history", type=cli.positive_int, help="voltage readings per observation (robust 3, paper 1)"
     )
     parser.add_argument(
         "--randomize",
