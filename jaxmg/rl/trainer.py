@@ -323,21 +323,18 @@ class Trainer:
             state.env_state, action, batched
         )
         done = terminated | truncated
-        # The episodes that start now draw their faults first; the reset reads them (its first observation).
-        new_faults = self.draw_faults(jax.random.fold_in(reset_key, 1), params)
-        env_faults = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old),
-            new_faults,
-            state.env_faults,
-        )
-        batched, axes = self._batched(params, env_faults)
-        reset_obs, reset_state = jax.vmap(env.reset, in_axes=(0, axes))(
-            jax.random.split(reset_key, config.n_envs), batched
-        )
 
         def select(reset, kept):
             mask = done.reshape(done.shape + (1,) * (kept.ndim - 1))
             return jnp.where(mask, reset, kept)
+
+        # The episodes that start now draw their faults first; the reset reads them (its first observation).
+        new_faults = self.draw_faults(jax.random.fold_in(reset_key, 1), params)
+        env_faults = jax.tree_util.tree_map(select, new_faults, state.env_faults)
+        batched, axes = self._batched(params, env_faults)
+        reset_obs, reset_state = jax.vmap(env.reset, in_axes=(0, axes))(
+            jax.random.split(reset_key, config.n_envs), batched
+        )
 
         learner_reward = self.learner_reward(reward)
         n_learners = self.n_learners
