@@ -76,6 +76,7 @@ def test_the_integral_controller_runs_on_uneven_microgrids(uneven):
         assert float(trajectory.action[-1, agent]) > 0.3, (gfm, np.asarray(trajectory.action[-1]))
 
 
+@pytest.mark.slow
 def test_a_microgrid_without_its_own_gfm_is_refused(tmp_path):
     # MG2's GFM turned into a GFL, and no tie switches (so the network does not split the microgrids itself):
     # the agent of MG2 would have nothing to act on.

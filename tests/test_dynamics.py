@@ -7,6 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxmg.dynamics.model import build_model, derivative
 from jaxmg.env.attacks import scenarios
@@ -92,6 +93,7 @@ def test_attack_settles_at_the_droop_steady_state(env_and_params, islanded_case,
     np.testing.assert_allclose(frequency, steady.frequency_pu, atol=2e-6)
 
 
+@pytest.mark.slow
 def test_halving_the_integration_step_changes_observations_by_under_1e4(
     env_and_params, islanded_case, islanded_network
 ):
@@ -114,6 +116,7 @@ def test_halving_the_integration_step_changes_observations_by_under_1e4(
     assert change < 1e-4
 
 
+@pytest.mark.slow
 def test_the_solve_tolerance_costs_under_1e5_pu(env_and_params, islanded_case, islanded_network):
     """Observed voltages with the default network-solve tolerance against a 10x tighter one."""
     env, params = env_and_params

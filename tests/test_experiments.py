@@ -135,6 +135,7 @@ def test_the_seeds_experiment_trains_evaluates_and_draws(tmp_path, monkeypatch, 
         assert (out / png).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_the_seeds_batched_evaluation_is_the_suites_evaluation_of_each_seed(env_and_params):
     import dataclasses
 

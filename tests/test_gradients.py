@@ -66,6 +66,7 @@ def test_trajectory_gradients_match_finite_differences(env64):
         assert abs(grad) > 1e-8, f"{name}: a vanishing gradient proves nothing"
 
 
+@pytest.mark.slow
 def test_reward_gradient_at_zero_actions_is_finite_and_matches_central_differences(env64):
     """At zero actions every pre-attack deviation is 0: the norm in the reward must not turn that into NaN."""
     env, params = env64

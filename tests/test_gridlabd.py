@@ -143,6 +143,7 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
         OwnerPolicy.load(tmp_path / "short.npz")
 
 
+@pytest.mark.slow
 def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_params):
     from jaxmg.rl.trainer import TrainConfig, Trainer
 
@@ -204,6 +205,7 @@ np.savez({str(tmp_path / "obs.npz")!r}, v=obs.terminal_voltage, f=obs.gfm_freque
     assert np.abs(obs["v"][[0, 3, 6]] - np.abs(gfm_terminal_phasors(islanded_case))).max() < 5e-3
 
 
+@pytest.mark.slow
 @pytest.mark.cosim
 def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_agents(tmp_path, islanded_case):
     """The robust preset's policy (incremental actions, an actor that does not see its correction, three readings
@@ -237,6 +239,7 @@ def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_
     assert owners[0].action(x) == owners[0].action(np.concatenate([x[:-1], [-0.6]]))
 
 
+@pytest.mark.slow
 def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):
     owners = _owner_policies(tmp_path)
     progress = []

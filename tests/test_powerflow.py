@@ -101,6 +101,7 @@ def _finite_difference(f, x, eps):
     return (f(x + eps) - f(x - eps)) / (2 * eps)
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(standard_network, islanded_network, islanded_steady):
     """d(voltage deviation)/d(load scale, source voltage, GFL set-point) against central differences."""
     with jax.enable_x64(True):

@@ -113,6 +113,7 @@ def test_sac_learns_a_one_step_bandit():
     np.testing.assert_allclose(np.asarray(action), 0.5, atol=0.1)
 
 
+@pytest.mark.slow
 def test_single_critic_mode_leaves_the_second_critic_untouched():
     sac = SAC(SACConfig(), obs_size=3, action_size=1)
     agent = sac.init(jax.random.key(0))
@@ -126,7 +127,7 @@ def test_single_critic_mode_leaves_the_second_critic_untouched():
         assert not np.array_equal(np.asarray(new[0]), np.asarray(old[0]))
 
 
-@pytest.mark.parametrize("mode", ["fed", "decentralized", "centralized"])
+@pytest.mark.parametrize("mode", ["fed", "decentralized", pytest.param("centralized", marks=pytest.mark.slow)])
 def test_training_loop_runs_in_every_mode(env_and_params, mode):
     env, params = env_and_params
     config = TrainConfig(

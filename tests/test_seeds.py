@@ -46,6 +46,7 @@ def test_seed_keys_are_the_single_seed_keys():
         np.testing.assert_array_equal(jax.random.key_data(keys[k]), jax.random.key_data(jax.random.key(seed)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["fed", "centralized"])
 def test_seed_k_of_the_vmapped_chunked_run_is_the_single_seed_run(env_and_params, mode):
     env, params = env_and_params
@@ -88,6 +89,7 @@ def test_seed_k_of_the_vmapped_chunked_run_is_the_single_seed_run(env_and_params
     assert not np.allclose(np.asarray(actor[0]), np.asarray(actor[1]))
 
 
+@pytest.mark.slow
 def test_train_seeds_logs_every_chunk_and_equals_the_pure_train_function(env_and_params):
     env, params = env_and_params
     trainer = Trainer(env, tiny("decentralized"))
@@ -126,6 +128,7 @@ def test_chunk_returns_are_nan_where_no_episode_ended():
     assert returns[0, 0] == -1.5 and np.isnan(returns[1, 0])
 
 
+@pytest.mark.slow
 def test_a_seed_whose_solves_fail_stops_training_and_is_named(env_and_params):
     import jax.numpy as jnp
 

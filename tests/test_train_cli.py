@@ -244,6 +244,7 @@ def test_the_progress_bar_keeps_the_last_finite_return():
     assert shown == {"MG1": -1.5, "MG2": -2.0}
 
 
+@pytest.mark.slow
 def test_resume_with_a_larger_total_extends_the_run(tmp_path, tiny_run, monkeypatch, capsys, env_and_params):
     from train.fedsac import main
 
