@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxmg.env.environment import make
+from jaxmg.env.events import load_benign_families
 from jaxmg.env.training import load_training_distribution
 from jaxmg.errors import DataError
 from jaxmg.grid.case import load_case
@@ -32,12 +33,70 @@ def test_training_families_come_from_training_seeds_and_follow_the_pool(case):
     assert training.families and not {f.attacks.seed for f in training.families} & test_seeds
     table = training.scenarios(params.scenarios)
     n_pool = len(params.scenarios.dv)
-    assert table.dv.shape[0] == n_pool + sum(f.cases for f in training.families)
+    n_attacks = n_pool + sum(f.cases for f in training.families)
+    assert table.dv.shape[0] == n_attacks + training.events.unattacked_rows(n_attacks)
     np.testing.assert_array_equal(np.asarray(table.dv[:n_pool]), np.asarray(params.scenarios.dv))
     persistent = next(f for f in training.families if f.name == "persistent")
     low, high = persistent.attacks.dv_magnitude
     rows = np.abs(np.asarray(table.dv[n_pool : n_pool + persistent.cases])).max(axis=1)
     assert low <= rows.min() and rows.max() <= high
+
+
+def test_training_events_leave_their_share_unattacked_and_draw_events_from_their_own_seed(case):
+    env, params = make(case)
+    training = load_training_distribution(case, env.config)
+    events = training.events
+    benign_test_seeds = {f.events.seed for f in load_benign_families(case)}
+    assert events is not None and events.events.seed not in benign_test_seeds
+    trained = training.params(params)
+    start = np.asarray(trained.scenarios.start_s)
+    attacked = np.asarray(trained.scenarios.attacked)
+    never = ~np.any(attacked & np.isfinite(start), axis=1)
+    assert abs(never.mean() - events.no_attack_fraction) < 1e-3
+    assert not never[: len(training.scenarios(params.scenarios)) - events.unattacked_rows(len(never))].any()
+    load_start = np.asarray(trained.events.load_start_s)
+    with_event = np.isfinite(load_start)
+    assert abs(with_event.mean() - events.event_fraction) < 1e-3
+    load, gfl = np.abs(np.asarray(trained.events.load_step)), np.abs(np.asarray(trained.events.gfl_step))
+    assert load.max() <= events.events.load_step[1] and gfl.max() <= events.events.gfl_step[1]
+    assert np.all(load[~with_event] == 0) and np.all(gfl[~with_event] == 0)
+    # An unattacked training episode charges every correction: its reward is the invalid-action penalty.
+    trainer, base = make_trainer(case, TrainConfig(**PRESETS["robust"]))
+    env, params = trainer.env, trainer.training_params(base)
+    row = int(np.flatnonzero(never)[0])
+    _, state = env.reset_to(params.scenarios.take(row), params, jax.random.key(0), params.events.take(0))
+    _, _, reward, _, _, info = env.step_env(state, jnp.full((env.n_agents,), 0.4), params)
+    correction = np.asarray(info["action"]) * float(params.v_correction_scale)
+    assert not bool(info["attacked"])
+    np.testing.assert_allclose(np.asarray(reward), -float(params.invalid_action_weight) * np.abs(correction), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field"),
+    [
+        ("seed = 1007", "seed = 20261240", "training_events.seed"),
+        ("seed = 1007", "seed = 1001", "training_events.seed"),
+        ("no_attack_fraction = 0.2", "no_attack_fraction = 1.0", "training_events.no_attack_fraction"),
+        ("event_fraction = 0.33", "event_fraction = 0", "training_events.event_fraction"),
+        ("cases = 1024\nno_attack", "cases = 0\nno_attack", "training_events.cases"),
+        (
+            "load_step = [0.0, 0.15]\nload_start_s = [0.3",
+            "load_step = [0.0, 1.5]\nload_start_s = [0.3",
+            "training_events.load_step",
+        ),
+    ],
+)
+def test_a_bad_training_events_table_names_its_field(tmp_path, case, old, new, field):
+    folder = tmp_path / "case"
+    shutil.copytree(case.folder, folder)
+    shutil.copytree(case.folder.parent / "ieee123", tmp_path / "ieee123")
+    path = folder / "environment.toml"
+    assert old in path.read_text()
+    path.write_text(path.read_text().replace(old, new, 1))
+    copied = load_case(folder)
+    env, _ = make(copied)
+    with pytest.raises(DataError, match=field.replace(".", r"\.")):
+        load_training_distribution(copied, env.config)
 
 
 def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case):

@@ -162,7 +162,7 @@ class BenignFamily:
 
 # A key a family leaves out: no step of that kind (magnitude 0), its instant irrelevant.
 _DEFAULTS = {"load_step": [0.0, 0.0], "load_start_s": [0.0, 0.0], "gfl_step": [0.0, 0.0], "gfl_start_s": [0.0, 0.0]}
-_KEYS = {"seed", "cases", "gfls", *_DEFAULTS}
+_KEYS = frozenset({"seed", "gfls", *_DEFAULTS})
 
 
 def _range(table: dict[str, Any], key: str, path: Path, section: str, *, upper: float | None) -> tuple[float, float]:
@@ -180,48 +180,63 @@ def _range(table: dict[str, Any], key: str, path: Path, section: str, *, upper: 
     return float(value[0]), float(value[1])
 
 
+def parse_benign_distribution(
+    table: dict[str, Any], gfl_numbers: tuple[int, ...], path: Path, section: str, extra: frozenset[str] = frozenset()
+) -> BenignDistribution:
+    """One table of benign-event ranges: ``seed``, ``gfls`` (GFL inverter numbers; default all), and the
+    ``[low, high]`` ranges ``load_step``, ``load_start_s``, ``gfl_step``, ``gfl_start_s`` (a step left out is
+    0). A step's magnitude stays below 1: a load or an output cannot fall by 100 % or more. ``extra`` names
+    the keys the caller reads itself (``cases`` ...); any other key is an error."""
+    if not isinstance(table, dict):
+        raise DataError(path, None, section, table, "must be a table")
+    known = _KEYS | extra
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise DataError(path, None, f"{section}.{unknown[0]}", table[unknown[0]], f"not one of {sorted(known)}")
+    seed = table.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DataError(path, None, f"{section}.seed", seed, "must be a non-negative integer (its own)")
+    numbers = table.get("gfls", list(gfl_numbers))
+    if not isinstance(numbers, list) or not numbers:
+        raise DataError(path, None, f"{section}.gfls", numbers, "must be a non-empty list of GFL numbers")
+    for number in numbers:
+        if number not in gfl_numbers:
+            why = f"not a grid-following inverter; those are {list(gfl_numbers)}"
+            raise DataError(path, None, f"{section}.gfls", number, why)
+    return BenignDistribution(
+        seed=seed,
+        load_step=_range(table, "load_step", path, section, upper=1.0),
+        load_start_s=_range(table, "load_start_s", path, section, upper=None),
+        gfl_indices=tuple(gfl_numbers.index(n) for n in numbers),
+        gfl_step=_range(table, "gfl_step", path, section, upper=1.0),
+        gfl_start_s=_range(table, "gfl_start_s", path, section, upper=None),
+    )
+
+
+def positive_cases(table: dict[str, Any], path: Path, section: str) -> int:
+    """A table's ``cases``: a positive integer."""
+    cases = table.get("cases")
+    if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
+        raise DataError(path, None, f"{section}.cases", cases, "must be a positive integer")
+    return cases
+
+
 def parse_benign_families(data: dict[str, Any], gfl_numbers: tuple[int, ...], path: Path) -> tuple[BenignFamily, ...]:
-    """``[benign_families.<name>]`` tables: ``seed`` (its own, shared with no other benign family), ``cases``,
-    ``gfls`` (GFL inverter numbers; default all), and the ``[low, high]`` ranges ``load_step``,
-    ``load_start_s``, ``gfl_step``, ``gfl_start_s`` (a step left out is 0). A step's magnitude stays below 1:
-    a load or an output cannot fall by 100 % or more."""
+    """``[benign_families.<name>]`` tables: the ranges of :func:`parse_benign_distribution`, a ``seed`` shared
+    with no other benign family, and ``cases``."""
     families = data.get("benign_families", {})
     if not isinstance(families, dict):
         raise DataError(path, None, "benign_families", None, "must be a table of [benign_families.<name>] tables")
     parsed, seeds = [], {}
     for name, table in families.items():
         section = f"benign_families.{name}"
-        if not isinstance(table, dict):
-            raise DataError(path, None, section, table, "must be a table")
-        unknown = sorted(set(table) - _KEYS)
-        if unknown:
-            raise DataError(path, None, f"{section}.{unknown[0]}", table[unknown[0]], f"not one of {sorted(_KEYS)}")
-        seed = table.get("seed")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise DataError(path, None, f"{section}.seed", seed, "must be a non-negative integer (its own)")
-        if seed in seeds:
-            raise DataError(path, None, f"{section}.seed", seed, f"already the seed of {seeds[seed]}")
-        seeds[seed] = section
-        cases = table.get("cases")
-        if isinstance(cases, bool) or not isinstance(cases, int) or cases < 1:
-            raise DataError(path, None, f"{section}.cases", cases, "must be a positive integer")
-        numbers = table.get("gfls", list(gfl_numbers))
-        if not isinstance(numbers, list) or not numbers:
-            raise DataError(path, None, f"{section}.gfls", numbers, "must be a non-empty list of GFL numbers")
-        for number in numbers:
-            if number not in gfl_numbers:
-                known = list(gfl_numbers)
-                why = f"not a grid-following inverter; those are {known}"
-                raise DataError(path, None, f"{section}.gfls", number, why)
-        distribution = BenignDistribution(
-            seed=seed,
-            load_step=_range(table, "load_step", path, section, upper=1.0),
-            load_start_s=_range(table, "load_start_s", path, section, upper=None),
-            gfl_indices=tuple(gfl_numbers.index(n) for n in numbers),
-            gfl_step=_range(table, "gfl_step", path, section, upper=1.0),
-            gfl_start_s=_range(table, "gfl_start_s", path, section, upper=None),
-        )
-        parsed.append(BenignFamily(name, distribution, cases))
+        distribution = parse_benign_distribution(table, gfl_numbers, path, section, frozenset({"cases"}))
+        if distribution.seed in seeds:
+            raise DataError(
+                path, None, f"{section}.seed", distribution.seed, f"already the seed of {seeds[distribution.seed]}"
+            )
+        seeds[distribution.seed] = section
+        parsed.append(BenignFamily(name, distribution, positive_cases(table, path, section)))
     return tuple(parsed)
 
 
@@ -246,5 +261,7 @@ __all__ = [
     "events",
     "load_benign_families",
     "never_attacked",
+    "parse_benign_distribution",
     "parse_benign_families",
+    "positive_cases",
 ]

@@ -11,6 +11,11 @@ randomises the episodes instead (domain randomisation), from the case's ``enviro
 - ``[training_faults]``: per episode and per agent, with probability ``clean_fraction`` no fault at all,
   otherwise each listed fault drawn uniformly in its ``[low, high]`` (``correction_delay`` as an integer in
   it, both ends included). Faults left out stay off.
+- ``[training_events]``: episodes without an attack and benign events (:mod:`jaxmg.env.events`), so that the
+  agents learn when not to act: ``no_attack_fraction`` of the episodes carry no attack at all (every step is
+  "before the attack": the reward charges every correction), and ``event_fraction`` of the episodes, attacked
+  or not, carry one event drawn from the ranges of a ``[benign_families.<name>]`` table (``seed``,
+  ``cases`` draws, ``load_step`` ...), on a seed of its own. Without the table no episode is benign.
 
 The evaluation suite's families never come from here: test families draw from their own seeds, and a
 training seed equal to a test seed is refused.
@@ -27,6 +32,14 @@ import jax.numpy as jnp
 
 from jaxmg.env.attacks import AttackScenario, TestFamily, parse_test_distribution
 from jaxmg.env.environment import CONFIG_FILE, MAX_CORRECTION_DELAY, EnvConfig, EnvParams, Faults
+from jaxmg.env.events import (
+    BenignDistribution,
+    BenignEvent,
+    never_attacked,
+    parse_benign_distribution,
+    parse_benign_families,
+    positive_cases,
+)
 from jaxmg.errors import DataError
 from jaxmg.grid.case import Case
 
@@ -64,18 +77,52 @@ class FaultRanges:
 
 
 @dataclass(frozen=True)
+class TrainingEvents:
+    """``[training_events]``: how many training episodes are unattacked, how many carry a benign event, and the
+    events' ranges (static: a ``jit`` constant)."""
+
+    no_attack_fraction: float
+    event_fraction: float
+    events: BenignDistribution
+    cases: int  # events drawn from ``events``' seed
+
+    def events_table(self, dtype: jnp.dtype) -> BenignEvent:
+        """The table ``reset`` draws an episode's event from uniformly: ``cases`` events, then as many rows of
+        "no event" as make ``event_fraction`` of the rows events."""
+        none = round(self.cases * (1.0 - self.event_fraction) / self.event_fraction)
+        drawn = self.events.sample(self.cases)
+        return _concatenate([drawn, BenignEvent.none(none, dtype)]) if none else drawn
+
+    def unattacked_rows(self, attacked_rows: int) -> int:
+        """Rows of "no attack" that make ``no_attack_fraction`` of a table of ``attacked_rows`` attacks."""
+        return round(attacked_rows * self.no_attack_fraction / (1.0 - self.no_attack_fraction))
+
+
+def _concatenate(tables: list) -> Any:
+    return jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves).astype(leaves[0].dtype), *tables)
+
+
+@dataclass(frozen=True)
 class TrainingDistribution:
     families: tuple[TestFamily, ...]
     faults: FaultRanges
+    events: TrainingEvents | None = None
 
     def scenarios(self, pool: AttackScenario) -> AttackScenario:
-        """The table of training attacks: the pool, then every family's draws from its own seed."""
-        tables = [pool] + [family.attacks.sample(family.cases) for family in self.families]
-        return jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves).astype(leaves[0].dtype), *tables)
+        """The table of training attacks: the pool, then every family's draws from its own seed, then the
+        unattacked episodes' rows."""
+        table = _concatenate([pool] + [family.attacks.sample(family.cases) for family in self.families])
+        if self.events is None or self.events.no_attack_fraction == 0.0:
+            return table
+        dtype = table.dv.dtype
+        return _concatenate([table, never_attacked(self.events.unattacked_rows(len(table)), dtype)])
 
     def params(self, params: EnvParams) -> EnvParams:
-        """``params`` with the training attacks in place of the pool alone."""
-        return params.replace(scenarios=self.scenarios(params.scenarios))
+        """``params`` with the training attacks in place of the pool alone, and the training events."""
+        params = params.replace(scenarios=self.scenarios(params.scenarios))
+        if self.events is None:
+            return params
+        return params.replace(events=self.events.events_table(params.v_steady.dtype))
 
 
 def _fault_ranges(data: dict[str, Any], path) -> FaultRanges:
@@ -106,8 +153,38 @@ def _fault_ranges(data: dict[str, Any], path) -> FaultRanges:
     return FaultRanges(clean_fraction=float(clean), ranges=tuple(ranges))
 
 
+def _fraction(table: dict[str, Any], key: str, path, *, below_one: bool) -> float:
+    value = table.get(key)
+    number = not isinstance(value, bool) and isinstance(value, int | float)
+    if not number or not value >= 0.0 or value > 1.0 or (below_one and value == 1.0):
+        bound = "[0, 1)" if below_one else "[0, 1]"
+        raise DataError(path, None, f"training_events.{key}", value, f"must be a number in {bound}")
+    return float(value)
+
+
+def _training_events(
+    data: dict[str, Any], gfl_numbers: tuple[int, ...], path, test_seeds: dict
+) -> TrainingEvents | None:
+    table = data.get("training_events")
+    if table is None:
+        return None
+    fractions = frozenset({"cases", "no_attack_fraction", "event_fraction"})
+    events = parse_benign_distribution(table, gfl_numbers, path, "training_events", fractions)
+    if events.seed in test_seeds:
+        raise DataError(path, None, "training_events.seed", events.seed, f"is the seed of {test_seeds[events.seed]}")
+    event_fraction = _fraction(table, "event_fraction", path, below_one=False)
+    if event_fraction == 0.0:
+        raise DataError(path, None, "training_events.event_fraction", 0.0, "must be above 0 (or leave the table out)")
+    return TrainingEvents(
+        no_attack_fraction=_fraction(table, "no_attack_fraction", path, below_one=True),
+        event_fraction=event_fraction,
+        events=events,
+        cases=positive_cases(table, path, "training_events"),
+    )
+
+
 def load_training_distribution(case: Case, config: EnvConfig) -> TrainingDistribution:
-    """The case's ``[training_families.*]`` and ``[training_faults]`` (see the module docstring)."""
+    """The case's ``[training_families.*]``, ``[training_faults]`` and ``[training_events]`` (module docstring)."""
     path = case.folder / CONFIG_FILE
     try:
         data = tomllib.loads(path.read_text())
@@ -118,6 +195,8 @@ def load_training_distribution(case: Case, config: EnvConfig) -> TrainingDistrib
     if not isinstance(tables, dict):
         raise DataError(path, None, "training_families", None, "must be a table of [training_families.<name>]")
     test_seeds = {f.attacks.seed: f.name for f in config.test_families} | {config.test_attacks.seed: "test_attacks"}
+    gfl_numbers = tuple(g.number for g in case.gfls)
+    test_seeds |= {f.events.seed: f.name for f in parse_benign_families(data, gfl_numbers, path)}
     families, seeds = [], {}
     for name, table in tables.items():
         section = f"training_families.{name}"
@@ -134,7 +213,18 @@ def load_training_distribution(case: Case, config: EnvConfig) -> TrainingDistrib
             raise DataError(path, None, f"{section}.seed", attacks.seed, f"already the seed of {seeds[attacks.seed]}")
         seeds[attacks.seed] = section
         families.append(TestFamily(name, attacks, cases, ()))
-    return TrainingDistribution(tuple(families), _fault_ranges(data, path))
+    events = _training_events(data, gfl_numbers, path, test_seeds)
+    if events is not None and events.events.seed in seeds:
+        raise DataError(
+            path, None, "training_events.seed", events.events.seed, f"already the seed of {seeds[events.events.seed]}"
+        )
+    return TrainingDistribution(tuple(families), _fault_ranges(data, path), events)
 
 
-__all__ = ["RANDOMISED_FAULTS", "FaultRanges", "TrainingDistribution", "load_training_distribution"]
+__all__ = [
+    "RANDOMISED_FAULTS",
+    "FaultRanges",
+    "TrainingDistribution",
+    "TrainingEvents",
+    "load_training_distribution",
+]

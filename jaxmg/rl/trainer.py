@@ -51,6 +51,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "action_mode": "absolute",
         "observation_scaling": "running",
         "randomize": False,
+        "benign_episodes": False,
         "reward_margin": 0.0,
         "tracking_weight": 0.0,
         "actor_sees_correction": True,
@@ -60,6 +61,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "action_mode": "incremental",
         "observation_scaling": "band",
         "randomize": True,
+        "benign_episodes": False,
         "reward_margin": 0.0,
         "tracking_weight": 10.0,
         "actor_sees_correction": False,
@@ -95,6 +97,7 @@ class TrainConfig:
     actor_sees_correction: bool = True
     observation_history: int = 1  # readings of its voltages an agent observes (the env's observation_history)
     randomize: bool = False  # train on the case's training families and fault ranges (jaxmg.env.training)
+    benign_episodes: bool = False  # with randomize: also [training_events]' unattacked episodes and benign events
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
@@ -412,6 +415,8 @@ def make_trainer(
         settings = {"action_mode": config.action_mode, "observation_history": config.observation_history}
         env = dataclasses.replace(env, config=dataclasses.replace(env.config, **settings))
     training = load_training_distribution(case, env.config) if config.randomize else None
+    if training is not None and not config.benign_episodes:
+        training = dataclasses.replace(training, events=None)
     return Trainer(env, config, training), params
 
 
