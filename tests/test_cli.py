@@ -25,6 +25,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "train.experiments",
         "train.tune_baselines",
         "train.benchmark",
+        "train.validation",
         "benchmarks.train_throughput",
         "validate.gridlabd",
         "validate.gridlabd.federate",

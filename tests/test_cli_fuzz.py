@@ -30,6 +30,7 @@ MODULES = (
     "train.experiments",
     "train.tune_baselines",
     "train.benchmark",
+    "train.validation",
     "validate.opendss.crosscheck",
     "validate.gridlabd.replay",
     "validate.gridlabd.federate",

@@ -19,6 +19,7 @@ from jaxmg.env.controllers import (
     tie_adjacency,
 )
 from jaxmg.env.rollout import run_episode
+from jaxmg.env.training import load_training_distribution
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 
 GFM4 = 1  # inverter 4 (MG2's GFM) is the second GFM of the case
@@ -130,20 +131,18 @@ def test_batch_rollouts_matches_single_rollouts(env_and_params, adjacency):
     np.testing.assert_allclose(np.asarray(batch.action[1, 1]), np.asarray(single.action), atol=1e-5)
 
 
-def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeypatch, env_and_params, capsys):
+def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeypatch, env_and_params, capsys, case):
     from train import tune_baselines
+    from train.validation import BENIGN, validation_table
 
     monkeypatch.setattr(tune_baselines, "make", lambda case: env_and_params)
     out = tmp_path / "tuned"
-    argv = ["--draws", "8", "--integral-gains", "0.4,0.8", "--error-gains", "0.4,0.8", "--consensus-gains", "0,0.1"]
+    argv = ["--cases", "2", "--integral-gains", "0.4,0.8", "--error-gains", "0.4,0.8", "--consensus-gains", "0,0.1"]
     assert tune_baselines.main([*argv, "--out", str(out)]) == 0
     report = json.loads((out / "baselines.json").read_text())
-    assert report["training_set"] == {
-        "pool": 7,
-        "draws": 8,
-        "seed": tune_baselines.DEFAULT_TRAINING_SEED,
-        "test_seed_avoided": env_and_params[0].config.test_attacks.seed,
-    }
+    env, params = env_and_params
+    families = [f.name for f in load_training_distribution(case, env.config).families] + [BENIGN]
+    assert report["tuning_set"]["families"] == families and report["tuning_set"]["cases_per_family"] == 2
     assert len(report["integral"]["grid"]) == 2 and len(report["consensus"]["grid"]) == 4
     assert report["integral"]["gain"] in (0.4, 0.8)
     assert (report["consensus"]["error_gain"], report["consensus"]["consensus_gain"]) in {
@@ -151,22 +150,17 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
     }
     chosen = report["consensus"]["training_score"]
     assert all(
-        (row["recovery_rate"], row["mean_reward"]) <= (chosen["recovery_rate"], chosen["mean_reward"])
+        (row["validation_score"], row["mean_reward"]) <= (chosen["validation_score"], chosen["mean_reward"])
         for row in report["consensus"]["grid"]
     )
+    # One grid point, rolled out with the others in one vmap, scores what train.validation gives it alone.
+    alone = validation_table(case, {"k": (env, params, integral_controller(env, params, gain=0.8))}, cases=2)
+    point = next(row for row in report["integral"]["grid"] if row["gain"] == 0.8)
+    for family in families:
+        for key, value in alone[family]["k"].items():
+            assert point["families"][family][key] == pytest.approx(value, rel=1e-5, abs=1e-7), (family, key)
     assert report["adjacency"]["matrix"] == [[0, 1, 1], [1, 0, 1], [1, 1, 0]]
     assert "wrote" in capsys.readouterr().out
-
-
-def test_tune_baselines_refuses_the_test_seed_in_one_line(tmp_path, env_and_params, capsys):
-    from train import tune_baselines
-
-    seed = env_and_params[0].config.test_attacks.seed
-    out = tmp_path / "tuned"
-    assert tune_baselines.main(["--seed", str(seed), "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("error: --seed") and err.count("\n") == 1
-    assert not out.exists()
 
 
 @pytest.mark.parametrize("bad", ["", "0.4,", "a", "nan", "-0.1", "0.4,inf"])

@@ -299,7 +299,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     for policy in args.policy:
         ckpt.check_run_folder(policy, "--policy")
-    args.gains = _gains(args.baselines)
+    args.gains = load_gains(args.baselines)
     cli.check_output_folder(args.out, "--out")
     return args
 
@@ -308,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return cli.run(lambda: benchmark(parse_args(argv)))
 
 
-def _gains(path: Path | None) -> dict[str, dict[str, float]]:
+def load_gains(path: Path | None) -> dict[str, dict[str, float]]:
     """The baselines' gains: from train.tune_baselines's JSON, else :data:`DEFAULT_GAINS`."""
     if path is None:
         return DEFAULT_GAINS
@@ -322,6 +322,23 @@ def _gains(path: Path | None) -> dict[str, dict[str, float]]:
             if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
                 raise UsageError(f"--baselines {path}: {name}.{key} {value!r} must be a non-negative number")
     return gains
+
+
+def baseline_controllers(
+    case, env: MicrogridEnv, params: EnvParams, gains: dict[str, dict[str, float]]
+) -> dict[str, tuple[MicrogridEnv, EnvParams, tuple]]:
+    """No control, the integral and the consensus controller at ``gains`` (:func:`load_gains`), each as
+    ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env``."""
+    integral, consensus = gains["integral"], gains["consensus"]
+    return {
+        "no control": (env, params, no_control(env)),
+        f"integral (k {integral['gain']:g})": (env, params, integral_controller(env, params, gain=integral["gain"])),
+        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g})": (
+            env,
+            params,
+            consensus_controller(env, params, microgrid_adjacency(case, env), **consensus),
+        ),
+    }
 
 
 def benchmark(args: argparse.Namespace) -> int:
@@ -339,16 +356,7 @@ def benchmark(args: argparse.Namespace) -> int:
     families = env.config.test_families
     if not families:
         raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
-    integral, consensus = args.gains["integral"], args.gains["consensus"]
-    controllers = {
-        "no control": (env, params, no_control(env)),
-        f"integral (k {integral['gain']:g})": (env, params, integral_controller(env, params, gain=integral["gain"])),
-        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g})": (
-            env,
-            params,
-            consensus_controller(env, params, microgrid_adjacency(case, env), **consensus),
-        ),
-    }
+    controllers = baseline_controllers(case, env, params, args.gains)
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))

@@ -16,11 +16,14 @@ methods (explicit flags override its values):
 What the agents face and see is a second, orthogonal choice, ``--preset`` (explicit flags override it):
 
     --preset robust  = --action-mode incremental --observation-scaling band --tracking-weight 10 --randomize
-                       --no-actor-sees-correction --observation-history 3
+                       --no-actor-sees-correction --observation-history 3 --no-benign-episodes
                        (the default: randomised attacks and faults, see jaxmg.env.training)
     --preset paper   = --action-mode absolute --observation-scaling running --tracking-weight 0 --no-randomize
-                       --actor-sees-correction --observation-history 1
+                       --actor-sees-correction --observation-history 1 --no-benign-episodes
                        (the paper's pool in a fault-free grid)
+
+Hyper-parameters, reward variants and training lengths are chosen on training draws with
+``python -m train.validation`` (never on the test families of ``train.benchmark``).
 
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
@@ -93,6 +96,7 @@ CONFIG_FLAGS = {
     "actor_sees_correction": "actor_sees_correction",
     "observation_history": "observation_history",
     "randomize": "randomize",
+    "benign_episodes": "benign_episodes",
     "batch_size": "sac.batch_size",
     "learning_rate": "sac.learning_rate",
     "initial_alpha": "sac.initial_alpha",
@@ -147,6 +151,12 @@ def build_parser() -> cli.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="train on the case's training families and fault ranges",
+    )
+    parser.add_argument(
+        "--benign-episodes",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --randomize, also the unattacked episodes and benign events of [training_events]",
     )
     parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
     parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")

@@ -1,20 +1,23 @@
-"""Tune the classical baselines' gains on training attacks only, never on the test draws.
+"""Tune the classical baselines' gains on training draws only, never on the test draws.
 
-    python -m train.tune_baselines [--case CASE] [--draws 64] [--seed 1] [--integral-gains G,G,...]
+    python -m train.tune_baselines [--case CASE] [--cases 100] [--integral-gains G,G,...]
         [--error-gains G,...] [--consensus-gains G,...] --out DIR
 
-The training set is the case's training pool (``params.scenarios``) plus ``--draws`` attacks drawn from the
-test distribution's ranges (``[test_attacks]`` of ``environment.toml``) with the *training* seed ``--seed``,
-which must differ from the test distribution's own seed (refused otherwise). Two controllers are tuned by
-grid search, each grid rolled out in one ``vmap`` (:func:`jaxmg.env.controllers.batch_rollouts`):
+The tuning set is the validation set of ``train.validation``: every ``[training_families.<name>]`` of the
+case drawn on its validation seed, each episode with faults from ``[training_faults]`` (meter noise, bias,
+stale readings, late and dropped corrections), and the benign episodes of ``[training_events]``; ``--cases``
+draws per family. A gain that the test families' faults would punish is punished here by the same kinds
+of faults, drawn from the training ranges. Two controllers are tuned by grid search, each grid rolled out in
+one ``vmap`` per family:
 
 - the local integral controller (``integral_controller``), over ``--integral-gains``;
 - the distributed consensus controller (``consensus_controller``, the tie lines' communication graph), over
   ``--error-gains`` x ``--consensus-gains``.
 
-Each point is scored with ``train.evaluate``'s recovery rule (inside +-band from 10 control steps after the
-attack to the episode's end); the chosen gains maximise the recovery rate, then the mean global reward.
-Writes ``baselines.json``: the chosen gains, the grids, every point's training scores and the training set.
+Each point is scored with the validation score (:func:`train.validation.validation_scores`: the mean over
+the families of the recovery rate, ``train.evaluate``'s rule, and of one minus the unnecessary-action rate on
+the benign episodes); the chosen gains maximise it, then the mean global reward over the attack families.
+Writes ``baselines.json``: the chosen gains, the grids, every point's scores and the tuning set.
 """
 
 from __future__ import annotations
@@ -31,15 +34,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmg import cli
-from jaxmg.env.attacks import AttackScenario
-from jaxmg.env.controllers import batch_rollouts, consensus_controller, integral_controller, microgrid_adjacency
-from jaxmg.env.environment import EnvParams, MicrogridEnv, load_env_config, make
-from jaxmg.errors import UsageError
+from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency
+from jaxmg.env.environment import load_env_config, make
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from train import checkpoint as ckpt
-from train.evaluate import RECOVERY_STEPS, recovered
+from train.evaluate import RECOVERY_STEPS
+from train.validation import (
+    BENIGN,
+    DEFAULT_CASES,
+    VALIDATION_SEED_OFFSET,
+    part_figures,
+    part_rollouts,
+    validation_parts,
+    validation_scores,
+)
 
-DEFAULT_TRAINING_SEED = 1
 DEFAULT_INTEGRAL_GAINS = (0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5)
 DEFAULT_ERROR_GAINS = (0.4, 0.6, 0.8, 1.0, 1.2, 1.5)
 DEFAULT_CONSENSUS_GAINS = (0.0, 0.02, 0.05, 0.1, 0.2)
@@ -57,50 +66,54 @@ def gain_list(text: str) -> tuple[float, ...]:
     return gains
 
 
-def training_attacks(env: MicrogridEnv, params: EnvParams, draws: int, seed: int) -> AttackScenario:
-    """The training pool plus ``draws`` attacks from the test ranges drawn with the training ``seed`` (which
-    must not be the test distribution's seed: raises :class:`UsageError`)."""
-    test = env.config.test_attacks
-    if seed == test.seed:
-        raise UsageError(f"--seed {seed}: is the test distribution's seed; tuning must use a training seed")
-    drawn = test.sample(draws, seed=seed)
-    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), params.scenarios, drawn)
+def score_grid(env, params, make_policy, gains: np.ndarray, parts) -> list[dict]:
+    """Per row of ``gains`` (G, k): the validation score, the mean reward over the attack families and the
+    figures of every part (``train.validation``), each grid in one ``vmap`` per part."""
+    gains_array = jnp.asarray(gains, params.v_steady.dtype)
 
+    def grid(part):
+        def one(row):
+            policy, carry = make_policy(row)
+            return part_rollouts(env, params, part, policy, carry)
 
-def score_grid(env, params, make_policy, gains: np.ndarray, scenarios: AttackScenario) -> list[dict]:
-    """Per row of ``gains`` (G, k): recovery rate (``train.evaluate``'s rule) and mean global reward."""
-    trajectory = batch_rollouts(env, params, make_policy, jnp.asarray(gains), scenarios)
+        return jax.vmap(one)(gains_array)
+
+    run = jax.jit(grid)
+    tables = [{} for _ in range(gains.shape[0])]
+    for part in parts:
+        trajectory = run(part)
+        for g in range(gains.shape[0]):
+            one = jax.tree_util.tree_map(lambda x, g=g: x[g], trajectory)
+            tables[g][part.name] = {"point": part_figures(env, params, part, one)}
     rows = []
-    for g in range(gains.shape[0]):
-        one = jax.tree_util.tree_map(lambda x, g=g: x[g], trajectory)
-        total = np.asarray(one.reward).sum(axis=(1, 2))  # (cases,)
+    for table in tables:
+        rewards = [rows_["point"]["mean_reward"] for name, rows_ in table.items() if name != BENIGN]
         rows.append(
             {
-                "recovery_rate": float(recovered(env, params, one, scenarios).mean()),
-                "mean_reward": float(np.nan_to_num(total, nan=-np.inf).mean()),
+                "validation_score": validation_scores(table)["point"],
+                "mean_reward": float(np.mean(rewards)),
+                "families": {name: figures["point"] for name, figures in table.items()},
             }
         )
     return rows
 
 
 def best(rows: list[dict]) -> int:
-    """The row with the highest recovery rate, then the highest mean reward (the first one on a tie)."""
-    return max(range(len(rows)), key=lambda k: (rows[k]["recovery_rate"], rows[k]["mean_reward"], -k))
+    """The row with the highest validation score, then the highest mean reward (the first one on a tie)."""
+    return max(range(len(rows)), key=lambda k: (rows[k]["validation_score"], rows[k]["mean_reward"], -k))
 
 
-def tune(env, params, adjacency, scenarios, integral_gains, error_gains, consensus_gains) -> dict:
-    """Grid search of both baselines on ``scenarios``; returns the chosen gains and every point's scores."""
+def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_gains) -> dict:
+    """Grid search of both baselines on the validation ``parts``; returns the chosen gains and every point's scores."""
     integral = np.array([[g] for g in integral_gains])
-    integral_rows = score_grid(
-        env, params, lambda row: integral_controller(env, params, gain=row[0]), integral, scenarios
-    )
+    integral_rows = score_grid(env, params, lambda row: integral_controller(env, params, gain=row[0]), integral, parts)
     pairs = np.array([[e, c] for e in error_gains for c in consensus_gains])
     consensus_rows = score_grid(
         env,
         params,
         lambda row: consensus_controller(env, params, adjacency, error_gain=row[0], consensus_gain=row[1]),
         pairs,
-        scenarios,
+        parts,
     )
     i, c = best(integral_rows), best(consensus_rows)
     return {
@@ -124,13 +137,7 @@ def tune(env, params, adjacency, scenarios, integral_gains, error_gains, consens
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
-    parser.add_argument("--draws", type=cli.positive_int, default=64, help="attacks drawn beside the pool")
-    parser.add_argument(
-        "--seed",
-        type=cli.non_negative_int,
-        default=DEFAULT_TRAINING_SEED,
-        help=f"training seed of the draws (default {DEFAULT_TRAINING_SEED}; never the test seed)",
-    )
+    parser.add_argument("--cases", type=cli.positive_int, default=DEFAULT_CASES, help="validation draws per family")
     parser.add_argument("--integral-gains", type=gain_list, default=DEFAULT_INTEGRAL_GAINS)
     parser.add_argument("--error-gains", type=gain_list, default=DEFAULT_ERROR_GAINS)
     parser.add_argument("--consensus-gains", type=gain_list, default=DEFAULT_CONSENSUS_GAINS)
@@ -151,27 +158,25 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> int:
     case = load_case(args.case)
-    config, _ = load_env_config(case)
-    if args.seed == config.test_attacks.seed:  # refused before anything is built or written
-        raise UsageError(f"--seed {args.seed}: is the test distribution's seed; tuning must use a training seed")
+    load_env_config(case)  # a bad environment file is reported before anything is built or written
     env, params = make(case)
     adjacency = microgrid_adjacency(case, env)
-    scenarios = training_attacks(env, params, args.draws, args.seed)
+    parts = validation_parts(case, env, args.cases)
     out = cli.output_folder(args.out, "--out")
     started = time.perf_counter()
-    result = tune(env, params, adjacency, scenarios, args.integral_gains, args.error_gains, args.consensus_gains)
+    result = tune(env, params, adjacency, parts, args.integral_gains, args.error_gains, args.consensus_gains)
     seconds = time.perf_counter() - started
     report = {
         "case": case.name,
-        "training_set": {
-            "pool": len(params.scenarios),
-            "draws": args.draws,
-            "seed": args.seed,
-            "test_seed_avoided": config.test_attacks.seed,
+        "tuning_set": {
+            "families": [part.name for part in parts],
+            "cases_per_family": args.cases,
+            "seed_offset": VALIDATION_SEED_OFFSET,
+            "faults": "per episode and agent from [training_faults]",
         },
         "recovery_rule": f"inside +-{float(params.band):.0%} from {RECOVERY_STEPS} control steps after the attack "
         "to the episode end",
-        "selection": "highest training recovery rate, then highest mean global reward",
+        "selection": "highest validation score, then highest mean global reward over the attack families",
         "adjacency": {"agents": list(env.microgrid_names), "matrix": adjacency.astype(int).tolist()},
         **result,
         "tuning_seconds": round(seconds, 1),
@@ -180,11 +185,10 @@ def run(args: argparse.Namespace) -> int:
     ckpt.write_json(out / "baselines.json", report)
     i, c = result["integral"], result["consensus"]
     print(
-        f"{len(scenarios)} training attacks: integral gain {i['gain']:g} "
-        f"(recovery {i['training_score']['recovery_rate']:.1%}, mean reward {i['training_score']['mean_reward']:.3f}); "
-        f"consensus error gain {c['error_gain']:g}, consensus gain {c['consensus_gain']:g} "
-        f"(recovery {c['training_score']['recovery_rate']:.1%}, mean reward {c['training_score']['mean_reward']:.3f}) "
-        f"in {seconds:.0f} s"
+        f"{len(parts)} validation families x {args.cases}: integral gain {i['gain']:g} "
+        f"(score {i['training_score']['validation_score']:.3f}); consensus error gain {c['error_gain']:g}, "
+        f"consensus gain {c['consensus_gain']:g} (score {c['training_score']['validation_score']:.3f})"
+        f" in {seconds:.0f} s"
     )
     print(f"wrote {out / 'baselines.json'}")
     return 0

@@ -1,0 +1,199 @@
+"""Validation on training draws: how a controller does on the case's training distribution, never on a test draw.
+
+    python -m train.validation --policy ckpt/ [--policy ...] [--baselines baselines.json] [--cases 100] [--out DIR]
+
+The evaluation suite (``train.benchmark``) judges controllers on the held-out test families; choosing a
+hyper-parameter, a reward variant or a training length by those figures would tune to the test draws. This
+module is where such choices are made instead. It draws every ``[training_families.<name>]`` of the case
+(``jaxmg.env.training``) again, from a validation seed of its own (the family's training seed plus
+:data:`VALIDATION_SEED_OFFSET`; a validation seed equal to a test seed is refused), gives every episode faults
+drawn from ``[training_faults]`` (per episode and agent, as in training, from a fixed key), and, where the case
+has ``[training_events]``, draws benign episodes (an event, no attack) from its ranges on its validation seed.
+
+Per family and controller it reports the recovery rate (the suite's rule, :func:`train.evaluate.recovered`),
+on the benign episodes the unnecessary-action rate (:func:`train.benchmark.benign_metrics`), and one
+validation score per controller: the mean over the families of the recovery rate and, for the benign part,
+of one minus the unnecessary-action rate. Writes ``validation.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import struct
+
+from jaxmg import cli
+from jaxmg.env.attacks import AttackScenario
+from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes, make
+from jaxmg.env.events import BenignEvent, never_attacked
+from jaxmg.env.rollout import Trajectory, run_episode
+from jaxmg.env.training import TrainingDistribution, load_training_distribution
+from jaxmg.errors import DataError
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
+from train import checkpoint as ckpt
+from train.benchmark import baseline_controllers, benign_metrics, load_gains
+from train.evaluate import load_trained, policy_fn, recovered
+
+# A validation draw's seed is its training seed plus this: far from the training seeds (1001...) and from the
+# test seeds (2026xxxx), so the three never meet; load_validation checks it for the case at hand.
+VALIDATION_SEED_OFFSET = 500_000
+BENIGN = "benign"  # the name of the benign part in the report
+DEFAULT_CASES = 100
+
+
+def validation_seeds(case: Case, env: MicrogridEnv, training: TrainingDistribution) -> dict[str, int]:
+    """``{family: validation seed}`` (and :data:`BENIGN` for the training events); raises DataError if one
+    equals a test seed."""
+    seeds = {family.name: family.attacks.seed + VALIDATION_SEED_OFFSET for family in training.families}
+    if training.events is not None:
+        seeds[BENIGN] = training.events.events.seed + VALIDATION_SEED_OFFSET
+    test = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
+    for name, seed in seeds.items():
+        if seed in test:
+            path = case.folder / "environment.toml"
+            raise DataError(path, None, f"training_families.{name}.seed", seed - VALIDATION_SEED_OFFSET,
+                            f"its validation seed {seed} is a test seed")  # fmt: skip
+    return seeds
+
+
+@struct.dataclass
+class ValidationPart:
+    """One family's validation draws: attacks (or none, for the benign part), events, per-episode faults and
+    the episodes' keys (each field with a leading axis of cases)."""
+
+    name: str = struct.field(pytree_node=False)
+    scenarios: AttackScenario
+    events: BenignEvent
+    faults: Faults
+    keys: jax.Array
+
+
+def validation_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> list[ValidationPart]:
+    """Every training family's validation draws, then the benign part where the case has ``[training_events]``."""
+    training = load_training_distribution(case, env.config)
+    seeds = validation_seeds(case, env, training)
+    parts = [(family.name, family.attacks.sample(cases, seeds[family.name])) for family in training.families]
+    if training.events is not None:
+        parts.append((BENIGN, never_attacked(cases)))
+    drawn = []
+    for name, scenarios in parts:
+        key = jax.random.key(seeds[name])
+        fault_keys = jax.random.split(key, cases)
+        benign = name == BENIGN
+        drawn.append(
+            ValidationPart(
+                name=name,
+                scenarios=scenarios,
+                events=training.events.events.sample(cases, seeds[name]) if benign else BenignEvent.none(cases),
+                faults=jax.vmap(lambda k: training.faults.sample(k, env.n_agents))(fault_keys),
+                keys=jax.random.split(jax.random.fold_in(key, 1), cases),
+            )
+        )
+    return drawn
+
+
+def part_rollouts(env: MicrogridEnv, params: EnvParams, part: ValidationPart, policy, carry) -> Trajectory:
+    """One episode per draw of ``part``, each with its own faults (``vmap``; ``jit`` it at the call)."""
+    axes = faults_in_axes(params)
+
+    def one(batched: EnvParams, scenario, event, key):
+        return run_episode(env, batched, scenario, policy, carry, key=key, event=event)
+
+    return jax.vmap(one, in_axes=(axes, 0, 0, 0))(
+        params.replace(faults=part.faults), part.scenarios, part.events, part.keys
+    )
+
+
+def part_figures(env: MicrogridEnv, params: EnvParams, part: ValidationPart, trajectory: Trajectory) -> dict:
+    """The benign part's :func:`train.benchmark.benign_metrics`, else the recovery rate and mean global reward."""
+    if part.name == BENIGN:
+        return benign_metrics(params, trajectory)
+    total = np.asarray(trajectory.reward).sum(axis=(1, 2))
+    rate = recovered(env, params, trajectory, part.scenarios).mean()
+    return {"recovery_rate": float(rate), "mean_reward": float(np.nan_to_num(total, nan=-np.inf).mean())}
+
+
+def validation_table(case: Case, controllers: dict, cases: int = DEFAULT_CASES) -> dict[str, dict[str, dict]]:
+    """``{family: {controller: figures}}`` on the validation draws; ``controllers`` maps a name to
+    ``(env, params, (policy, carry))``."""
+    env = next(iter(controllers.values()))[0]
+    table: dict[str, dict[str, dict]] = {}
+    for part in validation_parts(case, env, cases):
+        table[part.name] = {}
+        for name, (controller_env, params, (policy, carry)) in controllers.items():
+            run = jax.jit(functools.partial(part_rollouts, controller_env, policy=policy, carry=carry))
+            table[part.name][name] = part_figures(controller_env, params, part, run(params, part))
+    return table
+
+
+def validation_scores(table: dict[str, dict[str, dict]]) -> dict[str, float]:
+    """Per controller: the mean over the families of the recovery rate (benign: 1 - unnecessary-action rate)."""
+    scores: dict[str, list[float]] = {}
+    for family, rows in table.items():
+        for name, row in rows.items():
+            value = 1.0 - row["unnecessary_action_rate"] if family == BENIGN else row["recovery_rate"]
+            scores.setdefault(name, []).append(value)
+    return {name: float(np.mean(values)) for name, values in scores.items()}
+
+
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
+    parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
+    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="the case, when no --policy gives one")
+    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
+    parser.add_argument("--cases", type=cli.positive_int, default=DEFAULT_CASES, help="draws per family (100)")
+    parser.add_argument("--out", type=Path, default=Path("validation"), help="report folder (default validation/)")
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without writing anything."""
+    args = build_parser().parse_args(argv)
+    for policy in args.policy:
+        ckpt.check_run_folder(policy, "--policy")
+    args.gains = load_gains(args.baselines)
+    cli.check_output_folder(args.out, "--out")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: validate(parse_args(argv)))
+
+
+def validate(args: argparse.Namespace) -> int:
+    out = cli.output_folder(args.out, "--out")
+    trained = [(policy, *load_trained(policy)) for policy in args.policy]
+    case = trained[0][1] if trained else load_case(args.case)
+    env, params = make(case, action_mode="absolute")
+    controllers = baseline_controllers(case, env, params, args.gains)
+    for policy, _, policy_env, policy_params, trainer, state, _ in trained:
+        controllers[policy.name] = (policy_env, policy_params, policy_fn(trainer, state))
+    table = validation_table(case, controllers, args.cases)
+    scores = validation_scores(table)
+    names = list(controllers)
+    print("| family | " + " | ".join(names) + " |")
+    print("|---" * (len(names) + 1) + "|")
+    for family, rows in table.items():
+        key = "unnecessary_action_rate" if family == BENIGN else "recovery_rate"
+        print(f"| {family} ({key.split('_')[0]}) | " + " | ".join(f"{rows[n][key]:.1%}" for n in names) + " |")
+    print("| **validation score** | " + " | ".join(f"{scores[n]:.3f}" for n in names) + " |")
+    report = {
+        "case": case.name,
+        "cases": args.cases,
+        "table": table,
+        "score": scores,
+        "git_revision": ckpt.git_revision(),
+    }
+    ckpt.write_json(out / "validation.json", report)
+    print(f"wrote {out / 'validation.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
