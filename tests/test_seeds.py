@@ -148,3 +148,16 @@ def test_state_bytes_counts_the_replay_buffer(env_and_params):
     small, large = (Trainer(env, tiny("fed", total_env_steps=4 * n)) for n in (50, 1050))
     # 1000 more slots of 69 float32 (obs and next obs 3 x 10 each, action 3, reward 3, done 3).
     assert state_bytes(large, params) - state_bytes(small, params) == 4 * 1000 * 69 * 4
+
+
+def test_the_seeds_score_leaves_out_the_families_out_of_reach_as_the_suite_does():
+    from train.seeds import summarize
+
+    baseline = {"a": {"recovery_rate": 0.0}, "b": {"recovery_rate": 0.5}, "pset": {"recovery_rate": 0.0}}
+    per_seed = {
+        "a": [{"recovery_rate": 1.0, "mean_reward": -1.0}, {"recovery_rate": 0.5, "mean_reward": -2.0}],
+        "b": [{"recovery_rate": 1.0, "mean_reward": -1.0}, {"recovery_rate": 0.75, "mean_reward": -2.0}],
+        "pset": [{"recovery_rate": 0.0, "mean_reward": 0.0}, {"recovery_rate": 0.0, "mean_reward": 0.0}],
+    }
+    assert summarize(per_seed, baseline, ["pset"])["normalised_score_per_seed"] == [1.0, 0.5]
+    assert summarize(per_seed, baseline)["normalised_score_per_seed"] == pytest.approx([2 / 3, 1 / 3])

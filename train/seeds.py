@@ -14,7 +14,7 @@ Training: every ``train.fedsac`` flag that shapes a run (``--n-envs``, ``--total
 kernels, which a long run amplifies as any SGD run does (the same distribution, not the same bits).
 
 Memory: the replay buffer is per seed. Its capacity is ``min(--buffer-size, --total-steps)`` slots of 276 B
-(three microgrids), so the defaults (1M env-steps) hold ~0.28 GB per seed, ~2.8 GB for ten; the state of
+(three microgrids), so 1M env-steps (the paper preset's) hold ~0.28 GB per seed, ~2.8 GB for ten; the state of
 one method's seeds is computed before training and a run needing more than half the machine's memory is
 refused (lower ``--buffer-size`` or ``--seeds``). Only one method's buffers exist at a time.
 
@@ -56,7 +56,7 @@ from jaxmg.rl.seeds import select_seed, state_bytes, train_seeds
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, make_trainer
 from train import checkpoint as ckpt
 from train import fedsac
-from train.benchmark import family_inputs, family_metrics, normalised_scores, suite_table
+from train.benchmark import family_inputs, family_metrics, normalised_scores, out_of_vset_reach, suite_table
 from train.evaluate import policy_fn, rollouts
 
 METHODS = ("fed", "decentralized", "centralized")
@@ -132,6 +132,7 @@ def configs(args: argparse.Namespace) -> dict[str, TrainConfig]:
 
 def check_args(args: argparse.Namespace) -> None:
     """The checks of ``parse_args`` (writing nothing)."""
+    fedsac.resolve_total_steps(args)
     if args.total_steps < args.n_envs:
         raise UsageError(
             f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments"
@@ -171,12 +172,15 @@ class _PolicyState:
         self.agents, self.stats = agents, stats
 
 
-def summarize(per_seed: dict[str, list[dict]], baseline: dict[str, dict]) -> dict:
+def summarize(per_seed: dict[str, list[dict]], baseline: dict[str, dict], skip: Sequence[str] = ()) -> dict:
     """Per family the median recovery and mean reward with their intervals; per seed and overall the
-    normalised score (against ``baseline``, the grid without control, per family)."""
+    normalised score (against ``baseline``, the grid without control, per family; the families in ``skip``,
+    out of every controller's reach, left out as in the suite's score)."""
     n = len(next(iter(per_seed.values())))
     scores = [
-        normalised_scores({f: {"no control": baseline[f], "seed": rows[k]} for f, rows in per_seed.items()})["seed"]
+        normalised_scores({f: {"no control": baseline[f], "seed": rows[k]} for f, rows in per_seed.items()}, skip=skip)[
+            "seed"
+        ]
         for k in range(n)
     ]
     return {
@@ -344,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
         "methods": {},
         "git_revision": ckpt.git_revision(),
     }
+    out_of_reach = [family.name for family in env.config.test_families if out_of_vset_reach(family)]
     for method, trainer in trainers.items():
         config = trainer.config
         description = f"{method} x{len(seeds)} seeds x{config.n_envs} envs"
@@ -354,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
         policies = (result.state.agents, result.state.stats)
         del result.state  # the seeds' replay buffers go before the next method's
         per_seed = evaluate_seeds(trainer.env, params, case, trainer, policies, len(seeds), args.cases)
-        summary = summarize(per_seed, baseline)
+        summary = summarize(per_seed, baseline, out_of_reach)
         report["methods"][method] = {
             "config": ckpt.config_to_json(config),
             "training": {
