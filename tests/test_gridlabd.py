@@ -214,7 +214,7 @@ def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
     from validate.cosim.owner_policy import observation
 
-    config = TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"])
+    config = TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
     trainer, params = make_trainer(islanded_case, config)
     env = trainer.env
     state = trainer.init(jax.random.key(4), params)

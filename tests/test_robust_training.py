@@ -166,7 +166,9 @@ def test_an_observation_holds_the_last_readings_newest_first(case):
 
 
 def test_band_scaling_reads_deviations_in_units_of_the_band(case):
-    trainer, params = make_trainer(case, TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"]))
+    trainer, params = make_trainer(
+        case, TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
+    )
     state = trainer.init(jax.random.key(0), params)
     width = trainer.env.observed_voltage_width
     obs = jnp.concatenate([jnp.full((1, 3, width), 1.005), jnp.full((1, 3, 1), 0.4)], axis=-1)
@@ -190,7 +192,9 @@ def test_the_tracking_reward_charges_deviations_inside_the_band_after_the_attack
 
 
 def test_the_actor_without_its_correction_ignores_it_and_the_critic_does_not(case):
-    config = dataclasses.replace(TrainConfig(n_envs=2, total_env_steps=2, buffer_size=16, **PRESETS["robust"]))
+    config = dataclasses.replace(
+        TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
+    )
     trainer, params = make_trainer(case, config)
     state = trainer.init(jax.random.key(1), params)
     obs = 1.0 + 0.004 * jax.random.normal(jax.random.key(2), (4, 3, trainer.env.observation_size))
@@ -206,6 +210,6 @@ def test_the_actor_without_its_correction_ignores_it_and_the_critic_does_not(cas
 
 
 def test_the_paper_preset_keeps_the_papers_environment(case):
-    trainer, _ = make_trainer(case, TrainConfig(n_envs=2, total_env_steps=2, **PRESETS["paper"]))
+    trainer, _ = make_trainer(case, TrainConfig(**{**PRESETS["paper"], "n_envs": 2, "total_env_steps": 2}))
     assert trainer.env.config.action_mode == "absolute" and trainer.actor_mask is None and trainer.training is None
     assert TrainConfig() == TrainConfig(**PRESETS["paper"])

@@ -214,6 +214,16 @@ def test_modes_are_aliases_of_learners_and_aggregator():
     assert (schedule.fed_start, schedule.fed_every, schedule.twin_fraction) == (7, 3, 0.25)
 
 
+def test_the_training_length_is_the_presets_unless_given():
+    from jaxmg.rl.trainer import PRESETS, TrainConfig
+    from train.fedsac import config_from_args, parse_args
+
+    assert config_from_args(parse_args([])).total_env_steps == PRESETS["robust"]["total_env_steps"]
+    paper = config_from_args(parse_args(["--preset", "paper"]))
+    assert paper == TrainConfig() and paper.total_env_steps == PRESETS["paper"]["total_env_steps"]
+    assert config_from_args(parse_args(["--total-steps", "5000"])).total_env_steps == 5000
+
+
 def test_configs_round_trip_through_json_by_their_type_hints():
     import json
 

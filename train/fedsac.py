@@ -16,10 +16,10 @@ methods (explicit flags override its values):
 What the agents face and see is a second, orthogonal choice, ``--preset`` (explicit flags override it):
 
     --preset robust  = --action-mode incremental --observation-scaling band --tracking-weight 10 --randomize
-                       --no-actor-sees-correction --observation-history 3 --no-benign-episodes
-                       (the default: randomised attacks and faults, see jaxmg.env.training)
+                       --no-actor-sees-correction --observation-history 3 --benign-episodes --total-steps 150000
+                       (the default: randomised attacks, faults and benign episodes, see jaxmg.env.training)
     --preset paper   = --action-mode absolute --observation-scaling running --tracking-weight 0 --no-randomize
-                       --actor-sees-correction --observation-history 1 --no-benign-episodes
+                       --actor-sees-correction --observation-history 1 --no-benign-episodes --total-steps 1000000
                        (the paper's pool in a fault-free grid)
 
 Hyper-parameters, reward variants and training lengths are chosen on training draws with
@@ -161,7 +161,11 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
     parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")
     parser.add_argument("--twin-fraction", type=fraction, help="share of the updates with clipped double-Q")
-    parser.add_argument("--total-steps", type=cli.positive_int, default=1_000_000, help="env-steps over all envs")
+    parser.add_argument(
+        "--total-steps",
+        type=cli.positive_int,
+        help="env-steps over all envs (default: the preset's; robust 150k, paper 1M)",
+    )
     parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4, help="gradient steps per it")
     parser.add_argument("--random-steps", type=cli.non_negative_int, default=10_240, help="uniform-action steps first")
     parser.add_argument("--buffer-size", type=cli.positive_int, default=1_000_000)
@@ -187,16 +191,24 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     flags = {token.split("=", 1)[0] for token in argv if token.startswith("--")}
     args.given = {a.dest for a in parser._actions if flags & set(a.option_strings)}
+    resolve_total_steps(args)
     if args.total_steps < args.n_envs:
         parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
     cli.check_output_folder(args.out, "--out")
     return args
 
 
+def resolve_total_steps(args: argparse.Namespace) -> None:
+    """``--total-steps`` left out: the preset's training length (chosen on training draws, ``train.validation``)."""
+    if args.total_steps is None:
+        args.total_steps = PRESETS[args.preset or DEFAULT_PRESET]["total_env_steps"]
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     chosen = {}
     for preset in (MODES[args.mode or DEFAULT_MODE], PRESETS[args.preset or DEFAULT_PRESET]):
-        chosen |= {k: preset[k] if getattr(args, k) is None else getattr(args, k) for k in preset}
+        chosen |= {k: preset[k] if getattr(args, k, None) is None else getattr(args, k) for k in preset}
+    chosen.pop("total_env_steps", None)  # the flag is --total-steps (resolve_total_steps)
     return TrainConfig(
         **chosen,
         n_envs=args.n_envs,

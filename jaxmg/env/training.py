@@ -11,11 +11,12 @@ randomises the episodes instead (domain randomisation), from the case's ``enviro
 - ``[training_faults]``: per episode and per agent, with probability ``clean_fraction`` no fault at all,
   otherwise each listed fault drawn uniformly in its ``[low, high]`` (``correction_delay`` as an integer in
   it, both ends included). Faults left out stay off.
-- ``[training_events]``: episodes without an attack and benign events (:mod:`jaxmg.env.events`), so that the
-  agents learn when not to act: ``no_attack_fraction`` of the episodes carry no attack at all (every step is
-  "before the attack": the reward charges every correction), and ``event_fraction`` of the episodes, attacked
-  or not, carry one event drawn from the ranges of a ``[benign_families.<name>]`` table (``seed``,
-  ``cases`` draws, ``load_step`` ...), on a seed of its own. Without the table no episode is benign.
+- ``[training_events]`` (used when the training config's ``benign_episodes`` is on): episodes without an
+  attack and benign events (:mod:`jaxmg.env.events`), so that the agents meet episodes in which every
+  correction is charged: ``no_attack_fraction`` of the episodes carry no attack at all (every step is "before
+  the attack"), and ``event_fraction`` of the episodes, attacked or not, carry one event drawn from the ranges
+  of a ``[benign_families.<name>]`` table (``seed``, ``cases`` draws, ``load_step`` ...), on a seed of its own.
+  Without the table no episode is benign.
 
 The evaluation suite's families never come from here: test families draw from their own seeds, and a
 training seed equal to a test seed is refused.

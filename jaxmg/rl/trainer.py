@@ -56,16 +56,22 @@ PRESETS: dict[str, dict[str, Any]] = {
         "tracking_weight": 0.0,
         "actor_sees_correction": True,
         "observation_history": 1,
+        "total_env_steps": 1_000_000,
     },
     "robust": {
         "action_mode": "incremental",
         "observation_scaling": "band",
         "randomize": True,
-        "benign_episodes": False,
+        "benign_episodes": True,
         "reward_margin": 0.0,
         "tracking_weight": 10.0,
         "actor_sees_correction": False,
         "observation_history": 3,
+        # Both chosen on training draws (train.validation's score, FedSAC seeds 0-2): the score falls with longer
+        # training (without benign episodes 150k 0.59-0.64, 300k 0.59, 500k 0.56, 1M 0.48), as the learnt gain
+        # grows and late links turn it into oscillations; below 100k the agents have not learnt yet (75k 0.39).
+        # Benign episodes raise it (150k 0.63-0.66; 200k 0.57-0.59; 1M 0.51).
+        "total_env_steps": 150_000,
     },
 }
 
