@@ -35,9 +35,12 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def parse_known_args(self, args=None, namespace=None):
         namespace, extras = super().parse_known_args(args, namespace)
-        # Python 3.11's argparse turns a '--' given as a one-value argument's value into an empty list.
+        # Python 3.11's argparse turns a '--' given as a one-value argument's value into an empty list (and
+        # appends that list for an action="append" argument).
         for action in self._actions:
-            if action.nargs is None and action.default != [] and getattr(namespace, action.dest, None) == []:
+            value = getattr(namespace, action.dest, None)
+            appended = isinstance(action, argparse._AppendAction) and isinstance(value, list) and [] in value
+            if action.nargs is None and ((action.default != [] and value == []) or appended):
                 if action.option_strings:
                     self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
                 self.error(f"the following arguments are required: {action.dest}")

@@ -105,3 +105,12 @@ def test_simulate_rejects_a_bad_attack(capsys, monkeypatch, env_and_params, atta
     monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
     assert simulate.main(["--attack", attack]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_double_dash_as_a_repeatable_options_value_is_one_line(capsys):
+    """argparse turns ``--attack=--`` into an appended empty list; found by tests/test_cli_fuzz.py."""
+    import jaxmg.env.simulate as simulate
+
+    assert simulate.main(["--attack=--"]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: argument --attack: expected one argument\n"
