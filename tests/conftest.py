@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
@@ -16,6 +18,24 @@ def standard_case():
 @pytest.fixture(scope="session")
 def islanded_case():
     return load_case(DEFAULT_ISLANDED_CASE)
+
+
+@pytest.fixture
+def edited_case(tmp_path, islanded_case):
+    """``edit(old, new, count=-1)``: a copy of the islanded case (and its feeder) in ``tmp_path`` whose
+    ``environment.toml`` has ``old`` (which must be there) replaced by ``new``, loaded."""
+
+    def edit(old: str, new: str, count: int = -1):
+        folder = tmp_path / "case"
+        shutil.copytree(islanded_case.folder, folder)
+        shutil.copytree(islanded_case.folder.parent / "ieee123", tmp_path / "ieee123")
+        path = folder / "environment.toml"
+        text = path.read_text()
+        assert old in text
+        path.write_text(text.replace(old, new, count))
+        return load_case(folder)
+
+    return edit
 
 
 @pytest.fixture(scope="session")

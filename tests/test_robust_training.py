@@ -5,7 +5,6 @@ the actor that does not see its correction."""
 from __future__ import annotations
 
 import dataclasses
-import shutil
 
 import jax
 import jax.numpy as jnp
@@ -86,14 +85,8 @@ def test_training_events_leave_their_share_unattacked_and_draw_events_from_their
         ),
     ],
 )
-def test_a_bad_training_events_table_names_its_field(tmp_path, case, old, new, field):
-    folder = tmp_path / "case"
-    shutil.copytree(case.folder, folder)
-    shutil.copytree(case.folder.parent / "ieee123", tmp_path / "ieee123")
-    path = folder / "environment.toml"
-    assert old in path.read_text()
-    path.write_text(path.read_text().replace(old, new, 1))
-    copied = load_case(folder)
+def test_a_bad_training_events_table_names_its_field(edited_case, old, new, field):
+    copied = edited_case(old, new, 1)
     env, _ = make(copied)
     with pytest.raises(DataError, match=field.replace(".", r"\.")):
         load_training_distribution(copied, env.config)
@@ -124,14 +117,8 @@ def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case):
         ("clean_fraction = 0.3", "clean_fraction = 1.5", "training_faults.clean_fraction"),
     ],
 )
-def test_a_bad_fault_range_names_its_field(tmp_path, case, old, new, field):
-    folder = tmp_path / "case"
-    shutil.copytree(case.folder, folder)
-    shutil.copytree(case.folder.parent / "ieee123", tmp_path / "ieee123")
-    path = folder / "environment.toml"
-    assert old in path.read_text()
-    path.write_text(path.read_text().replace(old, new))
-    copied = load_case(folder)
+def test_a_bad_fault_range_names_its_field(edited_case, old, new, field):
+    copied = edited_case(old, new)
     env, _ = make(copied)
     with pytest.raises(DataError, match=field.replace(".", r"\.")):
         load_training_distribution(copied, env.config)

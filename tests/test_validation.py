@@ -3,8 +3,6 @@ validation seed on a test seed is refused, and its score is the mean of what it 
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 
@@ -35,17 +33,10 @@ def test_validation_draws_are_neither_the_training_rows_nor_the_test_draws(case)
         assert not (drawn[:, None, :] == trained[None, :, :]).all(axis=-1).any(), family.name
 
 
-def test_a_validation_seed_on_a_test_seed_is_refused(tmp_path, case):
-    folder = tmp_path / "case"
-    shutil.copytree(case.folder, folder)
-    shutil.copytree(case.folder.parent / "ieee123", tmp_path / "ieee123")
-    path = folder / "environment.toml"
+def test_a_validation_seed_on_a_test_seed_is_refused(edited_case, case):
     env, _ = make(case)
     test_seed = env.config.test_families[0].attacks.seed
-    text = path.read_text()
-    assert "seed = 1003\n" in text
-    path.write_text(text.replace("seed = 1003\n", f"seed = {test_seed - VALIDATION_SEED_OFFSET}\n", 1))
-    copied = load_case(folder)
+    copied = edited_case("seed = 1003\n", f"seed = {test_seed - VALIDATION_SEED_OFFSET}\n", 1)
     env, _ = make(copied)
     with pytest.raises(DataError, match=r"training_families\.ramp\.seed"):
         validation_seeds(copied, env, load_training_distribution(copied, env.config))

@@ -49,7 +49,7 @@ from jaxmg.env.environment import EnvParams, MicrogridEnv, make, with_faults
 from jaxmg.env.events import BenignFamily, load_benign_families, never_attacked
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from train import checkpoint as ckpt
 from train.evaluate import RECOVERY_STEPS, criterion_inside, inside_band, load_trained, policy_fn, recovered, rollouts
 
@@ -284,11 +284,23 @@ def plot_heatmap(table: dict[str, dict[str, dict]], path: Path, title: str) -> N
     plt.close(fig)
 
 
-def build_parser() -> cli.ArgumentParser:
-    parser = cli.ArgumentParser(description=__doc__)
+def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags that name the controllers to compare: ``--policy`` runs, ``--case``, ``--baselines``."""
     parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="the case, when no --policy gives one")
     parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
+
+
+def check_controller_arguments(args: argparse.Namespace) -> None:
+    """Checks the flags of :func:`add_controller_arguments` (writing nothing); the gains go to ``args.gains``."""
+    for policy in args.policy:
+        ckpt.check_run_folder(policy, "--policy")
+    args.gains = load_gains(args.baselines)
+
+
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
+    add_controller_arguments(parser)
     parser.add_argument("--cases", type=cli.positive_int, help="cases per family (default: each family's own)")
     parser.add_argument("--out", type=Path, default=Path("suite"), help="report folder (default suite/)")
     return parser
@@ -297,9 +309,7 @@ def build_parser() -> cli.ArgumentParser:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The flags, checked without writing anything."""
     args = build_parser().parse_args(argv)
-    for policy in args.policy:
-        ckpt.check_run_folder(policy, "--policy")
-    args.gains = load_gains(args.baselines)
+    check_controller_arguments(args)
     cli.check_output_folder(args.out, "--out")
     return args
 
@@ -341,25 +351,33 @@ def baseline_controllers(
     }
 
 
-def benchmark(args: argparse.Namespace) -> int:
-    out = cli.output_folder(args.out, "--out")
+def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvParams, dict]:
+    """The case, its absolute-action environment and the controllers named by :func:`add_controller_arguments`:
+    the baselines, then every ``--policy`` run (all trained on one case), as ``name: (env, params, (policy,
+    carry))``."""
     trained = [(policy, *load_trained(policy)) for policy in args.policy]
     if trained:
         case = trained[0][1]
         if any(run[1].folder.resolve() != case.folder.resolve() for run in trained):
-            raise UsageError("--policy: the runs were trained on different cases; a suite compares one case")
+            raise UsageError("--policy: the runs were trained on different cases; a comparison needs one case")
     else:
         case = load_case(args.case)
     # The baselines send absolute corrections: they run in the case's own environment; a trained policy runs
     # in the environment it was trained in (its action mode).
     env, params = make(case, action_mode="absolute")
-    families = env.config.test_families
-    if not families:
-        raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
     controllers = baseline_controllers(case, env, params, args.gains)
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))
+    return case, env, params, controllers
+
+
+def benchmark(args: argparse.Namespace) -> int:
+    out = cli.output_folder(args.out, "--out")
+    case, env, params, controllers = load_controllers(args)
+    families = env.config.test_families
+    if not families:
+        raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
     # Each controller in its own environment; the families' draws are the same for all (their own seeds).
     table: dict[str, dict[str, dict]] = {family.name: {} for family in families}
     for name, (controller_env, controller_params, controller) in controllers.items():

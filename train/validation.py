@@ -30,15 +30,15 @@ from flax import struct
 
 from jaxmg import cli
 from jaxmg.env.attacks import AttackScenario
-from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes, make
+from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes
 from jaxmg.env.events import BenignEvent, never_attacked
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import DataError
-from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
+from jaxmg.grid.case import Case
 from train import checkpoint as ckpt
-from train.benchmark import baseline_controllers, benign_metrics, load_gains
-from train.evaluate import load_trained, policy_fn, recovered
+from train.benchmark import add_controller_arguments, benign_metrics, check_controller_arguments, load_controllers
+from train.evaluate import recovered
 
 # A validation draw's seed is its training seed plus this: far from the training seeds (1001...) and from the
 # test seeds (2026xxxx), so the three never meet; load_validation checks it for the case at hand.
@@ -144,9 +144,7 @@ def validation_scores(table: dict[str, dict[str, dict]]) -> dict[str, float]:
 
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
-    parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
-    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="the case, when no --policy gives one")
-    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
+    add_controller_arguments(parser)
     parser.add_argument("--cases", type=cli.positive_int, default=DEFAULT_CASES, help="draws per family (100)")
     parser.add_argument("--out", type=Path, default=Path("validation"), help="report folder (default validation/)")
     return parser
@@ -155,9 +153,7 @@ def build_parser() -> cli.ArgumentParser:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The flags, checked without writing anything."""
     args = build_parser().parse_args(argv)
-    for policy in args.policy:
-        ckpt.check_run_folder(policy, "--policy")
-    args.gains = load_gains(args.baselines)
+    check_controller_arguments(args)
     cli.check_output_folder(args.out, "--out")
     return args
 
@@ -168,12 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def validate(args: argparse.Namespace) -> int:
     out = cli.output_folder(args.out, "--out")
-    trained = [(policy, *load_trained(policy)) for policy in args.policy]
-    case = trained[0][1] if trained else load_case(args.case)
-    env, params = make(case, action_mode="absolute")
-    controllers = baseline_controllers(case, env, params, args.gains)
-    for policy, _, policy_env, policy_params, trainer, state, _ in trained:
-        controllers[policy.name] = (policy_env, policy_params, policy_fn(trainer, state))
+    case, _, _, controllers = load_controllers(args)
     table = validation_table(case, controllers, args.cases)
     scores = validation_scores(table)
     names = list(controllers)
