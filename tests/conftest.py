@@ -82,6 +82,9 @@ def train_args() -> list[str]:
 
 @pytest.fixture(scope="session")
 def env_and_params():
+    """The default case's environment with its owners always armed (``arming_level`` 0, the paper's), so that
+    a test of the physics, the reward or a controller sees every correction it sends; tests/test_arming.py
+    tests the alarm itself."""
     from jaxmg.env.environment import make
 
-    return make(DEFAULT_ISLANDED_CASE)
+    return make(DEFAULT_ISLANDED_CASE, arming_level=0.0)

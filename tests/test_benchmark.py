@@ -59,7 +59,8 @@ def test_the_suite_writes_its_table_and_heat_map(tmp_path):
 
 def test_bad_baselines_and_policy_are_refused_in_one_line(tmp_path, capsys):
     bad = tmp_path / "baselines.json"
-    bad.write_text(json.dumps({"integral": {"gain": -1}, "consensus": {"error_gain": 1, "consensus_gain": 0}}))
+    consensus = {"error_gain": 1, "consensus_gain": 0, "arming_level": 0}
+    bad.write_text(json.dumps({"integral": {"gain": -1, "arming_level": 0}, "consensus": consensus}))
     assert benchmark.main(["--baselines", str(bad), "--out", str(tmp_path / "s")]) == 2
     assert capsys.readouterr().err.strip().startswith("error: --baselines")
     assert benchmark.main(["--policy", str(bad), "--out", str(tmp_path / "s")]) == 2

@@ -3,6 +3,7 @@ from the case's tie switches, and the gain tuning on training attacks (``python 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -138,13 +139,14 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
     monkeypatch.setattr(tune_baselines, "make", lambda case: env_and_params)
     out = tmp_path / "tuned"
     argv = ["--cases", "2", "--integral-gains", "0.4,0.8", "--error-gains", "0.4,0.8", "--consensus-gains", "0,0.1"]
+    argv += ["--arming-levels", "0,0.008"]
     assert tune_baselines.main([*argv, "--out", str(out)]) == 0
     report = json.loads((out / "baselines.json").read_text())
     env, params = env_and_params
     families = [f.name for f in load_training_distribution(case, env.config).families] + [BENIGN]
     assert report["tuning_set"]["families"] == families and report["tuning_set"]["cases_per_family"] == 2
-    assert len(report["integral"]["grid"]) == 2 and len(report["consensus"]["grid"]) == 4
-    assert report["integral"]["gain"] in (0.4, 0.8)
+    assert len(report["integral"]["grid"]) == 4 and len(report["consensus"]["grid"]) == 8
+    assert report["integral"]["gain"] in (0.4, 0.8) and report["integral"]["arming_level"] in (0.0, 0.008)
     assert (report["consensus"]["error_gain"], report["consensus"]["consensus_gain"]) in {
         (e, c) for e in (0.4, 0.8) for c in (0.0, 0.1)
     }
@@ -153,12 +155,15 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
         (row["validation_score"], row["mean_reward"]) <= (chosen["validation_score"], chosen["mean_reward"])
         for row in report["consensus"]["grid"]
     )
-    # One grid point, rolled out with the others in one vmap, scores what train.validation gives it alone.
-    alone = validation_table(case, {"k": (env, params, integral_controller(env, params, gain=0.8))}, cases=2)
-    point = next(row for row in report["integral"]["grid"] if row["gain"] == 0.8)
-    for family in families:
-        for key, value in alone[family]["k"].items():
-            assert point["families"][family][key] == pytest.approx(value, rel=1e-5, abs=1e-7), (family, key)
+    # A grid point, rolled out with the others in one vmap, scores what train.validation gives it alone.
+    armed_env = dataclasses.replace(env, config=dataclasses.replace(env.config, arming_level=0.008))
+    for level, point_env in ((0.0, env), (0.008, armed_env)):
+        controller = (point_env, params, integral_controller(point_env, params, gain=0.8))
+        alone = validation_table(case, {"k": controller}, cases=2)
+        point = next(row for row in report["integral"]["grid"] if (row["gain"], row["arming_level"]) == (0.8, level))
+        for family in families:
+            for key, value in alone[family]["k"].items():
+                assert point["families"][family][key] == pytest.approx(value, rel=1e-5, abs=1e-7), (family, key)
     assert report["adjacency"]["matrix"] == [[0, 1, 1], [1, 0, 1], [1, 1, 0]]
     assert "wrote" in capsys.readouterr().out
 

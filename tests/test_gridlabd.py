@@ -23,7 +23,7 @@ import pytest
 from jaxmg.env.attacks import scenarios
 from jaxmg.rl.normalization import RunningStats
 from validate.cosim.orchestrator import CosimError, run_case
-from validate.cosim.owner_policy import OwnerPolicy, PolicyFileError, export_owner_policies
+from validate.cosim.owner_policy import OwnerController, OwnerPolicy, PolicyFileError, export_owner_policies
 from validate.cosim.protocol import CaseSpec, SpecError
 from validate.gridlabd.glm_export import export_glm
 from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
@@ -216,26 +216,26 @@ def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_
 
     config = TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
     trainer, params = make_trainer(islanded_case, config)
-    env = trainer.env
+    env = trainer.deployed_env  # behind the owners' voltage alarm, as the replay deploys it
     state = trainer.init(jax.random.key(4), params)
     owners = [OwnerPolicy.load(p) for p in export_owner_policies(env, trainer, state, tmp_path)]
     assert all(o.action_increment == env.config.action_increment and o.observation_history == 3 for o in owners)
+    assert all(o.arming_level == env.config.arming_level > 0 for o in owners)
+    controllers = [OwnerController(o, env.config.control_interval_s) for o in owners]
     obs, env_state = env.reset_to(params.scenarios.take(0), params)
     width = env.observed_phases_per_agent
-    previous, past = np.zeros(env.n_agents), []
+    alarms = []
     for _ in range(15):
         reading = np.asarray(obs[:, :width], np.float64)
-        ours = [
-            o.correction(observation(reading[k], previous[k], o, [r[k] for r in past]), previous[k])
-            for k, o in enumerate(owners)
-        ]
+        ours = [c.step(reading[k]) for k, c in enumerate(controllers)]
         action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
         obs, env_state, *_, info = env.step_env(env_state, action, params)
         theirs = np.asarray(info["applied_correction"]) / float(params.v_correction_scale)
         np.testing.assert_allclose(ours, theirs, atol=2e-5)
-        previous, past = np.asarray(ours), [reading, *past][:2]
+        alarms.append(np.asarray(info["armed"]))
+    assert not alarms[0].any() and alarms[-1].any()  # silent until the attack, as in the environment
     # The actor cannot see its correction: another previous correction changes nothing of the action.
-    x = observation(reading[0], 0.3, owners[0], [r[0] for r in past])
+    x = observation(reading[0], 0.3, owners[0], controllers[0].past)
     assert owners[0].action(x) == owners[0].action(np.concatenate([x[:-1], [-0.6]]))
 
 

@@ -35,6 +35,7 @@ Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -55,7 +56,11 @@ from train.evaluate import RECOVERY_STEPS, criterion_inside, inside_band, load_t
 
 # Gains used when no --baselines file is given: the integral controller's default, and the same error gain
 # with a small consensus term (train.tune_baselines picks both from training draws).
-DEFAULT_GAINS = {"integral": {"gain": 0.8}, "consensus": {"error_gain": 0.8, "consensus_gain": 0.1}}
+# Neither has the owners' voltage alarm (arming_level 0: always armed, jaxmg.env.arming).
+DEFAULT_GAINS = {
+    "integral": {"gain": 0.8, "arming_level": 0.0},
+    "consensus": {"error_gain": 0.8, "consensus_gain": 0.1, "arming_level": 0.0},
+}
 
 
 def family_metrics(
@@ -338,17 +343,30 @@ def baseline_controllers(
     case, env: MicrogridEnv, params: EnvParams, gains: dict[str, dict[str, float]]
 ) -> dict[str, tuple[MicrogridEnv, EnvParams, tuple]]:
     """No control, the integral and the consensus controller at ``gains`` (:func:`load_gains`), each as
-    ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env``."""
-    integral, consensus = gains["integral"], gains["consensus"]
+    ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env`` with its own alarm level."""
+    integral, consensus = dict(gains["integral"]), dict(gains["consensus"])
+    integral_env, consensus_env = (
+        dataclasses.replace(env, config=dataclasses.replace(env.config, arming_level=float(g.pop("arming_level"))))
+        for g in (integral, consensus)
+    )
     return {
         "no control": (env, params, no_control(env)),
-        f"integral (k {integral['gain']:g})": (env, params, integral_controller(env, params, gain=integral["gain"])),
-        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g})": (
-            env,
+        f"integral (k {integral['gain']:g}{_alarm(integral_env)})": (
+            integral_env,
             params,
-            consensus_controller(env, params, microgrid_adjacency(case, env), **consensus),
+            integral_controller(integral_env, params, **integral),
+        ),
+        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g}{_alarm(consensus_env)})": (
+            consensus_env,
+            params,
+            consensus_controller(consensus_env, params, microgrid_adjacency(case, env), **consensus),
         ),
     }
+
+
+def _alarm(env: MicrogridEnv) -> str:
+    level = env.config.arming_level
+    return f", alarm {level:.2%}" if level > 0 else ""
 
 
 def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvParams, dict]:

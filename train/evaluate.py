@@ -96,7 +96,7 @@ def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, 
     step, record = ckpt.latest_record(policy)
     case = ckpt.recorded_case(record, policy)
     trainer, params = make_trainer(case, ckpt.config_from_json(record["config"]))
-    env = trainer.env
+    env = trainer.deployed_env  # the trained agents as deployed: behind the owners' alarm, if any
     state = ckpt.restore(policy, step, trainer.init(jax.random.key(0), params))
     return case, env, params, trainer, state, step
 

@@ -16,10 +16,12 @@ methods (explicit flags override its values):
 What the agents face and see is a second, orthogonal choice, ``--preset`` (explicit flags override it):
 
     --preset robust  = --action-mode incremental --observation-scaling band --tracking-weight 10 --randomize
-                       --no-actor-sees-correction --observation-history 3 --benign-episodes --total-steps 150000
+                       --no-actor-sees-correction --observation-history 3 --benign-episodes --arming-level 0.006
+                       --total-steps 150000
                        (the default: randomised attacks, faults and benign episodes, see jaxmg.env.training)
     --preset paper   = --action-mode absolute --observation-scaling running --tracking-weight 0 --no-randomize
-                       --actor-sees-correction --observation-history 1 --no-benign-episodes --total-steps 1000000
+                       --actor-sees-correction --observation-history 1 --no-benign-episodes --arming-level 0
+                       --total-steps 1000000
                        (the paper's pool in a fault-free grid)
 
 Hyper-parameters, reward variants and training lengths are chosen on training draws with
@@ -97,6 +99,7 @@ CONFIG_FLAGS = {
     "observation_history": "observation_history",
     "randomize": "randomize",
     "benign_episodes": "benign_episodes",
+    "arming_level": "arming_level",
     "batch_size": "sac.batch_size",
     "learning_rate": "sac.learning_rate",
     "initial_alpha": "sac.initial_alpha",
@@ -112,7 +115,7 @@ def fraction(text: str) -> float:
 
 
 def margin(text: str) -> float:
-    """An argparse type: a reward margin in [0, 0.01) pu."""
+    """An argparse type: a voltage deviation in [0, 0.01) pu (inside the +-1 % band: a margin, an alarm level)."""
     value = cli.finite_float(text)
     if not 0.0 <= value < 0.01:
         raise argparse.ArgumentTypeError(f"must be in [0, 0.01) pu, got {text!r}")
@@ -157,6 +160,11 @@ def build_parser() -> cli.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="with --randomize, also the unattacked episodes and benign events of [training_events]",
+    )
+    parser.add_argument(
+        "--arming-level",
+        type=margin,
+        help="pu: the owners' voltage alarm the trained agents are deployed behind (0: off; robust 0.006, paper 0)",
     )
     parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
     parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")

@@ -358,7 +358,7 @@ def run(args: argparse.Namespace) -> int:
         wall = time.perf_counter() - start
         policies = (result.state.agents, result.state.stats)
         del result.state  # the seeds' replay buffers go before the next method's
-        per_seed = evaluate_seeds(trainer.env, params, case, trainer, policies, len(seeds), args.cases)
+        per_seed = evaluate_seeds(trainer.deployed_env, params, case, trainer, policies, len(seeds), args.cases)
         summary = summarize(per_seed, baseline, out_of_reach)
         report["methods"][method] = {
             "config": ckpt.config_to_json(config),

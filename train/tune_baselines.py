@@ -1,7 +1,7 @@
 """Tune the classical baselines' gains on training draws only, never on the test draws.
 
     python -m train.tune_baselines [--case CASE] [--cases 100] [--integral-gains G,G,...]
-        [--error-gains G,...] [--consensus-gains G,...] --out DIR
+        [--error-gains G,...] [--consensus-gains G,...] [--arming-levels L,...] --out DIR
 
 The tuning set is the validation set of ``train.validation``: every ``[training_families.<name>]`` of the
 case drawn on its validation seed, each episode with faults from ``[training_faults]`` (meter noise, bias,
@@ -17,12 +17,15 @@ one ``vmap`` per family:
 Each point is scored with the validation score (:func:`train.validation.validation_scores`: the mean over
 the families of the recovery rate, ``train.evaluate``'s rule, and of one minus the unnecessary-action rate on
 the benign episodes); the chosen gains maximise it, then the mean global reward over the attack families.
+Each grid is searched at every level of the owners' voltage alarm in ``--arming-levels`` (:mod:`jaxmg.env.arming`;
+0 is always armed): the alarm is one more setting of each controller, chosen with its gains.
 Writes ``baselines.json``: the chosen gains, the grids, every point's scores and the tuning set.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -36,6 +39,7 @@ import numpy as np
 from jaxmg import cli
 from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency
 from jaxmg.env.environment import load_env_config, make
+from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from train import checkpoint as ckpt
 from train.evaluate import RECOVERY_STEPS
@@ -52,6 +56,7 @@ from train.validation import (
 DEFAULT_INTEGRAL_GAINS = (0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5)
 DEFAULT_ERROR_GAINS = (0.4, 0.6, 0.8, 1.0, 1.2, 1.5)
 DEFAULT_CONSENSUS_GAINS = (0.0, 0.02, 0.05, 0.1, 0.2)
+DEFAULT_ARMING_LEVELS = (0.0, 0.006, 0.008)  # pu: off, and two levels inside the benign events' range
 
 
 def gain_list(text: str) -> tuple[float, ...]:
@@ -103,33 +108,46 @@ def best(rows: list[dict]) -> int:
     return max(range(len(rows)), key=lambda k: (rows[k]["validation_score"], rows[k]["mean_reward"], -k))
 
 
-def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_gains) -> dict:
-    """Grid search of both baselines on the validation ``parts``; returns the chosen gains and every point's scores."""
+def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_gains, arming_levels) -> dict:
+    """Grid search of both baselines on the validation ``parts``, at every alarm level of ``arming_levels``
+    (:mod:`jaxmg.env.arming`; a level is static, so one compiled grid per level); returns the chosen settings
+    and every point's scores."""
     integral = np.array([[g] for g in integral_gains])
-    integral_rows = score_grid(env, params, lambda row: integral_controller(env, params, gain=row[0]), integral, parts)
     pairs = np.array([[e, c] for e in error_gains for c in consensus_gains])
-    consensus_rows = score_grid(
-        env,
-        params,
-        lambda row: consensus_controller(env, params, adjacency, error_gain=row[0], consensus_gain=row[1]),
-        pairs,
-        parts,
-    )
-    i, c = best(integral_rows), best(consensus_rows)
+    integral_points, consensus_points = [], []
+    for level in arming_levels:
+        armed_env = dataclasses.replace(env, config=dataclasses.replace(env.config, arming_level=float(level)))
+        rows = score_grid(
+            armed_env, params, lambda row, e=armed_env: integral_controller(e, params, gain=row[0]), integral, parts
+        )
+        integral_points += [
+            {"gain": float(g[0]), "arming_level": float(level), **r} for g, r in zip(integral, rows, strict=True)
+        ]
+        rows = score_grid(
+            armed_env,
+            params,
+            lambda row, e=armed_env: consensus_controller(
+                e, params, adjacency, error_gain=row[0], consensus_gain=row[1]
+            ),
+            pairs,
+            parts,
+        )
+        consensus_points += [
+            {"error_gain": float(p[0]), "consensus_gain": float(p[1]), "arming_level": float(level), **r}
+            for p, r in zip(pairs, rows, strict=True)
+        ]
+    i, c = best(integral_points), best(consensus_points)
+    settings = ("validation_score", "mean_reward", "families")
     return {
         "integral": {
-            "gain": float(integral[i, 0]),
-            "training_score": integral_rows[i],
-            "grid": [{"gain": float(g[0]), **r} for g, r in zip(integral, integral_rows, strict=True)],
+            **{k: v for k, v in integral_points[i].items() if k not in settings},
+            "training_score": {k: integral_points[i][k] for k in settings},
+            "grid": integral_points,
         },
         "consensus": {
-            "error_gain": float(pairs[c, 0]),
-            "consensus_gain": float(pairs[c, 1]),
-            "training_score": consensus_rows[c],
-            "grid": [
-                {"error_gain": float(p[0]), "consensus_gain": float(p[1]), **r}
-                for p, r in zip(pairs, consensus_rows, strict=True)
-            ],
+            **{k: v for k, v in consensus_points[c].items() if k not in settings},
+            "training_score": {k: consensus_points[c][k] for k in settings},
+            "grid": consensus_points,
         },
     }
 
@@ -141,6 +159,12 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--integral-gains", type=gain_list, default=DEFAULT_INTEGRAL_GAINS)
     parser.add_argument("--error-gains", type=gain_list, default=DEFAULT_ERROR_GAINS)
     parser.add_argument("--consensus-gains", type=gain_list, default=DEFAULT_CONSENSUS_GAINS)
+    parser.add_argument(
+        "--arming-levels",
+        type=gain_list,
+        default=DEFAULT_ARMING_LEVELS,
+        help="pu: the owners' voltage alarm levels tried (0: always armed; default 0,0.006,0.008)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="folder for baselines.json")
     return parser
 
@@ -158,13 +182,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> int:
     case = load_case(args.case)
-    load_env_config(case)  # a bad environment file is reported before anything is built or written
+    config, _ = load_env_config(case)  # a bad environment file is reported before anything is built or written
+    if max(args.arming_levels) >= config.band:
+        raise UsageError(f"--arming-levels {max(args.arming_levels):g}: must be below the band, {config.band:g}")
     env, params = make(case)
     adjacency = microgrid_adjacency(case, env)
     parts = validation_parts(case, env, args.cases)
     out = cli.output_folder(args.out, "--out")
     started = time.perf_counter()
-    result = tune(env, params, adjacency, parts, args.integral_gains, args.error_gains, args.consensus_gains)
+    result = tune(
+        env, params, adjacency, parts, args.integral_gains, args.error_gains, args.consensus_gains, args.arming_levels
+    )
     seconds = time.perf_counter() - started
     report = {
         "case": case.name,
@@ -185,10 +213,10 @@ def run(args: argparse.Namespace) -> int:
     ckpt.write_json(out / "baselines.json", report)
     i, c = result["integral"], result["consensus"]
     print(
-        f"{len(parts)} validation families x {args.cases}: integral gain {i['gain']:g} "
+        f"{len(parts)} validation families x {args.cases}: integral gain {i['gain']:g}, alarm {i['arming_level']:g} "
         f"(score {i['training_score']['validation_score']:.3f}); consensus error gain {c['error_gain']:g}, "
-        f"consensus gain {c['consensus_gain']:g} (score {c['training_score']['validation_score']:.3f})"
-        f" in {seconds:.0f} s"
+        f"consensus gain {c['consensus_gain']:g}, alarm {c['arming_level']:g} "
+        f"(score {c['training_score']['validation_score']:.3f}) in {seconds:.0f} s"
     )
     print(f"wrote {out / 'baselines.json'}")
     return 0

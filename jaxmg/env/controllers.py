@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg.env.arming import alarm
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.env.rollout import Trajectory, run_episode
@@ -45,18 +46,43 @@ def no_control(env: MicrogridEnv) -> tuple[Policy, jax.Array]:
 def integral_controller(
     env: MicrogridEnv, params: EnvParams, *, gain: float = 0.8, agents: tuple[int, ...] | None = None
 ) -> tuple[Policy, jax.Array]:
-    """Integral correction on each agent in ``agents`` (all by default); returns (policy, initial carry)."""
+    """Integral correction on each agent in ``agents`` (all by default); returns (policy, initial carry: the
+    corrections and the owners' alarm latch, :mod:`jaxmg.env.arming`)."""
     dtype = params.v_steady.dtype
     chosen = jnp.array(agents if agents is not None else range(env.n_agents))
     enabled = jnp.zeros(env.n_agents, dtype).at[chosen].set(1.0)
     gfm_bus = env.gfm_observation_slice
 
-    def policy(obs: jax.Array, correction: jax.Array):
+    def policy(obs: jax.Array, carry: Carry):
+        correction, on = _arm(env, obs, carry)
         error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
         correction = jnp.clip(correction + enabled * gain * error / params.v_correction_scale, -1.0, 1.0)
-        return correction, correction
+        return _silenced(correction, on)
 
-    return policy, jnp.zeros(env.n_agents, dtype)
+    return policy, _initial_carry(env, dtype)
+
+
+Carry = tuple[jax.Array, jax.Array, jax.Array]  # corrections (action units), alarm latch, alarm filter
+
+
+def _initial_carry(env: MicrogridEnv, dtype: jnp.dtype) -> Carry:
+    """A reference controller's carry: its corrections and its owners' alarm (:mod:`jaxmg.env.arming`)."""
+    latch = jnp.full(env.n_agents, env.config.arming_level <= 0)
+    return jnp.zeros(env.n_agents, dtype), latch, jnp.zeros((env.n_agents, env.max_inverters_per_agent), dtype)
+
+
+def _arm(env: MicrogridEnv, obs: jax.Array, carry: Carry) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """The carry's corrections and the alarm after this observation's newest reading: the environment silences
+    an owner whose alarm has not fired, so the controller's integrator must not run meanwhile."""
+    correction, was_armed, filtered = carry
+    newest = obs[:, : env.observed_phases_per_agent].reshape(env.n_agents, env.max_inverters_per_agent, -1)
+    return correction, alarm(was_armed, filtered, newest, env.config.arming_level, env.config.arming_alpha)
+
+
+def _silenced(correction: jax.Array, on: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, Carry]:
+    latch, filtered = on
+    correction = jnp.where(latch, correction, 0.0)
+    return correction, (correction, latch, filtered)
 
 
 def microgrid_of_node(case: Case) -> dict[str, int]:
@@ -98,7 +124,8 @@ def consensus_controller(
     error_gain: float | jax.Array,
     consensus_gain: float | jax.Array,
 ) -> tuple[Policy, jax.Array]:
-    """Distributed consensus secondary voltage control; returns (policy, initial carry: the corrections).
+    """Distributed consensus secondary voltage control; returns (policy, initial carry: the corrections and
+    the owners' alarm latch).
 
     Each agent ``i`` integrates its own GFM bus's voltage error and the disagreement with its neighbours'
     corrections over the tie lines' communication graph ``a_ij`` (:func:`microgrid_adjacency`)::
@@ -136,14 +163,14 @@ def consensus_controller(
     enabled = jnp.ones(env.n_agents, dtype)
     gfm_bus = env.gfm_observation_slice
 
-    def policy(obs: jax.Array, correction: jax.Array):
+    def policy(obs: jax.Array, carry: Carry):
+        correction, on = _arm(env, obs, carry)
         error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
         local = correction + enabled * error_gain * error / params.v_correction_scale  # integral_controller's
         disagreement = a @ correction - jnp.sum(a, axis=1) * correction  # sum_j a_ij (u_j - u_i)
-        correction = jnp.clip(local + consensus_gain * disagreement, -1.0, 1.0)
-        return correction, correction
+        return _silenced(jnp.clip(local + consensus_gain * disagreement, -1.0, 1.0), on)
 
-    return policy, jnp.zeros(env.n_agents, dtype)
+    return policy, _initial_carry(env, dtype)
 
 
 def batch_rollouts(

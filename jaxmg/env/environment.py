@@ -52,6 +52,10 @@ every step, so ``step_env`` stays pure and an episode is reproducible from its r
   the first one arrives) and ``correction_drop_prob`` (each step, with that probability, the correction
   due is lost and the GFM keeps the last one it received). ``info["applied_correction"]`` is the
   correction the GFMs applied (pu).
+- The owner's voltage alarm (:mod:`jaxmg.env.arming`, ``EnvConfig.arming_level``, off at 0, the default): until
+  the filtered deviation of one of an agent's observed buses has exceeded that level, the correction it sends
+  is 0 (in the incremental mode its integrator stays at 0), so ordinary operating changes inside the band
+  call for nothing. ``info["armed"]`` says which owners are armed.
 - The reward is computed on the true voltages, and its invalid-action penalty on the action the agent
   sent (the paper's ``|V_res|`` of the agent's action), not on what a faulty link delivered: faults change
   what the agent sees and what its GFM does, never the score's definition.
@@ -72,6 +76,7 @@ import numpy as np
 from flax import struct
 
 from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmStart, advance, build_model
+from jaxmg.env.arming import alarm, filter_gain
 from jaxmg.env.attacks import (
     AttackScenario,
     TestDistribution,
@@ -122,6 +127,15 @@ class EnvConfig:
     # (``[evaluation] frequency_band_hz``; None when the case gives none, and then no family may ask for it)
     frequency_band_hz: float | None = None
     observation_history: int = 1  # readings of V / V_ss in an observation: the newest and the ones before it
+    # pu of V / V_ss: an owner's corrections stay 0 until a bus's filtered deviation exceeds it (jaxmg.env.arming);
+    # 0: always armed (the paper's). A controller's setting, not the case's: ``make(..., arming_level=)`` sets it.
+    arming_level: float = 0.0
+    arming_filter_s: float = 0.0  # s: the time constant of the alarm's low-pass (0: the newest reading alone)
+
+    @property
+    def arming_alpha(self) -> float:
+        """The alarm filter's gain per control step (jaxmg.env.arming.filter_gain)."""
+        return filter_gain(self.control_interval_s, self.arming_filter_s)
 
     @property
     def steps_per_interval(self) -> int:
@@ -170,6 +184,9 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
     band = _positive(reward, "band", path, "reward")
     if band >= 1:
         raise DataError(path, None, "reward.band", band, "is a fraction of the voltage: must be below 1")
+    arming_filter_s = action.get("arming_filter_s", 0.0)
+    if isinstance(arming_filter_s, bool) or not isinstance(arming_filter_s, int | float) or not arming_filter_s >= 0:
+        raise DataError(path, None, "action.arming_filter_s", arming_filter_s, "must be a non-negative number of s")
     gfm_numbers = tuple(g.number for g in case.gfms)
     test_attacks = parse_test_distribution(data, gfm_numbers, path)  # first: the families inherit its keys
     families = parse_test_families(data, gfm_numbers, path)
@@ -201,6 +218,7 @@ def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
         test_attacks=test_attacks,
         test_families=families,
         frequency_band_hz=frequency_band_hz,
+        arming_filter_s=float(arming_filter_s),
     )
     for family in config.test_families:
         for name, value in family.faults:
@@ -307,6 +325,8 @@ class EnvState:
     applied_action: jax.Array  # (n_agents,) the action whose correction the GFM holds (what reached it)
     # (n_agents, observation_history - 1, max_inverters_per_agent, 3): the readings before ``observed``, newest first
     past_observed: jax.Array
+    armed: jax.Array  # (n_agents,) bool: whether the owner's alarm has fired (jaxmg.env.arming); latched
+    alarm_filter: jax.Array  # (n_agents, max_inverters_per_agent) the alarm's filtered bus deviations, pu
     event: BenignEvent = struct.field(default_factory=BenignEvent.none)  # this episode's benign event
 
 
@@ -417,6 +437,8 @@ class MicrogridEnv:
             applied_action=zeros,
             # Before the first step the grid has been at its steady state: every earlier reading is the first.
             past_observed=jnp.repeat(observed[:, None], self.config.observation_history - 1, axis=1),
+            armed=jnp.full(self.n_agents, self.config.arming_level <= 0),
+            alarm_filter=jnp.zeros(observed.shape[:2], observed.dtype),
             event=BenignEvent.none(dtype=params.v_steady.dtype) if event is None else event,
         )
         return self.observe(state, params), state
@@ -465,6 +487,12 @@ class MicrogridEnv:
         if config.action_mode == "incremental":
             # The owner's integrator: the correction it sends moves by at most ``action_increment`` per step.
             action = jnp.clip(state.previous_action + config.action_increment * action, -1.0, 1.0)
+        # The owner's alarm, on the readings the action was chosen from: silent owners send no correction (and,
+        # incremental, their integrator stays at 0).
+        armed_now, alarm_filter = alarm(
+            state.armed, state.alarm_filter, state.observed, config.arming_level, config.arming_alpha
+        )
+        action = jnp.where(armed_now, action, 0.0)
         key, reading_key, drop_key = jax.random.split(state.key, 3)
         sent_actions, applied_action = self.deliver(state, action, drop_key, params)
         device, outputs, warm, status = advance(
@@ -494,6 +522,8 @@ class MicrogridEnv:
             past_observed=jnp.concatenate([state.observed[:, None], state.past_observed], axis=1)[
                 :, : self.config.observation_history - 1
             ],
+            armed=armed_now,
+            alarm_filter=alarm_filter,
             event=state.event,
         )
         truncated = time_step >= config.episode_steps
@@ -507,6 +537,7 @@ class MicrogridEnv:
             "converged": ok,
             "action_valid": action_valid,
             "action": action,
+            "armed": armed_now,
             "applied_correction": applied_action * params.v_correction_scale,
             "max_iterations": status.max_iterations,
             "time_s": t_end,
@@ -603,12 +634,14 @@ def make(
     solve_tol: float | None = None,
     action_mode: str | None = None,
     observation_history: int | None = None,
+    arming_level: float | None = None,
 ) -> tuple[MicrogridEnv, EnvParams]:
     """The environment of an islanded case and its default parameters (the training attack pool).
 
     One agent per microgrid of ``inverters.csv``; each needs exactly one GFM (the one it acts on) and may hold
     any number of GFLs. ``action_mode`` overrides the case's ``[action] mode``; ``observation_history`` is how many
-    readings of its voltages an agent observes (1: the newest alone, the paper's).
+    readings of its voltages an agent observes (1: the newest alone, the paper's); ``arming_level`` is the level of the
+    owners' voltage alarm (:mod:`jaxmg.env.arming`; 0, the default: always armed, the paper's).
     """
     case = load_case(case) if isinstance(case, str | Path) else case
     config, pool = load_env_config(case)
@@ -620,6 +653,10 @@ def make(
         if isinstance(observation_history, bool) or not isinstance(observation_history, int) or observation_history < 1:
             raise ValueError(f"observation_history must be a positive integer, got {observation_history!r}")
         config = dataclasses.replace(config, observation_history=observation_history)
+    if arming_level is not None:
+        if not 0.0 <= arming_level < config.band:
+            raise ValueError(f"arming_level must be in [0, band = {config.band}), got {arming_level!r}")
+        config = dataclasses.replace(config, arming_level=float(arming_level))
     extra = {} if solve_tol is None else {"solve_tol": solve_tol}
     model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
     microgrids = sorted({inv.microgrid for inv in case.inverters})

@@ -52,6 +52,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "observation_scaling": "running",
         "randomize": False,
         "benign_episodes": False,
+        "arming_level": 0.0,
         "reward_margin": 0.0,
         "tracking_weight": 0.0,
         "actor_sees_correction": True,
@@ -63,6 +64,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "observation_scaling": "band",
         "randomize": True,
         "benign_episodes": True,
+        # Deployed behind the owners' voltage alarm at 0.6 % (jaxmg.env.arming), the level train.validation
+        # scores best (seed 0: always armed 0.657, 0.6 % 0.733, 0.8 % 0.707; the tuned baselines chose it too).
+        "arming_level": 0.006,
         "reward_margin": 0.0,
         "tracking_weight": 10.0,
         "actor_sees_correction": False,
@@ -104,6 +108,11 @@ class TrainConfig:
     observation_history: int = 1  # readings of its voltages an agent observes (the env's observation_history)
     randomize: bool = False  # train on the case's training families and fault ranges (jaxmg.env.training)
     benign_episodes: bool = False  # with randomize: also [training_events]' unattacked episodes and benign events
+    # pu: the owners' voltage alarm (jaxmg.env.arming) the trained agents act behind once deployed (evaluation, the
+    # suite, validation, the GridLAB-D replay: ``Trainer.deployed_env``); 0: always armed. Training always sees
+    # every correction act: agents trained behind the alarm learnt less (validation 0.624 at 0.6 %, vs 0.733
+    # for the same agents trained without it and deployed behind it).
+    arming_level: float = 0.0
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
@@ -132,6 +141,8 @@ class TrainConfig:
             raise ValueError(f"observation_history must be at least 1, got {self.observation_history}")
         if not self.tracking_weight >= 0.0:
             raise ValueError(f"tracking_weight must not be negative, got {self.tracking_weight}")
+        if not 0.0 <= self.arming_level < 1.0:
+            raise ValueError(f"arming_level must be in [0, 1) pu, got {self.arming_level}")
         if self.total_env_steps < self.n_envs:
             raise ValueError(f"total_env_steps {self.total_env_steps} is less than one step of n_envs {self.n_envs}")
 
@@ -202,10 +213,19 @@ class Trainer:
             raise ValueError("a randomize config needs the case's training distribution (use make_trainer)")
         if self.config.observation_history != self.env.config.observation_history:
             raise ValueError("the config's observation_history is not the env's (use make_trainer)")
+        if self.env.config.arming_level != 0.0:
+            raise ValueError("the training env must be always armed: config.arming_level is for deployed_env")
         if self.config.action_mode != self.env.config.action_mode:
             raise ValueError(
                 f"the config's action_mode {self.config.action_mode!r} is not the env's {self.env.config.action_mode!r}"
             )
+
+    @property
+    def deployed_env(self) -> MicrogridEnv:
+        """The environment the trained agents are judged and deployed in: the training one, behind the owners'
+        voltage alarm at ``config.arming_level``."""
+        settings = {"arming_level": self.config.arming_level}
+        return dataclasses.replace(self.env, config=dataclasses.replace(self.env.config, **settings))
 
     @property
     def centralized(self) -> bool:
@@ -419,6 +439,7 @@ def make_trainer(
     else:
         env, params = base
         settings = {"action_mode": config.action_mode, "observation_history": config.observation_history}
+        settings["arming_level"] = 0.0  # training always sees every correction act (TrainConfig.arming_level)
         env = dataclasses.replace(env, config=dataclasses.replace(env.config, **settings))
     training = load_training_distribution(case, env.config) if config.randomize else None
     if training is not None and not config.benign_episodes:

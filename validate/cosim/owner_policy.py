@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxmg.env.arming import alarm, filter_gain
 from jaxmg.env.environment import MicrogridEnv
 from jaxmg.errors import InputError
 from jaxmg.rl.normalization import CLIP
@@ -45,6 +46,8 @@ class OwnerPolicy:
     # 0: the action is the correction (absolute); else the most the correction moves per step (incremental mode)
     action_increment: float = 0.0
     observation_history: int = 1  # readings of its voltages in an observation, the newest first
+    arming_level: float = 0.0  # pu: the owner's voltage alarm (jaxmg.env.arming); 0: always armed
+    arming_filter_s: float = 0.0  # s: the alarm filter's time constant
 
     def correction(self, observation: np.ndarray, previous: float) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
@@ -92,6 +95,8 @@ class OwnerPolicy:
             observe_previous_action=self.observe_previous_action,
             action_increment=self.action_increment,
             observation_history=self.observation_history,
+            arming_level=self.arming_level,
+            arming_filter_s=self.arming_filter_s,
             **arrays,
         )
         tmp.replace(path)
@@ -127,6 +132,8 @@ class OwnerPolicy:
                 observe_previous_action=bool(data["observe_previous_action"]),
                 action_increment=float(data["action_increment"]) if "action_increment" in data else 0.0,
                 observation_history=int(data["observation_history"]) if "observation_history" in data else 1,
+                arming_level=float(data["arming_level"]) if "arming_level" in data else 0.0,
+                arming_filter_s=float(data["arming_filter_s"]) if "arming_filter_s" in data else 0.0,
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
@@ -172,11 +179,40 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             observe_previous_action=bool(env.config.observe_previous_action),
             action_increment=float(env.config.action_increment) if incremental else 0.0,
             observation_history=int(env.config.observation_history),
+            arming_level=float(env.config.arming_level),
+            arming_filter_s=float(env.config.arming_filter_s),
         )
         path = out_dir / f"{name}.npz"
         policy.save(path)
         paths.append(path)
     return paths
+
+
+class OwnerController:
+    """One owner's controller through an episode, as its federate runs it: from each interval's reading (its
+    V / V_ss values, GFM bus first) to the correction it sends, with its memory (its previous correction, its
+    earlier readings, its voltage alarm: :mod:`jaxmg.env.arming`, the environment's rule)."""
+
+    def __init__(self, policy: OwnerPolicy, control_interval_s: float):
+        self.policy = policy
+        self.previous = 0.0
+        self.past: list[np.ndarray] = []  # the readings before this one, newest first
+        self.armed = np.array([policy.arming_level <= 0])
+        self.filtered = np.zeros((1, len(policy.inverters)))
+        self.alpha = filter_gain(control_interval_s, policy.arming_filter_s)
+
+    def step(self, reading: np.ndarray) -> float:
+        """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``."""
+        policy = self.policy
+        armed, filtered = alarm(
+            self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha
+        )
+        self.armed, self.filtered = np.asarray(armed), np.asarray(filtered)
+        obs = observation(reading, self.previous, policy, self.past)
+        correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0
+        self.previous = correction
+        self.past = [np.asarray(reading), *self.past][: policy.observation_history - 1]
+        return correction
 
 
 def observation(
@@ -192,4 +228,4 @@ def observation(
     return np.concatenate([readings, [previous_action]]) if policy.observe_previous_action else readings
 
 
-__all__ = ["OwnerPolicy", "PolicyFileError", "export_owner_policies", "observation"]
+__all__ = ["OwnerController", "OwnerPolicy", "PolicyFileError", "export_owner_policies", "observation"]

@@ -6,7 +6,8 @@ The process loads exactly one owner policy (:mod:`validate.cosim.owner_policy`),
 voltages (``gridlabd/<MG>/voltage``, three per inverter that its policy file names) and publishes
 ``<MG>/v_correction`` (per unit) once per control interval; it never sees another owner's voltages or actor.
 Its observation is V over the voltages it measured before the attack (the first interval's values; the owner's
-own steady state), plus its previous action.
+own steady state), plus its previous action. Until its voltage alarm fires (the policy file's arming level,
+:mod:`jaxmg.env.arming`, the environment's rule) it publishes no correction.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from jaxmg import cli
 from jaxmg.errors import RunError
 from validate.cosim.helics_io import ValueFederate
-from validate.cosim.owner_policy import OwnerPolicy, observation
+from validate.cosim.owner_policy import OwnerController, OwnerPolicy
 from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES
 
 
@@ -52,8 +53,7 @@ def serve(args: argparse.Namespace) -> int:
         correction_out = fed.publish(f"{mg}/v_correction", "double")
         fed.enter()
         v_steady = None
-        previous = 0.0
-        past: list[np.ndarray] = []  # the readings before this one, newest first
+        controller = OwnerController(policy, args.interval)
         for n in range(args.steps):
             for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
                 fed.request_time(n * args.interval + k * HANDSHAKE_S)
@@ -69,11 +69,8 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            reading = voltage / v_steady
-            correction = policy.correction(observation(reading, previous, policy, past), previous)
+            correction = controller.step(voltage / v_steady)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
-            previous = correction
-            past = [reading, *past][: policy.observation_history - 1]
     return 0
 
 
