@@ -132,6 +132,7 @@ def test_batch_rollouts_matches_single_rollouts(env_and_params, adjacency):
     np.testing.assert_allclose(np.asarray(batch.action[1, 1]), np.asarray(single.action), atol=1e-5)
 
 
+@pytest.mark.slow  # 150 s on 2 cores: one compiled grid per part, controller and alarm level
 def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeypatch, env_and_params, capsys, case):
     from train import tune_baselines
     from train.validation import BENIGN, validation_table

@@ -42,6 +42,7 @@ def test_a_validation_seed_on_a_test_seed_is_refused(edited_case, case):
         validation_seeds(copied, env, load_training_distribution(copied, env.config))
 
 
+@pytest.mark.slow  # 49 s on 2 cores: every validation part, rolled out for two controllers
 def test_the_table_judges_every_family_and_the_benign_episodes(case):
     env, params = make(case)
     controllers = {
