@@ -3,7 +3,6 @@ from the case's tie switches, and the gain tuning on training attacks (``python 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import jax
@@ -157,7 +156,7 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
         for row in report["consensus"]["grid"]
     )
     # A grid point, rolled out with the others in one vmap, scores what train.validation gives it alone.
-    armed_env = dataclasses.replace(env, config=dataclasses.replace(env.config, arming_level=0.008))
+    armed_env = env.with_arming_level(0.008)
     for level, point_env in ((0.0, env), (0.008, armed_env)):
         controller = (point_env, params, integral_controller(point_env, params, gain=0.8))
         alone = validation_table(case, {"k": controller}, cases=2)

@@ -35,7 +35,6 @@ Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of th
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -345,10 +344,7 @@ def baseline_controllers(
     """No control, the integral and the consensus controller at ``gains`` (:func:`load_gains`), each as
     ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env`` with its own alarm level."""
     integral, consensus = dict(gains["integral"]), dict(gains["consensus"])
-    integral_env, consensus_env = (
-        dataclasses.replace(env, config=dataclasses.replace(env.config, arming_level=float(g.pop("arming_level"))))
-        for g in (integral, consensus)
-    )
+    integral_env, consensus_env = (env.with_arming_level(g.pop("arming_level")) for g in (integral, consensus))
     return {
         "no control": (env, params, no_control(env)),
         f"integral (k {integral['gain']:g}{_alarm(integral_env)})": (

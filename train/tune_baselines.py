@@ -25,7 +25,6 @@ Writes ``baselines.json``: the chosen gains, the grids, every point's scores and
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -116,7 +115,7 @@ def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_g
     pairs = np.array([[e, c] for e in error_gains for c in consensus_gains])
     integral_points, consensus_points = [], []
     for level in arming_levels:
-        armed_env = dataclasses.replace(env, config=dataclasses.replace(env.config, arming_level=float(level)))
+        armed_env = env.with_arming_level(level)
         rows = score_grid(
             armed_env, params, lambda row, e=armed_env: integral_controller(e, params, gain=row[0]), integral, parts
         )

@@ -339,6 +339,10 @@ class MicrogridEnv:
     agent_gfm_index: tuple[int, ...]  # per agent: its GFM's position among the GFMs
     microgrid_names: tuple[str, ...]
 
+    def with_arming_level(self, level: float) -> MicrogridEnv:
+        """The same environment with its owners behind the voltage alarm at ``level`` (pu; 0: always armed)."""
+        return dataclasses.replace(self, config=dataclasses.replace(self.config, arming_level=float(level)))
+
     @property
     def n_agents(self) -> int:
         return len(self.agent_gfm_index)

@@ -224,8 +224,7 @@ class Trainer:
     def deployed_env(self) -> MicrogridEnv:
         """The environment the trained agents are judged and deployed in: the training one, behind the owners'
         voltage alarm at ``config.arming_level``."""
-        settings = {"arming_level": self.config.arming_level}
-        return dataclasses.replace(self.env, config=dataclasses.replace(self.env.config, **settings))
+        return self.env.with_arming_level(self.config.arming_level)
 
     @property
     def centralized(self) -> bool:
