@@ -46,8 +46,11 @@ def test_figures_on_an_attack_without_control_and_with_the_integral_controller(e
 @pytest.mark.slow
 def test_the_suite_writes_its_table_and_heat_map(tmp_path):
     out = tmp_path / "suite"
-    assert benchmark.main(["--cases", "2", "--out", str(out)]) == 0
+    assert benchmark.main(["--cases", "2", "--oracle-steps", "5", "--out", str(out)]) == 0
     report = json.loads((out / "suite.json").read_text())
+    for name, row in report["recoverable"].items():  # the oracle searched exactly the cases nobody recovered
+        rows = report["table"][name].values()
+        assert row["oracle_searched"] == sum(not any(r["recovered_cases"][k] for r in rows) for k in range(2))
     assert set(report["table"]) >= {"shipped", "noise_0p5_delay_1", "withdrawn"}
     for rows in report["table"].values():
         assert "no control" in rows and len(rows) == 3  # no control, integral, consensus

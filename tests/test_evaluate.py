@@ -11,9 +11,10 @@ import pytest
 
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller, no_control
+from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.grid.case import load_case, network_data_root
 from train import checkpoint as ckpt
-from train.evaluate import RECOVERY_STEPS, recovered, rollouts
+from train.evaluate import recovered, rollouts
 
 
 def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):

@@ -47,11 +47,13 @@ from jaxmg import cli
 from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency, no_control
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make, with_faults
 from jaxmg.env.events import BenignFamily, load_benign_families, never_attacked
+from jaxmg.env.oracle import best_corrections
+from jaxmg.env.recovery import RECOVERY_STEPS, inside_band
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from train import checkpoint as ckpt
-from train.evaluate import RECOVERY_STEPS, criterion_inside, inside_band, load_trained, policy_fn, recovered, rollouts
+from train.evaluate import criterion_inside, load_trained, policy_fn, recovered, rollouts
 
 # Gains used when no --baselines file is given: the integral controller's default, and the same error gain
 # with a small consensus term (train.tune_baselines picks both from training draws).
@@ -94,8 +96,10 @@ def family_metrics(
     before = np.asarray(trajectory.attacked) == 0
     action = np.abs(np.asarray(trajectory.action))
     steps_to_band = np.maximum(settled_from - attack_step, 0)[reenters]
+    recovered_cases = recovered(env, params, trajectory, scenarios, criterion, base_hz)
     return {
-        "recovery_rate": float(recovered(env, params, trajectory, scenarios, criterion, base_hz).mean()),
+        "recovery_rate": float(recovered_cases.mean()),
+        "recovered_cases": recovered_cases.astype(int).tolist(),
         "mean_reward": float(total.mean()),
         "time_outside_band_s": float(outside_after.sum(axis=1).mean() * interval),
         "steps_to_reenter_band": float(steps_to_band.mean()) if steps_to_band.size else None,
@@ -105,6 +109,70 @@ def family_metrics(
         "mean_abs_action_before_attack": float(action[before].mean()) if before.any() else 0.0,
         "converged": bool(np.all(np.asarray(trajectory.converged))),
     }
+
+
+# --- physical recoverability: the clairvoyant oracle on the cases no controller recovered ------------------
+
+ORACLE_SEED = 0  # the oracle's random restarts: a search, not a draw of cases
+
+
+def recoverability(
+    env: MicrogridEnv, params: EnvParams, family, scenarios, rows: dict[str, dict], base_hz: float, steps: int
+) -> dict:
+    """Which of a family's cases are physically recoverable: those some controller of ``rows`` (the family's
+    :func:`family_metrics` per controller) recovered, and those the clairvoyant oracle (:mod:`jaxmg.env.oracle`,
+    ``steps`` Adam steps, 2 restarts) recovers among the rest. ``env`` takes absolute actions without the alarm
+    and ``params`` carries no faults: the oracle meets the grid, not the family's meters and links. With the
+    controllers' recovery over the recoverable cases (None where none is)."""
+    union = np.any([row["recovered_cases"] for row in rows.values()], axis=0)
+    missed = np.flatnonzero(~union)
+    by_oracle = np.zeros_like(union)
+    if missed.size and steps > 0:
+        subset = scenarios.take(missed)
+        band = None if family.criterion == "voltage" else env.config.frequency_band_hz / base_hz
+
+        def search(scenario, key):
+            return best_corrections(env, params, scenario, key, steps=steps, frequency_band_pu=band)
+
+        keys = jax.random.split(jax.random.key(ORACLE_SEED), missed.size)
+        result = jax.jit(jax.vmap(search))(subset, keys)
+        by_oracle[missed] = recovered(env, params, result.trajectory, subset, family.criterion, base_hz)
+    recoverable = union | by_oracle
+    return {
+        "recoverable_rate": float(recoverable.mean()),
+        "recovered_by_a_controller_rate": float(union.mean()),
+        "oracle_searched": int(missed.size) if steps > 0 else 0,
+        "oracle_recovered": int(by_oracle.sum()),
+        "recovery_of_recoverable": {
+            name: (float(np.asarray(row["recovered_cases"])[recoverable].mean()) if recoverable.any() else None)
+            for name, row in rows.items()
+        },
+    }
+
+
+def recoverability_markdown(recoverable: dict[str, dict], steps: int) -> str:
+    """The recoverability table of ``suite.md``: per family the recoverable share and each controller's recovery
+    of the recoverable cases."""
+    if not recoverable:
+        return ""
+    controllers = list(next(iter(recoverable.values()))["recovery_of_recoverable"])
+    lines = ["", "## Physically recoverable cases and each controller's share of them", ""]
+    lines.append("| family | recoverable (by a controller + by the oracle alone) | " + " | ".join(controllers) + " |")
+    lines.append("|---" * (len(controllers) + 2) + "|")
+    for family, row in recoverable.items():
+        rates = row["recovery_of_recoverable"]
+        cells = ["-" if rates[c] is None else f"{rates[c]:.1%}" for c in controllers]
+        found = f"{row['recoverable_rate']:.1%} ({row['recovered_by_a_controller_rate']:.1%} + "
+        found += f"{row['oracle_recovered']} of {row['oracle_searched']} searched)"
+        lines.append(f"| {family} | {found} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"A case is recoverable when some controller recovers it or the clairvoyant oracle does ({steps} gradient "
+        "steps through the grid, 2 restarts, on the cases no controller recovered: the best open-loop corrections "
+        "of all owners within their authority, knowing the attack in advance; jaxmg.env.oracle). A case the oracle "
+        "misses is beyond every controller as far as a local search can tell, not proven so.",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 # --- benign families: the unnecessary-action rate ---------------------------------------------------------
@@ -307,6 +375,12 @@ def build_parser() -> cli.ArgumentParser:
     add_controller_arguments(parser)
     parser.add_argument("--cases", type=cli.positive_int, help="cases per family (default: each family's own)")
     parser.add_argument("--out", type=Path, default=Path("suite"), help="report folder (default suite/)")
+    parser.add_argument(
+        "--oracle-steps",
+        type=cli.non_negative_int,
+        default=100,
+        help="gradient steps of the clairvoyant oracle on the cases no controller recovered (0: skip; default 100)",
+    )
     return parser
 
 
@@ -404,6 +478,18 @@ def benchmark(args: argparse.Namespace) -> int:
         print(f"{family}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
     out_of_reach = [f.name for f in families if out_of_vset_reach(f)]
     scores = normalised_scores(table, skip=out_of_reach)
+    recoverable = {}
+    for family in families:
+        _, scenarios = family_inputs(params, family, args.cases)
+        recoverable[family.name] = recoverability(
+            env, params, family, scenarios, table[family.name], case.base.frequency_hz, args.oracle_steps
+        )
+        row = recoverable[family.name]
+        print(
+            f"{family.name}: recoverable {row['recoverable_rate']:.1%} (oracle recovered {row['oracle_recovered']} "
+            f"of the {row['oracle_searched']} cases no controller did)",
+            flush=True,
+        )
     benign_families = load_benign_families(case)
     benign = benign_table(controllers, benign_families, args.cases)
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
@@ -426,6 +512,8 @@ def benchmark(args: argparse.Namespace) -> int:
         "vset_out_of_reach": out_of_reach,
         "table": table,
         "normalised_score": scores,
+        "recoverable": recoverable,
+        "oracle_steps": args.oracle_steps,
         "benign": {
             "threshold_pu": UNNECESSARY_CORRECTION_PU,
             "families": {f.name: {"seed": f.events.seed, "cases": args.cases or f.cases} for f in benign_families},
@@ -434,9 +522,11 @@ def benchmark(args: argparse.Namespace) -> int:
         "git_revision": ckpt.git_revision(),
     }
     ckpt.write_json(out / "suite.json", report)
-    (out / "suite.md").write_text(markdown(table, scores, header, out_of_reach) + benign_markdown(benign))
+    text = markdown(table, scores, header, out_of_reach) + recoverability_markdown(recoverable, args.oracle_steps)
+    text += benign_markdown(benign)
+    (out / "suite.md").write_text(text)
     plot_heatmap(table, out / "suite_recovery.png", f"{case.name}: recovery per family and controller")
-    print(markdown(table, scores, header, out_of_reach) + benign_markdown(benign))
+    print(text)
     print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}, {out / 'suite_recovery.png'}")
     return 0
 

@@ -25,36 +25,11 @@ from jaxmg import cli, plots
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.controllers import no_control
 from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.recovery import RECOVERY_STEPS, frequency_inside_band, recovered_mask
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.grid.case import Case
 from jaxmg.rl.trainer import Trainer, TrainState, make_trainer
 from train import checkpoint as ckpt
-
-RECOVERY_STEPS = 10
-
-
-def inside_band(ratio: np.ndarray, band: float) -> np.ndarray:
-    """(cases, T) bool from V/V_ss ``ratio`` (cases, T, ...): every observed phase within +-``band``."""
-    return np.all(np.abs(ratio - 1.0) <= band, axis=tuple(range(2, ratio.ndim)))
-
-
-def frequency_inside_band(frequency_pu: np.ndarray, base_hz: float, band_hz: float) -> np.ndarray:
-    """(cases, T) bool from per-unit GFM frequencies (cases, T, n_gfm): every GFM within +-``band_hz`` of nominal."""
-    return np.all(np.abs(np.asarray(frequency_pu) - 1.0) * base_hz <= band_hz, axis=-1)
-
-
-def recovered_mask(
-    ratio: np.ndarray, start_s: np.ndarray, interval_s: float, band: float, also_inside: np.ndarray | None = None
-) -> np.ndarray:
-    """(cases,) bool from V/V_ss ``ratio`` (cases, T, ...) observed at the end of each interval: inside
-    +-``band`` at every observation from ``RECOVERY_STEPS`` intervals after the attack instant ``start_s`` (a
-    coordinated attack's first one); ``also_inside`` (cases, T), if given, must hold there too (a frequency band)."""
-    inside = inside_band(ratio, band)
-    if also_inside is not None:
-        inside = inside & also_inside
-    time = (np.arange(inside.shape[1]) + 1) * interval_s
-    judged = time[None, :] >= np.asarray(start_s)[:, None] + RECOVERY_STEPS * interval_s
-    return np.all(inside | ~judged, axis=1)
 
 
 def criterion_inside(

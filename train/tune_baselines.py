@@ -38,10 +38,10 @@ import numpy as np
 from jaxmg import cli
 from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency
 from jaxmg.env.environment import load_env_config, make
+from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from train import checkpoint as ckpt
-from train.evaluate import RECOVERY_STEPS
 from train.validation import (
     BENIGN,
     DEFAULT_CASES,

@@ -257,6 +257,29 @@ def set_point_offsets_numpy(
     return np.where(active, dv * level, out), np.where(active, dp * level, out)
 
 
+@struct.dataclass
+class AttackSequences:
+    """False data as free sequences on the control grid, added to what a scenario's rule gives: the searched
+    attacks of :mod:`jaxmg.env.adversary`, which no parametric shape can express. Entry ``k`` acts during control
+    interval ``k`` (a set-point offset, held over its integration steps) or on the reading taken at its end (a
+    sensor offset, on an owner's observed V / V_ss of its real buses). ``EnvParams.attack_sequences`` carries
+    them; None (the default) adds nothing and every number stays as it was."""
+
+    v_set: jax.Array  # (episode_steps, n_gfm) pu, added to each GFM's Vset
+    p_set: jax.Array  # (episode_steps, n_gfm) pu of rating, added to each GFM's Pset
+    sensor: jax.Array  # (episode_steps, n_agents, max_inverters_per_agent, 3) pu, added to the observed V / V_ss
+
+    @classmethod
+    def zeros(
+        cls, steps: int, n_gfm: int, n_agents: int, max_inverters_per_agent: int, dtype: jnp.dtype = jnp.float32
+    ) -> AttackSequences:
+        return cls(
+            v_set=jnp.zeros((steps, n_gfm), dtype),
+            p_set=jnp.zeros((steps, n_gfm), dtype),
+            sensor=jnp.zeros((steps, n_agents, max_inverters_per_agent, 3), dtype),
+        )
+
+
 def attack_started(scenario: Scenario, time_s: jax.Array, dt: float) -> jax.Array:
     """Whether any attacked GFM's attack has been on before ``time_s`` (the end of a control interval; any
     shape), by the same half-step rule: the reward counts an interval as attacked once the first integration
@@ -445,6 +468,7 @@ __all__ = [
     "DEFAULT_N_GFM",
     "SHAPES",
     "AttackScenario",
+    "AttackSequences",
     "Scenario",
     "TestDistribution",
     "TestFamily",

@@ -79,6 +79,7 @@ from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmSta
 from jaxmg.env.arming import alarm, filter_gain
 from jaxmg.env.attacks import (
     AttackScenario,
+    AttackSequences,
     TestDistribution,
     TestFamily,
     attack_started,
@@ -283,6 +284,8 @@ class EnvParams:
     # (E,) benign events ``reset`` draws from, uniformly and independently of the attack (jaxmg.env.events);
     # the default, one row "no event", leaves every number as it was.
     events: BenignEvent = struct.field(default_factory=lambda: BenignEvent.none(1))
+    # False data as free sequences on the control grid (jaxmg.env.adversary's searched attacks); None: none.
+    attack_sequences: AttackSequences | None = None
 
 
 def with_faults(params: EnvParams, faults: Faults | None = None, **fields: Any) -> EnvParams:
@@ -469,6 +472,9 @@ class MicrogridEnv:
         v_res = jnp.zeros(model.n_gfm, correction.dtype).at[jnp.array(self.agent_gfm_index)].set(correction)
         time = (state.time_step * n + jnp.arange(n)) * dt
         dv, dp = set_point_offsets(state.scenario, time, dt, model.n_gfm)
+        if params.attack_sequences is not None:
+            dv = dv + params.attack_sequences.v_set[state.time_step]
+            dp = dp + params.attack_sequences.p_set[state.time_step]
         nominal = model.nominal_set_points()
         load_scale, gfl_scale = event_inputs(state.event, time, dt, model.gfl.t_current.shape[0])  # benign events
         return SetPoints(
@@ -520,7 +526,9 @@ class MicrogridEnv:
             previous_action=action,
             voltage=voltage,
             key=key,
-            observed=self.measure(ratio, state.observed, reading_key, t_end, params, hold=True),
+            observed=self.measure(
+                ratio, state.observed, reading_key, t_end, params, hold=True, offset=self.sensor_offset(state, params)
+            ),
             sent_actions=sent_actions,
             applied_action=applied_action,
             past_observed=jnp.concatenate([state.observed[:, None], state.past_observed], axis=1)[
@@ -594,21 +602,28 @@ class MicrogridEnv:
         params: EnvParams,
         *,
         hold: bool,
+        offset: jax.Array | float = 0.0,
     ) -> jax.Array:
         """The measurement faults: what the agents observe of the true ``ratio`` V / V_ss at ``time_s``, given
-        their ``previous`` observation (held on dropout or a stuck sensor when ``hold``), real buses only."""
+        their ``previous`` observation (held on dropout or a stuck sensor when ``hold``), real buses only;
+        ``offset`` is a searched false-data offset on the reading (:meth:`sensor_offset`)."""
         faults = params.faults
         noise_key, dropout_key = jax.random.split(key)
         dt = self.config.integration_step_s
         per_agent = (slice(None), None, None)
         spoof = jnp.where(time_s > faults.spoof_start_s - 0.5 * dt, faults.spoof_offset, 0.0)
         noise = faults.noise_std[per_agent] * jax.random.normal(noise_key, ratio.shape, ratio.dtype)
-        reading = ratio + noise + faults.bias[per_agent] + spoof[per_agent]
+        reading = ratio + noise + faults.bias[per_agent] + spoof[per_agent] + offset
         if hold:
             stale = jax.random.uniform(dropout_key, (self.n_agents,), faults.dropout_prob.dtype) < faults.dropout_prob
             stuck = time_s > faults.stuck_start_s + 0.5 * dt
             reading = jnp.where((stale | stuck)[per_agent], previous, reading)
         return jnp.where(jnp.asarray(self.inverter_mask)[..., None], reading, ratio)
+
+    def sensor_offset(self, state: EnvState, params: EnvParams) -> jax.Array | float:
+        """The searched false data on the reading at the end of this interval (``params.attack_sequences``)."""
+        sequences = params.attack_sequences
+        return 0.0 if sequences is None else sequences.sensor[state.time_step]
 
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
         """(n_agents, observation_size): V / V_ss at the agent's (padded) phases as observed (measurement faults

@@ -218,8 +218,9 @@ def replay(args) -> int:
 
     from jaxmg import plots
     from jaxmg.env.controllers import no_control
+    from jaxmg.env.recovery import recovered_mask
     from train import checkpoint as ckpt
-    from train.evaluate import load_trained, plot_histogram, policy_fn, recovered, recovered_mask, rollouts
+    from train.evaluate import load_trained, plot_histogram, policy_fn, recovered, rollouts
     from validate.cosim.owner_policy import export_owner_policies
 
     case, env, params, trainer, state, step = load_trained(args.policy)

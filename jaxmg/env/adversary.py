@@ -1,0 +1,299 @@
+"""Worst-case attacks by gradient through the grid: projected gradient ascent on free attack sequences against a
+fixed controller.
+
+A random test attack says little about resilience; the attack that hurts a controller most, within a budget,
+says how much it tolerates. The grid here is differentiable, so the search runs through the true dynamics and
+network solves (:func:`jaxmg.env.rollout.run_episode`) instead of training an adversary by trial.
+
+**What the adversary controls** (an :class:`jaxmg.env.attacks.AttackSequences`, added by the environment to
+whatever the case's own scenario does):
+
+- set-point offsets on the GFMs the case attacks, one value per control interval, inside each GFM's attack
+  window (the case's ``start_s`` to its end, by the attack rule's own half-step edges): with a Vset budget they
+  *replace* the case's Vset offset (and with a Pset budget its Pset offset);
+- false data on every owner's readings (V / V_ss of each real bus and phase) after the attack's first instant,
+  on top of the case's own attack.
+
+**Budgets** (:class:`AttackBudget`, from the case's ``[attack_budget]`` in ``environment.toml``): the largest
+|Vset offset| and |Pset offset| (pu), the largest |false datum| on a reading (pu), the largest rate of change of a
+set-point offset (pu/s: a slow drift that the owner's meters see late), and a stealth limit (every observed bus
+stays inside 0.9 of the band for the first ``stealth_steps`` control steps after the attack starts, enforced by
+a penalty and reported exactly). The rate limit is a parameterisation, not a penalty: an offset is the
+clipped running sum of increments that each stay within ``rate x control interval``, and clipping keeps both
+limits exactly (it never increases a step).
+
+**Objective**: a smooth surrogate of the recovery rule (:func:`jaxmg.env.recovery.band_violation`: at every
+judged observation, the softplus of how far the worst phase lies beyond the band, in band units), maximised by
+signed gradient steps projected back onto the budget's box (PGD, Madry et al. 2018) from ``restarts`` starts
+``vmap``ped: the first drives every set-point offset as fast as the rate allows toward the case's own sign and
+sets the false data to 0, the others are drawn uniformly from the budget. Each result is judged by the exact
+rule; a case whose network solve fails under an attack is reported as failed, never as broken.
+
+The same starts, not optimised, are the *random attacks of the same budget* that the reports compare against.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxmg.env.attacks import AttackScenario, AttackSequences, set_point_offsets
+from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.recovery import band_violation, judged_steps
+from jaxmg.env.rollout import Trajectory, run_episode
+from jaxmg.errors import DataError
+
+# Stealth: "inside the band" means inside this share of it, so that the exact check has room to pass.
+STEALTH_SHARE_OF_BAND = 0.9
+STEALTH_PENALTY = 100.0  # per (band unit)^2 beyond the stealth share, against a surrogate of order 1 per step
+
+
+def _field_problem(name: str, value: Any) -> str | None:
+    """Why ``value`` cannot be the budget's ``name`` (None if it can)."""
+    if name == "stealth_steps":
+        ok = isinstance(value, int) and not isinstance(value, bool) and value >= 0
+        return None if ok else "must be a non-negative integer (control steps)"
+    if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value) or value < 0:
+        return "must be a non-negative number"
+    if name != "rate_pu_per_s" and not math.isfinite(value):
+        return "must be finite"
+    return None
+
+
+@dataclass(frozen=True)
+class AttackBudget:
+    """How much the adversary may do (module docstring); 0 disables a channel, ``rate_pu_per_s`` inf is no limit."""
+
+    v_set_pu: float = 0.0
+    p_set_pu: float = 0.0
+    sensor_pu: float = 0.0
+    rate_pu_per_s: float = math.inf
+    stealth_steps: int = 0
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            problem = _field_problem(name, getattr(self, name))
+            if problem:
+                raise ValueError(f"{name} {getattr(self, name)!r}: {problem}")
+        problem = self.emptiness()
+        if problem:
+            raise ValueError(problem)
+
+    def emptiness(self) -> str | None:
+        """Why the budget allows nothing at all (None if it allows something)."""
+        set_points = (self.v_set_pu > 0 or self.p_set_pu > 0) and self.rate_pu_per_s > 0
+        return None if set_points or self.sensor_pu > 0 else "the budget allows nothing: no set-point or sensor budget"
+
+    def replace(self, **fields: Any) -> AttackBudget:
+        return AttackBudget(**{**self.__dict__, **fields})
+
+
+def parse_attack_budget(table: dict[str, Any], path: Any, section: str = "attack_budget") -> AttackBudget:
+    """A budget table of a case's ``environment.toml`` (a DataError names the file, the field and the value)."""
+    for key, value in table.items():
+        if key not in AttackBudget.__dataclass_fields__:
+            raise DataError(
+                path, None, f"{section}.{key}", value, f"not one of {sorted(AttackBudget.__dataclass_fields__)}"
+            )
+        problem = _field_problem(key, value)
+        if problem:
+            raise DataError(path, None, f"{section}.{key}", value, problem)
+    fields = {key: float(v) if key != "stealth_steps" else v for key, v in table.items()}
+    try:
+        return AttackBudget(**fields)
+    except ValueError as error:
+        raise DataError(path, None, section, table, str(error)) from None
+
+
+@struct.dataclass
+class SearchResult:
+    """The outcome of one case's search (every field per case when ``vmap``ped)."""
+
+    sequences: AttackSequences  # the worst attack found
+    objective: jax.Array  # () its surrogate
+    recovered: jax.Array  # () bool: the controller recovered from it anyway (exact rule)
+    converged: jax.Array  # () bool: every network solve of its episode converged
+    stealthy: jax.Array  # () bool: it met the stealth limit (vacuous at 0 steps)
+    random_recovered: jax.Array  # (restarts,) bool: recovery under the unoptimised starts (random attacks)
+    random_converged: jax.Array  # (restarts,) bool
+    trajectory: Trajectory  # the episode under the worst attack
+
+
+def _windows(env: MicrogridEnv, scenario: AttackScenario) -> tuple[jax.Array, jax.Array]:
+    """(T, n_gfm) where each attacked GFM's set-points may be falsified (its attack window, by the attack rule at
+    the first integration step of each interval) and (T,) where the readings may be (after the first instant)."""
+    config = env.config
+    start_of_interval = jnp.arange(config.episode_steps) * config.control_interval_s
+    unit = scenario.replace(dv=jnp.ones_like(scenario.dv), ramp_s=jnp.zeros_like(scenario.ramp_s))
+    unit = unit.replace(period_s=jnp.zeros_like(scenario.period_s))
+    window = set_point_offsets(unit, start_of_interval, config.integration_step_s, scenario.dv.shape[-1])[0] > 0
+    after = (start_of_interval + config.control_interval_s) > scenario.first_start_s
+    return window, after
+
+
+def _step_limit(budget: AttackBudget, magnitude: float, interval_s: float) -> float:
+    """The box of one increment of a set-point offset: the rate limit, or (none) twice the magnitude."""
+    return min(budget.rate_pu_per_s * interval_s, 2.0 * magnitude)
+
+
+def attack_search(
+    env: MicrogridEnv,
+    params: EnvParams,
+    scenario: AttackScenario,
+    policy,
+    carry,
+    budget: AttackBudget,
+    key: jax.Array,
+    *,
+    steps: int = 100,
+    restarts: int = 4,
+    frequency_band_pu: float | None = None,
+) -> SearchResult:
+    """The worst attack on one case ``scenario`` within ``budget`` against the controller ``(policy, carry)``
+    (as :func:`jaxmg.env.rollout.run_episode` takes it), by ``steps`` PGD steps from ``restarts`` starts drawn
+    from ``key``; with ``frequency_band_pu`` the frequency band is judged too. ``vmap`` it over cases and
+    ``jit`` it with everything but ``scenario`` and ``key`` closed over."""
+    if steps < 1 or restarts < 1:
+        raise ValueError(f"steps and restarts must be positive, got {steps} and {restarts}")
+    config = env.config
+    dtype = params.v_steady.dtype
+    T, n_gfm = config.episode_steps, scenario.dv.shape[-1]
+    interval = config.control_interval_s
+    window, after = _windows(env, scenario)
+    window = window.astype(dtype)
+    reading_mask = (after[:, None, None, None] & jnp.asarray(env.inverter_mask)[None, ..., None]).astype(dtype)
+    v_box = _step_limit(budget, budget.v_set_pu, interval)
+    p_box = _step_limit(budget, budget.p_set_pu, interval)
+    boxes = {"v_set": v_box, "p_set": p_box, "sensor": budget.sensor_pu}
+    # With a set-point budget the case's own offset on that channel is replaced by the searched one.
+    base = scenario
+    if budget.v_set_pu > 0:
+        base = base.replace(dv=jnp.zeros_like(scenario.dv))
+    if budget.p_set_pu > 0:
+        base = base.replace(dp=jnp.zeros_like(scenario.dp))
+    judged = judged_steps(scenario.first_start_s, interval, T)
+    start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
+    stealth = (jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps)
+
+    def offsets(increments: jax.Array, magnitude: float) -> jax.Array:
+        return jnp.clip(jnp.cumsum(increments * window, axis=0), -magnitude, magnitude) * window
+
+    def sequences_of(raw: dict[str, jax.Array]) -> AttackSequences:
+        return AttackSequences(
+            v_set=offsets(raw["v_set"], budget.v_set_pu),
+            p_set=offsets(raw["p_set"], budget.p_set_pu),
+            sensor=raw["sensor"] * reading_mask,
+        )
+
+    def episode(raw: dict[str, jax.Array]) -> Trajectory:
+        attacked_params = params.replace(attack_sequences=sequences_of(raw))
+        return run_episode(env, attacked_params, base, policy, carry)
+
+    def worst_share(trajectory: Trajectory) -> jax.Array:
+        """(T,) the worst observed phase's |V / V_ss - 1| per step, in band units (the frequency's too)."""
+        voltage = jnp.abs(trajectory.voltage / params.v_steady - 1.0).reshape(T, -1).max(axis=1) / params.band
+        if frequency_band_pu is None:
+            return voltage
+        return jnp.maximum(voltage, jnp.abs(trajectory.frequency - 1.0).max(axis=1) / frequency_band_pu)
+
+    def objective(raw: dict[str, jax.Array]) -> tuple[jax.Array, Trajectory]:
+        trajectory = episode(raw)
+        share = worst_share(trajectory)
+        penalty = jnp.sum(jnp.where(stealth, jax.nn.relu(share - STEALTH_SHARE_OF_BAND) ** 2, 0.0))
+        return band_violation(share, judged) - STEALTH_PENALTY * penalty, trajectory
+
+    def judge(trajectory: Trajectory) -> tuple[jax.Array, jax.Array, jax.Array]:
+        share = worst_share(trajectory)
+        inside = share <= 1.0
+        converged = jnp.all(trajectory.converged)
+        recovered = jnp.all(inside | ~judged) & converged
+        stealthy = jnp.all(jnp.where(stealth, share <= 1.0, True))
+        return recovered, converged, stealthy
+
+    def project(raw: dict[str, jax.Array]) -> dict[str, jax.Array]:
+        return {name: jnp.clip(value, -boxes[name], boxes[name]) for name, value in raw.items()}
+
+    shapes = {"v_set": (T, n_gfm), "p_set": (T, n_gfm), "sensor": (T, env.n_agents, env.max_inverters_per_agent, 3)}
+    sign = jnp.sign(scenario.dv)[None, :] * jnp.ones((T, n_gfm), dtype)
+    sign_p = jnp.sign(scenario.dp)[None, :] * jnp.ones((T, n_gfm), dtype)
+    first = {"v_set": v_box * sign, "p_set": p_box * sign_p, "sensor": jnp.zeros(shapes["sensor"], dtype)}
+
+    def drawn(k: jax.Array) -> dict[str, jax.Array]:
+        ks = jax.random.split(k, len(shapes))
+        return {
+            name: boxes[name] * jax.random.uniform(kk, shape, dtype, -1.0, 1.0)
+            for kk, (name, shape) in zip(ks, shapes.items(), strict=True)
+        }
+
+    starts = jax.vmap(drawn)(jax.random.split(key, restarts))
+    starts = jax.tree_util.tree_map(lambda drawn_starts, f: drawn_starts.at[0].set(f), starts, first)
+
+    def ascend(raw: dict[str, jax.Array]) -> tuple[dict[str, jax.Array], jax.Array]:
+        def body(carry, k):
+            raw, best_raw, best_value = carry
+            (value, _), grad = jax.value_and_grad(objective, has_aux=True)(raw)
+            better = value > best_value
+            best_raw = jax.tree_util.tree_map(lambda b, r: jnp.where(better, r, b), best_raw, raw)
+            best_value = jnp.where(better, value, best_value)
+            # Step sizes fall linearly from a quarter of each box to a fortieth.
+            share = 0.25 - (0.25 - 0.025) * k / max(steps - 1, 1)
+            raw = project({name: raw[name] + share * boxes[name] * jnp.sign(grad[name]) for name in raw})
+            return (raw, best_raw, best_value), None
+
+        start = (raw, raw, jnp.asarray(-jnp.inf, dtype))
+        (raw, best_raw, best_value), _ = jax.lax.scan(body, start, jnp.arange(steps, dtype=dtype))
+        final = objective(raw)[0]
+        keep = final > best_value
+        return jax.tree_util.tree_map(lambda b, r: jnp.where(keep, r, b), best_raw, raw), jnp.maximum(final, best_value)
+
+    random_recovered, random_converged, _ = jax.vmap(lambda raw: judge(episode(raw)))(starts)
+    found, values = jax.vmap(ascend)(starts)
+    # The worst over the restarts: a converged episode that is not recovered beats any recovered one.
+    judged_found = jax.vmap(lambda raw: judge(episode(raw)))(found)
+    rank = values + jnp.where(~judged_found[0] & judged_found[1] & judged_found[2], 1e6, 0.0)
+    winner = jnp.argmax(rank)
+    best = jax.tree_util.tree_map(lambda leaf: leaf[winner], found)
+    trajectory = episode(best)
+    recovered, converged, stealthy = judge(trajectory)
+    return SearchResult(
+        sequences=sequences_of(best),
+        objective=values[winner],
+        recovered=recovered,
+        converged=converged,
+        stealthy=stealthy,
+        random_recovered=random_recovered,
+        random_converged=random_converged,
+        trajectory=trajectory,
+    )
+
+
+def summary(result: SearchResult) -> dict[str, float]:
+    """Recovery under the worst attacks found and under the random ones, over a batch of cases (a ``vmap``ped
+    :class:`SearchResult`); an attack whose episode failed to solve counts as neither recovered nor broken."""
+    recovered, converged = np.asarray(result.recovered), np.asarray(result.converged)
+    random_recovered, random_converged = np.asarray(result.random_recovered), np.asarray(result.random_converged)
+    return {
+        "cases": int(recovered.size),
+        "worst_case_recovery": float(recovered[converged].mean()) if converged.any() else float("nan"),
+        "worst_case_failed_solves": int((~converged).sum()),
+        "stealthy_share": float(np.asarray(result.stealthy).mean()),
+        "random_recovery": float(random_recovered[random_converged].mean()) if random_converged.any() else float("nan"),
+        "random_failed_solves": int((~random_converged).sum()),
+    }
+
+
+__all__ = [
+    "STEALTH_PENALTY",
+    "STEALTH_SHARE_OF_BAND",
+    "AttackBudget",
+    "SearchResult",
+    "attack_search",
+    "parse_attack_budget",
+    "summary",
+]
