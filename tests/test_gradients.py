@@ -100,3 +100,39 @@ def test_reward_gradient_at_zero_actions_is_finite_and_matches_central_differenc
         print(f"              central difference {[f'{g:+.8e}' for g in fd[k].tolist()]}")
     assert np.max(np.abs(grad)) > 1e-3, "the attack makes the early actions matter"
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6)
+
+
+def test_gradients_through_a_closed_loop_wrt_searched_attack_sequences_match_finite_differences(env64):
+    """The adversary's gradient: through the integral controller's loop, wrt the Vset and sensor sequences."""
+    from jaxmg.env.attacks import AttackSequences
+    from jaxmg.env.controllers import integral_controller
+
+    env, params = env64
+    with jax.enable_x64(True):
+        scenario = scenarios(gfm_index=[1], dv=[0.0], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
+        scenario = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, scenario)
+        controller = integral_controller(env, params, gain=0.8)
+        zeros = AttackSequences.zeros(STEPS, params.model.n_gfm, env.n_agents, env.max_inverters_per_agent, jnp.float64)
+
+        def loss(v_set, sensor):
+            attacked = params.replace(attack_sequences=zeros.replace(v_set=v_set, sensor=sensor))
+            trajectory = run_episode(env, attacked, scenario, *controller)
+            return jnp.sum((trajectory.voltage - params.v_steady) ** 2)
+
+        v_set = zeros.v_set.at[3:, 1].set(-0.03)
+        sensor = zeros.sensor.at[3:].set(0.002)
+        g_v, g_s = jax.jit(jax.grad(loss, argnums=(0, 1)))(v_set, sensor)
+        value = jax.jit(loss)
+        eps = 1e-6
+        d_v = jax.random.normal(jax.random.key(1), v_set.shape, jnp.float64)
+        d_s = jax.random.normal(jax.random.key(2), sensor.shape, jnp.float64)
+        fd_v = (value(v_set + eps * d_v, sensor) - value(v_set - eps * d_v, sensor)) / (2 * eps)
+        fd_s = (value(v_set, sensor + eps * d_s) - value(v_set, sensor - eps * d_s)) / (2 * eps)
+        pairs = {
+            "Vset sequence": (float(jnp.sum(g_v * d_v)), float(fd_v)),
+            "sensor": (float(jnp.sum(g_s * d_s)), float(fd_s)),
+        }
+    for name, (grad, fd) in pairs.items():
+        print(f"d loss / d {name} (directional): grad {grad:.8e}, finite difference {fd:.8e}")
+        assert grad == pytest.approx(fd, rel=1e-4), name
+        assert abs(grad) > 1e-8, f"{name}: a vanishing gradient proves nothing"

@@ -35,7 +35,6 @@ The same starts, not optimised, are the *random attacks of the same budget* that
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -66,21 +65,26 @@ def _field_problem(name: str, value: Any) -> str | None:
     return None
 
 
-@dataclass(frozen=True)
+@struct.dataclass
 class AttackBudget:
-    """How much the adversary may do (module docstring); 0 disables a channel, ``rate_pu_per_s`` inf is no limit."""
+    """How much the adversary may do (module docstring); 0 disables a channel, ``rate_pu_per_s`` inf is no limit.
+    A pytree: its fields may be arrays with a leading axis (a grid of budgets, :func:`budget_grid`), and Python
+    numbers are checked when it is built."""
 
-    v_set_pu: float = 0.0
-    p_set_pu: float = 0.0
-    sensor_pu: float = 0.0
-    rate_pu_per_s: float = math.inf
-    stealth_steps: int = 0
+    v_set_pu: float | jax.Array = 0.0
+    p_set_pu: float | jax.Array = 0.0
+    sensor_pu: float | jax.Array = 0.0
+    rate_pu_per_s: float | jax.Array = math.inf
+    stealth_steps: int | jax.Array = 0
 
     def __post_init__(self) -> None:
-        for name in self.__dataclass_fields__:
-            problem = _field_problem(name, getattr(self, name))
+        values = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        if not all(isinstance(v, int | float) for v in values.values()):
+            return  # arrays or traced values: checked where they were built
+        for name, value in values.items():
+            problem = _field_problem(name, value)
             if problem:
-                raise ValueError(f"{name} {getattr(self, name)!r}: {problem}")
+                raise ValueError(f"{name} {value!r}: {problem}")
         problem = self.emptiness()
         if problem:
             raise ValueError(problem)
@@ -90,8 +94,20 @@ class AttackBudget:
         set_points = (self.v_set_pu > 0 or self.p_set_pu > 0) and self.rate_pu_per_s > 0
         return None if set_points or self.sensor_pu > 0 else "the budget allows nothing: no set-point or sensor budget"
 
-    def replace(self, **fields: Any) -> AttackBudget:
-        return AttackBudget(**{**self.__dict__, **fields})
+    def describe(self) -> str:
+        parts = [
+            f"{name} {getattr(self, name):g}" for name in ("v_set_pu", "p_set_pu", "sensor_pu") if getattr(self, name)
+        ]
+        if self.rate_pu_per_s < math.inf and (self.v_set_pu or self.p_set_pu):
+            parts.append(f"rate {self.rate_pu_per_s:g} pu/s")
+        if self.stealth_steps:
+            parts.append(f"stealth {self.stealth_steps} steps")
+        return ", ".join(parts)
+
+
+def budget_grid(budgets: list[AttackBudget]) -> AttackBudget:
+    """Budgets stacked on a leading axis, for :func:`search_grid` (each checked as it was built)."""
+    return jax.tree_util.tree_map(lambda *values: jnp.asarray(values), *budgets)
 
 
 def parse_attack_budget(table: dict[str, Any], path: Any, section: str = "attack_budget") -> AttackBudget:
@@ -137,9 +153,9 @@ def _windows(env: MicrogridEnv, scenario: AttackScenario) -> tuple[jax.Array, ja
     return window, after
 
 
-def _step_limit(budget: AttackBudget, magnitude: float, interval_s: float) -> float:
+def _step_limit(budget: AttackBudget, magnitude, interval_s: float) -> jax.Array:
     """The box of one increment of a set-point offset: the rate limit, or (none) twice the magnitude."""
-    return min(budget.rate_pu_per_s * interval_s, 2.0 * magnitude)
+    return jnp.minimum(jnp.asarray(budget.rate_pu_per_s) * interval_s, 2.0 * jnp.asarray(magnitude))
 
 
 def attack_search(
@@ -168,15 +184,13 @@ def attack_search(
     window, after = _windows(env, scenario)
     window = window.astype(dtype)
     reading_mask = (after[:, None, None, None] & jnp.asarray(env.inverter_mask)[None, ..., None]).astype(dtype)
-    v_box = _step_limit(budget, budget.v_set_pu, interval)
-    p_box = _step_limit(budget, budget.p_set_pu, interval)
-    boxes = {"v_set": v_box, "p_set": p_box, "sensor": budget.sensor_pu}
+    v_box = _step_limit(budget, budget.v_set_pu, interval).astype(dtype)
+    p_box = _step_limit(budget, budget.p_set_pu, interval).astype(dtype)
+    boxes = {"v_set": v_box, "p_set": p_box, "sensor": jnp.asarray(budget.sensor_pu, dtype)}
     # With a set-point budget the case's own offset on that channel is replaced by the searched one.
-    base = scenario
-    if budget.v_set_pu > 0:
-        base = base.replace(dv=jnp.zeros_like(scenario.dv))
-    if budget.p_set_pu > 0:
-        base = base.replace(dp=jnp.zeros_like(scenario.dp))
+    base = scenario.replace(
+        dv=jnp.where(budget.v_set_pu > 0, 0.0, scenario.dv), dp=jnp.where(budget.p_set_pu > 0, 0.0, scenario.dp)
+    )
     judged = judged_steps(scenario.first_start_s, interval, T)
     start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
     stealth = (jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps)
@@ -273,6 +287,29 @@ def attack_search(
     )
 
 
+def search_grid(
+    env: MicrogridEnv,
+    params: EnvParams,
+    cases: AttackScenario,
+    policy,
+    carry,
+    budgets: AttackBudget,
+    key: jax.Array,
+    **options: Any,
+) -> SearchResult:
+    """:func:`attack_search` on every case of ``cases`` for every budget of ``budgets`` (:func:`budget_grid`):
+    the cases ``vmap``ped, the budgets one after another in one compiled program (``lax.map``: a grid's
+    gradients need no more memory than one budget's). Fields gain leading axes (budgets, cases); the worst
+    trajectories are dropped (a grid reports rates)."""
+    keys = jax.random.split(key, len(cases))
+
+    def one_budget(budget: AttackBudget) -> SearchResult:
+        search = jax.vmap(lambda scenario, k: attack_search(env, params, scenario, policy, carry, budget, k, **options))
+        return search(cases, keys).replace(trajectory=None)
+
+    return jax.lax.map(one_budget, budgets)
+
+
 def summary(result: SearchResult) -> dict[str, float]:
     """Recovery under the worst attacks found and under the random ones, over a batch of cases (a ``vmap``ped
     :class:`SearchResult`); an attack whose episode failed to solve counts as neither recovered nor broken."""
@@ -294,6 +331,8 @@ __all__ = [
     "AttackBudget",
     "SearchResult",
     "attack_search",
+    "budget_grid",
     "parse_attack_budget",
+    "search_grid",
     "summary",
 ]
