@@ -35,6 +35,7 @@ The same starts, not optimised, are the *random attacks of the same budget* that
 from __future__ import annotations
 
 import math
+import tomllib
 from typing import Any
 
 import jax
@@ -43,10 +44,11 @@ import numpy as np
 from flax import struct
 
 from jaxmg.env.attacks import AttackScenario, AttackSequences, set_point_offsets
-from jaxmg.env.environment import EnvParams, MicrogridEnv
+from jaxmg.env.environment import CONFIG_FILE, EnvParams, MicrogridEnv
 from jaxmg.env.recovery import band_violation, judged_steps
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import DataError
+from jaxmg.grid.case import Case
 
 # Stealth: "inside the band" means inside this share of it, so that the exact check has room to pass.
 STEALTH_SHARE_OF_BAND = 0.9
@@ -125,6 +127,21 @@ def parse_attack_budget(table: dict[str, Any], path: Any, section: str = "attack
         return AttackBudget(**fields)
     except ValueError as error:
         raise DataError(path, None, section, table, str(error)) from None
+
+
+def load_attack_budgets(case: Case) -> dict[str, AttackBudget]:
+    """The named budgets of a case (``[attack_budgets.<name>]`` in its ``environment.toml``; none: empty)."""
+    path = case.folder / CONFIG_FILE
+    data = tomllib.loads(path.read_text())
+    tables = data.get("attack_budgets", {})
+    if not isinstance(tables, dict):
+        raise DataError(path, None, "attack_budgets", tables, "must be tables [attack_budgets.<name>]")
+    budgets = {}
+    for name, table in tables.items():
+        if not isinstance(table, dict):
+            raise DataError(path, None, f"attack_budgets.{name}", table, "must be a table")
+        budgets[name] = parse_attack_budget(table, path, f"attack_budgets.{name}")
+    return budgets
 
 
 @struct.dataclass
@@ -332,6 +349,7 @@ __all__ = [
     "SearchResult",
     "attack_search",
     "budget_grid",
+    "load_attack_budgets",
     "parse_attack_budget",
     "search_grid",
     "summary",
