@@ -105,3 +105,37 @@ def test_budgets_are_checked_and_a_bad_table_names_its_field(tmp_path):
         parse_attack_budget({"gfms": 2}, path)
     with pytest.raises(DataError, match="allows nothing"):
         parse_attack_budget({"stealth_steps": 3}, path)
+
+
+def test_the_attack_cli_refuses_bad_input_in_one_line_before_writing(tmp_path, capsys):
+    from train.attack import main
+
+    out = tmp_path / "attack"
+    assert main(["--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == "error: --policy/--controller: name at least one controller to attack"
+    assert main(["--controller", "integral", "--budget", "nope", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --budget nope: not one of the case's budgets")
+    assert main(["--controller", "integral", "--rates", "0.1,-1", "--out", str(out)]) == 2
+    assert "--rates" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
+    import json
+
+    from train.attack import main
+
+    out = tmp_path / "attack"
+    argv = ["--controller", "integral", "--budget", "meter", "--cases", "2", "--steps", "2", "--restarts", "2"]
+    argv += ["--tolerable-set", "--magnitudes", "0.01,0.02", "--rates", "0.1,inf", "--sensor-magnitudes", "0.001"]
+    assert main([*argv, "--out", str(out)]) == 0
+    report = json.loads((out / "attack.json").read_text())
+    (name,) = report["results"]["meter"]
+    figures = report["results"]["meter"][name]
+    assert figures["cases"] == 2 and 0.0 <= figures["worst_case_recovery"] <= figures["random_recovery"] + 1e-9
+    row = report["tolerable_set"][name]
+    assert len(row["v_set_worst_case_recovery"]) == 2 and len(row["v_set_frontier_pu"]) == 2
+    for png in ("tolerable_frontier.png", "tolerable_integral.png", "worst_meter_integral.png"):
+        assert (out / png).stat().st_size > 1000

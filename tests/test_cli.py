@@ -26,6 +26,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "train.tune_baselines",
         "train.benchmark",
         "train.validation",
+        "train.attack",
         "benchmarks.train_throughput",
         "validate.gridlabd",
         "validate.gridlabd.federate",

@@ -31,6 +31,7 @@ MODULES = (
     "train.tune_baselines",
     "train.benchmark",
     "train.validation",
+    "train.attack",
     "validate.opendss.crosscheck",
     "validate.gridlabd.replay",
     "validate.gridlabd.federate",

@@ -52,6 +52,8 @@ from jaxmg.grid.case import Case
 
 # Stealth: "inside the band" means inside this share of it, so that the exact check has room to pass.
 STEALTH_SHARE_OF_BAND = 0.9
+# An attack that breaks the controller ranks above any that does not, whatever their surrogates.
+BROKEN_BONUS = 1e6
 STEALTH_PENALTY = 100.0  # per (band unit)^2 beyond the stealth share, against a surrogate of order 1 per step
 
 
@@ -265,30 +267,36 @@ def attack_search(
     starts = jax.vmap(drawn)(jax.random.split(key, restarts))
     starts = jax.tree_util.tree_map(lambda drawn_starts, f: drawn_starts.at[0].set(f), starts, first)
 
-    def ascend(raw: dict[str, jax.Array]) -> tuple[dict[str, jax.Array], jax.Array]:
-        def body(carry, k):
-            raw, best_raw, best_value = carry
-            (value, _), grad = jax.value_and_grad(objective, has_aux=True)(raw)
-            better = value > best_value
+    def rank_of(value: jax.Array, trajectory: Trajectory) -> jax.Array:
+        """The surrogate, raised above every recovered attack's when the attack breaks the controller (solved,
+        stealthy, not recovered): the search keeps the attacks that break it first, the worst of them next."""
+        recovered, converged, stealthy = judge(trajectory)
+        return value + jnp.where(~recovered & converged & stealthy, BROKEN_BONUS, 0.0)
+
+    def ascend(raw: dict[str, jax.Array]) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
+        def keep_better(best, raw, value, trajectory):
+            best_raw, best_rank, best_value = best
+            rank = rank_of(value, trajectory)
+            better = rank > best_rank
             best_raw = jax.tree_util.tree_map(lambda b, r: jnp.where(better, r, b), best_raw, raw)
-            best_value = jnp.where(better, value, best_value)
+            return best_raw, jnp.where(better, rank, best_rank), jnp.where(better, value, best_value)
+
+        def body(carry, k):
+            raw, best = carry
+            (value, trajectory), grad = jax.value_and_grad(objective, has_aux=True)(raw)
+            best = keep_better(best, raw, value, trajectory)  # the start itself is judged first
             # Step sizes fall linearly from a quarter of each box to a fortieth.
             share = 0.25 - (0.25 - 0.025) * k / max(steps - 1, 1)
             raw = project({name: raw[name] + share * boxes[name] * jnp.sign(grad[name]) for name in raw})
-            return (raw, best_raw, best_value), None
+            return (raw, best), None
 
-        start = (raw, raw, jnp.asarray(-jnp.inf, dtype))
-        (raw, best_raw, best_value), _ = jax.lax.scan(body, start, jnp.arange(steps, dtype=dtype))
-        final = objective(raw)[0]
-        keep = final > best_value
-        return jax.tree_util.tree_map(lambda b, r: jnp.where(keep, r, b), best_raw, raw), jnp.maximum(final, best_value)
+        worst = jnp.asarray(-jnp.inf, dtype)
+        (raw, best), _ = jax.lax.scan(body, (raw, (raw, worst, worst)), jnp.arange(steps, dtype=dtype))
+        return keep_better(best, raw, *objective(raw))  # the last update is judged too
 
     random_recovered, random_converged, _ = jax.vmap(lambda raw: judge(episode(raw)))(starts)
-    found, values = jax.vmap(ascend)(starts)
-    # The worst over the restarts: a converged episode that is not recovered beats any recovered one.
-    judged_found = jax.vmap(lambda raw: judge(episode(raw)))(found)
-    rank = values + jnp.where(~judged_found[0] & judged_found[1] & judged_found[2], 1e6, 0.0)
-    winner = jnp.argmax(rank)
+    found, ranks, values = jax.vmap(ascend)(starts)
+    winner = jnp.argmax(ranks)
     best = jax.tree_util.tree_map(lambda leaf: leaf[winner], found)
     trajectory = episode(best)
     recovered, converged, stealthy = judge(trajectory)

@@ -1,0 +1,353 @@
+"""Worst-case attacks by gradient through the grid, against trained policies and the reference controllers.
+
+    python -m train.attack [--policy ckpt/ ...] [--controller integral|consensus ...] [--baselines B.json]
+                           [--budget NAME ...] [--cases 32] [--steps 60] [--restarts 4] [--out attack/]
+                           [--tolerable-set [--magnitudes 0.01,0.02,0.03,0.05] [--rates 0.02,0.05,0.1,0.2,inf]
+                                            [--sensor-magnitudes 0.001,0.002,0.003,0.005,0.008]
+                                            [--set-cases 16]]
+
+For every named budget of the case (``[attack_budgets.<name>]`` in its ``environment.toml``; ``--budget``
+picks some) and every controller (each ``--policy`` run as deployed, and each ``--controller`` at the gains and
+alarm of ``--baselines``, the file ``train.tune_baselines`` writes), the search of :mod:`jaxmg.env.adversary`
+looks for the worst attack on each of ``--cases`` held-out test cases (drawn from ``[test_attacks]`` with its own
+seed, or ``--seed``) and reports the recovery under the worst attacks found beside the recovery under random
+attacks of the same budget (the search's unoptimised starts), with the seconds the search took.
+
+With ``--tolerable-set`` it also maps each controller's *tolerable attack set*: the worst-case recovery over a
+grid of Vset budgets (magnitude x rate) and of sensor budgets (magnitude), as one heat map per controller, and
+the frontier of every controller on one figure (per rate, the largest magnitude whose worst-case recovery is
+at least ``--tolerated`` (90 %)).
+
+Writes ``attack.json`` (every figure), ``worst_<budget>_<controller>.png`` (the GFM-bus voltages of the case
+whose worst attack hurt most, under it and under a random attack of the same budget) and, with the set,
+``tolerable_<controller>.png`` and ``tolerable_frontier.png``. An attack whose episode failed to solve is
+counted apart (``worst_case_failed_solves``), never as a broken case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from jaxmg import cli, plots
+from jaxmg.env.adversary import AttackBudget, attack_search, budget_grid, load_attack_budgets, search_grid, summary
+from jaxmg.env.rollout import run_episode
+from jaxmg.errors import UsageError
+from train import checkpoint as ckpt
+from train.benchmark import baseline_controllers, load_gains
+from train.evaluate import load_trained, policy_fn
+
+BASELINES = ("integral", "consensus")
+DEFAULT_MAGNITUDES = (0.01, 0.02, 0.03, 0.05)
+DEFAULT_RATES = (0.02, 0.05, 0.1, 0.2, math.inf)
+DEFAULT_SENSOR_MAGNITUDES = (0.001, 0.002, 0.003, 0.005, 0.008)
+SEARCH_SEED = 0  # the searches' random restarts: a search, not a draw of cases
+
+
+def number_list(text: str) -> tuple[float, ...]:
+    """An argparse type: comma-separated positive numbers (``inf`` allowed), e.g. ``0.02,0.1,inf``."""
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+    if not all(v > 0 and not math.isnan(v) for v in values):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return values
+
+
+def build_parser() -> cli.ArgumentParser:
+    parser = cli.ArgumentParser(description=__doc__)
+    parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
+    parser.add_argument(
+        "--controller", action="append", default=[], choices=BASELINES, help="a reference controller (repeatable)"
+    )
+    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
+    parser.add_argument("--budget", action="append", default=[], help="a named budget of the case (repeatable)")
+    parser.add_argument("--cases", type=cli.positive_int, default=32, help="test cases per search (default 32)")
+    parser.add_argument(
+        "--seed", type=cli.non_negative_int, help="draw the cases from this seed (default: the test seed)"
+    )
+    parser.add_argument("--steps", type=cli.positive_int, default=60, help="PGD steps per restart (default 60)")
+    parser.add_argument("--restarts", type=cli.positive_int, default=4, help="starts per case (default 4)")
+    parser.add_argument("--tolerable-set", action="store_true", help="also map the tolerable attack set")
+    parser.add_argument("--magnitudes", type=number_list, default=DEFAULT_MAGNITUDES, help="Vset grid, pu")
+    parser.add_argument("--rates", type=number_list, default=DEFAULT_RATES, help="rate grid, pu/s (inf allowed)")
+    parser.add_argument("--sensor-magnitudes", type=number_list, default=DEFAULT_SENSOR_MAGNITUDES, help="pu")
+    parser.add_argument(
+        "--set-cases", type=cli.positive_int, default=16, help="test cases per budget of the tolerable set (default 16)"
+    )
+    parser.add_argument("--tolerated", type=float, default=0.9, help="worst-case recovery a budget must keep")
+    parser.add_argument("--out", type=Path, default=Path("attack"), help="report folder (default attack/)")
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without writing anything."""
+    args = build_parser().parse_args(argv)
+    if not args.policy and not args.controller:
+        raise UsageError("--policy/--controller: name at least one controller to attack")
+    for policy in args.policy:
+        ckpt.check_run_folder(policy, "--policy")
+    if not 0.0 < args.tolerated <= 1.0:
+        raise UsageError(f"--tolerated {args.tolerated}: must be a share in (0, 1]")
+    if any(math.isinf(m) for m in (*args.magnitudes, *args.sensor_magnitudes)):
+        raise UsageError("--magnitudes/--sensor-magnitudes: must be finite")
+    args.gains = load_gains(args.baselines)
+    cli.check_output_folder(args.out, "--out")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.run(lambda: attack(parse_args(argv)))
+
+
+def load_targets(args: argparse.Namespace):
+    """The case and the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed."""
+    from jaxmg.env.environment import make
+    from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
+
+    targets = {}
+    case = None
+    for policy in args.policy:
+        run_case, env, params, trainer, state, _ = load_trained(policy)
+        if case is not None and run_case.folder.resolve() != case.folder.resolve():
+            raise UsageError("--policy: the runs were trained on different cases; a comparison needs one case")
+        case = run_case
+        targets[f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"] = (
+            env,
+            params,
+            policy_fn(trainer, state),
+        )
+    case = case or load_case(DEFAULT_ISLANDED_CASE)
+    if args.controller:
+        env, params = make(case, action_mode="absolute")
+        baselines = baseline_controllers(case, env, params, args.gains)
+        for name in args.controller:
+            key = next(k for k in baselines if k.startswith(name))
+            targets[key] = baselines[key]
+    return case, targets
+
+
+def chosen_budgets(case, names: Sequence[str]) -> dict[str, AttackBudget]:
+    budgets = load_attack_budgets(case)
+    if not budgets:
+        raise UsageError(f"--budget: the case {case.name} has no [attack_budgets.<name>] tables")
+    unknown = [n for n in names if n not in budgets]
+    if unknown:
+        raise UsageError(f"--budget {unknown[0]}: not one of the case's budgets {sorted(budgets)}")
+    return {n: budgets[n] for n in (names or budgets)}
+
+
+def attack(args: argparse.Namespace) -> int:
+    case, targets = load_targets(args)
+    budgets = chosen_budgets(case, args.budget)
+    out = cli.output_folder(args.out, "--out")
+    key = jax.random.key(SEARCH_SEED)
+    options = {"steps": args.steps, "restarts": args.restarts}
+    report: dict = {
+        "case": case.name,
+        "cases": args.cases,
+        "seed": args.seed,
+        "steps": args.steps,
+        "restarts": args.restarts,
+        "set_cases": args.set_cases if args.tolerable_set else None,
+        "budgets": {n: b.describe() for n, b in budgets.items()},
+        "results": {},
+        "git_revision": ckpt.git_revision(),
+    }
+    gfm_numbers = tuple(g.number for g in case.gfms)
+    with tqdm(total=len(budgets) * len(targets), desc="attack searches", unit="search") as bar:
+        for budget_name, budget in budgets.items():
+            report["results"][budget_name] = {}
+            for name, (env, params, (policy, carry)) in targets.items():
+                cases = env.config.test_attacks.sample(args.cases, seed=args.seed)
+
+                def one(scenario, k, env=env, params=params, policy=policy, carry=carry, budget=budget):
+                    return attack_search(env, params, scenario, policy, carry, budget, k, **options)
+
+                started = time.perf_counter()
+                result = jax.jit(jax.vmap(one))(cases, jax.random.split(key, args.cases))
+                jax.block_until_ready(result.objective)
+                figures = summary(result) | {"search_seconds": time.perf_counter() - started}
+                report["results"][budget_name][name] = figures
+                plot_worst(env, params, cases, result, (policy, carry), budget, gfm_numbers, out, budget_name, name)
+                bar.set_postfix_str(
+                    f"{budget_name} / {name}: worst {figures['worst_case_recovery']:.0%}, "
+                    f"random {figures['random_recovery']:.0%}"
+                )
+                bar.update()
+    if args.tolerable_set:
+        report["tolerable_set"] = tolerable_set(args, targets, key, options, out)
+    ckpt.write_json(out / "attack.json", report)
+    print(markdown(report))
+    print(f"wrote {out / 'attack.json'} and the figures in {out}")
+    return 0
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.split(" (")[0]).strip("_")
+
+
+def plot_worst(env, params, cases, result, controller, budget, gfm_numbers, out: Path, budget_name, name) -> None:
+    """The GFM-bus voltages of the case whose worst attack hurt most (largest surrogate among the solved
+    ones): under the test case's own attack and under the worst attack found."""
+    objective = np.where(np.asarray(result.converged), np.asarray(result.objective), -np.inf)
+    worst = int(np.argmax(objective))
+    scenario = cases.take(worst)
+    under_worst = jax.tree_util.tree_map(lambda leaf: leaf[worst], result.trajectory)
+    plots.gfm_bus_voltages(
+        env,
+        params,
+        [
+            ("the test case's own attack", run_episode(env, params, scenario, *controller), ":"),
+            ("worst found", under_worst, "-"),
+        ],
+        float(scenario.first_start_s),
+        [f"bus {gfm_numbers[g]}" for g in env.agent_gfm_index],
+        out / f"worst_{budget_name}_{_slug(name)}.png",
+        f"{name}: worst attack within {budget.describe()} (case {worst})",
+    )
+
+
+def tolerable_set(args, targets, key, options, out: Path) -> dict:
+    """Per controller: the worst-case (and random) recovery over the Vset grid (magnitude x rate) and over
+    the sensor magnitudes, with the frontier, and the figures."""
+    vset = [AttackBudget(v_set_pu=m, rate_pu_per_s=r) for m in args.magnitudes for r in args.rates]
+    sensor = [AttackBudget(sensor_pu=m) for m in args.sensor_magnitudes]
+    found: dict = {}
+    with tqdm(total=2 * len(targets), desc="tolerable sets", unit="grid") as bar:
+        for name, (env, params, (policy, carry)) in targets.items():
+            cases = env.config.test_attacks.sample(args.set_cases, seed=args.seed)
+            rows = {}
+            for label, grid in (("v_set", vset), ("sensor", sensor)):
+                started = time.perf_counter()
+                result = search_grid(env, params, cases, policy, carry, budget_grid(grid), key, **options)
+                jax.block_until_ready(result.objective)
+                per_budget = [
+                    summary(jax.tree_util.tree_map(lambda leaf, k=k: leaf[k], result)) for k in range(len(grid))
+                ]
+                rows[label] = {"seconds": time.perf_counter() - started, "budgets": per_budget}
+                bar.update()
+            worst_v = np.array([r["worst_case_recovery"] for r in rows["v_set"]["budgets"]]).reshape(
+                len(args.magnitudes), len(args.rates)
+            )
+            random_v = np.array([r["random_recovery"] for r in rows["v_set"]["budgets"]]).reshape(worst_v.shape)
+            worst_s = np.array([r["worst_case_recovery"] for r in rows["sensor"]["budgets"]])
+            found[name] = {
+                "magnitudes_pu": list(args.magnitudes),
+                "rates_pu_per_s": [r if math.isfinite(r) else "inf" for r in args.rates],
+                "v_set_worst_case_recovery": worst_v.tolist(),
+                "v_set_random_recovery": random_v.tolist(),
+                "v_set_frontier_pu": frontier(worst_v, args.magnitudes, args.tolerated),
+                "sensor_magnitudes_pu": list(args.sensor_magnitudes),
+                "sensor_worst_case_recovery": worst_s.tolist(),
+                "sensor_random_recovery": [r["random_recovery"] for r in rows["sensor"]["budgets"]],
+                "sensor_tolerated_pu": frontier(worst_s[:, None], args.sensor_magnitudes, args.tolerated)[0],
+                "failed_solves": sum(r["worst_case_failed_solves"] for part in rows.values() for r in part["budgets"]),
+                "search_seconds": sum(part["seconds"] for part in rows.values()),
+            }
+            plot_tolerable(found[name], name, args.tolerated, out / f"tolerable_{_slug(name)}.png")
+    plot_frontiers(found, args.tolerated, out / "tolerable_frontier.png")
+    return found
+
+
+def frontier(worst: np.ndarray, magnitudes: Sequence[float], tolerated: float) -> list[float]:
+    """Per column (a rate): the largest magnitude up to which every magnitude keeps ``tolerated`` worst-case
+    recovery (0 if even the smallest does not)."""
+    order = np.argsort(magnitudes)
+    largest = []
+    for column in worst.T:
+        kept = 0.0
+        for k in order:
+            if not column[k] >= tolerated:
+                break
+            kept = float(magnitudes[k])
+        largest.append(kept)
+    return largest
+
+
+def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    worst = 100 * np.array(row["v_set_worst_case_recovery"])
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [3, 1.4]})
+    image = ax.imshow(worst, cmap="RdYlGn", vmin=0, vmax=100, aspect="auto", origin="lower")
+    for i in range(worst.shape[0]):
+        for j in range(worst.shape[1]):
+            ax.text(j, i, f"{worst[i, j]:.0f}", ha="center", va="center", fontsize=8)
+    ax.set_xticks(range(worst.shape[1]), [str(r) for r in row["rates_pu_per_s"]])
+    ax.set_yticks(range(worst.shape[0]), [f"{m:.0%}" for m in row["magnitudes_pu"]])
+    ax.set_xlabel("largest rate of the Vset offset [pu/s]")
+    ax.set_ylabel("largest |Vset offset| [pu]")
+    ax.set_title("worst-case recovery [%], Vset attacks", fontsize=9)
+    fig.colorbar(image, ax=ax, label="recovered [%]")
+    ax2.plot([100 * m for m in row["sensor_magnitudes_pu"]], 100 * np.array(row["sensor_worst_case_recovery"]), "o-")
+    ax2.plot([100 * m for m in row["sensor_magnitudes_pu"]], 100 * np.array(row["sensor_random_recovery"]), "s:")
+    ax2.axhline(100 * tolerated, color="k", linestyle="--", linewidth=0.7)
+    ax2.legend(["worst case", "random", f"{tolerated:.0%}"], fontsize=7)
+    ax2.set_xlabel("largest |false datum| [% of V]")
+    ax2.set_ylabel("recovered [%]")
+    ax2.set_title("sensor attacks", fontsize=9)
+    ax2.grid(alpha=0.3)
+    fig.suptitle(f"tolerable attack set: {name}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_frontiers(found: dict, tolerated: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for k, (name, row) in enumerate(found.items()):
+        rates = row["rates_pu_per_s"]
+        x = np.arange(len(rates))
+        ax.plot(x + 0.04 * k, [100 * m for m in row["v_set_frontier_pu"]], "o-", label=name)
+        ax.set_xticks(x, [str(r) for r in rates])
+    ax.set_xlabel("largest rate of the Vset offset [pu/s]")
+    ax.set_ylabel(f"largest |Vset offset| kept at {tolerated:.0%} [%]")
+    ax.set_title(f"tolerable attack sets: worst-case recovery of at least {tolerated:.0%}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown(report: dict) -> str:
+    lines = [f"# Worst-case attacks, {report['cases']} test cases, {report['steps']} steps x {report['restarts']}", ""]
+    controllers = list(next(iter(report["results"].values())).keys())
+    lines.append("| budget | " + " | ".join(controllers) + " |")
+    lines.append("|---" * (len(controllers) + 1) + "|")
+    for budget, rows in report["results"].items():
+        cells = [
+            f"worst {r['worst_case_recovery']:.0%} / random {r['random_recovery']:.0%} ({r['search_seconds']:.0f} s)"
+            for r in (rows[c] for c in controllers)
+        ]
+        lines.append(f"| {budget}: {report['budgets'][budget]} | " + " | ".join(cells) + " |")
+    for name, row in report.get("tolerable_set", {}).items():
+        frontier_text = ", ".join(
+            f"{r}: {m:.0%}" for r, m in zip(row["rates_pu_per_s"], row["v_set_frontier_pu"], strict=True)
+        )
+        lines.append(
+            f"\n{name}: Vset frontier (rate pu/s: magnitude) {frontier_text}; sensor {row['sensor_tolerated_pu']:.1%}"
+        )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
