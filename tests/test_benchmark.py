@@ -66,6 +66,12 @@ def test_bad_baselines_and_policy_are_refused_in_one_line(tmp_path, capsys):
     bad.write_text(json.dumps({"integral": {"gain": -1, "arming_level": 0}, "consensus": consensus}))
     assert benchmark.main(["--baselines", str(bad), "--out", str(tmp_path / "s")]) == 2
     assert capsys.readouterr().err.strip().startswith("error: --baselines")
+    high = {"integral": {"gain": 0.4, "arming_level": 0.02}, "consensus": consensus}
+    bad.write_text(json.dumps(high))
+    assert benchmark.main(["--baselines", str(bad), "--out", str(tmp_path / "s")]) == 2
+    assert (
+        capsys.readouterr().err.strip() == "error: --baselines: integral.arming_level 0.02 must be below the band 0.01"
+    )
     assert benchmark.main(["--policy", str(bad), "--out", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --policy")

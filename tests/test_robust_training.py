@@ -200,3 +200,33 @@ def test_the_paper_preset_keeps_the_papers_environment(case):
     trainer, _ = make_trainer(case, TrainConfig(**{**PRESETS["paper"], "n_envs": 2, "total_env_steps": 2}))
     assert trainer.env.config.action_mode == "absolute" and trainer.actor_mask is None and trainer.training is None
     assert TrainConfig() == TrainConfig(**PRESETS["paper"])
+
+
+def test_adversarial_training_penalises_the_actions_change_under_the_worst_false_data_within_its_radius(case):
+    config = TrainConfig(
+        **{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "adversarial_sensor_pu": 0.002}
+    )
+    trainer, params = make_trainer(case, config)
+    radius = np.asarray(trainer.smoothness_radius)
+    width = trainer.env.observed_voltage_width
+    np.testing.assert_allclose(radius[:width], 0.2)  # 0.2 % in units of the 1 % band
+    assert radius[width:].tolist() == [0.0]  # the owner's own correction is never falsified
+    sac = trainer.sac
+    state = trainer.init(jax.random.key(1), params)
+    actor = jax.tree_util.tree_map(lambda leaf: leaf[0], state.agents).actor
+    obs = 0.5 * jax.random.normal(jax.random.key(2), (64, trainer.env.observation_size))
+    penalty = float(sac.sensitivity(actor, obs, jax.random.key(3)))
+    # The PGD perturbation hurts more than a random one of the same radius, and it stays inside the radius.
+    random = jnp.asarray(radius) * jax.random.uniform(jax.random.key(4), obs.shape, minval=-1.0, maxval=1.0)
+    mean = lambda o: jnp.tanh(sac.actor_net.apply(actor, sac.actor_obs(o))[0])  # noqa: E731
+    random_gap = float(jnp.mean(jnp.sum((mean(obs + random) - mean(obs)) ** 2, axis=-1)))
+    assert penalty > random_gap > 0.0
+    # Minimising the penalty alone makes the actor insensitive inside the radius.
+    step = jax.jit(jax.grad(lambda a, k: sac.sensitivity(a, obs, k)))
+    for k in range(30):
+        actor = jax.tree_util.tree_map(lambda p, g: p - 0.5 * g, actor, step(actor, jax.random.key(10 + k)))
+    assert float(sac.sensitivity(actor, obs, jax.random.key(3))) < 0.2 * penalty
+    off = make_trainer(case, dataclasses.replace(config, adversarial_sensor_pu=0.0))[0]
+    assert off.smoothness_radius is None and off.sac.smoothness_radius is None
+    with pytest.raises(ValueError, match="observation_scaling 'band'"):
+        dataclasses.replace(config, observation_scaling="running")

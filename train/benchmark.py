@@ -418,6 +418,11 @@ def baseline_controllers(
     """No control, the integral and the consensus controller at ``gains`` (:func:`load_gains`), each as
     ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env`` with its own alarm level."""
     integral, consensus = dict(gains["integral"]), dict(gains["consensus"])
+    for name, values in (("integral", integral), ("consensus", consensus)):
+        if values["arming_level"] >= env.config.band:
+            raise UsageError(
+                f"--baselines: {name}.arming_level {values['arming_level']!r} must be below the band {env.config.band}"
+            )
     integral_env, consensus_env = (env.with_arming_level(g.pop("arming_level")) for g in (integral, consensus))
     return {
         "no control": (env, params, no_control(env)),
@@ -461,8 +466,8 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
 
 
 def benchmark(args: argparse.Namespace) -> int:
-    out = cli.output_folder(args.out, "--out")
     case, env, params, controllers = load_controllers(args)
+    out = cli.output_folder(args.out, "--out")
     families = env.config.test_families
     if not families:
         raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")

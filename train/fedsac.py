@@ -3,6 +3,7 @@
     python -m train.fedsac --n-envs 256 [--preset robust|paper] [--learners per_agent|central] [--aggregator none|mean]
                            [--fed-start 100] [--fed-every 10] [--twin-fraction 0.5]
                            [--total-steps N] [--seed S] [--out ckpt/] [--resume]
+                           [--adversarial-sensor PU [--adversarial-weight W]]
 
 A method is a choice of learners (one per microgrid, or one central learner on everything) and of the
 aggregator that combines the per-agent critics after ``--fed-start`` updates and every ``--fed-every``
@@ -23,6 +24,11 @@ What the agents face and see is a second, orthogonal choice, ``--preset`` (expli
                        --actor-sees-correction --observation-history 1 --no-benign-episodes --arming-level 0
                        --total-steps 1000000
                        (the paper's pool in a fault-free grid)
+
+``--adversarial-sensor PU`` trains the actors against false data on the meters (adversarial training): on every
+batch, PGD finds the perturbation of every reading within ``PU`` that changes the deterministic policy's action
+most, and the actor's loss pays ``--adversarial-weight`` times the squared change (the smoothness regulariser
+of SA-DDPG, inside the jitted loop; ``python -m train.attack`` measures what it buys).
 
 Hyper-parameters, reward variants and training lengths are chosen on training draws with
 ``python -m train.validation`` (never on the test families of ``train.benchmark``).
@@ -100,6 +106,8 @@ CONFIG_FLAGS = {
     "randomize": "randomize",
     "benign_episodes": "benign_episodes",
     "arming_level": "arming_level",
+    "adversarial_sensor": "adversarial_sensor_pu",
+    "adversarial_weight": "adversarial_weight",
     "batch_size": "sac.batch_size",
     "learning_rate": "sac.learning_rate",
     "initial_alpha": "sac.initial_alpha",
@@ -166,6 +174,15 @@ def build_parser() -> cli.ArgumentParser:
         type=margin,
         help="pu: the owners' voltage alarm the trained agents are deployed behind (0: off; robust 0.006, paper 0)",
     )
+    parser.add_argument(
+        "--adversarial-sensor",
+        type=margin,
+        default=0.0,
+        help="pu: adversarial training against false data of this size on every reading (0: off)",
+    )
+    parser.add_argument(
+        "--adversarial-weight", type=cli.non_negative_float, default=1.0, help="weight of that penalty (default 1)"
+    )
     parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
     parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")
     parser.add_argument("--twin-fraction", type=fraction, help="share of the updates with clipped double-Q")
@@ -202,6 +219,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     resolve_total_steps(args)
     if args.total_steps < args.n_envs:
         parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
+    if args.adversarial_sensor > 0:
+        scaling = args.observation_scaling or PRESETS[args.preset or DEFAULT_PRESET]["observation_scaling"]
+        if scaling != "band":
+            parser.error(f"--adversarial-sensor needs --observation-scaling band (the preset's is {scaling!r})")
     cli.check_output_folder(args.out, "--out")
     return args
 
@@ -227,6 +248,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         fed_start=args.fed_start,
         fed_every=args.fed_every,
         max_nonconverged_fraction=args.max_nonconverged,
+        adversarial_sensor_pu=args.adversarial_sensor,
+        adversarial_weight=args.adversarial_weight,
         sac=SACConfig(batch_size=args.batch_size, learning_rate=args.learning_rate, initial_alpha=args.initial_alpha),
     )
 

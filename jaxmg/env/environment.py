@@ -343,7 +343,10 @@ class MicrogridEnv:
     microgrid_names: tuple[str, ...]
 
     def with_arming_level(self, level: float) -> MicrogridEnv:
-        """The same environment with its owners behind the voltage alarm at ``level`` (pu; 0: always armed)."""
+        """The same environment with its owners behind the voltage alarm at ``level`` (pu; 0: always armed), which
+        must lie inside the band (an alarm above it would let the bus leave the band unanswered)."""
+        if not 0.0 <= level < self.config.band:
+            raise ValueError(f"arming_level must be in [0, band = {self.config.band}), got {level!r}")
         return dataclasses.replace(self, config=dataclasses.replace(self.config, arming_level=float(level)))
 
     @property
@@ -672,10 +675,6 @@ def make(
         if isinstance(observation_history, bool) or not isinstance(observation_history, int) or observation_history < 1:
             raise ValueError(f"observation_history must be a positive integer, got {observation_history!r}")
         config = dataclasses.replace(config, observation_history=observation_history)
-    if arming_level is not None:
-        if not 0.0 <= arming_level < config.band:
-            raise ValueError(f"arming_level must be in [0, band = {config.band}), got {arming_level!r}")
-        config = dataclasses.replace(config, arming_level=float(arming_level))
     extra = {} if solve_tol is None else {"solve_tol": solve_tol}
     model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
     microgrids = sorted({inv.microgrid for inv in case.inverters})
@@ -698,6 +697,8 @@ def make(
         agent_gfm_index=tuple(agent_gfm_index),
         microgrid_names=tuple(case.microgrid_names.get(mg, f"MG{mg}") for mg in microgrids),
     )
+    if arming_level is not None:
+        env = env.with_arming_level(arming_level)
     steady = model.steady_outputs.terminal_voltage[_padded(env.agent_inverters)]
     cast = jnp.asarray
     params = EnvParams(

@@ -51,6 +51,12 @@ class SAC:
     # Multiplies the (normalised) observation before the actor sees it; the critics see all of it. A zero hides an
     # entry from the policy alone (an asymmetric actor-critic). None: the actor sees everything.
     actor_mask: tuple[float, ...] | None = None
+    # The actor's smoothness regulariser against false data (SA-DDPG, Zhang et al. 2020): per normalised
+    # observation entry, the radius of the perturbations the deterministic policy must not react to (None: off),
+    # the weight of the squared action change under the worst one, and the PGD steps that find it per batch.
+    smoothness_radius: tuple[float, ...] | None = None
+    smoothness_weight: float = 0.0
+    smoothness_steps: int = 3
 
     def actor_obs(self, obs: jax.Array) -> jax.Array:
         return obs if self.actor_mask is None else obs * jnp.asarray(self.actor_mask, obs.dtype)
@@ -94,6 +100,26 @@ class SAC:
         mean, log_std = self.actor_net.apply(actor, self.actor_obs(obs))
         return sample_action(mean, log_std, key)
 
+    def _mean_action(self, actor: dict, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(self.actor_net.apply(actor, self.actor_obs(obs))[0])
+
+    def sensitivity(self, actor: dict, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """The smoothness penalty: the mean over ``obs`` of ``|mu(o + d) - mu(o)|^2``, ``d`` the worst perturbation
+        inside ``smoothness_radius`` found by signed-gradient ascent from a uniform start (``d`` held constant for
+        the actor's gradient, as in SA-DDPG)."""
+        radius = jnp.asarray(self.smoothness_radius, obs.dtype)
+        clean = jax.lax.stop_gradient(self._mean_action(actor, obs))
+        frozen = jax.lax.stop_gradient(actor)
+
+        def gap(delta: jax.Array, params: dict) -> jax.Array:
+            return jnp.sum((self._mean_action(params, obs + delta) - clean) ** 2, axis=-1)
+
+        delta = radius * jax.random.uniform(key, obs.shape, obs.dtype, -1.0, 1.0)
+        for _ in range(self.smoothness_steps):
+            grad = jax.grad(lambda d: jnp.sum(gap(d, frozen)))(delta)
+            delta = jnp.clip(delta + 0.5 * radius * jnp.sign(grad), -radius, radius)
+        return jnp.mean(gap(jax.lax.stop_gradient(delta), actor))
+
     @staticmethod
     def _value(q: jax.Array, twin: jax.Array) -> jax.Array:
         """Clipped double-Q while ``twin``, else the first critic alone."""
@@ -105,6 +131,7 @@ class SAC:
         """One gradient step of the critics, the actor and the temperature on ``batch``."""
         config = self.config
         target_key, actor_key = jax.random.split(key)
+        smooth_key = jax.random.fold_in(key, 2)  # a stream of its own: the other keys stay as they were
         alpha = jnp.exp(agent.log_alpha)
 
         next_action, next_log_prob = self._policy(agent.actor, batch.next_obs, target_key)
@@ -124,7 +151,10 @@ class SAC:
         def actor_loss(actor):
             action, log_prob = self._policy(actor, batch.obs, actor_key)
             q = self._value(self.critic_net.apply(critic, batch.obs, action), twin)
-            return jnp.mean(alpha * log_prob - q), log_prob
+            loss = jnp.mean(alpha * log_prob - q)
+            if self.smoothness_radius is not None:
+                loss = loss + self.smoothness_weight * self.sensitivity(actor, batch.obs, smooth_key)
+            return loss, log_prob
 
         (a_loss, log_prob), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
         a_updates, actor_opt = self.optimizer.update(a_grad, agent.actor_opt, agent.actor)

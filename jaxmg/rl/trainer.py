@@ -113,6 +113,12 @@ class TrainConfig:
     # every correction act: agents trained behind the alarm learnt less (validation 0.624 at 0.6 %, vs 0.733
     # for the same agents trained without it and deployed behind it).
     arming_level: float = 0.0
+    # Adversarial training against false data on the meters: pu of V / V_ss, the radius of the perturbations of
+    # every reading that the actor is trained not to react to (the smoothness regulariser of SA-DDPG, the worst
+    # perturbation found by PGD on every batch inside the jitted loop; jaxmg.rl.sac.SAC.sensitivity), 0: off; and
+    # the weight of that penalty against the actor's SAC loss. Needs the band scaling (a fixed unit per reading).
+    adversarial_sensor_pu: float = 0.0
+    adversarial_weight: float = 1.0
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
@@ -143,6 +149,12 @@ class TrainConfig:
             raise ValueError(f"tracking_weight must not be negative, got {self.tracking_weight}")
         if not 0.0 <= self.arming_level < 1.0:
             raise ValueError(f"arming_level must be in [0, 1) pu, got {self.arming_level}")
+        if not 0.0 <= self.adversarial_sensor_pu < 0.05:
+            raise ValueError(f"adversarial_sensor_pu must be in [0, 0.05) pu, got {self.adversarial_sensor_pu}")
+        if not self.adversarial_weight >= 0.0:
+            raise ValueError(f"adversarial_weight must not be negative, got {self.adversarial_weight}")
+        if self.adversarial_sensor_pu > 0 and self.observation_scaling != "band":
+            raise ValueError("adversarial_sensor_pu needs observation_scaling 'band' (a fixed unit per reading)")
         if self.total_env_steps < self.n_envs:
             raise ValueError(f"total_env_steps {self.total_env_steps} is less than one step of n_envs {self.n_envs}")
 
@@ -244,11 +256,35 @@ class Trainer:
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
     @property
+    def smoothness_radius(self) -> tuple[float, ...] | None:
+        """The adversarial radius per normalised entry of one learner's observation (None: off): the readings'
+        ``adversarial_sensor_pu`` in units of the band, 0 for the previous correction (the owner's own memory)."""
+        env, radius = self.env, self.config.adversarial_sensor_pu
+        if radius <= 0:
+            return None
+        agent = [radius / env.config.band] * env.observed_voltage_width + [0.0] * int(
+            env.config.observe_previous_action
+        )
+        return tuple(agent * (env.n_agents if self.centralized else 1))
+
+    @property
     def sac(self) -> SAC:
-        if self.centralized:
-            env = self.env
-            return SAC(self.config.sac, env.n_agents * env.observation_size, env.n_agents, self.actor_mask)
-        return SAC(self.config.sac, self.env.observation_size, self.env.action_size, self.actor_mask)
+        env = self.env
+        size = (
+            (env.n_agents * env.observation_size, env.n_agents)
+            if self.centralized
+            else (
+                env.observation_size,
+                env.action_size,
+            )
+        )
+        return SAC(
+            self.config.sac,
+            *size,
+            self.actor_mask,
+            smoothness_radius=self.smoothness_radius,
+            smoothness_weight=self.config.adversarial_weight,
+        )
 
     # --- views between the environment's agents and the learners ---
 
