@@ -15,6 +15,7 @@ from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.environment import make
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import DataError
+from train.evaluate import recovered
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +90,8 @@ def test_a_searched_sensor_attack_breaks_the_integral_controller_where_random_on
     report = summary(result)
     assert report["random_recovery"] == 1.0 and report["worst_case_failed_solves"] == 0
     assert report["worst_case_recovery"] == 0.0
+    # The search's own judgement is the suite's recovery rule.
+    np.testing.assert_array_equal(np.asarray(result.recovered), recovered(env, params, result.trajectory, attack))
 
 
 def test_budgets_are_checked_and_a_bad_table_names_its_field(tmp_path):

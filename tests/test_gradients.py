@@ -102,6 +102,7 @@ def test_reward_gradient_at_zero_actions_is_finite_and_matches_central_differenc
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gradients_through_a_closed_loop_wrt_searched_attack_sequences_match_finite_differences(env64):
     """The adversary's gradient: through the integral controller's loop, wrt the Vset and sensor sequences."""
     from jaxmg.env.attacks import AttackSequences

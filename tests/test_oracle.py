@@ -48,6 +48,7 @@ def absolute_env(islanded_case):
     return make(islanded_case, action_mode="absolute")
 
 
+@pytest.mark.slow
 def test_the_oracle_shares_an_offset_beyond_one_agents_authority_that_integral_control_cannot_cancel(
     absolute_env,
 ):

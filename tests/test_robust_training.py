@@ -202,6 +202,7 @@ def test_the_paper_preset_keeps_the_papers_environment(case):
     assert TrainConfig() == TrainConfig(**PRESETS["paper"])
 
 
+@pytest.mark.slow
 def test_adversarial_training_penalises_the_actions_change_under_the_worst_false_data_within_its_radius(case):
     config = TrainConfig(
         **{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "adversarial_sensor_pu": 0.002}

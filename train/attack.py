@@ -77,7 +77,13 @@ def build_parser() -> cli.ArgumentParser:
     )
     parser.add_argument("--steps", type=cli.positive_int, default=60, help="PGD steps per restart (default 60)")
     parser.add_argument("--restarts", type=cli.positive_int, default=4, help="starts per case (default 4)")
-    parser.add_argument("--tolerable-set", action="store_true", help="also map the tolerable attack set")
+    parser.add_argument(
+        "--tolerable-set",
+        nargs="?",
+        const="both",
+        choices=("both", "v_set", "sensor"),
+        help="also map the tolerable attack set: Vset and sensor budgets (both, the default), or one of them",
+    )
     parser.add_argument("--magnitudes", type=number_list, default=DEFAULT_MAGNITUDES, help="Vset grid, pu")
     parser.add_argument("--rates", type=number_list, default=DEFAULT_RATES, help="rate grid, pu/s (inf allowed)")
     parser.add_argument("--sensor-magnitudes", type=number_list, default=DEFAULT_SENSOR_MAGNITUDES, help="pu")
@@ -220,14 +226,18 @@ def plot_worst(env, params, cases, result, controller, budget, gfm_numbers, out:
 def tolerable_set(args, targets, key, options, out: Path) -> dict:
     """Per controller: the worst-case (and random) recovery over the Vset grid (magnitude x rate) and over
     the sensor magnitudes, with the frontier, and the figures."""
-    vset = [AttackBudget(v_set_pu=m, rate_pu_per_s=r) for m in args.magnitudes for r in args.rates]
-    sensor = [AttackBudget(sensor_pu=m) for m in args.sensor_magnitudes]
+    grids = {
+        "v_set": [AttackBudget(v_set_pu=m, rate_pu_per_s=r) for m in args.magnitudes for r in args.rates],
+        "sensor": [AttackBudget(sensor_pu=m) for m in args.sensor_magnitudes],
+    }
+    if args.tolerable_set != "both":
+        grids = {args.tolerable_set: grids[args.tolerable_set]}
     found: dict = {}
-    with tqdm(total=2 * len(targets), desc="tolerable sets", unit="grid") as bar:
+    with tqdm(total=len(grids) * len(targets), desc="tolerable sets", unit="grid") as bar:
         for name, (env, params, (policy, carry)) in targets.items():
             cases = env.config.test_attacks.sample(args.set_cases, seed=args.seed)
             rows = {}
-            for label, grid in (("v_set", vset), ("sensor", sensor)):
+            for label, grid in grids.items():
                 started = time.perf_counter()
                 result = search_grid(env, params, cases, policy, carry, budget_grid(grid), key, **options)
                 jax.block_until_ready(result.objective)
@@ -236,24 +246,30 @@ def tolerable_set(args, targets, key, options, out: Path) -> dict:
                 ]
                 rows[label] = {"seconds": time.perf_counter() - started, "budgets": per_budget}
                 bar.update()
-            worst_v = np.array([r["worst_case_recovery"] for r in rows["v_set"]["budgets"]]).reshape(
-                len(args.magnitudes), len(args.rates)
-            )
-            random_v = np.array([r["random_recovery"] for r in rows["v_set"]["budgets"]]).reshape(worst_v.shape)
-            worst_s = np.array([r["worst_case_recovery"] for r in rows["sensor"]["budgets"]])
             found[name] = {
-                "magnitudes_pu": list(args.magnitudes),
-                "rates_pu_per_s": [r if math.isfinite(r) else "inf" for r in args.rates],
-                "v_set_worst_case_recovery": worst_v.tolist(),
-                "v_set_random_recovery": random_v.tolist(),
-                "v_set_frontier_pu": frontier(worst_v, args.magnitudes, args.tolerated),
-                "sensor_magnitudes_pu": list(args.sensor_magnitudes),
-                "sensor_worst_case_recovery": worst_s.tolist(),
-                "sensor_random_recovery": [r["random_recovery"] for r in rows["sensor"]["budgets"]],
-                "sensor_tolerated_pu": frontier(worst_s[:, None], args.sensor_magnitudes, args.tolerated)[0],
                 "failed_solves": sum(r["worst_case_failed_solves"] for part in rows.values() for r in part["budgets"]),
                 "search_seconds": sum(part["seconds"] for part in rows.values()),
             }
+            if "v_set" in rows:
+                worst_v = np.array([r["worst_case_recovery"] for r in rows["v_set"]["budgets"]]).reshape(
+                    len(args.magnitudes), len(args.rates)
+                )
+                random_v = np.array([r["random_recovery"] for r in rows["v_set"]["budgets"]]).reshape(worst_v.shape)
+                found[name] |= {
+                    "magnitudes_pu": list(args.magnitudes),
+                    "rates_pu_per_s": [r if math.isfinite(r) else "inf" for r in args.rates],
+                    "v_set_worst_case_recovery": worst_v.tolist(),
+                    "v_set_random_recovery": random_v.tolist(),
+                    "v_set_frontier_pu": frontier(worst_v, args.magnitudes, args.tolerated),
+                }
+            if "sensor" in rows:
+                worst_s = np.array([r["worst_case_recovery"] for r in rows["sensor"]["budgets"]])
+                found[name] |= {
+                    "sensor_magnitudes_pu": list(args.sensor_magnitudes),
+                    "sensor_worst_case_recovery": worst_s.tolist(),
+                    "sensor_random_recovery": [r["random_recovery"] for r in rows["sensor"]["budgets"]],
+                    "sensor_tolerated_pu": frontier(worst_s[:, None], args.sensor_magnitudes, args.tolerated)[0],
+                }
             plot_tolerable(found[name], name, args.tolerated, out / f"tolerable_{_slug(name)}.png")
     plot_frontiers(found, args.tolerated, out / "tolerable_frontier.png")
     return found
@@ -274,14 +290,8 @@ def frontier(worst: np.ndarray, magnitudes: Sequence[float], tolerated: float) -
     return largest
 
 
-def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def _vset_heatmap(ax, fig, row: dict) -> None:
     worst = 100 * np.array(row["v_set_worst_case_recovery"])
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [3, 1.4]})
     image = ax.imshow(worst, cmap="RdYlGn", vmin=0, vmax=100, aspect="auto", origin="lower")
     for i in range(worst.shape[0]):
         for j in range(worst.shape[1]):
@@ -292,14 +302,36 @@ def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
     ax.set_ylabel("largest |Vset offset| [pu]")
     ax.set_title("worst-case recovery [%], Vset attacks", fontsize=9)
     fig.colorbar(image, ax=ax, label="recovered [%]")
-    ax2.plot([100 * m for m in row["sensor_magnitudes_pu"]], 100 * np.array(row["sensor_worst_case_recovery"]), "o-")
-    ax2.plot([100 * m for m in row["sensor_magnitudes_pu"]], 100 * np.array(row["sensor_random_recovery"]), "s:")
-    ax2.axhline(100 * tolerated, color="k", linestyle="--", linewidth=0.7)
-    ax2.legend(["worst case", "random", f"{tolerated:.0%}"], fontsize=7)
-    ax2.set_xlabel("largest |false datum| [% of V]")
-    ax2.set_ylabel("recovered [%]")
-    ax2.set_title("sensor attacks", fontsize=9)
-    ax2.grid(alpha=0.3)
+
+
+def _sensor_axes(ax, tolerated: float) -> None:
+    ax.axhline(100 * tolerated, color="k", linestyle="--", linewidth=0.7, label=f"{tolerated:.0%}")
+    ax.set_xlabel("largest |false datum| on a reading [% of V]")
+    ax.set_ylabel("recovered [%]")
+    ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
+    """One controller's tolerable set: the Vset heat map and the sensor curve, whichever were mapped."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    parts = [p for p in ("v_set", "sensor") if f"{p}_worst_case_recovery" in row]
+    widths = [3 if p == "v_set" else 1.6 for p in parts]
+    fig, axes = plt.subplots(1, len(parts), figsize=(2 + 2.7 * sum(widths), 3.6), gridspec_kw={"width_ratios": widths})
+    for ax, part in zip(np.atleast_1d(axes), parts, strict=True):
+        if part == "v_set":
+            _vset_heatmap(ax, fig, row)
+        else:
+            x = [100 * m for m in row["sensor_magnitudes_pu"]]
+            ax.plot(x, 100 * np.array(row["sensor_worst_case_recovery"]), "o-", label="worst case")
+            ax.plot(x, 100 * np.array(row["sensor_random_recovery"]), "s:", label="random")
+            ax.set_title("sensor attacks", fontsize=9)
+            _sensor_axes(ax, tolerated)
     fig.suptitle(f"tolerable attack set: {name}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -307,22 +339,35 @@ def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
 
 
 def plot_frontiers(found: dict, tolerated: float, path: Path) -> None:
+    """Every controller on one figure: its Vset frontier (per rate, the largest magnitude kept at
+    ``tolerated``) and its worst-case recovery under sensor attacks, whichever were mapped."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    for k, (name, row) in enumerate(found.items()):
-        rates = row["rates_pu_per_s"]
-        x = np.arange(len(rates))
-        ax.plot(x + 0.04 * k, [100 * m for m in row["v_set_frontier_pu"]], "o-", label=name)
-        ax.set_xticks(x, [str(r) for r in rates])
-    ax.set_xlabel("largest rate of the Vset offset [pu/s]")
-    ax.set_ylabel(f"largest |Vset offset| kept at {tolerated:.0%} [%]")
-    ax.set_title(f"tolerable attack sets: worst-case recovery of at least {tolerated:.0%}", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    rows = list(found.values())
+    parts = [p for p in ("v_set", "sensor") if all(f"{p}_worst_case_recovery" in r for r in rows)]
+    fig, axes = plt.subplots(1, len(parts), figsize=(6 * len(parts), 3.8))
+    for ax, part in zip(np.atleast_1d(axes), parts, strict=True):
+        for k, (name, row) in enumerate(found.items()):
+            if part == "v_set":
+                x = np.arange(len(row["rates_pu_per_s"]))
+                ax.plot(x + 0.04 * k, [100 * m for m in row["v_set_frontier_pu"]], "o-", label=name)
+                ax.set_xticks(x, [str(r) for r in row["rates_pu_per_s"]])
+            else:
+                x = [100 * m for m in row["sensor_magnitudes_pu"]]
+                ax.plot(x, 100 * np.array(row["sensor_worst_case_recovery"]), "o-", label=name)
+        if part == "v_set":
+            ax.set_xlabel("largest rate of the Vset offset [pu/s]")
+            ax.set_ylabel(f"largest |Vset offset| kept at {tolerated:.0%} [%]")
+            ax.set_title("Vset attacks: the frontier of each tolerable set", fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        else:
+            ax.set_title("sensor attacks: worst-case recovery", fontsize=9)
+            _sensor_axes(ax, tolerated)
+    fig.suptitle(f"tolerable attack sets (worst-case recovery of at least {tolerated:.0%})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -340,12 +385,13 @@ def markdown(report: dict) -> str:
         ]
         lines.append(f"| {budget}: {report['budgets'][budget]} | " + " | ".join(cells) + " |")
     for name, row in report.get("tolerable_set", {}).items():
-        frontier_text = ", ".join(
-            f"{r}: {m:.0%}" for r, m in zip(row["rates_pu_per_s"], row["v_set_frontier_pu"], strict=True)
-        )
-        lines.append(
-            f"\n{name}: Vset frontier (rate pu/s: magnitude) {frontier_text}; sensor {row['sensor_tolerated_pu']:.1%}"
-        )
+        parts = []
+        if "v_set_frontier_pu" in row:
+            pairs = zip(row["rates_pu_per_s"], row["v_set_frontier_pu"], strict=True)
+            parts.append("Vset frontier (rate pu/s: magnitude) " + ", ".join(f"{r}: {m:.0%}" for r, m in pairs))
+        if "sensor_tolerated_pu" in row:
+            parts.append(f"sensor attacks tolerated up to {row['sensor_tolerated_pu']:.1%}")
+        lines.append(f"\n{name}: " + "; ".join(parts))
     return "\n".join(lines) + "\n"
 
 
