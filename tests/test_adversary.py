@@ -29,6 +29,7 @@ def _zeros(env, params):
     )
 
 
+@pytest.mark.slow
 def test_sequences_of_zeros_change_nothing_and_a_constant_sequence_is_the_bias_attack(absolute_env):
     env, params = absolute_env
     controller = integral_controller(env, params, gain=0.4)
@@ -46,6 +47,7 @@ def test_sequences_of_zeros_change_nothing_and_a_constant_sequence_is_the_bias_a
     np.testing.assert_array_equal(np.asarray(as_sequence.attacked), np.asarray(plain.attacked))
 
 
+@pytest.mark.slow
 def test_a_sensor_sequence_is_added_to_the_reading_at_the_end_of_its_interval(absolute_env):
     env, params = absolute_env
     attack = scenarios(gfm_index=[0], dv=[0.0], dp=[0.0], start_s=[1.0], duration_s=[10.0]).take(0)
@@ -59,6 +61,7 @@ def test_a_sensor_sequence_is_added_to_the_reading_at_the_end_of_its_interval(ab
     np.testing.assert_array_equal(np.asarray(false.voltage), np.asarray(plain.voltage))  # no controller reads it
 
 
+@pytest.mark.slow
 def test_the_worst_attack_found_stays_inside_its_budget_and_window(absolute_env):
     env, params = absolute_env
     budget = AttackBudget(v_set_pu=0.03, sensor_pu=0.002, rate_pu_per_s=0.1)

@@ -3,6 +3,8 @@ unrecoverable cases from missed ones."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,11 +88,13 @@ def test_the_oracle_cannot_hold_the_frequency_band_against_a_pset_attack_with_vs
     assert settled > env.config.frequency_band_hz  # still outside +-15 mHz at the episode's end
 
 
-def test_the_oracle_refuses_an_environment_whose_actions_are_not_the_corrections(islanded_case):
+def test_the_oracle_refuses_an_environment_whose_actions_are_not_the_corrections(absolute_env):
+    env, params = absolute_env
     attack = scenarios(gfm_index=[0], dv=[0.05], dp=[0.0], start_s=[1.0], duration_s=[10.0]).take(0)
-    for env, params in (make(islanded_case, action_mode="incremental"), make(islanded_case, arming_level=0.006)):
+    incremental = dataclasses.replace(env, config=dataclasses.replace(env.config, action_mode="incremental"))
+    for wrong in (incremental, env.with_arming_level(0.006)):
         with pytest.raises(ValueError, match="absolute-action environment without the owners' alarm"):
-            best_corrections(env, params, attack, jax.random.key(0))
+            best_corrections(wrong, params, attack, jax.random.key(0))
 
 
 def test_recoverable_cases_are_those_some_controller_recovers_when_the_oracle_is_off(absolute_env):

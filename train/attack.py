@@ -313,6 +313,15 @@ def _sensor_axes(ax, tolerated: float) -> None:
     ax.legend(fontsize=7)
 
 
+def _finish(fig, title: str, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
     """One controller's tolerable set: the Vset heat map and the sensor curve, whichever were mapped."""
     import matplotlib
@@ -332,10 +341,7 @@ def plot_tolerable(row: dict, name: str, tolerated: float, path: Path) -> None:
             ax.plot(x, 100 * np.array(row["sensor_random_recovery"]), "s:", label="random")
             ax.set_title("sensor attacks", fontsize=9)
             _sensor_axes(ax, tolerated)
-    fig.suptitle(f"tolerable attack set: {name}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, f"tolerable attack set: {name}", path)
 
 
 def plot_frontiers(found: dict, tolerated: float, path: Path) -> None:
@@ -367,10 +373,7 @@ def plot_frontiers(found: dict, tolerated: float, path: Path) -> None:
         else:
             ax.set_title("sensor attacks: worst-case recovery", fontsize=9)
             _sensor_axes(ax, tolerated)
-    fig.suptitle(f"tolerable attack sets (worst-case recovery of at least {tolerated:.0%})", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(fig, f"tolerable attack sets (worst-case recovery of at least {tolerated:.0%})", path)
 
 
 def markdown(report: dict) -> str:
