@@ -40,6 +40,7 @@ def _loss_fn(env, params):
     return loss
 
 
+@pytest.mark.slow
 def test_trajectory_gradients_match_finite_differences(env64):
     env, params = env64
     with jax.enable_x64(True):
