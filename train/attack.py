@@ -42,8 +42,7 @@ from jaxmg.env.adversary import AttackBudget, attack_search, budget_grid, load_a
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
 from train import checkpoint as ckpt
-from train.benchmark import baseline_controllers, load_gains
-from train.evaluate import load_trained, policy_fn
+from train.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
 
 BASELINES = ("integral", "consensus")
 DEFAULT_MAGNITUDES = (0.01, 0.02, 0.03, 0.05)
@@ -65,11 +64,10 @@ def number_list(text: str) -> tuple[float, ...]:
 
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
-    parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
+    add_controller_arguments(parser)  # --policy (repeatable), --case, --baselines
     parser.add_argument(
         "--controller", action="append", default=[], choices=BASELINES, help="a reference controller (repeatable)"
     )
-    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
     parser.add_argument("--budget", action="append", default=[], help="a named budget of the case (repeatable)")
     parser.add_argument("--cases", type=cli.positive_int, default=32, help="test cases per search (default 32)")
     parser.add_argument(
@@ -100,13 +98,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if not args.policy and not args.controller:
         raise UsageError("--policy/--controller: name at least one controller to attack")
-    for policy in args.policy:
-        ckpt.check_run_folder(policy, "--policy")
+    check_controller_arguments(args)  # the runs and the gains (args.gains)
     if not 0.0 < args.tolerated <= 1.0:
         raise UsageError(f"--tolerated {args.tolerated}: must be a share in (0, 1]")
     if any(math.isinf(m) for m in (*args.magnitudes, *args.sensor_magnitudes)):
         raise UsageError("--magnitudes/--sensor-magnitudes: must be finite")
-    args.gains = load_gains(args.baselines)
     cli.check_output_folder(args.out, "--out")
     return args
 
@@ -116,30 +112,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def load_targets(args: argparse.Namespace):
-    """The case and the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed."""
-    from jaxmg.env.environment import make
-    from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
-
-    targets = {}
-    case = None
-    for policy in args.policy:
-        run_case, env, params, trainer, state, _ = load_trained(policy)
-        if case is not None and run_case.folder.resolve() != case.folder.resolve():
-            raise UsageError("--policy: the runs were trained on different cases; a comparison needs one case")
-        case = run_case
-        targets[f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"] = (
-            env,
-            params,
-            policy_fn(trainer, state),
-        )
-    case = case or load_case(DEFAULT_ISLANDED_CASE)
-    if args.controller:
-        env, params = make(case, action_mode="absolute")
-        baselines = baseline_controllers(case, env, params, args.gains)
-        for name in args.controller:
-            key = next(k for k in baselines if k.startswith(name))
-            targets[key] = baselines[key]
-    return case, targets
+    """The case and the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed: the
+    ``--policy`` runs, then the ``--controller`` baselines (:func:`train.benchmark.load_controllers`)."""
+    case, _, _, controllers = load_controllers(args)
+    names = list(controllers)
+    runs = names[len(names) - len(args.policy) :]
+    chosen = [next(n for n in names if n.startswith(baseline)) for baseline in args.controller]
+    return case, {name: controllers[name] for name in runs + chosen}
 
 
 def chosen_budgets(case, names: Sequence[str]) -> dict[str, AttackBudget]:
