@@ -103,7 +103,7 @@ def test_the_reference_controllers_do_not_wind_up_while_silent(islanded_case, ar
             e, params, microgrid_adjacency(islanded_case, e), error_gain=0.4, consensus_gain=0.02
         ),
     }[controller]
-    unarmed_env, _ = make(islanded_case, arming_level=0.0)
+    unarmed_env = env.with_arming_level(0.0)
     silent = _episode(env, params, never_attacked(1).take(0), *build(env), event=LOAD_STEP)
     chasing = _episode(unarmed_env, params, never_attacked(1).take(0), *build(unarmed_env), event=LOAD_STEP)
     assert np.all(np.asarray(silent.action) == 0.0)

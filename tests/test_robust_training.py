@@ -25,8 +25,21 @@ def case():
     return load_case("ieee123_3mg")
 
 
-def test_training_families_come_from_training_seeds_and_follow_the_pool(case):
-    env, params = make(case)
+@pytest.fixture(scope="module")
+def made(case):
+    """The case's own environment, built once for the module (``make`` is immutable)."""
+    return make(case)
+
+
+@pytest.fixture(scope="module")
+def robust(case):
+    """A small trainer of the robust preset and its case's parameters."""
+    small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16}
+    return make_trainer(case, TrainConfig(**small))
+
+
+def test_training_families_come_from_training_seeds_and_follow_the_pool(case, made):
+    env, params = made
     training = load_training_distribution(case, env.config)
     test_seeds = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
     assert training.families and not {f.attacks.seed for f in training.families} & test_seeds
@@ -41,8 +54,8 @@ def test_training_families_come_from_training_seeds_and_follow_the_pool(case):
     assert low <= rows.min() and rows.max() <= high
 
 
-def test_training_events_leave_their_share_unattacked_and_draw_events_from_their_own_seed(case):
-    env, params = make(case)
+def test_training_events_leave_their_share_unattacked_and_draw_events_from_their_own_seed(case, made, robust):
+    env, params = made
     training = load_training_distribution(case, env.config)
     events = training.events
     benign_test_seeds = {f.events.seed for f in load_benign_families(case)}
@@ -60,7 +73,7 @@ def test_training_events_leave_their_share_unattacked_and_draw_events_from_their
     assert load.max() <= events.events.load_step[1] and gfl.max() <= events.events.gfl_step[1]
     assert np.all(load[~with_event] == 0) and np.all(gfl[~with_event] == 0)
     # An unattacked training episode charges every correction: its reward is the invalid-action penalty.
-    trainer, base = make_trainer(case, TrainConfig(**PRESETS["robust"]))
+    trainer, base = robust
     env, params = trainer.env, trainer.training_params(base)
     row = int(np.flatnonzero(never)[0])
     _, state = env.reset_to(params.scenarios.take(row), params, jax.random.key(0), params.events.take(0))
@@ -92,8 +105,8 @@ def test_a_bad_training_events_table_names_its_field(edited_case, old, new, fiel
         load_training_distribution(copied, env.config)
 
 
-def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case):
-    env, _ = make(case)
+def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case, made):
+    env, _ = made
     faults = load_training_distribution(case, env.config).faults
     ranges = dict(faults.ranges)
     drawn = jax.vmap(lambda k: faults.sample(k, env.n_agents))(jax.random.split(jax.random.key(0), 4000))
@@ -152,20 +165,19 @@ def test_an_observation_holds_the_last_readings_newest_first(case):
         np.testing.assert_array_equal(np.asarray(obs[:, 2 * width : 3 * width]), oldest)
 
 
-def test_band_scaling_reads_deviations_in_units_of_the_band(case):
-    trainer, params = make_trainer(
-        case, TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
-    )
-    state = trainer.init(jax.random.key(0), params)
-    width = trainer.env.observed_voltage_width
+def test_band_scaling_reads_deviations_in_units_of_the_band(robust):
+    trainer, params = robust
+    env = trainer.env
+    stats = trainer.initial_stats((env.n_agents, env.observation_size), params)  # what init starts from
+    width = env.observed_voltage_width
     obs = jnp.concatenate([jnp.full((1, 3, width), 1.005), jnp.full((1, 3, 1), 0.4)], axis=-1)
-    scaled = np.asarray(normalize(state.stats, obs))
+    scaled = np.asarray(normalize(stats, obs))
     np.testing.assert_allclose(scaled[..., :width], 0.5, rtol=1e-3)  # 0.5 % off is half the band
     np.testing.assert_allclose(scaled[..., width], 0.4, rtol=1e-6)
 
 
-def test_the_tracking_reward_charges_deviations_inside_the_band_after_the_attack_only(case):
-    env, params = make(case)
+def test_the_tracking_reward_charges_deviations_inside_the_band_after_the_attack_only(made):
+    env, params = made
     voltage = params.v_steady * 1.005  # inside the +-1 % band
     action = jnp.zeros(env.n_agents)
     paper = env.reward(voltage, action, jnp.asarray(True), params)
@@ -178,19 +190,19 @@ def test_the_tracking_reward_charges_deviations_inside_the_band_after_the_attack
     np.testing.assert_array_equal(np.asarray(before), 0.0)
 
 
-def test_the_actor_without_its_correction_ignores_it_and_the_critic_does_not(case):
-    config = dataclasses.replace(
-        TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
-    )
-    trainer, params = make_trainer(case, config)
-    state = trainer.init(jax.random.key(1), params)
-    obs = 1.0 + 0.004 * jax.random.normal(jax.random.key(2), (4, 3, trainer.env.observation_size))
+def test_the_actor_without_its_correction_ignores_it_and_the_critic_does_not(robust):
+    trainer, params = robust
+    env = trainer.env
+    # The learners and the statistics as init makes them, without its environments.
+    agents = jax.vmap(trainer.sac.init)(jax.random.split(jax.random.key(1), trainer.n_learners))
+    stats = trainer.initial_stats((env.n_agents, env.observation_size), params)
+    obs = 1.0 + 0.004 * jax.random.normal(jax.random.key(2), (4, 3, env.observation_size))
     moved = obs.at[..., -1].set(0.7)
-    act = trainer.policy_action(state.agents, state.stats, obs, jax.random.key(0), True)
+    act = trainer.policy_action(agents, stats, obs, jax.random.key(0), True)
     np.testing.assert_array_equal(
-        np.asarray(act), np.asarray(trainer.policy_action(state.agents, state.stats, moved, jax.random.key(0), True))
+        np.asarray(act), np.asarray(trainer.policy_action(agents, stats, moved, jax.random.key(0), True))
     )
-    agent = jax.tree_util.tree_map(lambda leaf: leaf[0], state.agents)
+    agent = jax.tree_util.tree_map(lambda leaf: leaf[0], agents)
     q = trainer.sac.critic_net.apply(agent.critic, obs[:, 0], act[:, :1])
     q_moved = trainer.sac.critic_net.apply(agent.critic, moved[:, 0], act[:, :1])
     assert not np.allclose(np.asarray(q), np.asarray(q_moved))

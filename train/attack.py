@@ -41,6 +41,7 @@ from jaxmg import cli, plots
 from jaxmg.env.adversary import AttackBudget, attack_search, budget_grid, load_attack_budgets, search_grid, summary
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
+from jaxmg.grid.case import Case, load_case
 from train import checkpoint as ckpt
 from train.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
 
@@ -99,6 +100,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if not args.policy and not args.controller:
         raise UsageError("--policy/--controller: name at least one controller to attack")
     check_controller_arguments(args)  # the runs and the gains (args.gains)
+    args.budgets = chosen_budgets(attacked_case(args), args.budget)  # before any environment is built
     if not 0.0 < args.tolerated <= 1.0:
         raise UsageError(f"--tolerated {args.tolerated}: must be a share in (0, 1]")
     if any(math.isinf(m) for m in (*args.magnitudes, *args.sensor_magnitudes)):
@@ -121,7 +123,15 @@ def load_targets(args: argparse.Namespace):
     return case, {name: controllers[name] for name in runs + chosen}
 
 
-def chosen_budgets(case, names: Sequence[str]) -> dict[str, AttackBudget]:
+def attacked_case(args: argparse.Namespace) -> Case:
+    """The case the controllers run on: the first run's recorded case, else ``--case`` (read, not built)."""
+    if args.policy:
+        _, record = ckpt.latest_record(args.policy[0])
+        return ckpt.recorded_case(record, args.policy[0])
+    return load_case(args.case)
+
+
+def chosen_budgets(case: Case, names: Sequence[str]) -> dict[str, AttackBudget]:
     budgets = load_attack_budgets(case)
     if not budgets:
         raise UsageError(f"--budget: the case {case.name} has no [attack_budgets.<name>] tables")
@@ -133,7 +143,7 @@ def chosen_budgets(case, names: Sequence[str]) -> dict[str, AttackBudget]:
 
 def attack(args: argparse.Namespace) -> int:
     case, targets = load_targets(args)
-    budgets = chosen_budgets(case, args.budget)
+    budgets = args.budgets
     out = cli.output_folder(args.out, "--out")
     key = jax.random.key(SEARCH_SEED)
     options = {"steps": args.steps, "restarts": args.restarts}
