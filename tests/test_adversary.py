@@ -145,3 +145,17 @@ def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
     assert len(row["v_set_worst_case_recovery"]) == 2 and len(row["v_set_frontier_pu"]) == 2
     for png in ("tolerable_frontier.png", "tolerable_integral.png", "worst_meter_integral.png"):
         assert (out / png).stat().st_size > 1000
+    # Every case's worst attack, as the GridLAB-D replay reads it: only the channels the budget opens.
+    worst = json.loads((out / "worst_meter_integral.json").read_text())
+    assert worst["budget"] == "meter" and worst["controller"] == name and "policy" not in worst
+    assert len(worst["attacks"]) == 2 and sum(a["recovered"] for a in worst["attacks"]) == round(
+        2 * figures["worst_case_recovery"]
+    )
+    for entry in worst["attacks"]:
+        sensor = np.asarray(entry["sensor"])
+        assert "v_set" not in entry and sensor.shape == (40, 3, 3, 3) and np.abs(sensor).max() <= 0.002 + 1e-7
+    from jaxmg.errors import UsageError
+    from validate.gridlabd.replay import _read_attacks
+
+    with pytest.raises(UsageError, match=r"field 'policy' is missing: found against 'integral"):
+        _read_attacks(out / "worst_meter_integral.json", tmp_path, 0)

@@ -135,6 +135,41 @@ def test_a_case_spec_carries_the_whole_scenario_and_refuses_an_incomplete_file(t
         CaseSpec.read(tmp_path / "old.json")
 
 
+def test_a_searched_attack_travels_in_the_spec_and_a_misshapen_one_is_refused(tmp_path):
+    spec = _spec(v_set_sequence=[[0.0, -0.01, 0.0]] * 3, sensor_sequence=[[[0.001] * 9] * 3] * 3)
+    spec.write(tmp_path / "spec.json")
+    assert CaseSpec.read(tmp_path / "spec.json") == spec
+    np.testing.assert_array_equal(spec.sequence("v_set_sequence", 3)[:, 1], -0.01)
+    np.testing.assert_array_equal(spec.sequence("p_set_sequence", 3), np.zeros((3, 3)))  # empty: no attack
+    assert spec.sequence("sensor_sequence", 27).shape == (3, 27)
+    for bad in ([[0.0, -0.01, 0.0]] * 2, [[0.0, float("nan"), 0.0]] * 3, [[0.0], [0.0, 1.0], [0.0]]):
+        with pytest.raises(SpecError, match=r"^spec field v_set_sequence: must be 3 finite rows of 3 values$"):
+            dataclasses.replace(spec, v_set_sequence=bad).sequence("v_set_sequence", 3)
+
+
+def test_worst_attacks_found_against_another_run_are_refused_in_one_line(tmp_path):
+    import json
+
+    from jaxmg.errors import UsageError
+    from validate.gridlabd.replay import _read_attacks
+
+    run = tmp_path / "run"
+    path = tmp_path / "worst.json"
+    for text, message in (
+        ("{", r"not a worst-attack file of train\.attack"),
+        (json.dumps({"attacks": []}), r"field 'attacks' is missing or empty"),
+        (json.dumps({"attacks": [{}], "policy": str(tmp_path / "other"), "checkpoint_iteration": 5}), r"another run"),
+        (
+            json.dumps({"attacks": [{}], "policy": str(run), "checkpoint_iteration": 4}),
+            r"\(iteration 4\).*\(iteration 5\)",
+        ),
+    ):
+        path.write_text(text)
+        with pytest.raises(UsageError, match=rf"^--attacks {path}: .*{message}"):
+            _read_attacks(path, run, 5)
+    assert _read_attacks(path, run, 4)["checkpoint_iteration"] == 4
+
+
 def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_path):
     path = _owner_policies(tmp_path)[0]
     policy = OwnerPolicy.load(path)
@@ -261,6 +296,37 @@ def test_a_short_cosimulation_closes_the_loop_through_every_owner(tmp_path):
     assert voltage[-1, 0, 0].mean() < result["v_pre"][0, 0].mean() - 0.005
     time.sleep(0.5)
     assert not [pid for pid in _pids(tmp_path / "case") if _alive(pid)]
+
+
+@pytest.mark.slow
+@pytest.mark.cosim
+def test_a_searched_vset_sequence_acts_on_gridlabd_as_the_same_step_by_the_rule(tmp_path):
+    # -5 % on GFM 1 from 0.1 s: once by the scenario's rule, once as a searched sequence on a zero offset.
+    by_rule = run_case(_spec(), tmp_path / "rule.npz", timeout_s=400)
+    sequence = [[0.0, 0.0, 0.0], [-0.05, 0.0, 0.0], [-0.05, 0.0, 0.0]]
+    searched = run_case(_spec(dv=0.0, v_set_sequence=sequence), tmp_path / "searched.npz", timeout_s=400)
+    np.testing.assert_allclose(searched["trace_voltage"], by_rule["trace_voltage"], rtol=0, atol=1e-9)
+    assert by_rule["interval_voltage"][-1, 0, 0].mean() < by_rule["v_pre"][0, 0].mean() - 0.005
+
+
+@pytest.mark.slow
+@pytest.mark.cosim
+def test_searched_false_data_reach_each_owner_on_its_own_reading(tmp_path):
+    owners = _owner_policies(tmp_path)
+    fake = np.random.default_rng(1).uniform(-0.002, 0.002, (3, 27))  # per interval: 9 readings of 3 owners
+    spec = _spec(sensor_sequence=fake.tolist())
+    result = run_case(spec, tmp_path / "case.npz", owner_policies=owners, timeout_s=400)
+    voltage, correction = result["interval_voltage"], result["interval_correction"]
+    shown = np.concatenate([result["v_pre"][None], voltage[:-1]])
+    for a, path in enumerate(owners):
+        policy = OwnerPolicy.load(path)
+        previous = 0.0
+        for n in range(3):
+            # The reading at the end of interval n - 1 carries that interval's false data, over V / V_ss.
+            reading = (shown[n, a] / result["v_pre"][a]).ravel() + (fake[n - 1, 9 * a : 9 * (a + 1)] if n else 0.0)
+            action = policy.action(np.concatenate([reading, [previous]]))
+            assert correction[n, a] == pytest.approx(action * 0.06, abs=1e-9)
+            previous = action
 
 
 @pytest.mark.cosim

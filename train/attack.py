@@ -19,7 +19,9 @@ the frontier of every controller on one figure (per rate, the largest magnitude 
 at least ``--tolerated`` (90 %)).
 
 Writes ``attack.json`` (every figure), ``worst_<budget>_<controller>.png`` (the GFM-bus voltages of the case
-whose worst attack hurt most, under it and under a random attack of the same budget) and, with the set,
+whose worst attack hurt most, under it and under the test case's own attack), ``worst_<budget>_<controller>.json``
+(every case's worst attack, its sequences and verdict: what ``python -m validate.gridlabd --policy RUN --attacks
+FILE`` replays on GridLAB-D) and, with the set,
 ``tolerable_<controller>.png`` and ``tolerable_frontier.png``. An attack whose episode failed to solve is
 counted apart (``worst_case_failed_solves``), never as a broken case.
 """
@@ -38,7 +40,17 @@ import numpy as np
 from tqdm import tqdm
 
 from jaxmg import cli, plots
-from jaxmg.env.adversary import AttackBudget, attack_search, budget_grid, load_attack_budgets, search_grid, summary
+from jaxmg.env.adversary import (
+    AttackBudget,
+    SearchResult,
+    attack_search,
+    budget_grid,
+    load_attack_budgets,
+    search_grid,
+    searched_scenario,
+    summary,
+)
+from jaxmg.env.attacks import scenario_row
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case, load_case
@@ -114,13 +126,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def load_targets(args: argparse.Namespace):
-    """The case and the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed: the
-    ``--policy`` runs, then the ``--controller`` baselines (:func:`train.benchmark.load_controllers`)."""
+    """The case, the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed (the
+    ``--policy`` runs, then the ``--controller`` baselines: :func:`train.benchmark.load_controllers`), and which
+    run each trained controller is, ``name: (folder, checkpoint iteration)``."""
     case, _, _, controllers = load_controllers(args)
     names = list(controllers)
     runs = names[len(names) - len(args.policy) :]
     chosen = [next(n for n in names if n.startswith(baseline)) for baseline in args.controller]
-    return case, {name: controllers[name] for name in runs + chosen}
+    sources = {name: (policy, ckpt.latest_record(policy)[0]) for name, policy in zip(runs, args.policy, strict=True)}
+    return case, {name: controllers[name] for name in runs + chosen}, sources
 
 
 def attacked_case(args: argparse.Namespace) -> Case:
@@ -142,7 +156,7 @@ def chosen_budgets(case: Case, names: Sequence[str]) -> dict[str, AttackBudget]:
 
 
 def attack(args: argparse.Namespace) -> int:
-    case, targets = load_targets(args)
+    case, targets, sources = load_targets(args)
     budgets = args.budgets
     out = cli.output_folder(args.out, "--out")
     key = jax.random.key(SEARCH_SEED)
@@ -174,6 +188,12 @@ def attack(args: argparse.Namespace) -> int:
                 figures = summary(result) | {"search_seconds": time.perf_counter() - started}
                 report["results"][budget_name][name] = figures
                 plot_worst(env, params, cases, result, (policy, carry), budget, gfm_numbers, out, budget_name, name)
+                attacks = {"budget": budget_name, "budget_description": budget.describe(), **options}
+                attacks |= {"controller": name, "case": case.name, "attacks": worst_attacks(cases, result, budget)}
+                if name in sources:
+                    folder, iteration = sources[name]
+                    attacks |= {"policy": str(folder.resolve()), "checkpoint_iteration": iteration}
+                ckpt.write_json(out / f"worst_{budget_name}_{_slug(name)}.json", attacks)
                 bar.set_postfix_str(
                     f"{budget_name} / {name}: worst {figures['worst_case_recovery']:.0%}, "
                     f"random {figures['random_recovery']:.0%}"
@@ -189,6 +209,23 @@ def attack(args: argparse.Namespace) -> int:
 
 def _slug(name: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in name.split(" (")[0]).strip("_")
+
+
+def worst_attacks(cases, result: SearchResult, budget: AttackBudget) -> list[dict]:
+    """Per case, the worst attack found, as ``validate.gridlabd --attacks`` replays it: the scenario its
+    sequences add to (:func:`jaxmg.env.adversary.searched_scenario`), the sequences of the channels the budget
+    opens (pu; Vset and Pset per interval and GFM, false data per reading, owner, inverter and phase) and the
+    search's verdict by the exact rule."""
+    base = searched_scenario(cases, budget)
+    widths = {"v_set": budget.v_set_pu, "p_set": budget.p_set_pu, "sensor": budget.sensor_pu}
+    opened = [channel for channel, width in widths.items() if width > 0]
+    rows = []
+    for k in range(len(cases)):
+        row = {"case": k, "scenario": scenario_row(base.take(k)), "objective": float(result.objective[k])}
+        row |= {flag: bool(getattr(result, flag)[k]) for flag in ("recovered", "converged", "stealthy")}
+        row |= {channel: np.asarray(getattr(result.sequences, channel)[k]).tolist() for channel in opened}
+        rows.append(row)
+    return rows
 
 
 def plot_worst(env, params, cases, result, controller, budget, gfm_numbers, out: Path, budget_name, name) -> None:

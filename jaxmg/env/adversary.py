@@ -177,6 +177,14 @@ def _step_limit(budget: AttackBudget, magnitude, interval_s: float) -> jax.Array
     return jnp.minimum(jnp.asarray(budget.rate_pu_per_s) * interval_s, 2.0 * jnp.asarray(magnitude))
 
 
+def searched_scenario(scenario: AttackScenario, budget: AttackBudget) -> AttackScenario:
+    """The scenario a searched attack's sequences add to: with a set-point budget the case's own offset on that
+    channel is replaced by the searched one (its window, start and GFMs stay)."""
+    return scenario.replace(
+        dv=jnp.where(budget.v_set_pu > 0, 0.0, scenario.dv), dp=jnp.where(budget.p_set_pu > 0, 0.0, scenario.dp)
+    )
+
+
 def attack_search(
     env: MicrogridEnv,
     params: EnvParams,
@@ -206,10 +214,7 @@ def attack_search(
     v_box = _step_limit(budget, budget.v_set_pu, interval).astype(dtype)
     p_box = _step_limit(budget, budget.p_set_pu, interval).astype(dtype)
     boxes = {"v_set": v_box, "p_set": p_box, "sensor": jnp.asarray(budget.sensor_pu, dtype)}
-    # With a set-point budget the case's own offset on that channel is replaced by the searched one.
-    base = scenario.replace(
-        dv=jnp.where(budget.v_set_pu > 0, 0.0, scenario.dv), dp=jnp.where(budget.p_set_pu > 0, 0.0, scenario.dp)
-    )
+    base = searched_scenario(scenario, budget)
     judged = judged_steps(scenario.first_start_s, interval, T)
     start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
     stealth = (jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps)
@@ -360,5 +365,6 @@ __all__ = [
     "load_attack_budgets",
     "parse_attack_budget",
     "search_grid",
+    "searched_scenario",
     "summary",
 ]

@@ -57,6 +57,11 @@ class CaseSpec:
     snapshot_times_s: tuple[float, ...] = ()  # episode times at which every node-phase voltage is read
     helics: dict[str, Any] | None = None  # {"broker": address, "microgrids": [...], "timeout_s": s}
     policy_digest: str = ""  # sha256 of the owners' policy files: a report resumes only the same policy's cases
+    # A searched attack (jaxmg.env.attacks.AttackSequences), added to the scenario's offsets; empty: none.
+    v_set_sequence: list[list[float]] = dataclasses.field(default_factory=list)  # per interval, per GFM, pu
+    p_set_sequence: list[list[float]] = dataclasses.field(default_factory=list)  # per interval, per GFM, pu
+    # Per interval, per owner: false data on the V / V_ss of its reading at the interval's end, per phase.
+    sensor_sequence: list[list[list[float]]] = dataclasses.field(default_factory=list)
 
     @classmethod
     def read(cls, path: Path) -> CaseSpec:
@@ -76,6 +81,19 @@ class CaseSpec:
         data = dict(self.__dict__)
         data["snapshot_times_s"] = list(self.snapshot_times_s)
         Path(path).write_text(json.dumps(data, indent=1))
+
+    def sequence(self, name: str, width: int) -> np.ndarray:
+        """The searched attack's field ``name`` as an (episode_steps, width) array; zeros where it is empty."""
+        values = getattr(self, name)
+        if not values:
+            return np.zeros((self.episode_steps, width))
+        try:
+            array = np.asarray(values, np.float64).reshape(len(values), -1)
+        except ValueError:
+            array = None
+        if array is None or array.shape != (self.episode_steps, width) or not np.all(np.isfinite(array)):
+            raise SpecError(f"spec field {name}: must be {self.episode_steps} finite rows of {width} values")
+        return array
 
     def topic_widths(self) -> list[int]:
         """Per owner, the values of its voltage topic: every phase of each of its inverters."""

@@ -9,7 +9,9 @@ voltages (per unit, its GFM bus first; three per inverter of the owner) on ``gri
 back the owner's Vset correction from ``<MG>/v_correction``; without HELICS the corrections are zero (the
 no-controller replay). The GFM set-points are then nominal + correction + attack (Vset) and nominal + attack
 (Pset), through the case's set-point limiter (paper eqs. 3-5), and written to GridLAB-D when they change. The
-attack's offsets come from :func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's own rule.
+attack's offsets come from :func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's own rule; a
+searched attack's sequences (the spec's ``*_sequence`` fields) add to them per interval, and its false data to the
+readings the owners receive.
 
 The exchange's timing is :mod:`validate.cosim.protocol`'s: each owner acts on the voltages at the interval's
 start, as in the JAX environment. Stdout carries the progress lines; GridLAB-D's own messages go to stderr.
@@ -107,6 +109,9 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
             [next(k for k, g in enumerate(gfms) if g.number == case.inverters[a[0]].number) for a in agents]
         )
         steps_per_interval = round(spec.control_interval_s / STEP_S)
+        searched_v, searched_p = (spec.sequence(name, len(gfms)) for name in ("v_set_sequence", "p_set_sequence"))
+        widths = spec.topic_widths()
+        false_data = np.split(spec.sequence("sensor_sequence", sum(widths)), np.cumsum(widths)[:-1], axis=1)
         written = nominal.copy()
         writers = (grid.set_v_set, grid.set_p_set)
         first = grid.observe()
@@ -121,9 +126,18 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
             t0 = n * spec.control_interval_s
             correction = np.zeros(len(gfms))
             if owners is not None:
-                correction[owner_gfm] = owners.exchange(t0, [voltage_now[a] for a in agents])
+                # False data on the reading taken at the last interval's end, in units of the owner's own
+                # pre-attack voltages (it divides by them, as the environment's offsets act on V / V_ss).
+                readings = [voltage_now[a] for a in agents]
+                if n > 0:
+                    readings = [
+                        v + np.reshape(fake[n - 1], v.shape) * first.terminal_voltage[a]
+                        for v, fake, a in zip(readings, false_data, agents, strict=True)
+                    ]
+                correction[owner_gfm] = owners.exchange(t0, readings)
             times = (n * steps_per_interval + np.arange(steps_per_interval)) * STEP_S
             dv, dp = set_point_offsets_numpy(spec, times, spec.jax_step_s, len(gfms))
+            dv, dp = dv + searched_v[n], dp + searched_p[n]  # held over the interval, as in the environment
             for s in range(steps_per_interval):
                 offset = np.stack([correction + dv[s], dp[s]], axis=-1)
                 target = np.clip(nominal + offset, low, high)

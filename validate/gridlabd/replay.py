@@ -1,6 +1,7 @@
 """Replay trained policies on GridLAB-D over HELICS, and measure how closely the JAX model follows GridLAB-D.
 
     python -m validate.gridlabd --policy ckpt/ [--cases 4] [--workers 2] [--out DIR] [--seed S]
+    python -m validate.gridlabd --policy ckpt/ --attacks attack/worst_test_magnitude_ckpt.json [--cases 5]
     python -m validate.gridlabd --fidelity [--case CASE] [--workers 2] [--out DIR]
 
 Replay: the test attacks of ``train.evaluate`` (same distribution, seed and recovery rule) run on GridLAB-D
@@ -9,6 +10,13 @@ twice, with every owner's policy federate and without a controller, and in JAX w
 ``reward_histogram.png``, ``bus_voltages.png`` (GridLAB-D, the median controlled case, with and without the
 agents) and ``jax_vs_gridlabd.png`` (the same case on both engines). On GridLAB-D a case's observations are
 normalized by the voltages GridLAB-D itself shows before the attack, as an owner would measure them.
+
+Searched attacks: the worst attacks that ``train.attack`` found against the same run (``--attacks``, its
+``worst_<budget>_<run>.json``; those that broke the policy in JAX first, the deepest first) run on GridLAB-D with
+the owners' policy federates: their Vset and Pset sequences added to the GFMs' set-points interval by interval,
+their false data to the readings the owners receive. Writes ``summary.json`` (recovery on both engines, per case
+the deepest judged excursion on each, agreement) and ``worst_jax_vs_gridlabd.png``: whether an attack found
+through the JAX model breaks the policy on GridLAB-D too, or only exploits the model's errors.
 
 Fidelity: each no-control attack of the training pool on GridLAB-D beside the JAX model: every node-phase
 voltage in the steady state before the attack and in the settled state after it, the GFM P, Q and frequency,
@@ -326,6 +334,185 @@ def replay(args) -> int:
     return 0
 
 
+# --- searched attacks ----------------------------------------------------------------------------------
+
+SEARCHED_CHANNELS = ("v_set", "p_set", "sensor")  # the fields of jaxmg.env.attacks.AttackSequences
+
+
+def _read_attacks(path: Path, policy: Path, iteration: int) -> dict:
+    """The worst attacks ``train.attack`` found against the run ``policy`` (its ``worst_<budget>_<controller>.json``),
+    refused in one line when the file is not one, or was found against another controller or checkpoint."""
+    import json
+
+    where = f"--attacks {path}"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise UsageError(f"{where}: not a worst-attack file of train.attack ({error})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("attacks"), list) or not data["attacks"]:
+        raise UsageError(
+            f"{where}: field 'attacks' is missing or empty (train.attack writes worst_<budget>_<run>.json)"
+        )
+    if "policy" not in data:
+        raise UsageError(f"{where}: field 'policy' is missing: found against {data.get('controller')!r}, not a run")
+    if Path(data["policy"]) != policy.resolve() or data.get("checkpoint_iteration") != iteration:
+        raise UsageError(
+            f"{where}: field 'policy' = {data['policy']} (iteration {data.get('checkpoint_iteration')}): found "
+            f"against another run than --policy {policy} (iteration {iteration})"
+        )
+    return data
+
+
+def _searched(env, params, data: dict, path: Path, chosen: list[int]):
+    """The chosen attacks of a worst-attack file as batched scenarios and :class:`AttackSequences`."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmg.env.attacks import AttackSequences
+
+    dtype = params.v_steady.dtype
+    zeros = AttackSequences.zeros(
+        env.config.episode_steps, params.model.n_gfm, env.n_agents, env.max_inverters_per_agent, dtype
+    )
+    rows, sequences = [], []
+    for k in chosen:
+        entry = data["attacks"][k]
+        fields = {}
+        for channel in SEARCHED_CHANNELS:
+            if channel not in entry:
+                continue
+            value = np.asarray(entry[channel], np.float64)
+            expected = getattr(zeros, channel).shape
+            if value.shape != expected or not np.all(np.isfinite(value)):
+                raise UsageError(
+                    f"--attacks {path}: field attacks[{k}].{channel} has shape {value.shape}, expected {expected} "
+                    "finite values (the case's episode, GFMs and owners)"
+                )
+            fields[channel] = jnp.asarray(value, dtype)
+        rows.append(entry["scenario"])
+        sequences.append(zeros.replace(**fields))
+    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *sequences)
+    return rows, stacked
+
+
+def replay_attacks(args) -> int:
+    """The worst attacks of ``--attacks`` on GridLAB-D with the owners' policy federates, beside JAX."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmg import plots
+    from jaxmg.env.attacks import scenario_from_row
+    from jaxmg.env.recovery import judged_steps, recovered_mask
+    from jaxmg.env.rollout import run_episode
+    from train import checkpoint as ckpt
+    from train.evaluate import load_trained, policy_fn, recovered
+    from validate.cosim.owner_policy import export_owner_policies
+
+    case, env, params, trainer, state, step = load_trained(args.policy)
+    data = _read_attacks(args.attacks, args.policy, step)
+    attacks = data["attacks"]
+    # The attacks that broke the policy in JAX first, the worst (largest surrogate) of them first.
+    order = sorted(
+        range(len(attacks)),
+        key=lambda k: (attacks[k]["recovered"] or not attacks[k]["converged"], -attacks[k]["objective"]),
+    )
+    chosen = order[: args.cases]
+    rows, sequences = _searched(env, params, data, args.attacks, chosen)
+    scenarios = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *(scenario_from_row(r) for r in rows))
+    out = cli.output_folder(args.out or args.policy / "gridlabd_attacks", "--out")
+    owners = export_owner_policies(env, trainer, state, out / "owners")
+    policy, carry = policy_fn(trainer, state)
+
+    def attacked_episode(scenario, sequence):
+        return run_episode(env, params.replace(attack_sequences=sequence), scenario, policy, carry)
+
+    jax_run = jax.jit(jax.vmap(attacked_episode))(scenarios, sequences)
+    jax_recovered = recovered(env, params, jax_run, scenarios)
+    steps, interval, band = env.config.episode_steps, env.config.control_interval_s, float(params.band)
+    digest = hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
+    jobs = []
+    for k, (index, row) in enumerate(zip(chosen, rows, strict=True)):
+        sensor = np.asarray(sequences.sensor[k])  # (T, owners, inverter slots, 3): the owners' real slots only
+        per_owner = [sensor[:, a, : len(members)].reshape(steps, -1) for a, members in enumerate(env.agent_inverters)]
+        sequence_fields = {
+            "v_set_sequence": np.asarray(sequences.v_set[k]).tolist() if "v_set" in attacks[index] else [],
+            "p_set_sequence": np.asarray(sequences.p_set[k]).tolist() if "p_set" in attacks[index] else [],
+            "sensor_sequence": np.concatenate(per_owner, axis=1).tolist() if "sensor" in attacks[index] else [],
+        }
+        spec = _spec(case, env, row, steps, policy_digest=digest, **sequence_fields)
+        jobs.append((f"attack{index:03d}", spec, owners))
+    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay of the worst attacks")
+    start = np.array([_first_start(r) for r in rows])
+    episodes = [results[name] for name, _, _ in jobs]
+    ratio = np.stack([e["interval_voltage"] / e["v_pre"] for e in episodes])
+    gld_recovered = recovered_mask(ratio, start, interval, band)
+    judged = judged_steps(start, interval, steps)
+
+    def worst_excursion(r: np.ndarray) -> np.ndarray:
+        """(cases,) the largest judged |V / V_ss - 1| over every observed phase, in band units."""
+        deviation = np.abs(r - 1.0).reshape(r.shape[0], steps, -1).max(axis=2)
+        return np.where(judged, deviation, 0.0).max(axis=1) / band
+
+    jax_ratio = np.asarray(jax_run.voltage / params.v_steady)
+    gld_depth, jax_depth = worst_excursion(ratio), worst_excursion(jax_ratio)
+    cases = []
+    for k, index in enumerate(chosen):
+        gld, jx = episodes[k]["interval_voltage"], np.asarray(jax_run.voltage[k])
+        cases.append(
+            {
+                "attack": index,
+                "scenario": rows[k],
+                "objective": attacks[index]["objective"],
+                "search_recovered": attacks[index]["recovered"],
+                "jax_recovered": bool(jax_recovered[k]),
+                "gridlabd_recovered": bool(gld_recovered[k]),
+                "jax_worst_judged_excursion_band": float(jax_depth[k]),
+                "gridlabd_worst_judged_excursion_band": float(gld_depth[k]),
+                "rms_dv_pu": float(np.sqrt(np.mean((gld - jx) ** 2))),
+                "max_dv_pu": float(np.abs(gld - jx).max()),
+                "wall_s": float(episodes[k]["wall_s"]),
+            }
+        )
+    summary = {
+        "policy": str(args.policy),
+        "checkpoint_iteration": step,
+        "attacks_file": str(args.attacks),
+        "budget": data.get("budget"),
+        "budget_description": data.get("budget_description"),
+        "search": {key: data.get(key) for key in ("steps", "restarts")},
+        "recovery_rule": f"inside +-{band:.0%} of the pre-attack voltages from 10 control steps after the attack "
+        "to the episode end (train.evaluate's rule)",
+        "gridlabd": {"recovery_rate": float(gld_recovered.mean())},
+        "jax": {"recovery_rate": float(jax_recovered.mean())},
+        "verdicts_agree": float(np.mean(gld_recovered == jax_recovered)),
+        "cases": cases,
+        "wall_s": wall,
+        "workers": args.workers,
+        "git_revision": git_revision(),
+    }
+    ckpt.write_json(out / "summary.json", summary)
+    worst = int(np.argmax(jax_depth))
+    plots.gfm_bus_voltages(
+        env,
+        params,
+        [
+            ("JAX", jax.tree_util.tree_map(lambda x: x[worst], jax_run), ":"),
+            ("GridLAB-D", _GridLabDEpisode(episodes[worst]["interval_voltage"]), "-"),
+        ],
+        _first_start(rows[worst]),
+        [f"bus {case.gfms[g].number}" for g in env.agent_gfm_index],
+        out / "worst_jax_vs_gridlabd.png",
+        title=f"worst attack {chosen[worst]} ({data.get('budget')}) with the trained agents: JAX vs GridLAB-D",
+    )
+    print(
+        f"{len(chosen)} worst attacks ({data.get('budget')}) on GridLAB-D: recovered {gld_recovered.mean():.0%} "
+        f"with the agents (JAX: {jax_recovered.mean():.0%}); verdicts agree on {summary['verdicts_agree']:.0%}; "
+        f"{wall / 60:.1f} min"
+    )
+    print(f"wrote {out / 'summary.json'}, {out / 'worst_jax_vs_gridlabd.png'}")
+    return 0
+
+
 # --- fidelity ------------------------------------------------------------------------------------------
 
 
@@ -495,7 +682,18 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument(
         "--case", default=DEFAULT_ISLANDED_CASE, help="case for --fidelity (a replay uses its checkpoint's)"
     )
-    parser.add_argument("--cases", type=cli.positive_int, default=4, help="test attacks to replay (each runs twice)")
+    parser.add_argument(
+        "--attacks",
+        type=Path,
+        help="replay the worst attacks train.attack found against --policy (its worst_<budget>_<run>.json) instead",
+    )
+    parser.add_argument(
+        "--cases",
+        type=cli.positive_int,
+        default=4,
+        help="test attacks to replay (each runs twice), or with --attacks the worst attacks (those that broke the "
+        "policy in JAX first)",
+    )
     parser.add_argument(
         "--workers", type=cli.positive_int, default=2, help="GridLAB-D cases run at once (one core each)"
     )
@@ -509,11 +707,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if args.fidelity == (args.policy is not None):
         raise UsageError("give either --policy DIR (replay) or --fidelity")
+    if args.attacks is not None and args.policy is None:
+        raise UsageError("--attacks: give the run they were found against with --policy DIR")
     if args.policy is not None:
         from train.checkpoint import check_run_folder
 
         check_run_folder(args.policy, "--policy")
-    cli.check_output_folder(args.out or (args.policy / "gridlabd" if args.policy else Path("fidelity")), "--out")
+    default = "gridlabd_attacks" if args.attacks else "gridlabd"
+    cli.check_output_folder(args.out or (args.policy / default if args.policy else Path("fidelity")), "--out")
     return args
 
 
@@ -525,7 +726,9 @@ def work(args: argparse.Namespace) -> int:
     """Replay or fidelity; SIGINT, SIGHUP and SIGTERM stop every running case and end with 128 + signum."""
     interrupt_on_termination()
     try:
-        return fidelity(args) if args.fidelity else replay(args)
+        if args.fidelity:
+            return fidelity(args)
+        return replay_attacks(args) if args.attacks else replay(args)
     except KeyboardInterrupt as interrupt:
         signum = interrupt.signum if isinstance(interrupt, Terminated) else signal.SIGINT
         print(
