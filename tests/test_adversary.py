@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxmg.env.adversary import AttackBudget, attack_search, parse_attack_budget, summary
+from jaxmg.env.adversary import AttackBudget, attack_search, parse_attack_budget, searched_scenario, summary
 from jaxmg.env.attacks import AttackSequences, scenarios
 from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.environment import make
@@ -79,6 +79,28 @@ def test_the_worst_attack_found_stays_inside_its_budget_and_window(absolute_env)
     assert abs(v_set[10, 2]) <= 0.1 * interval + 1e-7  # it starts from 0 as well
     assert np.abs(sensor).max() <= 0.002 + 1e-7 and np.all(sensor[:10] == 0.0)  # readings after 1 s only
     assert result.random_recovered.shape == (1, 2)
+    # Coordinated, the same budget reaches the two other GFMs too, over the case's window only.
+    coordinated = budget.replace(coordinated=True)
+    search = jax.jit(
+        jax.vmap(lambda s, k: attack_search(env, params, s, *controller, coordinated, k, steps=3, restarts=2))
+    )
+    v_set = np.asarray(search(attack, jax.random.split(jax.random.key(0), 1)).sequences.v_set[0])
+    assert np.all(np.abs(v_set[10:30]).max(axis=0) > 0.0) and np.abs(v_set).max() <= 0.03 + 1e-7
+    assert np.all(v_set[:10] == 0.0) and np.all(v_set[30:] == 0.0)
+
+
+def test_a_coordinated_budget_adds_every_other_gfm_over_the_cases_whole_window():
+    case = scenarios(gfm_index=[1], dv=[0.04], dp=[0.01], start_s=[1.0], duration_s=[2.0], ramp_s=[0.5]).take(0)
+    own = searched_scenario(case, AttackBudget(v_set_pu=0.05))
+    np.testing.assert_array_equal(np.asarray(own.attacked), np.asarray(case.attacked))
+    assert np.all(np.asarray(own.dv) == 0.0) and float(own.dp[1]) == pytest.approx(0.01)  # Pset stays the case's
+    every = searched_scenario(case, AttackBudget(v_set_pu=0.05, coordinated=True))
+    assert np.all(np.asarray(every.attacked))
+    np.testing.assert_allclose(np.asarray(every.start_s), 1.0)
+    np.testing.assert_allclose(np.asarray(every.end_s), 3.0)
+    assert float(every.ramp_s[1]) == pytest.approx(0.5) and float(every.ramp_s[0]) == 0.0
+    assert float(every.first_start_s) == float(case.first_start_s)  # the judged window does not move
+    assert "every GFM" in AttackBudget(v_set_pu=0.05, coordinated=True).describe()
 
 
 @pytest.mark.slow
@@ -109,6 +131,9 @@ def test_budgets_are_checked_and_a_bad_table_names_its_field(tmp_path):
         parse_attack_budget({"sensor_pu": "x"}, path)
     with pytest.raises(DataError, match=r"field 'attack_budget.gfms'"):
         parse_attack_budget({"gfms": 2}, path)
+    assert parse_attack_budget({"v_set_pu": 0.05, "coordinated": True}, path).coordinated is True
+    with pytest.raises(DataError, match=r"field 'attack_budget.coordinated', value 1.*true or false"):
+        parse_attack_budget({"v_set_pu": 0.05, "coordinated": 1}, path)
     with pytest.raises(DataError, match="allows nothing"):
         parse_attack_budget({"stealth_steps": 3}, path)
 
@@ -124,6 +149,10 @@ def test_the_attack_cli_refuses_bad_input_in_one_line_before_writing(tmp_path, c
     assert len(err) == 1 and err[0].startswith("error: --budget nope: not one of the case's budgets")
     assert main(["--controller", "integral", "--rates", "0.1,-1", "--out", str(out)]) == 2
     assert "--rates" in capsys.readouterr().err
+    assert main(["--controller", "integral", "--coordinated", "--budget", "meter", "--out", str(out)]) == 2
+    assert (
+        capsys.readouterr().err.strip() == "error: --coordinated: budget meter has no set-point offsets to coordinate"
+    )
     assert not out.exists()
 
 

@@ -1,17 +1,19 @@
 """Worst-case attacks by gradient through the grid, against trained policies and the reference controllers.
 
     python -m train.attack [--policy ckpt/ ...] [--controller integral|consensus ...] [--baselines B.json]
-                           [--budget NAME ...] [--cases 32] [--steps 60] [--restarts 4] [--out attack/]
+                           [--budget NAME ...] [--coordinated] [--cases 32] [--steps 60] [--restarts 4]
+                           [--out attack/]
                            [--tolerable-set [--magnitudes 0.01,0.02,0.03,0.05] [--rates 0.02,0.05,0.1,0.2,inf]
                                             [--sensor-magnitudes 0.001,0.002,0.003,0.005,0.008]
                                             [--set-cases 16]]
 
 For every named budget of the case (``[attack_budgets.<name>]`` in its ``environment.toml``; ``--budget``
-picks some) and every controller (each ``--policy`` run as deployed, and each ``--controller`` at the gains and
-alarm of ``--baselines``, the file ``train.tune_baselines`` writes), the search of :mod:`jaxmg.env.adversary`
-looks for the worst attack on each of ``--cases`` held-out test cases (drawn from ``[test_attacks]`` with its own
-seed, or ``--seed``) and reports the recovery under the worst attacks found beside the recovery under random
-attacks of the same budget (the search's unoptimised starts), with the seconds the search took.
+picks some; ``--coordinated`` opens each to every GFM) and every controller (each ``--policy`` run as deployed,
+and each ``--controller`` at the gains and alarm of ``--baselines``, the file ``train.tune_baselines`` writes),
+the search of :mod:`jaxmg.env.adversary` looks for the worst attack on each of ``--cases`` held-out test cases
+(drawn from ``[test_attacks]`` with its own seed, or ``--seed``) and reports the recovery under the worst
+attacks found beside the recovery under random attacks of the same budget (the search's unoptimised starts),
+with the seconds the search took.
 
 With ``--tolerable-set`` it also maps each controller's *tolerable attack set*: the worst-case recovery over a
 grid of Vset budgets (magnitude x rate) and of sensor budgets (magnitude), as one heat map per controller, and
@@ -82,6 +84,11 @@ def build_parser() -> cli.ArgumentParser:
         "--controller", action="append", default=[], choices=BASELINES, help="a reference controller (repeatable)"
     )
     parser.add_argument("--budget", action="append", default=[], help="a named budget of the case (repeatable)")
+    parser.add_argument(
+        "--coordinated",
+        action="store_true",
+        help="let every named budget's set-point offsets reach every GFM over the case's attack window",
+    )
     parser.add_argument("--cases", type=cli.positive_int, default=32, help="test cases per search (default 32)")
     parser.add_argument(
         "--seed", type=cli.non_negative_int, help="draw the cases from this seed (default: the test seed)"
@@ -113,6 +120,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         raise UsageError("--policy/--controller: name at least one controller to attack")
     check_controller_arguments(args)  # the runs and the gains (args.gains)
     args.budgets = chosen_budgets(attacked_case(args), args.budget)  # before any environment is built
+    if args.coordinated:
+        sensor_only = [name for name, b in args.budgets.items() if not (b.v_set_pu or b.p_set_pu)]
+        if sensor_only:
+            raise UsageError(f"--coordinated: budget {sensor_only[0]} has no set-point offsets to coordinate")
+        args.budgets = {f"{name}_coordinated": b.replace(coordinated=True) for name, b in args.budgets.items()}
     if not 0.0 < args.tolerated <= 1.0:
         raise UsageError(f"--tolerated {args.tolerated}: must be a share in (0, 1]")
     if any(math.isinf(m) for m in (*args.magnitudes, *args.sensor_magnitudes)):

@@ -8,9 +8,10 @@ network solves (:func:`jaxmg.env.rollout.run_episode`) instead of training an ad
 **What the adversary controls** (an :class:`jaxmg.env.attacks.AttackSequences`, added by the environment to
 whatever the case's own scenario does):
 
-- set-point offsets on the GFMs the case attacks, one value per control interval, inside each GFM's attack
-  window (the case's ``start_s`` to its end, by the attack rule's own half-step edges): with a Vset budget they
-  *replace* the case's Vset offset (and with a Pset budget its Pset offset);
+- set-point offsets on the GFMs the case attacks (with a ``coordinated`` budget on every GFM, those the case
+  leaves alone over its whole window), one value per control interval, inside each GFM's attack window (the
+  case's ``start_s`` to its end, by the attack rule's own half-step edges): with a Vset budget they *replace* the
+  case's Vset offset (and with a Pset budget its Pset offset);
 - false data on every owner's readings (V / V_ss of each real bus and phase) after the attack's first instant,
   on top of the case's own attack.
 
@@ -59,6 +60,8 @@ STEALTH_PENALTY = 100.0  # per (band unit)^2 beyond the stealth share, against a
 
 def _field_problem(name: str, value: Any) -> str | None:
     """Why ``value`` cannot be the budget's ``name`` (None if it can)."""
+    if name == "coordinated":
+        return None if isinstance(value, bool) else "must be true or false"
     if name == "stealth_steps":
         ok = isinstance(value, int) and not isinstance(value, bool) and value >= 0
         return None if ok else "must be a non-negative integer (control steps)"
@@ -80,6 +83,8 @@ class AttackBudget:
     sensor_pu: float | jax.Array = 0.0
     rate_pu_per_s: float | jax.Array = math.inf
     stealth_steps: int | jax.Array = 0
+    # True: the set-point offsets may reach every GFM over the case's attack window, not only the case's own.
+    coordinated: bool | jax.Array = False
 
     def __post_init__(self) -> None:
         values = {name: getattr(self, name) for name in self.__dataclass_fields__}
@@ -106,6 +111,8 @@ class AttackBudget:
             parts.append(f"rate {self.rate_pu_per_s:g} pu/s")
         if self.stealth_steps:
             parts.append(f"stealth {self.stealth_steps} steps")
+        if self.coordinated and (self.v_set_pu or self.p_set_pu):
+            parts.append("every GFM")
         return ", ".join(parts)
 
 
@@ -124,7 +131,7 @@ def parse_attack_budget(table: dict[str, Any], path: Any, section: str = "attack
         problem = _field_problem(key, value)
         if problem:
             raise DataError(path, None, f"{section}.{key}", value, problem)
-    fields = {key: float(v) if key != "stealth_steps" else v for key, v in table.items()}
+    fields = {key: float(v) if key not in ("stealth_steps", "coordinated") else v for key, v in table.items()}
     try:
         return AttackBudget(**fields)
     except ValueError as error:
@@ -179,9 +186,18 @@ def _step_limit(budget: AttackBudget, magnitude, interval_s: float) -> jax.Array
 
 def searched_scenario(scenario: AttackScenario, budget: AttackBudget) -> AttackScenario:
     """The scenario a searched attack's sequences add to: with a set-point budget the case's own offset on that
-    channel is replaced by the searched one (its window, start and GFMs stay)."""
+    channel is replaced by the searched one (its window, start and GFMs stay); a coordinated budget adds every
+    GFM the case leaves alone, attacked over the case's whole window (its first start to its last end)."""
+    first, last = scenario.first_start_s, jnp.max(jnp.where(scenario.attacked, scenario.end_s, -jnp.inf), axis=-1)
+    added = jnp.asarray(budget.coordinated) & ~scenario.attacked
     return scenario.replace(
-        dv=jnp.where(budget.v_set_pu > 0, 0.0, scenario.dv), dp=jnp.where(budget.p_set_pu > 0, 0.0, scenario.dp)
+        attacked=scenario.attacked | added,
+        dv=jnp.where(budget.v_set_pu > 0, 0.0, scenario.dv),
+        dp=jnp.where(budget.p_set_pu > 0, 0.0, scenario.dp),
+        start_s=jnp.where(added, first[..., None], scenario.start_s),
+        duration_s=jnp.where(added, (last - first)[..., None], scenario.duration_s),
+        ramp_s=jnp.where(added, 0.0, scenario.ramp_s),
+        period_s=jnp.where(added, 0.0, scenario.period_s),
     )
 
 
@@ -208,13 +224,13 @@ def attack_search(
     dtype = params.v_steady.dtype
     T, n_gfm = config.episode_steps, scenario.dv.shape[-1]
     interval = config.control_interval_s
-    window, after = _windows(env, scenario)
+    base = searched_scenario(scenario, budget)
+    window, after = _windows(env, base)
     window = window.astype(dtype)
     reading_mask = (after[:, None, None, None] & jnp.asarray(env.inverter_mask)[None, ..., None]).astype(dtype)
     v_box = _step_limit(budget, budget.v_set_pu, interval).astype(dtype)
     p_box = _step_limit(budget, budget.p_set_pu, interval).astype(dtype)
     boxes = {"v_set": v_box, "p_set": p_box, "sensor": jnp.asarray(budget.sensor_pu, dtype)}
-    base = searched_scenario(scenario, budget)
     judged = judged_steps(scenario.first_start_s, interval, T)
     start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
     stealth = (jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps)
