@@ -68,9 +68,9 @@ def test_fedsac_round_averages_only_critics():
 
 def test_every_registered_aggregator_maps_stacked_critics_to_their_shapes():
     sac = SAC(SACConfig(), obs_size=4, action_size=1)
-    agents = jax.vmap(sac.init)(jax.random.split(jax.random.key(0), 3))
+    agents = jax.vmap(sac.init)(jax.random.split(jax.random.key(0), 5))  # enough learners for every rule (Krum)
     for name, aggregator in AGGREGATORS.items():
-        out = jax.jit(aggregator)(agents.critic)
+        out = jax.jit(aggregator)(agents.critic, jax.random.key(1))
         assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(agents.critic), name
         for new, old in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(agents.critic), strict=True):
             assert new.shape == old.shape and new.dtype == old.dtype, name
@@ -155,6 +155,28 @@ def test_training_loop_runs_in_every_mode(env_and_params, mode):
         assert not np.allclose(np.asarray(critic[0]), np.asarray(critic[1]))
     else:
         assert critic.shape[0] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("aggregator", ["median", "secagg"])
+def test_a_robust_or_secure_rule_aggregates_in_the_training_loop(env_and_params, aggregator):
+    env, params = env_and_params
+    config = TrainConfig(
+        **{**MODES["fed"], "aggregator": aggregator},
+        n_envs=4,
+        total_env_steps=4 * 60,
+        updates_per_iteration=2,
+        random_env_steps=4 * 20,
+        fed_start=4,
+        fed_every=2,
+        sac=SACConfig(batch_size=32),
+    )
+    trainer = Trainer(env, config)
+    state, metrics = jax.jit(trainer.run, static_argnums=2)(trainer.init(jax.random.key(0), params), params, 60)
+    assert np.all(np.isfinite(np.asarray(metrics.critic_loss)))
+    for leaf in jax.tree_util.tree_leaves(state.agents.critic):  # the last update (80) is an aggregation step
+        np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(leaf[1]))
+        np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(leaf[2]))
 
 
 def test_failed_solves_are_counted_and_past_the_threshold_stop_training(env_and_params):

@@ -1,6 +1,6 @@
 """Train the microgrid agents with FedSAC (or decentralized / centralized SAC) on the JAX environment.
 
-    python -m train.fedsac --n-envs 256 [--preset robust|paper] [--learners per_agent|central] [--aggregator none|mean]
+    python -m train.fedsac --n-envs 256 [--preset robust|paper] [--learners per_agent|central] [--aggregator NAME]
                            [--fed-start 100] [--fed-every 10] [--twin-fraction 0.5]
                            [--total-steps N] [--seed S] [--out ckpt/] [--resume]
                            [--adversarial-sensor PU [--adversarial-weight W]]

@@ -1,45 +1,172 @@
 """Aggregation of the learners' critics over the leading agent axis (FedSAC, paper Algorithm 2).
 
-An aggregator is a pure function ``fn(stacked) -> stacked`` of a pytree whose every leaf has a leading agent
-axis, returning a pytree of the same structure and shapes (each agent's row is what that agent keeps). Only
+An aggregator is a pure function ``fn(stacked, key) -> stacked`` of a pytree whose every leaf has a leading
+agent axis, returning a pytree of the same structure and shapes (each agent's row is what that agent keeps);
+``key`` is the round's PRNG key, which only the rules that draw (secure aggregation's masks) use. Only
 critics are shared: ``aggregate_critics`` applies one to every agent's critic and target critic and leaves
-actors, temperatures and optimizer states private. A new rule (median, trimmed mean, Krum...) is one entry
-of ``AGGREGATORS``; one with hyperparameters registers a ``functools.partial`` of them.
+actors, temperatures and optimizer states private. A new rule is one entry of ``AGGREGATORS``; one with
+hyperparameters registers a ``functools.partial`` of them.
+
+The robust rules answer an owner whose critic is poisoned (a compromised owner, issue 13):
+
+- ``median``: the coordinate-wise median (Yin et al. 2018);
+- ``trimmed``: the coordinate-wise mean after dropping the largest and the smallest value (one owner of three
+  may lie; Yin et al. 2018);
+- ``krum``: the critic closest to its nearest neighbours (Blanchard et al. 2017); it needs at least 2f + 3
+  learners against f liars, five against one;
+- ``geometric_median``: the point of least summed Euclidean distance, by Weiszfeld's iterations (Pillutla et al.
+  2022, RFA);
+- ``centered_clip``: the median plus the mean of every critic's deviation from it, each deviation clipped to
+  the median deviation's length (centered clipping, Karimireddy et al. 2021, with a self-scaling radius).
+
+``secagg`` is the mean through pairwise-masked critics (:mod:`jaxmg.rl.secure_aggregation`): the aggregation
+step receives only masked vectors, so it cannot be robust (no rule above can read a critic it never sees).
+
+The rules that compare whole critics (Krum, the geometric median, centered clipping) read each learner's
+critic as one vector (``jax.flatten_util.ravel_pytree``).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
 from jaxmg.rl.sac import AgentState
+from jaxmg.rl.secure_aggregation import secure_mean
 
-Aggregator = Callable[[Any], Any]
+Aggregator = Callable[[Any, jax.Array | None], Any]
+AGGREGATION_SEED = 7  # the rounds' keys (round_key)
+WEISZFELD_ITERATIONS = 10
+WEISZFELD_FLOOR = 1e-8  # a distance below which a point counts as on the median (Weiszfeld's singularity)
 
 
-def no_aggregation(stacked: Any) -> Any:
+def no_aggregation(stacked: Any, key: jax.Array | None = None) -> Any:
     """Every agent keeps its own parameters (decentralized learning)."""
     return stacked
 
 
-def mean_over_agents(stacked: Any) -> Any:
+def _broadcast(rule: Callable[[jax.Array], jax.Array]) -> Aggregator:
+    """A leaf-wise rule over axis 0, its result given back to every agent."""
+
+    def aggregate(stacked: Any, key: jax.Array | None = None) -> Any:
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(rule(x), x.shape), stacked)
+
+    return aggregate
+
+
+def mean_over_agents(stacked: Any, key: jax.Array | None = None) -> Any:
     """Every leaf replaced by its mean over axis 0, broadcast back to all agents."""
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.mean(x, axis=0), x.shape), stacked)
+    return _broadcast(lambda x: jnp.mean(x, axis=0))(stacked)
 
 
-AGGREGATORS: dict[str, Aggregator] = {"none": no_aggregation, "mean": mean_over_agents}
+def coordinate_median(stacked: Any, key: jax.Array | None = None) -> Any:
+    """Every coordinate replaced by its median over the agents."""
+    return _broadcast(lambda x: jnp.median(x, axis=0))(stacked)
 
 
-def aggregate_critics(agents: AgentState, aggregator: Aggregator) -> AgentState:
-    return agents.replace(critic=aggregator(agents.critic), target_critic=aggregator(agents.target_critic))
+def trimmed_mean(stacked: Any, key: jax.Array | None = None, trimmed: int = 1) -> Any:
+    """Every coordinate's mean over the agents after dropping its ``trimmed`` largest and smallest values."""
+
+    def rule(x: jax.Array) -> jax.Array:
+        n = x.shape[0]
+        if n <= 2 * trimmed:
+            raise ValueError(
+                f"a trimmed mean that drops {trimmed} from each end needs more than {2 * trimmed} learners"
+            )
+        return jnp.mean(jnp.sort(x, axis=0)[trimmed : n - trimmed], axis=0)
+
+    return _broadcast(rule)(stacked)
+
+
+def _vector_rule(rule: Callable[[jax.Array], jax.Array]) -> Aggregator:
+    """A rule on the (agents, parameters) matrix of whole critics, its vector given back to every agent."""
+
+    def aggregate(stacked: Any, key: jax.Array | None = None) -> Any:
+        rows = jax.vmap(lambda agent: ravel_pytree(agent)[0])(stacked)
+        _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda x: x[0], stacked))
+        combined = unravel(rule(rows))
+        return jax.tree_util.tree_map(lambda c, x: jnp.broadcast_to(c, x.shape), combined, stacked)
+
+    return aggregate
+
+
+def _krum(rows: jax.Array, byzantine: int, selected: int) -> jax.Array:
+    n = rows.shape[0]
+    neighbours = n - byzantine - 2
+    if neighbours < 1 or selected > n - byzantine:
+        raise ValueError(f"Krum against {byzantine} liars needs at least {2 * byzantine + 3} learners, got {n}")
+    distances = jnp.sum((rows[:, None] - rows[None]) ** 2, axis=-1)
+    others = jnp.sort(distances, axis=1)[:, 1 : 1 + neighbours]  # column 0: each row's distance to itself
+    chosen = jnp.argsort(jnp.sum(others, axis=1))[:selected]
+    return jnp.mean(rows[chosen], axis=0)
+
+
+def krum(stacked: Any, key: jax.Array | None = None, byzantine: int = 1, selected: int = 1) -> Any:
+    """Multi-Krum: the mean of the ``selected`` critics whose ``n - byzantine - 2`` nearest others lie closest."""
+    return _vector_rule(functools.partial(_krum, byzantine=byzantine, selected=selected))(stacked)
+
+
+def _weiszfeld(rows: jax.Array) -> jax.Array:
+    def step(_, point):
+        weights = 1.0 / jnp.maximum(jnp.linalg.norm(rows - point, axis=1), WEISZFELD_FLOOR)
+        return weights @ rows / jnp.sum(weights)
+
+    return jax.lax.fori_loop(0, WEISZFELD_ITERATIONS, step, jnp.median(rows, axis=0))
+
+
+def geometric_median(stacked: Any, key: jax.Array | None = None) -> Any:
+    """The geometric median of the critics, from the coordinate-wise median by Weiszfeld's iterations."""
+    return _vector_rule(_weiszfeld)(stacked)
+
+
+def _centered_clip(rows: jax.Array) -> jax.Array:
+    center = jnp.median(rows, axis=0)
+    deviation = rows - center
+    length = jnp.linalg.norm(deviation, axis=1)
+    radius = jnp.median(length)
+    scale = jnp.minimum(1.0, radius / jnp.maximum(length, WEISZFELD_FLOOR))
+    return center + jnp.mean(deviation * scale[:, None], axis=0)
+
+
+def centered_clip(stacked: Any, key: jax.Array | None = None) -> Any:
+    """The coordinate-wise median plus the mean deviation, each clipped to the median deviation's length."""
+    return _vector_rule(_centered_clip)(stacked)
+
+
+AGGREGATORS: dict[str, Aggregator] = {
+    "none": no_aggregation,
+    "mean": mean_over_agents,
+    "median": coordinate_median,
+    "trimmed": functools.partial(trimmed_mean, trimmed=1),
+    "krum": functools.partial(krum, byzantine=1, selected=1),
+    "geometric_median": geometric_median,
+    "centered_clip": centered_clip,
+    "secagg": secure_mean,
+}
+
+
+def aggregate_critics(agents: AgentState, aggregator: Aggregator, key: jax.Array | None = None) -> AgentState:
+    """The critics and the target critics aggregated (each with its own stream of ``key``, the round's)."""
+    keys = (None, None) if key is None else (jax.random.fold_in(key, 0), jax.random.fold_in(key, 1))
+    return agents.replace(
+        critic=aggregator(agents.critic, keys[0]), target_critic=aggregator(agents.target_critic, keys[1])
+    )
 
 
 def fedsac_round(agents: AgentState) -> AgentState:
     """FedSAC's round: critics and target critics averaged over agents."""
     return aggregate_critics(agents, mean_over_agents)
+
+
+def round_key(update: jax.Array) -> jax.Array:
+    """The PRNG key of the aggregation after ``update``: outside the training's key stream, so that a rule
+    that draws changes no other random number (secure aggregation's masks cancel and change none at all)."""
+    return jax.random.fold_in(jax.random.key(AGGREGATION_SEED), update)
 
 
 def is_aggregation_step(update: jax.Array, start: int, every: int) -> jax.Array:
@@ -51,8 +178,14 @@ __all__ = [
     "AGGREGATORS",
     "Aggregator",
     "aggregate_critics",
+    "centered_clip",
+    "coordinate_median",
     "fedsac_round",
+    "geometric_median",
     "is_aggregation_step",
+    "krum",
     "mean_over_agents",
     "no_aggregation",
+    "round_key",
+    "trimmed_mean",
 ]

@@ -29,7 +29,7 @@ from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, Mic
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import RunError
 from jaxmg.grid.case import Case
-from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, is_aggregation_step
+from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, is_aggregation_step, round_key
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
@@ -424,7 +424,7 @@ class Trainer:
             twin = updates < config.twin_fraction * config.total_updates
             keys = jax.random.split(step_key, n_learners)
             agents, metrics = jax.vmap(self.sac.update, in_axes=(0, 1, 0, None))(agents, batch, keys, twin)
-            aggregated = aggregate_critics(agents, AGGREGATORS[config.aggregator])
+            aggregated = aggregate_critics(agents, AGGREGATORS[config.aggregator], round_key(updates))
             aggregate = is_aggregation_step(updates + 1, config.fed_start, config.fed_every)
             agents = jax.tree_util.tree_map(lambda a, b: jnp.where(aggregate, a, b), aggregated, agents)
             return (agents, updates + 1), metrics
