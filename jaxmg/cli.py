@@ -94,6 +94,23 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def number_list(*, positive: bool = False, infinite: bool = False) -> Callable[[str], tuple[float, ...]]:
+    """An argparse type: comma-separated numbers, at least one, each non-negative (positive if ``positive``)
+    and finite (``inf`` allowed if ``infinite``), e.g. ``0.02,0.1,inf``."""
+    kind = ("positive" if positive else "non-negative") + ("" if infinite else " and finite")
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(part) for part in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+        if not all(v >= 0 and not (positive and v == 0) and (infinite or math.isfinite(v)) for v in values):
+            raise argparse.ArgumentTypeError(f"must be {kind}, got {text!r}")  # NaN fails v >= 0
+        return values
+
+    return parse
+
+
 def output_folder(path: Path, flag: str) -> Path:
     """Create ``path`` (and its parents) for writing, or raise a one-line :class:`UsageError` naming ``flag``."""
     try:

@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from jaxmg import cli
 from jaxmg.grid.powerflow.__main__ import main as powerflow_main
 
 
@@ -115,3 +116,19 @@ def test_a_double_dash_as_a_repeatable_options_value_is_one_line(capsys):
     assert simulate.main(["--attack=--"]) == 2
     err = capsys.readouterr().err
     assert err == "error: argument --attack: expected one argument\n"
+
+
+def test_a_number_list_argument_keeps_its_bounds():
+    import argparse
+
+    rates = cli.number_list(positive=True, infinite=True)
+    assert rates("0.02,0.1,inf") == (0.02, 0.1, float("inf"))
+    assert cli.number_list()("0,0.4") == (0.0, 0.4)
+    for parse, text, message in (
+        (rates, "0.1,0", "must be positive, got '0.1,0'"),
+        (rates, "nan", "must be positive, got 'nan'"),
+        (cli.number_list(), "0.4,inf", "must be non-negative and finite, got '0.4,inf'"),
+        (cli.number_list(), "0.4,,1", "must be comma-separated numbers, got '0.4,,1'"),
+    ):
+        with pytest.raises(argparse.ArgumentTypeError, match=f"^{message}$"):
+            parse(text)

@@ -66,17 +66,6 @@ DEFAULT_SENSOR_MAGNITUDES = (0.001, 0.002, 0.003, 0.005, 0.008)
 SEARCH_SEED = 0  # the searches' random restarts: a search, not a draw of cases
 
 
-def number_list(text: str) -> tuple[float, ...]:
-    """An argparse type: comma-separated positive numbers (``inf`` allowed), e.g. ``0.02,0.1,inf``."""
-    try:
-        values = tuple(float(part) for part in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
-    if not all(v > 0 and not math.isnan(v) for v in values):
-        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
-    return values
-
-
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     add_controller_arguments(parser)  # --policy (repeatable), --case, --baselines
@@ -102,9 +91,11 @@ def build_parser() -> cli.ArgumentParser:
         choices=("both", "v_set", "sensor"),
         help="also map the tolerable attack set: Vset and sensor budgets (both, the default), or one of them",
     )
-    parser.add_argument("--magnitudes", type=number_list, default=DEFAULT_MAGNITUDES, help="Vset grid, pu")
-    parser.add_argument("--rates", type=number_list, default=DEFAULT_RATES, help="rate grid, pu/s (inf allowed)")
-    parser.add_argument("--sensor-magnitudes", type=number_list, default=DEFAULT_SENSOR_MAGNITUDES, help="pu")
+    magnitudes = cli.number_list(positive=True)
+    parser.add_argument("--magnitudes", type=magnitudes, default=DEFAULT_MAGNITUDES, help="Vset grid, pu")
+    rates = cli.number_list(positive=True, infinite=True)
+    parser.add_argument("--rates", type=rates, default=DEFAULT_RATES, help="rate grid, pu/s (inf allowed)")
+    parser.add_argument("--sensor-magnitudes", type=magnitudes, default=DEFAULT_SENSOR_MAGNITUDES, help="pu")
     parser.add_argument(
         "--set-cases", type=cli.positive_int, default=16, help="test cases per budget of the tolerable set (default 16)"
     )
@@ -127,8 +118,6 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         args.budgets = {f"{name}_coordinated": b.replace(coordinated=True) for name, b in args.budgets.items()}
     if not 0.0 < args.tolerated <= 1.0:
         raise UsageError(f"--tolerated {args.tolerated}: must be a share in (0, 1]")
-    if any(math.isinf(m) for m in (*args.magnitudes, *args.sensor_magnitudes)):
-        raise UsageError("--magnitudes/--sensor-magnitudes: must be finite")
     cli.check_output_folder(args.out, "--out")
     return args
 

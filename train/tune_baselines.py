@@ -25,7 +25,6 @@ Writes ``baselines.json``: the chosen gains, the grids, every point's scores and
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -58,16 +57,7 @@ DEFAULT_CONSENSUS_GAINS = (0.0, 0.02, 0.05, 0.1, 0.2)
 DEFAULT_ARMING_LEVELS = (0.0, 0.006, 0.008)  # pu: off, and two levels inside the benign events' range
 
 
-def gain_list(text: str) -> tuple[float, ...]:
-    """An argparse type: comma-separated finite, non-negative gains, at least one, e.g. ``0.4,0.8``."""
-    parts = text.split(",")
-    try:
-        gains = tuple(float(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
-    if not all(math.isfinite(g) and g >= 0 for g in gains):
-        raise argparse.ArgumentTypeError(f"gains must be finite and non-negative, got {text!r}")
-    return gains
+GAINS = cli.number_list()  # the argparse type of a gain list, e.g. 0.4,0.8
 
 
 def score_grid(env, params, make_policy, gains: np.ndarray, parts) -> list[dict]:
@@ -155,12 +145,12 @@ def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
     parser.add_argument("--cases", type=cli.positive_int, default=DEFAULT_CASES, help="validation draws per family")
-    parser.add_argument("--integral-gains", type=gain_list, default=DEFAULT_INTEGRAL_GAINS)
-    parser.add_argument("--error-gains", type=gain_list, default=DEFAULT_ERROR_GAINS)
-    parser.add_argument("--consensus-gains", type=gain_list, default=DEFAULT_CONSENSUS_GAINS)
+    parser.add_argument("--integral-gains", type=GAINS, default=DEFAULT_INTEGRAL_GAINS)
+    parser.add_argument("--error-gains", type=GAINS, default=DEFAULT_ERROR_GAINS)
+    parser.add_argument("--consensus-gains", type=GAINS, default=DEFAULT_CONSENSUS_GAINS)
     parser.add_argument(
         "--arming-levels",
-        type=gain_list,
+        type=GAINS,
         default=DEFAULT_ARMING_LEVELS,
         help="pu: the owners' voltage alarm levels tried (0: always armed; default 0,0.006,0.008)",
     )
