@@ -125,19 +125,17 @@ def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_g
             {"error_gain": float(p[0]), "consensus_gain": float(p[1]), "arming_level": float(level), **r}
             for p, r in zip(pairs, rows, strict=True)
         ]
-    i, c = best(integral_points), best(consensus_points)
+    return {"integral": _chosen(integral_points), "consensus": _chosen(consensus_points)}
+
+
+def _chosen(points: list[dict]) -> dict:
+    """A baseline's best grid point (:func:`best`): its settings, its scores on the tuning set, and the grid."""
     settings = ("validation_score", "mean_reward", "families")
+    winner = points[best(points)]
     return {
-        "integral": {
-            **{k: v for k, v in integral_points[i].items() if k not in settings},
-            "training_score": {k: integral_points[i][k] for k in settings},
-            "grid": integral_points,
-        },
-        "consensus": {
-            **{k: v for k, v in consensus_points[c].items() if k not in settings},
-            "training_score": {k: consensus_points[c][k] for k in settings},
-            "grid": consensus_points,
-        },
+        **{k: v for k, v in winner.items() if k not in settings},
+        "training_score": {k: winner[k] for k in settings},
+        "grid": points,
     }
 
 
