@@ -76,7 +76,8 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument(
         "--coordinated",
         action="store_true",
-        help="let every named budget's set-point offsets reach every GFM over the case's attack window",
+        help="let the set-point offsets of every named budget (and of the Vset grid) reach every GFM over the "
+        "case's attack window",
     )
     parser.add_argument("--cases", type=cli.positive_int, default=32, help="test cases per search (default 32)")
     parser.add_argument(
@@ -254,7 +255,11 @@ def tolerable_set(args, targets, key, options, out: Path) -> dict:
     """Per controller: the worst-case (and random) recovery over the Vset grid (magnitude x rate) and over
     the sensor magnitudes, with the frontier, and the figures."""
     grids = {
-        "v_set": [AttackBudget(v_set_pu=m, rate_pu_per_s=r) for m in args.magnitudes for r in args.rates],
+        "v_set": [
+            AttackBudget(v_set_pu=m, rate_pu_per_s=r, coordinated=args.coordinated)
+            for m in args.magnitudes
+            for r in args.rates
+        ],
         "sensor": [AttackBudget(sensor_pu=m) for m in args.sensor_magnitudes],
     }
     if args.tolerable_set != "both":
