@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from jaxmg.rl.aggregators import AGGREGATORS, krum, trimmed_mean
+from jaxmg.rl.aggregators import AGGREGATORS, check_learners, krum, trimmed_mean
 from jaxmg.rl.sac import SAC, SACConfig
 from jaxmg.rl.secure_aggregation import FRACTION_BITS, masked_critics, pair_masks, secure_mean, unmasked_mean
 
@@ -68,8 +68,12 @@ def test_with_three_owners_one_liar_is_outvoted(name):
 
 def test_rules_that_need_more_owners_say_how_many():
     stacked, _ = _critics(3, poisoned=True)
-    with pytest.raises(ValueError, match=r"^Krum against 1 liars needs at least 5 learners, got 3$"):
+    with pytest.raises(ValueError, match=r"^Krum needs at least 5 learners against 1 poisoned, got 3$"):
         krum(stacked)
+    with pytest.raises(ValueError, match=r"^aggregator 'krum': Krum needs at least 5 learners"):
+        check_learners("krum", 3)
+    check_learners("krum", 5)
+    check_learners("median", 3)
     with pytest.raises(ValueError, match=r"needs more than 4 learners"):
         trimmed_mean(stacked, trimmed=2)
 

@@ -242,7 +242,7 @@ def test_configs_round_trip_through_json_by_their_type_hints():
     with pytest.raises(ckpt.CheckpointError, match="unknown field"):
         ckpt.config_from_json({**data, "colour": "blue"})
     with pytest.raises(ckpt.CheckpointError, match="aggregator"):
-        ckpt.config_from_json({**data, "aggregator": "krum"})
+        ckpt.config_from_json({**data, "aggregator": "bulyan"})
 
 
 def test_the_progress_bar_keeps_the_last_finite_return():

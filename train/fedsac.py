@@ -331,8 +331,13 @@ def train(args: argparse.Namespace) -> int:
         case = load_case(source)
         config, seed = config_from_args(args), args.seed
     load_env_config(case)  # a bad environment file is reported before a folder is made for the run
+    try:
+        trainer, params = make_trainer(case, config)
+    except ValueError as error:
+        if not str(error).startswith("aggregator "):
+            raise
+        raise UsageError(f"--{error}") from None  # a rule that needs more learners than the case has
     cli.output_folder(out, "--out")
-    trainer, params = make_trainer(case, config)
     env = trainer.env
     names = list(env.microgrid_names) if trainer.n_learners > 1 else ["central"]
     state = trainer.init(jax.random.key(seed), params)

@@ -99,7 +99,7 @@ def _krum(rows: jax.Array, byzantine: int, selected: int) -> jax.Array:
     n = rows.shape[0]
     neighbours = n - byzantine - 2
     if neighbours < 1 or selected > n - byzantine:
-        raise ValueError(f"Krum against {byzantine} liars needs at least {2 * byzantine + 3} learners, got {n}")
+        raise ValueError(f"Krum needs at least {2 * byzantine + 3} learners against {byzantine} poisoned, got {n}")
     distances = jnp.sum((rows[:, None] - rows[None]) ** 2, axis=-1)
     others = jnp.sort(distances, axis=1)[:, 1 : 1 + neighbours]  # column 0: each row's distance to itself
     chosen = jnp.argsort(jnp.sum(others, axis=1))[:selected]
@@ -150,6 +150,15 @@ AGGREGATORS: dict[str, Aggregator] = {
 }
 
 
+def check_learners(name: str, learners: int) -> None:
+    """Raise ValueError, naming the rule, if the aggregator ``name`` cannot combine ``learners`` critics (Krum and
+    the trimmed mean need several): checked on a one-parameter stand-in, before any training is traced."""
+    try:
+        AGGREGATORS[name]({"stand_in": jnp.zeros((learners, 1))}, jax.random.key(0))
+    except ValueError as error:
+        raise ValueError(f"aggregator {name!r}: {error}") from None
+
+
 def aggregate_critics(agents: AgentState, aggregator: Aggregator, key: jax.Array | None = None) -> AgentState:
     """The critics and the target critics aggregated (each with its own stream of ``key``, the round's)."""
     keys = (None, None) if key is None else (jax.random.fold_in(key, 0), jax.random.fold_in(key, 1))
@@ -179,6 +188,7 @@ __all__ = [
     "Aggregator",
     "aggregate_critics",
     "centered_clip",
+    "check_learners",
     "coordinate_median",
     "fedsac_round",
     "geometric_median",

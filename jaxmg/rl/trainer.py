@@ -29,7 +29,7 @@ from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, Mic
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import RunError
 from jaxmg.grid.case import Case
-from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, is_aggregation_step, round_key
+from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, check_learners, is_aggregation_step, round_key
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
@@ -227,6 +227,7 @@ class Trainer:
             raise ValueError("the config's observation_history is not the env's (use make_trainer)")
         if self.env.config.arming_level != 0.0:
             raise ValueError("the training env must be always armed: config.arming_level is for deployed_env")
+        check_learners(self.config.aggregator, self.n_learners)
         if self.config.action_mode != self.env.config.action_mode:
             raise ValueError(
                 f"the config's action_mode {self.config.action_mode!r} is not the env's {self.env.config.action_mode!r}"
