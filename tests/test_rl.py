@@ -127,11 +127,10 @@ def test_single_critic_mode_leaves_the_second_critic_untouched():
         assert not np.array_equal(np.asarray(new[0]), np.asarray(old[0]))
 
 
-@pytest.mark.parametrize("mode", ["fed", "decentralized", pytest.param("centralized", marks=pytest.mark.slow)])
-def test_training_loop_runs_in_every_mode(env_and_params, mode):
-    env, params = env_and_params
-    config = TrainConfig(
-        **MODES[mode],
+def _tiny(**method) -> TrainConfig:
+    """4 envs, 60 iterations: 20 of random actions, then 2 updates each, an aggregation every 2 from 4."""
+    return TrainConfig(
+        **method,
         n_envs=4,
         total_env_steps=4 * 60,
         updates_per_iteration=2,
@@ -140,6 +139,12 @@ def test_training_loop_runs_in_every_mode(env_and_params, mode):
         fed_every=2,
         sac=SACConfig(batch_size=32),
     )
+
+
+@pytest.mark.parametrize("mode", ["fed", "decentralized", pytest.param("centralized", marks=pytest.mark.slow)])
+def test_training_loop_runs_in_every_mode(env_and_params, mode):
+    env, params = env_and_params
+    config = _tiny(**MODES[mode])
     trainer = Trainer(env, config)
     state = trainer.init(jax.random.key(0), params)
     state, metrics = jax.jit(trainer.run, static_argnums=2)(state, params, 60)
@@ -161,16 +166,7 @@ def test_training_loop_runs_in_every_mode(env_and_params, mode):
 @pytest.mark.parametrize("aggregator", ["median", "secagg"])
 def test_a_robust_or_secure_rule_aggregates_in_the_training_loop(env_and_params, aggregator):
     env, params = env_and_params
-    config = TrainConfig(
-        **{**MODES["fed"], "aggregator": aggregator},
-        n_envs=4,
-        total_env_steps=4 * 60,
-        updates_per_iteration=2,
-        random_env_steps=4 * 20,
-        fed_start=4,
-        fed_every=2,
-        sac=SACConfig(batch_size=32),
-    )
+    config = _tiny(**{**MODES["fed"], "aggregator": aggregator})
     trainer = Trainer(env, config)
     state, metrics = jax.jit(trainer.run, static_argnums=2)(trainer.init(jax.random.key(0), params), params, 60)
     assert np.all(np.isfinite(np.asarray(metrics.critic_loss)))

@@ -162,6 +162,11 @@ def _finished(path: Path, spec: CaseSpec) -> dict | None:
         return {key: data[key] for key in data.files}
 
 
+def _policy_digest(owners: list[Path]) -> str:
+    """The sha256 of the owners' policy files: a report resumes only the cases of the same policy."""
+    return hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
+
+
 def _spec(case: Case, env, scenario: dict, episode_steps: int, **extra) -> CaseSpec:
     from jaxmg.env.attacks import ATTACK_FIELDS
 
@@ -240,7 +245,7 @@ def replay(args) -> int:
     uncontrolled_jax = rollouts(env, params, scenarios, *no_control(env))
     steps = env.config.episode_steps
     jobs = []
-    digest = hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
+    digest = _policy_digest(owners)
     for k, row in enumerate(rows):
         jobs.append((f"case{k:03d}_agents", _spec(case, env, row, steps, policy_digest=digest), owners))
         jobs.append((f"case{k:03d}_none", _spec(case, env, row, steps), None))
@@ -364,7 +369,8 @@ def _read_attacks(path: Path, policy: Path, iteration: int) -> dict:
 
 
 def _searched(env, params, data: dict, path: Path, chosen: list[int]):
-    """The chosen attacks of a worst-attack file as batched scenarios and :class:`AttackSequences`."""
+    """The chosen attacks of a worst-attack file: their scenario rows, and the scenarios and
+    :class:`AttackSequences` batched."""
     import jax
     import jax.numpy as jnp
 
@@ -391,17 +397,18 @@ def _searched(env, params, data: dict, path: Path, chosen: list[int]):
             fields[channel] = jnp.asarray(value, dtype)
         rows.append(entry["scenario"])
         sequences.append(zeros.replace(**fields))
-    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *sequences)
-    return rows, stacked
+
+    def stacked(items):
+        return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *items)
+
+    return rows, stacked([_scenario(row) for row in rows]), stacked(sequences)
 
 
 def replay_attacks(args) -> int:
     """The worst attacks of ``--attacks`` on GridLAB-D with the owners' policy federates, beside JAX."""
     import jax
-    import jax.numpy as jnp
 
     from jaxmg import plots
-    from jaxmg.env.attacks import scenario_from_row
     from jaxmg.env.recovery import judged_steps, recovered_mask
     from jaxmg.env.rollout import run_episode
     from train import checkpoint as ckpt
@@ -417,8 +424,7 @@ def replay_attacks(args) -> int:
         key=lambda k: (attacks[k]["recovered"] or not attacks[k]["converged"], -attacks[k]["objective"]),
     )
     chosen = order[: args.cases]
-    rows, sequences = _searched(env, params, data, args.attacks, chosen)
-    scenarios = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *(scenario_from_row(r) for r in rows))
+    rows, scenarios, sequences = _searched(env, params, data, args.attacks, chosen)
     out = cli.output_folder(args.out or args.policy / "gridlabd_attacks", "--out")
     owners = export_owner_policies(env, trainer, state, out / "owners")
     policy, carry = policy_fn(trainer, state)
@@ -429,7 +435,7 @@ def replay_attacks(args) -> int:
     jax_run = jax.jit(jax.vmap(attacked_episode))(scenarios, sequences)
     jax_recovered = recovered(env, params, jax_run, scenarios)
     steps, interval, band = env.config.episode_steps, env.config.control_interval_s, float(params.band)
-    digest = hashlib.sha256(b"".join(path.read_bytes() for path in owners)).hexdigest()
+    digest = _policy_digest(owners)
     jobs = []
     for k, (index, row) in enumerate(zip(chosen, rows, strict=True)):
         sensor = np.asarray(sequences.sensor[k])  # (T, owners, inverter slots, 3): the owners' real slots only
