@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -25,8 +26,54 @@ from validate.cosim.protocol import PROGRESS, CaseSpec
 HELICS_TIMEOUT_S = 60.0
 
 
+class StopFlag(Protocol):
+    """What ``run_case`` polls, once a second, to stop early: a :class:`threading.Event` or a Dask event."""
+
+    def is_set(self) -> bool: ...
+
+
 class CosimError(RunError):
     """A replay case failed: a process exited with an error, or the case ran past its time limit."""
+
+
+def start_owners(group: ProcessGroup, spec: CaseSpec, owner_policies: list[Path]) -> CaseSpec:
+    """Start a case's HELICS broker, on a port of its own, and one policy federate per owner policy file; returns
+    ``spec`` with the broker's address and the microgrids for the GridLAB-D federate."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    group.start(
+        "broker",
+        [
+            broker_executable(),
+            "-f",
+            str(1 + len(owner_policies)),
+            "--coretype=zmq",
+            "--local_interface=tcp://127.0.0.1",
+            f"--port={port}",
+            f"--timeout={HELICS_TIMEOUT_S:g}s",
+        ],
+    )
+    microgrids = [path.stem for path in owner_policies]
+    spec = replace(spec, helics={"broker": address, "microgrids": microgrids, "timeout_s": HELICS_TIMEOUT_S})
+    for path in owner_policies:
+        group.start(
+            f"owner_{path.stem}",
+            [
+                sys.executable,
+                "-m",
+                "validate.cosim.policy_federate",
+                str(path),
+                "--broker",
+                address,
+                "--steps",
+                str(spec.episode_steps),
+                "--interval",
+                str(spec.control_interval_s),
+                "--timeout",
+                f"{HELICS_TIMEOUT_S:g}",
+            ],
+        )
+    return spec
 
 
 def run_case(
@@ -36,7 +83,7 @@ def run_case(
     owner_policies: list[Path] | None = None,
     timeout_s: float,
     on_progress: Callable[[float], None] | None = None,
-    stop: threading.Event | None = None,
+    stop: StopFlag | None = None,
 ) -> dict[str, np.ndarray]:
     """Run ``spec`` on GridLAB-D, with the owners' policy federates if ``owner_policies`` is given.
 
@@ -49,22 +96,7 @@ def run_case(
     deadline = time.monotonic() + timeout_s
     with ProcessGroup(folder) as group:
         if owner_policies:
-            port = free_port()
-            address = f"tcp://127.0.0.1:{port}"
-            group.start(
-                "broker",
-                [
-                    broker_executable(),
-                    "-f",
-                    str(1 + len(owner_policies)),
-                    "--coretype=zmq",
-                    "--local_interface=tcp://127.0.0.1",
-                    f"--port={port}",
-                    f"--timeout={HELICS_TIMEOUT_S:g}s",
-                ],
-            )
-            microgrids = [path.stem for path in owner_policies]
-            spec = replace(spec, helics={"broker": address, "microgrids": microgrids, "timeout_s": HELICS_TIMEOUT_S})
+            spec = start_owners(group, spec, owner_policies)
         spec_path = folder / "spec.json"
         spec.write(spec_path)
         gld = group.start(
@@ -72,24 +104,6 @@ def run_case(
             [sys.executable, "-m", "validate.gridlabd.federate", str(spec_path), str(out)],
             stdout=subprocess.PIPE,
         )
-        for path in owner_policies or []:
-            group.start(
-                f"owner_{path.stem}",
-                [
-                    sys.executable,
-                    "-m",
-                    "validate.cosim.policy_federate",
-                    str(path),
-                    "--broker",
-                    spec.helics["broker"],
-                    "--steps",
-                    str(spec.episode_steps),
-                    "--interval",
-                    str(spec.control_interval_s),
-                    "--timeout",
-                    f"{HELICS_TIMEOUT_S:g}",
-                ],
-            )
         lines: queue.Queue[str | None] = queue.Queue()
 
         def pump() -> None:
@@ -134,4 +148,4 @@ def run_case(
         return {key: data[key] for key in data.files}
 
 
-__all__ = ["CosimError", "run_case"]
+__all__ = ["CosimError", "run_case", "start_owners"]

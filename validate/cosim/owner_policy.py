@@ -25,6 +25,7 @@ from jaxmg.rl.trainer import Trainer, TrainState
 from validate.cosim.protocol import PHASES_PER_INVERTER
 
 FORMAT = "jaxmg-owner-policy-2"
+INTEGRAL_FORMAT = "jaxmg-owner-integral-1"
 NORMALIZE_EPS = 1e-8  # the epsilon of jaxmg.rl.normalization.normalize
 
 
@@ -146,6 +147,87 @@ class OwnerPolicy:
         return policy
 
 
+@dataclass(frozen=True)
+class IntegralOwner:
+    """An owner running the integral controller (:func:`jaxmg.env.controllers.integral_controller`) instead of a
+    trained actor: ``u <- clip(u + gain (1 - mean(V / V_ss of its GFM bus)) / scale, -1, 1)``, silenced (and its
+    integrator held at 0) until its voltage alarm fires. Same interface as :class:`OwnerPolicy` for a federate."""
+
+    microgrid: str
+    agent: int
+    inverters: tuple[int, ...]
+    gain: float
+    v_correction_scale_pu: float
+    arming_level: float = 0.0
+    arming_filter_s: float = 0.0
+    observe_previous_action: bool = False
+    observation_history: int = 1
+
+    @property
+    def voltage_width(self) -> int:
+        return PHASES_PER_INVERTER * len(self.inverters)
+
+    def correction(self, observation: np.ndarray, previous: float) -> float:
+        error = 1.0 - float(np.mean(observation[:PHASES_PER_INVERTER]))  # its GFM bus: the reading's first three
+        return float(np.clip(previous + self.gain * error / self.v_correction_scale_pu, -1.0, 1.0))
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(
+            tmp,
+            format=INTEGRAL_FORMAT,
+            microgrid=self.microgrid,
+            agent=self.agent,
+            inverters=np.array(self.inverters, np.int64),
+            gain=self.gain,
+            v_correction_scale_pu=self.v_correction_scale_pu,
+            arming_level=self.arming_level,
+            arming_filter_s=self.arming_filter_s,
+        )
+        tmp.replace(path)
+
+
+def load_owner(path: Path) -> OwnerPolicy | IntegralOwner:
+    """An owner's controller file: a trained actor (:class:`OwnerPolicy`) or the integral controller."""
+    path = Path(path)
+    try:
+        with np.load(path) as data:
+            integral = "format" in data and str(data["format"]) == INTEGRAL_FORMAT
+            if integral:
+                return IntegralOwner(
+                    microgrid=str(data["microgrid"]),
+                    agent=int(data["agent"]),
+                    inverters=tuple(int(k) for k in np.atleast_1d(data["inverters"])),
+                    gain=float(data["gain"]),
+                    v_correction_scale_pu=float(data["v_correction_scale_pu"]),
+                    arming_level=float(data["arming_level"]),
+                    arming_filter_s=float(data["arming_filter_s"]),
+                )
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        pass  # OwnerPolicy.load names what is wrong
+    return OwnerPolicy.load(path)
+
+
+def export_integral_owners(env: MicrogridEnv, gain: float, out_dir: Path) -> list[Path]:
+    """One integral-controller file per microgrid, at ``gain`` and ``env``'s alarm (its arming level)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for agent, name in enumerate(env.microgrid_names):
+        owner = IntegralOwner(
+            microgrid=name,
+            agent=agent,
+            inverters=tuple(env.agent_inverters[agent]),
+            gain=float(gain),
+            v_correction_scale_pu=float(env.config.v_correction_scale_pu),
+            arming_level=float(env.config.arming_level),
+            arming_filter_s=float(env.config.arming_filter_s),
+        )
+        path = out_dir / f"{name}.npz"
+        owner.save(path)
+        paths.append(path)
+    return paths
+
+
 def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
     """Split a decentralized or federated training state into one owner policy file per microgrid."""
     import jax
@@ -193,7 +275,7 @@ class OwnerController:
     V / V_ss values, GFM bus first) to the correction it sends, with its memory (its previous correction, its
     earlier readings, its voltage alarm: :mod:`jaxmg.env.arming`, the environment's rule)."""
 
-    def __init__(self, policy: OwnerPolicy, control_interval_s: float):
+    def __init__(self, policy: OwnerPolicy | IntegralOwner, control_interval_s: float):
         self.policy = policy
         self.previous = 0.0
         self.past: list[np.ndarray] = []  # the readings before this one, newest first
@@ -216,7 +298,10 @@ class OwnerController:
 
 
 def observation(
-    voltage_ratio: np.ndarray, previous_action: float, policy: OwnerPolicy, past: Sequence[np.ndarray] = ()
+    voltage_ratio: np.ndarray,
+    previous_action: float,
+    policy: OwnerPolicy | IntegralOwner,
+    past: Sequence[np.ndarray] = (),
 ) -> np.ndarray:
     """The owner's observation: its V/V_ss values (GFM bus first, three phases each), then its ``past`` readings
     (newest first; the policy's ``observation_history - 1`` of them, the first reading standing in for those
@@ -228,4 +313,13 @@ def observation(
     return np.concatenate([readings, [previous_action]]) if policy.observe_previous_action else readings
 
 
-__all__ = ["OwnerController", "OwnerPolicy", "PolicyFileError", "export_owner_policies", "observation"]
+__all__ = [
+    "IntegralOwner",
+    "OwnerController",
+    "OwnerPolicy",
+    "PolicyFileError",
+    "export_integral_owners",
+    "export_owner_policies",
+    "load_owner",
+    "observation",
+]

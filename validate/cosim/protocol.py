@@ -2,9 +2,21 @@
 progress line, and how a child process is tied to the orchestrator's life. A leaf: it imports no federate.
 
 HELICS time is episode time in seconds. Observations of interval ``n`` are published at ``n T``; each owner
-answers at a handshake step of :data:`HANDSHAKE_S` or a few later (at most :data:`HANDSHAKE_TRIES`), and the
-GridLAB-D federate reads the answers before it simulates the interval. Its stdout carries one
-``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
+answers at a handshake step of :data:`HANDSHAKE_S` or a few later (at most :data:`HANDSHAKE_TRIES`): it sends
+its correction as a message, ``"<n> <correction pu>"``, from its endpoint ``<MG>/corrections`` to the GridLAB-D
+federate's ``gridlabd/<MG>/corrections`` (:func:`correction_message`), then publishes ``n`` on
+``<MG>/answered``. Once every owner has answered, the GridLAB-D federate takes the messages delivered by the end
+of the handshake window (:data:`CORRECTIONS_READ_S` after ``n T``). A case with communication faults holds each
+message back ``correction_delay_steps`` intervals and loses it with ``correction_drop_prob``, each loss drawn
+from the spec's ``fault_seed`` per owner and interval; an owner whose correction is lost or not yet due keeps
+its last one in force, as a GFM does in the JAX environment.
+
+Why not HELICS's own delay and random-drop filters on these messages: with HELICS 3.6.1 every arrangement
+tried on this exchange deadlocked the time coordination (one owner, one endpoint, 30 intervals). A
+destination filter on the receiving federate hangs its next time request at the first message it drops, and at
+the first message it delays past the sender's next one; a source filter on the sender hangs at entry to
+executing mode; a filter registered by a federate of its own left the messages undelayed. Its stdout
+carries one ``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
 """
 
 from __future__ import annotations
@@ -21,6 +33,7 @@ from jaxmg.errors import InputError
 
 HANDSHAKE_S = 1e-3
 HANDSHAKE_TRIES = 40  # handshake times per interval (40 ms of HELICS time, inside the 100 ms interval)
+CORRECTIONS_READ_S = (HANDSHAKE_TRIES + 2) * HANDSHAKE_S  # after the interval's start: every answer has arrived
 PROGRESS = "PROGRESS"
 PHASES_PER_INVERTER = 3  # an owner observes every phase of each of its inverters' terminals
 
@@ -58,6 +71,13 @@ class CaseSpec:
     p_set_sequence: list[list[float]] = dataclasses.field(default_factory=list)  # per interval, per GFM, pu
     # Per interval, per owner: false data on the V / V_ss of its reading at the interval's end, per phase.
     sensor_sequence: list[list[list[float]]] = dataclasses.field(default_factory=list)
+    # Measurement and communication faults (jaxmg.env.environment.Faults, as a test family sets them): Gaussian
+    # noise on every reading the owners receive after their first (pu of V / V_ss, per phase and interval), and the
+    # corrections' link: late by whole intervals, or lost with a probability; every draw from `fault_seed`.
+    noise_std: float = 0.0
+    fault_seed: int = 0
+    correction_delay_steps: int = 0
+    correction_drop_prob: float = 0.0
 
     @classmethod
     def read(cls, path: Path) -> CaseSpec:
@@ -91,6 +111,17 @@ class CaseSpec:
             raise SpecError(f"spec field {name}: must be {self.episode_steps} finite rows of {width} values")
         return array
 
+    def check_faults(self) -> None:
+        """The fault fields' ranges, naming the field."""
+        checks = (
+            ("noise_std", self.noise_std >= 0 and np.isfinite(self.noise_std)),
+            ("correction_delay_steps", _whole(self.correction_delay_steps)),
+            ("correction_drop_prob", 0.0 <= self.correction_drop_prob < 1.0),
+        )
+        for name, ok in checks:
+            if not ok:
+                raise SpecError(f"spec field {name}: {getattr(self, name)!r} is out of range")
+
     def topic_widths(self) -> list[int]:
         """Per owner, the values of its voltage topic: every phase of each of its inverters."""
         return [PHASES_PER_INVERTER * len(inverters) for inverters in self.agent_inverters]
@@ -120,11 +151,32 @@ class CaseSpec:
         return float(grid[on[0]]), float(grid[on[-1] + 1])
 
 
+def _whole(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def correction_message(interval: int, correction_pu: float) -> str:
+    """An owner's correction for interval ``interval`` as the text of its HELICS message."""
+    return f"{interval} {float(correction_pu)!r}"
+
+
+def read_correction_message(text: str) -> tuple[int, float]:
+    """(interval, correction pu) from a :func:`correction_message`."""
+    try:
+        interval, value = text.split()
+        return int(interval), float(value)
+    except ValueError:
+        raise SpecError(f"a correction message reads {text!r}, not '<interval> <correction>'") from None
+
+
 __all__ = [
+    "CORRECTIONS_READ_S",
     "HANDSHAKE_S",
     "HANDSHAKE_TRIES",
     "PHASES_PER_INVERTER",
     "PROGRESS",
     "CaseSpec",
     "SpecError",
+    "correction_message",
+    "read_correction_message",
 ]

@@ -1,17 +1,18 @@
-"""The GridLAB-D process of a replay: one attack case on GridLAB-D, optionally a HELICS value federate.
+"""The GridLAB-D process of a replay: one attack case on GridLAB-D, optionally a HELICS federate.
 
     python -m validate.gridlabd.federate SPEC.json OUT.npz
 
-``SPEC.json`` (a :class:`validate.cosim.protocol.CaseSpec`, written by the orchestrator) names the case, the
-whole attack scenario, the episode timing, the warm-up and, for a controlled case, the HELICS broker and the
-microgrids whose owners answer. Each control interval the federate publishes every owner's observed phase
-voltages (per unit, its GFM bus first; three per inverter of the owner) on ``gridlabd/<MG>/voltage`` and reads
-back the owner's Vset correction from ``<MG>/v_correction``; without HELICS the corrections are zero (the
-no-controller replay). The GFM set-points are then nominal + correction + attack (Vset) and nominal + attack
-(Pset), through the case's set-point limiter (paper eqs. 3-5), and written to GridLAB-D when they change. The
-attack's offsets come from :func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's own rule; a
-searched attack's sequences (the spec's ``*_sequence`` fields) add to them per interval, and its false data to the
-readings the owners receive.
+``SPEC.json`` (a :class:`validate.cosim.protocol.CaseSpec`, written by the orchestrator) names the case, the whole
+attack scenario, the episode timing, the warm-up and, for a controlled case, the HELICS broker and the microgrids
+whose owners answer. Each control interval the federate publishes every owner's observed phase voltages (per unit,
+its GFM bus first; three per inverter of the owner) on ``gridlabd/<MG>/voltage`` and receives the owner's Vset
+correction as a message at ``gridlabd/<MG>/corrections``, through HELICS's delay and random-drop filters when the
+spec has communication faults; without HELICS the corrections are zero (the no-controller replay). The spec's meter
+noise is added to the readings the owners receive. The GFM set-points are then nominal + correction + attack (Vset)
+and nominal + attack (Pset), through the case's set-point limiter (paper eqs. 3-5), and written to GridLAB-D when
+they change. The attack's offsets come from :func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's
+own rule; a searched attack's sequences (the spec's ``*_sequence`` fields) add to them per interval, and its false
+data to the readings the owners receive.
 
 The exchange's timing is :mod:`validate.cosim.protocol`'s: each owner acts on the voltages at the interval's
 start, as in the JAX environment. Stdout carries the progress lines; GridLAB-D's own messages go to stderr.
@@ -28,16 +29,25 @@ from pathlib import Path
 import numpy as np
 
 from jaxmg import cli
-from jaxmg.processes import ValueFederate
-from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, PROGRESS, CaseSpec
+from jaxmg.processes import Federate
+from validate.cosim.protocol import (
+    CORRECTIONS_READ_S,
+    HANDSHAKE_S,
+    HANDSHAKE_TRIES,
+    PROGRESS,
+    CaseSpec,
+    read_correction_message,
+)
 
 
-class _Owners:
-    """The GridLAB-D side of the HELICS exchange with the owners' policy federates."""
+class OwnerExchange:
+    """The GridLAB-D side of the HELICS exchange with the owners' policy federates (:mod:`validate.cosim.protocol`):
+    their voltages out as values, their corrections in as messages, over a link that delays them by whole
+    intervals and loses them with the spec's probability (the environment's communication faults)."""
 
     def __init__(self, spec: CaseSpec) -> None:
         config = spec.helics
-        self.fed = ValueFederate("gridlabd", config["broker"], config["timeout_s"])
+        self.fed = Federate("gridlabd", config["broker"], config["timeout_s"])
         self.microgrids = list(config["microgrids"])
         self.widths = spec.topic_widths()
         if len(self.widths) != len(self.microgrids):
@@ -45,30 +55,55 @@ class _Owners:
                 f"spec helics.microgrids: {len(self.microgrids)} owners for {len(self.widths)} agent_inverters"
             )
         self.pubs = [self.fed.publish(f"gridlabd/{mg}/voltage", "vector") for mg in self.microgrids]
-        self.subs = [self.fed.subscribe(f"{mg}/v_correction") for mg in self.microgrids]
+        self.answers = [self.fed.subscribe(f"{mg}/answered", units="") for mg in self.microgrids]
+        self.links = [self.fed.endpoint(f"gridlabd/{mg}/corrections") for mg in self.microgrids]
+        self.delay = spec.correction_delay_steps
+        self.drop_prob = spec.correction_drop_prob
+        self.fault_seed = spec.fault_seed
+        self.in_flight: list[list[tuple[int, float]]] = [[] for _ in self.microgrids]  # (sent for, pu)
+        self.held = np.zeros(len(self.microgrids))  # the correction each GFM applies until a newer one arrives
+        self.sent_at = np.full(len(self.microgrids), -1)  # the interval each held correction was sent for
         self.fed.enter()
 
-    def exchange(self, interval_start_s: float, voltages: list[np.ndarray]) -> np.ndarray:
-        """Publish each owner's voltages and return the owners' corrections for this interval.
+    def exchange(self, interval: int, interval_start_s: float, voltages: list[np.ndarray]) -> np.ndarray:
+        """Publish each owner's voltages and return the corrections the GFMs apply over this interval.
 
         HELICS may grant a time before every owner's answer has arrived (the owners run in parallel and
         are scheduled by the OS), so the federate asks for later handshake times until each owner has
-        answered, at most ``HANDSHAKE_TRIES`` of them, well inside the interval."""
+        answered, at most ``HANDSHAKE_TRIES`` of them, well inside the interval; then it reads the messages
+        delivered by :data:`CORRECTIONS_READ_S`."""
         fed = self.fed
         if interval_start_s > 0:
             fed.request_time(interval_start_s)
         for pub, v, width in zip(self.pubs, voltages, self.widths, strict=True):
             fed.send_vector(pub, list(np.reshape(v, width)))
-        corrections: dict[str, float] = {}
+        waiting = set(self.microgrids)
         for k in range(2, HANDSHAKE_TRIES + 2):
             fed.request_time(interval_start_s + k * HANDSHAKE_S)
-            for mg, sub in zip(self.microgrids, self.subs, strict=True):
-                if mg not in corrections and fed.updated(sub):
-                    corrections[mg] = fed.get_double(sub)
-            if len(corrections) == len(self.microgrids):
-                return np.array([corrections[mg] for mg in self.microgrids])
-        missing = [mg for mg in self.microgrids if mg not in corrections]
-        raise RuntimeError(f"owner {missing[0]} sent no correction for the interval at {interval_start_s:.3f} s")
+            for mg, sub in zip(self.microgrids, self.answers, strict=True):
+                if mg in waiting and fed.updated(sub) and round(fed.get_double(sub)) == interval:
+                    waiting.discard(mg)
+            if not waiting:
+                break
+        else:
+            missing = sorted(waiting)
+            raise RuntimeError(f"owner {missing[0]} did not answer for the interval at {interval_start_s:.3f} s")
+        fed.request_time(interval_start_s + CORRECTIONS_READ_S)
+        for k, link in enumerate(self.links):
+            self.in_flight[k] += [read_correction_message(text) for _, text in fed.messages(link)]
+            due = [m for m in self.in_flight[k] if m[0] + self.delay <= interval]
+            self.in_flight[k] = [m for m in self.in_flight[k] if m[0] + self.delay > interval]
+            for sent_for, correction in sorted(due):
+                if sent_for > self.sent_at[k] and not self._lost(k, sent_for):
+                    self.held[k], self.sent_at[k] = correction, sent_for
+        return self.held.copy()
+
+    def _lost(self, owner: int, sent_for: int) -> bool:
+        """Whether the link loses owner ``owner``'s correction for interval ``sent_for``: a draw of its own per
+        owner and interval from the case's fault seed, so a case replays identically wherever it runs."""
+        if not self.drop_prob:
+            return False
+        return bool(np.random.default_rng([self.fault_seed, owner, sent_for]).random() < self.drop_prob)
 
     def close(self) -> None:
         self.fed.close()
@@ -97,9 +132,12 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
         duration_s=spec.warmup_s + total_s + 0.1,
         time_accurate=spec.time_accurate,
     )
-    owners = _Owners(spec) if spec.helics else None
+    loaded = time.perf_counter()
+    owners = OwnerExchange(spec) if spec.helics else None
+    connected = time.perf_counter()
     try:
         grid.start(spec.warmup_s, write_grid_s=spec.jax_step_s)
+        warmed = time.perf_counter()
         agents = [list(a) for a in spec.agent_inverters]
         gfms = case.gfms
         nominal = np.array([[g.gfm.v_set_pu, g.p_set_kw / g.rating_kva] for g in gfms])  # (n_gfm, Vset/Pset)
@@ -113,6 +151,8 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
         widths = spec.topic_widths()
         false_data = np.split(spec.sequence("sensor_sequence", sum(widths)), np.cumsum(widths)[:-1], axis=1)
         written = nominal.copy()
+        noise = np.random.default_rng(spec.fault_seed)
+        sent_at: list[np.ndarray] = []  # per interval, per owner: the interval its applied correction was sent for
         writers = (grid.set_v_set, grid.set_p_set)
         first = grid.observe()
         record: dict[str, list] = {k: [] for k in ("voltage", "correction", "p", "q", "frequency", "emf")}
@@ -128,13 +168,18 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
             if owners is not None:
                 # False data on the reading taken at the last interval's end, in units of the owner's own
                 # pre-attack voltages (it divides by them, as the environment's offsets act on V / V_ss).
+                # Meter noise likewise, on every reading after the first (each owner's reference, taken before the
+                # attack, as it would average its meter over the steady state).
                 readings = [voltage_now[a] for a in agents]
                 if n > 0:
                     readings = [
-                        v + np.reshape(fake[n - 1], v.shape) * first.terminal_voltage[a]
+                        v
+                        + (np.reshape(fake[n - 1], v.shape) + spec.noise_std * noise.standard_normal(v.shape))
+                        * first.terminal_voltage[a]
                         for v, fake, a in zip(readings, false_data, agents, strict=True)
                     ]
-                correction[owner_gfm] = owners.exchange(t0, readings)
+                correction[owner_gfm] = owners.exchange(n, t0, readings)
+                sent_at.append(owners.sent_at.copy())
             times = (n * steps_per_interval + np.arange(steps_per_interval)) * STEP_S
             dv, dp = set_point_offsets_numpy(spec, times, spec.jax_step_s, len(gfms))
             dv, dp = dv + searched_v[n], dp + searched_p[n]  # held over the interval, as in the environment
@@ -166,11 +211,16 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
     result = {f"interval_{k}": np.array(v) for k, v in record.items()}
     result |= {f"trace_{k}": np.array(v) for k, v in trace.items()}
     result["v_pre"] = first.terminal_voltage[agents]
+    result["interval_correction_sent_for"] = np.array(sent_at, np.int64).reshape(-1, len(agents))
     result["attack_window_s"] = np.array(spec.attack_window())
     result["interval_time_s"] = (np.arange(spec.episode_steps) + 1) * spec.control_interval_s
     result["snapshots"] = np.array(snapshots) if snapshots else np.zeros((0, len(node_phases)), complex)
     result["snapshot_times_s"] = np.array(spec.snapshot_times_s)
-    result["wall_s"] = np.array(time.perf_counter() - wall)
+    finished = time.perf_counter()
+    result["wall_s"] = np.array(finished - wall)
+    # Where a case's wall time goes: model load (case, GLM export, GridLAB-D's load and initial power flow),
+    # the HELICS connection (waits for the owners' processes to start), the warm-up, and the episode itself.
+    result["cost_s"] = np.array([loaded - wall, connected - loaded, warmed - connected, finished - warmed])
     result["gld_steps"] = np.array(grid.steps)
     result["gld_time"] = np.array(grid.gld_time)
     return result
@@ -188,6 +238,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     cli.check_output_file(args.out, "out")
     args.spec = CaseSpec.read(args.spec)  # a missing or bad file: SpecError, one line
+    args.spec.check_faults()
     return args
 
 

@@ -43,10 +43,7 @@ import hashlib
 import math
 import signal
 import sys
-import threading
-import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -56,111 +53,19 @@ from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case
 from jaxmg.processes import Terminated, interrupt_on_termination
 from jaxmg.provenance import git_revision
-from validate.cosim.orchestrator import run_case
-from validate.cosim.protocol import CaseSpec, SpecError
+from validate.cosim.protocol import CaseSpec
+from validate.cosim.scheduling import Job, run_cases
 
 WARMUP_S = 1.0
 SETTLE_S = 2.5  # after the attack, the voltage loop (slowest mode -6.3 /s) has settled to 1e-6
 TRACE_EVERY_STEPS = 10
 CASE_TIMEOUT_S = 3600.0
+COST_PARTS = ("model_load", "helics_connect", "warmup", "episode")  # a case's cost_s (validate.gridlabd.federate)
 
 
-class _Progress:
-    """One tqdm bar over the simulated seconds of every case, with the cases done as its postfix."""
-
-    def __init__(self, cases: int, total_s: float, label: str) -> None:
-        from tqdm import tqdm
-
-        self.bar = tqdm(
-            total=round(total_s, 3),
-            desc=label,
-            dynamic_ncols=True,
-            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} simulated s "
-            "[{elapsed}<{remaining}{postfix}]",
-        )
-        self.cases, self.done = cases, 0
-        self.lock = threading.Lock()
-        self.bar.set_postfix_str(f"cases 0/{cases}")
-
-    def tracker(self):
-        last = [0.0]
-
-        def advance(episode_s: float) -> None:
-            with self.lock:
-                self.bar.update(round(episode_s - last[0], 3))
-                last[0] = episode_s
-
-        return advance
-
-    def case_done(self) -> None:
-        with self.lock:
-            self.done += 1
-            self.bar.set_postfix_str(f"cases {self.done}/{self.cases}")
-
-    def close(self) -> None:
-        self.bar.close()
-
-
-def _run_all(
-    jobs: list[tuple[str, CaseSpec, list[Path] | None]], out: Path, workers: int, label: str
-) -> tuple[dict, float]:
-    """Run ``(name, spec, owners)`` jobs, ``workers`` at a time: name -> result arrays, and the wall time.
-    Raises :class:`CosimError` from the first case that fails, after stopping the others."""
-    started = time.perf_counter()
-    seconds = sum(spec.episode_steps * spec.control_interval_s for _, spec, _ in jobs)
-    progress = _Progress(len(jobs), seconds, label)
-
-    stop = threading.Event()
-
-    def one(job):
-        name, spec, owners = job
-        reused = _finished(out / f"{name}.npz", spec)
-        if reused is not None:
-            progress.tracker()(spec.episode_steps * spec.control_interval_s)
-            progress.case_done()
-            return name, reused
-        result = run_case(
-            spec,
-            out / f"{name}.npz",
-            owner_policies=owners,
-            timeout_s=CASE_TIMEOUT_S,
-            on_progress=progress.tracker(),
-            stop=stop,
-        )
-        progress.case_done()
-        return name, result
-
-    results = {}
-    try:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(one, job) for job in jobs]
-            try:
-                for future in as_completed(futures):
-                    name, result = future.result()
-                    results[name] = result
-            except BaseException:
-                stop.set()  # the running cases end at once; the waiting ones never start
-                for future in futures:
-                    future.cancel()
-                raise
-        return results, time.perf_counter() - started
-    finally:
-        progress.close()
-
-
-def _finished(path: Path, spec: CaseSpec) -> dict | None:
-    """A case's earlier result when it ran the same spec (GridLAB-D is slow: an interrupted report resumes)."""
-    spec_path = path.with_suffix("") / "spec.json"
-    if not (path.is_file() and spec_path.is_file()):
-        return None
-    try:
-        earlier = dataclasses.replace(CaseSpec.read(spec_path), helics=None)
-    except SpecError:  # written by an older version (one `gfm_index`, no per-GFM fields): run the case again
-        return None
-    if earlier != dataclasses.replace(spec, helics=None):
-        return None
-    with np.load(path) as data:
-        return {key: data[key] for key in data.files}
+def _run_all(jobs: list[Job], out: Path, args: argparse.Namespace, label: str) -> tuple[dict, float]:
+    """Every job as a task of Dask distributed (:mod:`validate.cosim.scheduling`): name -> arrays, wall time."""
+    return run_cases(jobs, out, workers=args.workers, scheduler=args.scheduler, label=label, timeout_s=CASE_TIMEOUT_S)
 
 
 def _policy_digest(owners: list[Path]) -> str:
@@ -248,9 +153,9 @@ def replay(args) -> int:
     jobs = []
     digest = _policy_digest(owners)
     for k, row in enumerate(rows):
-        jobs.append((f"case{k:03d}_agents", _spec(case, env, row, steps, policy_digest=digest), owners))
-        jobs.append((f"case{k:03d}_none", _spec(case, env, row, steps), None))
-    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay")
+        jobs.append(Job(f"case{k:03d}_agents", _spec(case, env, row, steps, policy_digest=digest), tuple(owners)))
+        jobs.append(Job(f"case{k:03d}_none", _spec(case, env, row, steps)))
+    results, wall = _run_all(jobs, out / "cases", args, "GridLAB-D replay")
     interval = env.config.control_interval_s
     band = float(params.band)
     start = np.array([_first_start(r) for r in rows])
@@ -297,7 +202,7 @@ def replay(args) -> int:
         },
         "jax_vs_gridlabd_controlled": agreement,
         "wall_s": wall,
-        "workers": args.workers,
+        "workers": args.scheduler or args.workers,
         "git_revision": git_revision(),
     }
     ckpt.write_json(out / "summary.json", summary)
@@ -405,6 +310,137 @@ def _searched(env, params, data: dict, path: Path, chosen: list[int]):
     return rows, stacked([_scenario(row) for row in rows]), stacked(sequences)
 
 
+# --- the evaluation suite on GridLAB-D -------------------------------------------------------------------
+
+# The faults of a test family that the replay expresses, and the CaseSpec field each becomes.
+REPLAYED_FAULTS = {
+    "noise_std": "noise_std",
+    "correction_delay": "correction_delay_steps",
+    "correction_drop_prob": "correction_drop_prob",
+}
+
+
+def _fault_fields(family, case_index: int) -> dict:
+    """A family's faults as CaseSpec fields, with the case's own fault seed (the family's seed and its index)."""
+    fields = {REPLAYED_FAULTS[key]: value for key, value in family.faults}
+    if "correction_delay_steps" in fields:
+        fields["correction_delay_steps"] = int(fields["correction_delay_steps"])
+    return fields | {"fault_seed": int(family.attacks.seed) * 1000 + case_index}
+
+
+def replay_suite(args) -> int:
+    """Every test family the replay can express, on GridLAB-D and in JAX, for the trained agents and the integral
+    controller: the same cases on both engines (``--cases-per-family`` of each family's own draw)."""
+    from jaxmg.env.controllers import integral_controller
+    from jaxmg.env.environment import make
+    from jaxmg.env.recovery import frequency_inside_band, recovered_mask
+    from train import checkpoint as ckpt
+    from train.benchmark import family_inputs, load_gains
+    from train.evaluate import load_trained, policy_fn, recovered, rollouts
+    from validate.cosim.owner_policy import export_integral_owners, export_owner_policies
+
+    case, env, params, trainer, state, step = load_trained(args.policy)
+    gains = dict(load_gains(args.baselines)["integral"])
+    unknown = sorted(set(args.families or ()) - {f.name for f in env.config.test_families})
+    if unknown:
+        raise UsageError(f"--families: no test family {unknown[0]!r} in the case {case.name}")
+    absolute_env, absolute_params = make(case, action_mode="absolute")
+    integral_env = absolute_env.with_arming_level(gains.pop("arming_level"))
+    out = cli.output_folder(args.out or args.policy / "gridlabd_suite", "--out")
+    owners = {
+        "fedsac": tuple(export_owner_policies(env, trainer, state, out / "owners")),
+        "integral": tuple(export_integral_owners(integral_env, gains["gain"], out / "owners_integral")),
+    }
+    digests = {name: _policy_digest(list(paths)) for name, paths in owners.items()}
+    base_hz = case.base.frequency_hz
+    families, skipped = [], {}
+    for family in env.config.test_families:
+        if args.families and family.name not in args.families:
+            continue
+        other = sorted({key for key, _ in family.faults} - set(REPLAYED_FAULTS))
+        if other:
+            skipped[family.name] = f"faults the replay does not express: {', '.join(other)}"
+            continue
+        families.append(family)
+    interval, steps = env.config.control_interval_s, env.config.episode_steps
+    jobs, jax_verdicts, rows_of = [], {}, {}
+    for family in families:
+        policy_params, scenarios = family_inputs(params, family, args.cases_per_family)
+        integral_params, _ = family_inputs(absolute_params, family, args.cases_per_family)
+        controllers = {
+            "fedsac": (env, policy_params, policy_fn(trainer, state)),
+            "integral": (integral_env, integral_params, integral_controller(integral_env, integral_params, **gains)),
+        }
+        jax_verdicts[family.name] = {
+            name: recovered(e, p, rollouts(e, p, scenarios, *controller), scenarios, family.criterion, base_hz)
+            for name, (e, p, controller) in controllers.items()
+        }
+        rows_of[family.name] = _scenario_rows(scenarios)
+        for k, row in enumerate(rows_of[family.name]):
+            for name in controllers:
+                spec = _spec(case, env, row, steps, policy_digest=digests[name], **_fault_fields(family, k))
+                jobs.append(Job(f"{family.name}_{k:03d}_{name}", spec, owners[name]))
+    results, wall = _run_all(jobs, out / "cases", args, "GridLAB-D suite")
+    band = float(params.band)
+    table = {}
+    for family in families:
+        rows = rows_of[family.name]
+        start = np.array([_first_start(r) for r in rows])
+        table[family.name] = {"criterion": family.criterion, "faults": dict(family.faults)}
+        for name in owners:
+            episodes = [results[f"{family.name}_{k:03d}_{name}"] for k in range(len(rows))]
+            ratio = np.stack([e["interval_voltage"] / e["v_pre"] for e in episodes])
+            also = None
+            if family.criterion == "voltage_and_frequency":
+                frequency = np.stack([e["interval_frequency"] for e in episodes])
+                also = frequency_inside_band(frequency, base_hz, env.config.frequency_band_hz)
+            on_gridlabd = recovered_mask(ratio, start, interval, band, also)
+            in_jax = np.asarray(jax_verdicts[family.name][name])
+            table[family.name][name] = {
+                "gridlabd_recovery_rate": float(on_gridlabd.mean()),
+                "jax_recovery_rate": float(in_jax.mean()),
+                "verdicts_agree": float(np.mean(on_gridlabd == in_jax)),
+                "gridlabd_recovered": on_gridlabd.astype(int).tolist(),
+                "jax_recovered": in_jax.astype(int).tolist(),
+            }
+    cost = np.stack([results[job.name]["cost_s"] for job in jobs])
+    summary = {
+        "policy": str(args.policy),
+        "checkpoint_iteration": step,
+        "integral_gain": gains["gain"],
+        "integral_arming_level": integral_env.config.arming_level,
+        "cases_per_family": args.cases_per_family,
+        "families": table,
+        "skipped_families": skipped,
+        "scenarios": rows_of,
+        "cases_run": len(jobs),
+        "wall_s": wall,
+        "cases_per_hour": len(jobs) / wall * 3600.0 if wall > 0 else None,
+        "case_cost_s_median": dict(zip(COST_PARTS, np.median(cost, axis=0).tolist(), strict=True)),
+        "case_wall_s_median": float(np.median([float(results[job.name]["wall_s"]) for job in jobs])),
+        "workers": args.scheduler or args.workers,
+        "git_revision": git_revision(),
+    }
+    ckpt.write_json(out / "suite.json", summary)
+    lines = [
+        f"GridLAB-D vs JAX, {args.cases_per_family} cases per family (recovery rate; verdicts agree)",
+        "",
+        "| family | FedSAC GridLAB-D | FedSAC JAX | agree | integral GridLAB-D | integral JAX | agree |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, rows in table.items():
+        f, i = rows["fedsac"], rows["integral"]
+        lines.append(
+            f"| {name} | {f['gridlabd_recovery_rate']:.0%} | {f['jax_recovery_rate']:.0%} | {f['verdicts_agree']:.0%} "
+            f"| {i['gridlabd_recovery_rate']:.0%} | {i['jax_recovery_rate']:.0%} | {i['verdicts_agree']:.0%} |"
+        )
+    lines += [f"\nnot replayed: {name} ({why})" for name, why in skipped.items()]
+    (out / "suite.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"{len(jobs)} GridLAB-D cases in {wall / 60:.1f} min; wrote {out / 'suite.json'}, {out / 'suite.md'}")
+    return 0
+
+
 def replay_attacks(args) -> int:
     """The worst attacks of ``--attacks`` on GridLAB-D with the owners' policy federates, beside JAX."""
     import jax
@@ -447,10 +483,10 @@ def replay_attacks(args) -> int:
             "sensor_sequence": np.concatenate(per_owner, axis=1).tolist() if "sensor" in attacks[index] else [],
         }
         spec = _spec(case, env, row, steps, policy_digest=digest, **sequence_fields)
-        jobs.append((f"attack{index:03d}", spec, owners))
-    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D replay of the worst attacks")
+        jobs.append(Job(f"attack{index:03d}", spec, tuple(owners)))
+    results, wall = _run_all(jobs, out / "cases", args, "GridLAB-D replay of the worst attacks")
     start = np.array([_first_start(r) for r in rows])
-    episodes = [results[name] for name, _, _ in jobs]
+    episodes = [results[job.name] for job in jobs]
     ratio = np.stack([e["interval_voltage"] / e["v_pre"] for e in episodes])
     gld_recovered = recovered_mask(ratio, start, interval, band)
     judged = judged_steps(start, interval, steps)
@@ -494,7 +530,7 @@ def replay_attacks(args) -> int:
         "verdicts_agree": float(np.mean(gld_recovered == jax_recovered)),
         "cases": cases,
         "wall_s": wall,
-        "workers": args.workers,
+        "workers": args.scheduler or args.workers,
         "git_revision": git_revision(),
     }
     ckpt.write_json(out / "summary.json", summary)
@@ -584,8 +620,8 @@ def fidelity(args) -> int:
         steps = math.ceil(settled / interval - 1e-9)
         settle_times.append(steps * interval)
         spec = _spec(case, env, row, steps, snapshot_times_s=(0.0, steps * interval))
-        jobs.append((f"pool{k}", spec, None))
-    results, wall = _run_all(jobs, out / "cases", args.workers, "GridLAB-D fidelity")
+        jobs.append(Job(f"pool{k}", spec))
+    results, wall = _run_all(jobs, out / "cases", args, "GridLAB-D fidelity")
     v_pre_jax, steady = steady_node_voltages(case)
     comparable = _magnitudes(case, node_phases)
     observed = [(inv.node, p) for inv in case.inverters for p in "ABC"]
@@ -702,9 +738,35 @@ def build_parser() -> cli.ArgumentParser:
         "policy in JAX first)",
     )
     parser.add_argument(
-        "--workers", type=cli.positive_int, default=2, help="GridLAB-D cases run at once (one core each)"
+        "--workers",
+        type=cli.positive_int,
+        help="GridLAB-D cases run at once on this machine (a Dask local cluster, one core each; default 2)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the cases on the Dask cluster of the scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786) instead; "
+        "its workers start from a checkout of this project, one thread each, and see the report folder "
+        "(validate.cosim.scheduling)",
     )
     parser.add_argument("--seed", type=int, help="test-case seed (default: the test distribution's own)")
+    parser.add_argument(
+        "--suite",
+        action="store_true",
+        help="replay the evaluation suite's test families (train.benchmark) with the agents and the integral "
+        "controller, beside JAX on the same cases",
+    )
+    parser.add_argument(
+        "--cases-per-family", type=cli.positive_int, default=5, help="with --suite: cases of each family (default 5)"
+    )
+    parser.add_argument(
+        "--families",
+        type=lambda text: tuple(name.strip() for name in text.split(",")),
+        help="with --suite: only these test families (comma-separated names)",
+    )
+    parser.add_argument(
+        "--baselines", type=Path, help="with --suite: the integral controller's gain (train.tune_baselines's file)"
+    )
     parser.add_argument("--out", type=Path, help="report folder (default: POLICY/gridlabd, or fidelity/)")
     return parser
 
@@ -714,13 +776,18 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if args.fidelity == (args.policy is not None):
         raise UsageError("give either --policy DIR (replay) or --fidelity")
+    if args.scheduler is not None and args.workers is not None:
+        raise UsageError("--workers: a --scheduler's cluster has its own workers; give one of the two")
+    args.workers = args.workers or 2
     if args.attacks is not None and args.policy is None:
         raise UsageError("--attacks: give the run they were found against with --policy DIR")
     if args.policy is not None:
         from train.checkpoint import check_run_folder
 
         check_run_folder(args.policy, "--policy")
-    default = "gridlabd_attacks" if args.attacks else "gridlabd"
+    if args.suite and (args.policy is None or args.attacks is not None):
+        raise UsageError("--suite: give the run with --policy DIR (and no --attacks)")
+    default = "gridlabd_attacks" if args.attacks else "gridlabd_suite" if args.suite else "gridlabd"
     cli.check_output_folder(args.out or (args.policy / default if args.policy else Path("fidelity")), "--out")
     return args
 
@@ -735,6 +802,8 @@ def work(args: argparse.Namespace) -> int:
     try:
         if args.fidelity:
             return fidelity(args)
+        if args.suite:
+            return replay_suite(args)
         return replay_attacks(args) if args.attacks else replay(args)
     except KeyboardInterrupt as interrupt:
         signum = interrupt.signum if isinstance(interrupt, Terminated) else signal.SIGINT
