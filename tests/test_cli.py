@@ -33,6 +33,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "validate.gridlabd.federate",
         "validate.cosim.policy_federate",
         "benchmarks.gridlabd_vs_jax",
+        "benchmarks.replay_scaling",
     ],
 )
 def test_help(module):

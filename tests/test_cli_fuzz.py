@@ -42,6 +42,7 @@ MODULES = (
     "benchmarks.train_throughput",
     "benchmarks.gridlabd_vs_jax",
     "benchmarks.federation_latency",
+    "benchmarks.replay_scaling",
 )
 EXAMPLES_PER_MODULE = 400
 FIXED_VALUES = (

@@ -8,7 +8,11 @@ intervals take seconds.
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +25,7 @@ from validate.cosim.protocol import SpecError
 from validate.cosim.scheduling import Job, run_cases
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_gridlabd import _owner_policies, _spec
+from test_gridlabd import _left_behind, _owner_policies, _pids, _spec
 
 CASE_TIMEOUT_S = 600.0
 
@@ -160,3 +164,51 @@ def test_the_integral_owner_federate_acts_as_the_jax_integral_controller(tmp_pat
             actual, np.asarray(expected), rtol=1e-5, atol=1e-6, err_msg=f"interval {t}"
         )  # float32 in JAX
     assert actual[1] > 0.1 and actual[0] == 0.0  # MG2 corrects the sag; MG1's alarm never fired
+
+
+_CLIENT = """
+import sys
+from pathlib import Path
+sys.path.insert(0, {tests!r})
+from test_gridlabd import _spec
+from validate.cosim.scheduling import Job, run_cases
+if __name__ == "__main__":
+    run_cases([Job("long", _spec(episode_steps=40))], Path({folder!r}), workers=1, label="k", timeout_s=600)
+"""
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            child, rest = stat.read_text().split(" (", 1)
+        except OSError:
+            continue
+        if int(rest.rsplit(") ", 1)[1].split()[1]) == pid:
+            found.append(int(child))
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.cosim
+def test_killing_the_replay_outright_mid_case_leaves_no_process(tmp_path):
+    """SIGKILL of the program that holds the local cluster: its Dask workers, and the case's broker and
+    GridLAB-D federate, die with it."""
+    script = tmp_path / "client.py"
+    script.write_text(_CLIENT.format(tests=str(Path(__file__).parent), folder=str(tmp_path / "cases")))
+    root = Path(__file__).parents[1]
+    client = subprocess.Popen([sys.executable, str(script)], cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    pids_file = tmp_path / "cases" / "long" / "pids.txt"
+    deadline = time.monotonic() + 180
+    while not (pids_file.exists() and "gridlabd" in pids_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert pids_file.exists(), "the case never started"
+    time.sleep(2.0)
+    workers = [p for child in _children(client.pid) for p in (child, *_children(child))]
+    client.send_signal(signal.SIGKILL)
+    client.wait()
+    pids = _pids(tmp_path / "cases" / "long") + workers
+    deadline = time.monotonic() + 30
+    while _left_behind(pids) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not _left_behind(pids)

@@ -108,15 +108,22 @@ def finished(path: Path, spec: CaseSpec) -> dict | None:
 
 
 class _StopFlag:
-    """The report's stop :class:`distributed.Event`, read as ``run_case`` reads a flag; a scheduler that is gone
-    counts as set (the case's processes are then killed as on any other stop)."""
+    """Whether a running case must stop, read as ``run_case`` reads a flag: the report's stop
+    :class:`distributed.Event` is set, or this task is no longer wanted (cancelled, or its client is gone, even
+    killed outright: the scheduler then releases its tasks), or the scheduler is unreachable. The case's processes
+    are then killed as on any other stop, so a lost client leaves nothing running on the workers."""
 
     def __init__(self, name: str) -> None:
-        from distributed import Event
+        from distributed import Event, get_worker
 
         self.event = Event(name)
+        self.worker = get_worker()
+        self.key = self.worker.get_current_task()
 
     def is_set(self) -> bool:
+        task = self.worker.state.tasks.get(self.key)
+        if task is None or task.state in ("cancelled", "released", "forgotten"):
+            return True
         try:
             return bool(self.event.is_set())
         except Exception:  # the scheduler is unreachable: nobody will collect this case's result

@@ -1,6 +1,7 @@
 """Replay trained policies on GridLAB-D over HELICS, and measure how closely the JAX model follows GridLAB-D.
 
-    python -m validate.gridlabd --policy ckpt/ [--cases 4] [--workers 2] [--out DIR] [--seed S]
+    python -m validate.gridlabd --policy ckpt/ [--cases 4] [--workers 2 | --scheduler ADDRESS] [--out DIR] [--seed S]
+    python -m validate.gridlabd --policy ckpt/ --suite [--cases-per-family 5] [--families a,b] [--baselines FILE]
     python -m validate.gridlabd --policy ckpt/ --attacks attack/worst_test_magnitude_ckpt.json [--cases 5]
     python -m validate.gridlabd --fidelity [--case CASE] [--workers 2] [--out DIR]
 
@@ -10,6 +11,15 @@ twice, with every owner's policy federate and without a controller, and in JAX w
 ``reward_histogram.png``, ``bus_voltages.png`` (GridLAB-D, the median controlled case, with and without the
 agents) and ``jax_vs_gridlabd.png`` (the same case on both engines). On GridLAB-D a case's observations are
 normalized by the voltages GridLAB-D itself shows before the attack, as an owner would measure them.
+
+Suite (``--suite``): every test family of the evaluation suite (``train.benchmark``; each family's own seed and
+faults) whose faults the replay expresses, ``--cases-per-family`` cases each, on GridLAB-D with the owners'
+policy federates and with owners running the integral controller (its gain and alarm from ``--baselines``, as in
+``train.benchmark``), and in JAX on the same cases. Meter noise is added to the readings the owners receive and
+the corrections travel over a link that is late or lossy as the family says (``validate.cosim.protocol``); a
+family with other faults (bias, dropout, stuck or spoofed meters) is listed as not replayed. Writes
+``suite.json`` (per family and controller: recovery on both engines and whether the verdicts agree, case by
+case; the cases per hour; the median case's cost by part) and ``suite.md``.
 
 Searched attacks: the worst attacks that ``train.attack`` found against the same run (``--attacks``, its
 ``worst_<budget>_<run>.json``; those that broke the policy in JAX first, the deepest first) run on GridLAB-D with
@@ -31,8 +41,9 @@ from :func:`jaxmg.env.events.event_inputs_numpy` on the 1 ms grid) or the federa
 until then the unnecessary-action rate is measured on the JAX model only.
 
 GridLAB-D runs 1 ms steps, one core per case, so a replay takes minutes per case; the README's measured
-table has the wall times. An interrupted report resumes: cases already run with the same settings are read
-back from ``cases/``.
+table has the wall times. Every case is a task of Dask distributed (:mod:`validate.cosim.scheduling`): on a
+local cluster of ``--workers`` processes, or on the cluster of the scheduler at ``--scheduler``. An interrupted
+report resumes: cases already run with the same settings are read back from ``cases/``.
 """
 
 from __future__ import annotations
