@@ -6,13 +6,13 @@
 attack scenario, the episode timing, the warm-up and, for a controlled case, the HELICS broker and the microgrids
 whose owners answer. Each control interval the federate publishes every owner's observed phase voltages (per unit,
 its GFM bus first; three per inverter of the owner) on ``gridlabd/<MG>/voltage`` and receives the owner's Vset
-correction as a message at ``gridlabd/<MG>/corrections``, through HELICS's delay and random-drop filters when the
-spec has communication faults; without HELICS the corrections are zero (the no-controller replay). The spec's meter
-noise is added to the readings the owners receive. The GFM set-points are then nominal + correction + attack (Vset)
-and nominal + attack (Pset), through the case's set-point limiter (paper eqs. 3-5), and written to GridLAB-D when
-they change. The attack's offsets come from :func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's
-own rule; a searched attack's sequences (the spec's ``*_sequence`` fields) add to them per interval, and its false
-data to the readings the owners receive.
+correction as a message at ``gridlabd/<MG>/corrections``, late by whole intervals or lost when the spec has
+communication faults (:class:`OwnerExchange`); without HELICS the corrections are zero (the no-controller replay).
+The spec's meter noise is added to the readings the owners receive. The GFM set-points are then nominal +
+correction + attack (Vset) and nominal + attack (Pset), through the case's set-point limiter (paper eqs. 3-5), and
+written to GridLAB-D when they change. The attack's offsets come from
+:func:`jaxmg.env.attacks.set_point_offsets_numpy`, the environment's own rule; a searched attack's sequences (the
+spec's ``*_sequence`` fields) add to them per interval, and its false data to the readings the owners receive.
 
 The exchange's timing is :mod:`validate.cosim.protocol`'s: each owner acts on the voltages at the interval's
 start, as in the JAX environment. Stdout carries the progress lines; GridLAB-D's own messages go to stderr.
