@@ -1,12 +1,13 @@
 """Processes that die with the program that started them, and the HELICS plumbing every co-simulation shares.
 
-Every process is started in a session of its own (so a Ctrl-C at the terminal reaches only the program that started
-it) and is killed, with its whole process group, when the :class:`ProcessGroup` block is left, whatever the way out
-is. A SIGHUP or SIGTERM is an interruption too, once :func:`interrupt_on_termination` is installed. If the starting
-program is killed outright (SIGKILL), the kernel kills every child, a HELICS broker included: each is started
-through :func:`die_with_parent`. Every PID is written to ``pids.txt`` in the group's folder, so a test can check
-that none is left. :class:`Federate` is one HELICS federate (values and messages) on loopback or at a broker's
-address. Used by the GridLAB-D replay (``validate.cosim``) and the federated training (``train.federated``).
+Every process is started in a session of its own (so a Ctrl-C at the terminal reaches only the program that
+started it) and is killed, with its whole process group, when the :class:`ProcessGroup` block is left, whatever
+the way out is. A SIGHUP or SIGTERM is an interruption too, once :func:`interrupt_on_termination` is installed.
+If the starting program is killed outright (SIGKILL), the kernel kills every child, a HELICS broker included:
+each is started through :func:`die_with_parent`. Every PID is written to ``pids.txt`` in the group's folder,
+so a test can check that none is left. :class:`ValueFederate` is one HELICS value federate on loopback or at a
+broker's address. Used by the GridLAB-D replay (``validate.cosim``) and the federated training
+(``train.federated``).
 """
 
 from __future__ import annotations
@@ -139,11 +140,10 @@ def broker_executable() -> str:
     return str(path)
 
 
-class Federate:
-    """A zmq combination federate (value publications and subscriptions, message endpoints) connected to
-    ``broker`` (``tcp://HOST:PORT``); ``helics`` is imported on first use, so a process that never joins a
-    co-simulation does not load it. Leaving its ``with`` block disconnects and frees the federate and closes the
-    library, whatever the way out is."""
+class ValueFederate:
+    """A zmq value federate connected to ``broker`` (``tcp://HOST:PORT``); ``helics`` is imported on first use,
+    so a process that never joins a co-simulation does not load it. Leaving its ``with`` block disconnects and
+    frees the federate and closes the library, whatever the way out is."""
 
     def __init__(self, name: str, broker: str, timeout_s: float, interface: str = "tcp://127.0.0.1") -> None:
         import helics
@@ -154,9 +154,9 @@ class Federate:
         helics.helicsFederateInfoSetCoreInitString(
             info, f"--federates=1 --broker_address={broker} --local_interface={interface} --timeout={timeout_s}s"
         )
-        self.fed = helics.helicsCreateCombinationFederate(name, info)
+        self.fed = helics.helicsCreateValueFederate(name, info)
 
-    def __enter__(self) -> Federate:
+    def __enter__(self) -> ValueFederate:
         return self
 
     def __exit__(
@@ -192,22 +192,6 @@ class Federate:
     def send_vector(self, publication: Any, values: list[float]) -> None:
         self.h.helicsPublicationPublishVector(publication, [float(v) for v in values])
 
-    def endpoint(self, name: str) -> Any:
-        """A global message endpoint ``name``."""
-        return self.h.helicsFederateRegisterGlobalEndpoint(self.fed, name, "")
-
-    def send_message(self, endpoint: Any, destination: str, text: str) -> None:
-        """``text`` to the endpoint ``destination``, stamped with this federate's granted time."""
-        self.h.helicsEndpointSendStringTo(endpoint, text, destination)
-
-    def messages(self, endpoint: Any) -> list[tuple[float, str]]:
-        """Every message waiting at ``endpoint``: (delivery time, text), in delivery order."""
-        h, received = self.h, []
-        while h.helicsEndpointHasMessage(endpoint):
-            message = h.helicsEndpointGetMessage(endpoint)
-            received.append((float(h.helicsMessageGetTime(message)), h.helicsMessageGetString(message)))
-        return received
-
     def close(self) -> None:
         h = self.h
         h.helicsFederateDisconnect(self.fed)
@@ -216,9 +200,9 @@ class Federate:
 
 
 __all__ = [
-    "Federate",
     "ProcessGroup",
     "Terminated",
+    "ValueFederate",
     "broker_executable",
     "die_with_parent",
     "free_port",

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg.processes import Federate
+from jaxmg.processes import ValueFederate
 from jaxmg.rl.trainer import Trainer, check_solves
 from train.federation import snapshots
 from train.federation.links import Packet, action_topic, await_vector, grid_topic
@@ -75,7 +75,7 @@ def run_grid(
         _keep_rows(out / "grid_progress.csv", until=first)
 
     with (
-        Federate("grid", broker, timeout_s, interface) as fed,
+        ValueFederate("grid", broker, timeout_s, interface) as fed,
         (out / "grid_progress.csv").open("a" if first else "w", newline="") as log,
     ):
         publications = [fed.publish(grid_topic(k), "vector") for k in range(owners)]

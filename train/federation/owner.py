@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from jaxmg.processes import Federate
+from jaxmg.processes import ValueFederate
 from jaxmg.rl.aggregators import is_aggregation_step
 from jaxmg.rl.replay import Transition
 from jaxmg.rl.trainer import Trainer
@@ -31,7 +31,7 @@ from train.federation.links import Packet, action_topic, await_vector, grid_topi
 class OwnerRun:
     """Owner ``owner``'s training, advanced one aggregation at a time over HELICS."""
 
-    def __init__(self, trainer: Trainer, params, owner: int, seed: int, fed: Federate) -> None:
+    def __init__(self, trainer: Trainer, params, owner: int, seed: int, fed: ValueFederate) -> None:
         self.trainer, self.owner, self.config = trainer, owner, trainer.config
         self.learner = OwnerLearner(trainer, owner)
         self.state = self.learner.init(seed, params)
@@ -192,7 +192,7 @@ def run_owner(
     from flwr.compat.client.app import start_client
 
     name = trainer.env.microgrid_names[owner]
-    with Federate(f"owner_{name}", broker, timeout_s, interface) as fed:
+    with ValueFederate(f"owner_{name}", broker, timeout_s, interface) as fed:
         run = OwnerRun(trainer, params, owner, seed, fed)
         if resume_aggregation is not None:
             run.restore(snapshot_path(out, name, resume_aggregation))

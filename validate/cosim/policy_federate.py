@@ -3,9 +3,8 @@
     python -m validate.cosim.policy_federate POLICY.npz --broker tcp://127.0.0.1:PORT --steps 40 --interval 0.1
 
 The process loads exactly one owner policy (:mod:`validate.cosim.owner_policy`), subscribes to its own phase
-voltages (``gridlabd/<MG>/voltage``, three per inverter that its policy file names) and sends its correction
-(per unit) once per control interval as a message to ``gridlabd/<MG>/corrections``, then publishes the interval
-on ``<MG>/answered`` (:mod:`validate.cosim.protocol`); it never sees another owner's voltages or actor.
+voltages (``gridlabd/<MG>/voltage``, three per inverter that its policy file names) and publishes
+``<MG>/v_correction`` (per unit) once per control interval; it never sees another owner's voltages or actor.
 Its observation is V over the voltages it measured before the attack (the first interval's values; the owner's
 own steady state), plus its previous action. Until its voltage alarm fires (the policy file's arming level,
 :mod:`jaxmg.env.arming`, the environment's rule) it publishes no correction.
@@ -22,9 +21,9 @@ import numpy as np
 
 from jaxmg import cli
 from jaxmg.errors import RunError
-from jaxmg.processes import Federate
+from jaxmg.processes import ValueFederate
 from validate.cosim.owner_policy import OwnerController, load_owner
-from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, correction_message
+from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES
 
 
 def build_parser() -> cli.ArgumentParser:
@@ -49,10 +48,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 def serve(args: argparse.Namespace) -> int:
     policy = load_owner(args.policy)  # a bad file: PolicyFileError, one line
     mg = policy.microgrid
-    with Federate(f"owner_{mg}", args.broker, args.timeout) as fed:
+    with ValueFederate(f"owner_{mg}", args.broker, args.timeout) as fed:
         voltage_in = fed.subscribe(f"gridlabd/{mg}/voltage")
-        link = fed.endpoint(f"{mg}/corrections")
-        answered = fed.publish(f"{mg}/answered", "double", units="")
+        correction_out = fed.publish(f"{mg}/v_correction", "double")
         fed.enter()
         v_steady = None
         controller = OwnerController(policy, args.interval)
@@ -72,9 +70,7 @@ def serve(args: argparse.Namespace) -> int:
             if v_steady is None:
                 v_steady = voltage
             correction = controller.step(voltage / v_steady)
-            message = correction_message(n, correction * policy.v_correction_scale_pu)
-            fed.send_message(link, f"gridlabd/{mg}/corrections", message)
-            fed.send_double(answered, n)
+            fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
     return 0
 
 

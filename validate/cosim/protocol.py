@@ -2,21 +2,21 @@
 progress line, and how a child process is tied to the orchestrator's life. A leaf: it imports no federate.
 
 HELICS time is episode time in seconds. Observations of interval ``n`` are published at ``n T``; each owner
-answers at a handshake step of :data:`HANDSHAKE_S` or a few later (at most :data:`HANDSHAKE_TRIES`): it sends
-its correction as a message, ``"<n> <correction pu>"``, from its endpoint ``<MG>/corrections`` to the GridLAB-D
-federate's ``gridlabd/<MG>/corrections`` (:func:`correction_message`), then publishes ``n`` on
-``<MG>/answered``. Once every owner has answered, the GridLAB-D federate takes the messages delivered by the end
-of the handshake window (:data:`CORRECTIONS_READ_S` after ``n T``). A case with communication faults holds each
-message back ``correction_delay_steps`` intervals and loses it with ``correction_drop_prob``, each loss drawn
-from the spec's ``fault_seed`` per owner and interval; an owner whose correction is lost or not yet due keeps
-its last one in force, as a GFM does in the JAX environment.
+answers with its correction on ``<MG>/v_correction`` at a handshake step of :data:`HANDSHAKE_S` or a few later
+(at most :data:`HANDSHAKE_TRIES`), and the GridLAB-D federate reads the answers before it simulates the interval.
+A case with communication faults then holds each correction back ``correction_delay_steps`` intervals and loses
+it with ``correction_drop_prob``, each loss drawn from the spec's ``fault_seed`` per owner and interval; an owner
+whose correction is lost or not yet due keeps its last one in force, as a GFM does in the JAX environment. Its
+stdout carries one ``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
 
-Why not HELICS's own delay and random-drop filters on these messages: with HELICS 3.6.1 every arrangement
-tried on this exchange deadlocked the time coordination (one owner, one endpoint, 30 intervals). A
-destination filter on the receiving federate hangs its next time request at the first message it drops, and at
-the first message it delays past the sender's next one; a source filter on the sender hangs at entry to
-executing mode; a filter registered by a federate of its own left the messages undelayed. Its stdout
-carries one ``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
+Why the GridLAB-D federate applies the link faults rather than HELICS's own delay and random-drop filters (which
+act on endpoint messages only): with HELICS 3.6.1 every arrangement tried on this exchange deadlocked its time
+coordination (one owner, one endpoint, 30 intervals). A destination filter on the receiving federate hung its next
+time request at the first message it dropped, and at the first message it delayed past the sender's next one; a
+source filter on the sender hung at entry to executing mode; a filter registered by a federate of its own left the
+messages undelayed. And carrying the corrections as messages at all (without filters) livelocked one suite case in
+about twenty (the broker and the federates spinning inside a time request for minutes), which the value exchange
+never did in hundreds of cases.
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ from jaxmg.errors import InputError
 
 HANDSHAKE_S = 1e-3
 HANDSHAKE_TRIES = 40  # handshake times per interval (40 ms of HELICS time, inside the 100 ms interval)
-CORRECTIONS_READ_S = (HANDSHAKE_TRIES + 2) * HANDSHAKE_S  # after the interval's start: every answer has arrived
 PROGRESS = "PROGRESS"
 PHASES_PER_INVERTER = 3  # an owner observes every phase of each of its inverters' terminals
 
@@ -155,28 +154,11 @@ def _whole(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
-def correction_message(interval: int, correction_pu: float) -> str:
-    """An owner's correction for interval ``interval`` as the text of its HELICS message."""
-    return f"{interval} {float(correction_pu)!r}"
-
-
-def read_correction_message(text: str) -> tuple[int, float]:
-    """(interval, correction pu) from a :func:`correction_message`."""
-    try:
-        interval, value = text.split()
-        return int(interval), float(value)
-    except ValueError:
-        raise SpecError(f"a correction message reads {text!r}, not '<interval> <correction>'") from None
-
-
 __all__ = [
-    "CORRECTIONS_READ_S",
     "HANDSHAKE_S",
     "HANDSHAKE_TRIES",
     "PHASES_PER_INVERTER",
     "PROGRESS",
     "CaseSpec",
     "SpecError",
-    "correction_message",
-    "read_correction_message",
 ]

@@ -6,7 +6,7 @@
 attack scenario, the episode timing, the warm-up and, for a controlled case, the HELICS broker and the microgrids
 whose owners answer. Each control interval the federate publishes every owner's observed phase voltages (per unit,
 its GFM bus first; three per inverter of the owner) on ``gridlabd/<MG>/voltage`` and receives the owner's Vset
-correction as a message at ``gridlabd/<MG>/corrections``, late by whole intervals or lost when the spec has
+correction from ``<MG>/v_correction``, late by whole intervals or lost when the spec has
 communication faults (:class:`OwnerExchange`); without HELICS the corrections are zero (the no-controller replay).
 The spec's meter noise is added to the readings the owners receive. The GFM set-points are then nominal +
 correction + attack (Vset) and nominal + attack (Pset), through the case's set-point limiter (paper eqs. 3-5), and
@@ -29,25 +29,18 @@ from pathlib import Path
 import numpy as np
 
 from jaxmg import cli
-from jaxmg.processes import Federate
-from validate.cosim.protocol import (
-    CORRECTIONS_READ_S,
-    HANDSHAKE_S,
-    HANDSHAKE_TRIES,
-    PROGRESS,
-    CaseSpec,
-    read_correction_message,
-)
+from jaxmg.processes import ValueFederate
+from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, PROGRESS, CaseSpec
 
 
 class OwnerExchange:
     """The GridLAB-D side of the HELICS exchange with the owners' policy federates (:mod:`validate.cosim.protocol`):
-    their voltages out as values, their corrections in as messages, over a link that delays them by whole
-    intervals and loses them with the spec's probability (the environment's communication faults)."""
+    their voltages out, their corrections in, over a link that delays the corrections by whole intervals and
+    loses them with the spec's probability (the environment's communication faults)."""
 
     def __init__(self, spec: CaseSpec) -> None:
         config = spec.helics
-        self.fed = Federate("gridlabd", config["broker"], config["timeout_s"])
+        self.fed = ValueFederate("gridlabd", config["broker"], config["timeout_s"])
         self.microgrids = list(config["microgrids"])
         self.widths = spec.topic_widths()
         if len(self.widths) != len(self.microgrids):
@@ -55,8 +48,7 @@ class OwnerExchange:
                 f"spec helics.microgrids: {len(self.microgrids)} owners for {len(self.widths)} agent_inverters"
             )
         self.pubs = [self.fed.publish(f"gridlabd/{mg}/voltage", "vector") for mg in self.microgrids]
-        self.answers = [self.fed.subscribe(f"{mg}/answered", units="") for mg in self.microgrids]
-        self.links = [self.fed.endpoint(f"gridlabd/{mg}/corrections") for mg in self.microgrids]
+        self.subs = [self.fed.subscribe(f"{mg}/v_correction") for mg in self.microgrids]
         self.delay = spec.correction_delay_steps
         self.drop_prob = spec.correction_drop_prob
         self.fault_seed = spec.fault_seed
@@ -70,27 +62,26 @@ class OwnerExchange:
 
         HELICS may grant a time before every owner's answer has arrived (the owners run in parallel and
         are scheduled by the OS), so the federate asks for later handshake times until each owner has
-        answered, at most ``HANDSHAKE_TRIES`` of them, well inside the interval; then it reads the messages
-        delivered by :data:`CORRECTIONS_READ_S`."""
+        answered, at most ``HANDSHAKE_TRIES`` of them, well inside the interval. The link then delivers what
+        is due: each correction ``correction_delay_steps`` intervals after it was sent, unless it is lost."""
         fed = self.fed
         if interval_start_s > 0:
             fed.request_time(interval_start_s)
         for pub, v, width in zip(self.pubs, voltages, self.widths, strict=True):
             fed.send_vector(pub, list(np.reshape(v, width)))
-        waiting = set(self.microgrids)
+        sent: dict[str, float] = {}
         for k in range(2, HANDSHAKE_TRIES + 2):
             fed.request_time(interval_start_s + k * HANDSHAKE_S)
-            for mg, sub in zip(self.microgrids, self.answers, strict=True):
-                if mg in waiting and fed.updated(sub) and round(fed.get_double(sub)) == interval:
-                    waiting.discard(mg)
-            if not waiting:
+            for mg, sub in zip(self.microgrids, self.subs, strict=True):
+                if mg not in sent and fed.updated(sub):
+                    sent[mg] = fed.get_double(sub)
+            if len(sent) == len(self.microgrids):
                 break
         else:
-            missing = sorted(waiting)
-            raise RuntimeError(f"owner {missing[0]} did not answer for the interval at {interval_start_s:.3f} s")
-        fed.request_time(interval_start_s + CORRECTIONS_READ_S)
-        for k, link in enumerate(self.links):
-            self.in_flight[k] += [read_correction_message(text) for _, text in fed.messages(link)]
+            missing = [mg for mg in self.microgrids if mg not in sent]
+            raise RuntimeError(f"owner {missing[0]} sent no correction for the interval at {interval_start_s:.3f} s")
+        for k, mg in enumerate(self.microgrids):
+            self.in_flight[k].append((interval, sent[mg]))
             due = [m for m in self.in_flight[k] if m[0] + self.delay <= interval]
             self.in_flight[k] = [m for m in self.in_flight[k] if m[0] + self.delay > interval]
             for sent_for, correction in sorted(due):
