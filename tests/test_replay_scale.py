@@ -115,7 +115,16 @@ def test_cases_give_the_same_results_on_one_worker_two_workers_and_a_separate_sc
     with ProcessGroup(tmp_path / "cluster") as group:  # as a user starts a cluster, here on loopback
         group.start(
             "scheduler",
-            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", str(port)],
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
         )
         group.start(
             "worker",
