@@ -75,7 +75,8 @@ class _Progress:
         with self.lock:
             before = self.seen.get(case, 0.0)
             if episode_s > before:
-                self.bar.update(round(episode_s - before, 3))
+                # Rounded sums of 0.1 s steps can pass the total by a hair; tqdm would warn about that.
+                self.bar.update(min(round(episode_s - before, 3), max(self.bar.total - self.bar.n, 0.0)))
                 self.seen[case] = episode_s
 
     def on_event(self, event: tuple[float, dict]) -> None:

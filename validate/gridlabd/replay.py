@@ -19,7 +19,7 @@ policy federates and with owners running the integral controller (its gain and a
 the corrections travel over a link that is late or lossy as the family says (``validate.cosim.protocol``); a
 family with other faults (bias, dropout, stuck or spoofed meters) is listed as not replayed. Writes
 ``suite.json`` (per family and controller: recovery on both engines and whether the verdicts agree, case by
-case; the cases per hour; the median case's cost by part) and ``suite.md``.
+case; the median case's cost by part) and ``suite.md``.
 
 Searched attacks: the worst attacks that ``train.attack`` found against the same run (``--attacks``, its
 ``worst_<budget>_<run>.json``; those that broke the policy in JAX first, the deepest first) run on GridLAB-D with
@@ -424,9 +424,8 @@ def replay_suite(args) -> int:
         "families": table,
         "skipped_families": skipped,
         "scenarios": rows_of,
-        "cases_run": len(jobs),
-        "wall_s": wall,
-        "cases_per_hour": len(jobs) / wall * 3600.0 if wall > 0 else None,
+        "cases": len(jobs),
+        "wall_s": wall,  # of this command; cases read back from an earlier, interrupted one take none
         "case_cost_s_median": dict(zip(COST_PARTS, np.median(cost, axis=0).tolist(), strict=True)),
         "case_wall_s_median": float(np.median([float(results[job.name]["wall_s"]) for job in jobs])),
         "workers": args.scheduler or args.workers,
