@@ -65,18 +65,22 @@ def _pids(folder: Path) -> list[int]:
     return [int(line.split()[0]) for line in (folder / "pids.txt").read_text().splitlines()]
 
 
-def _left_behind(pids: list[int]) -> list[int]:
-    """Live processes among ``pids`` and in their process groups (each child leads a session of its own)."""
-    left = []
+def _processes() -> list[tuple[int, str, int, int]]:
+    """(pid, state, parent pid, process group) of every process, from /proc."""
+    found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             pid, rest = stat.read_text().split(" (", 1)
         except OSError:
             continue
         fields = rest.rsplit(") ", 1)[1].split()
-        if (int(pid) in pids or int(fields[2]) in pids) and fields[0] != "Z":
-            left.append(int(pid))
-    return left
+        found.append((int(pid), fields[0], int(fields[1]), int(fields[2])))
+    return found
+
+
+def _left_behind(pids: list[int]) -> list[int]:
+    """Live processes among ``pids`` and in their process groups (each child leads a session of its own)."""
+    return [pid for pid, state, _, group in _processes() if (pid in pids or group in pids) and state != "Z"]
 
 
 def _owner_policies(folder: Path) -> list[Path]:

@@ -25,7 +25,7 @@ from validate.cosim.protocol import SpecError
 from validate.cosim.scheduling import Job, run_cases
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_gridlabd import _left_behind, _owner_policies, _pids, _spec
+from test_gridlabd import _left_behind, _owner_policies, _pids, _processes, _spec
 
 CASE_TIMEOUT_S = 600.0
 
@@ -187,15 +187,7 @@ if __name__ == "__main__":
 
 
 def _children(pid: int) -> list[int]:
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            child, rest = stat.read_text().split(" (", 1)
-        except OSError:
-            continue
-        if int(rest.rsplit(") ", 1)[1].split()[1]) == pid:
-            found.append(int(child))
-    return found
+    return [child for child, _, parent, _ in _processes() if parent == pid]
 
 
 @pytest.mark.slow

@@ -133,15 +133,12 @@ class _StopFlag:
 
 def _run_task(job: Job, out: Path, stop_name: str, timeout_s: float) -> dict[str, np.ndarray]:
     """One case, in a Dask worker."""
-    from distributed import get_worker
-
-    worker = get_worker()
     stop = _StopFlag(stop_name)
     if stop.is_set():
         raise CosimError(f"{job.name}: stopped before it started")
 
     def progress(episode_s: float) -> None:
-        worker.log_event(PROGRESS_TOPIC, {"case": job.name, "episode_s": episode_s})
+        stop.worker.log_event(PROGRESS_TOPIC, {"case": job.name, "episode_s": episode_s})
 
     return run_case(
         job.spec,
