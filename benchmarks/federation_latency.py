@@ -2,7 +2,7 @@
 
     python -m benchmarks.federation_latency [--owners 3,5,10] [--rounds 30] [--out federation_latency.json]
 
-Starts the run's own Flower server (``train.federation.server``: the strategy, the mean or the masked sum)
+Starts the run's own Flower server (``jaxmg.federation.server``: the strategy, the mean or the masked sum)
 and ``--owners`` owner processes that answer every round at once with a critic and a target critic of the
 three-microgrid case's size (masked, after an X25519 key agreement, for ``secagg``): a round's wall time is
 then the communication and the aggregation alone, measured at the server from instructions sent to aggregate
@@ -46,7 +46,7 @@ def answer(server: str, owner: int, size: int, aggregator: str) -> None:
     import flwr
     from flwr.compat.client.app import start_client
 
-    from train.federation.server import masked_vectors, pair_keys_from, public_key
+    from jaxmg.federation.server import masked_vectors, pair_keys_from, public_key
 
     critic = np.random.default_rng(owner).normal(scale=0.05, size=(2, size)).astype(np.float32)
     private, public = public_key()
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def work(args: argparse.Namespace) -> int:
     if args.serve:
-        from train.federation.server import serve
+        from jaxmg.federation.server import serve
 
         serve(args.serve, args.aggregator, args.owners_now, args.rounds, Path(args.log))
         return 0

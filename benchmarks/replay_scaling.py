@@ -117,7 +117,7 @@ def build_parser() -> cli.ArgumentParser:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if args.policy is not None:
-        from train.checkpoint import check_run_folder
+        from jaxmg.runs.checkpoint import check_run_folder
 
         check_run_folder(args.policy, "--policy")
     return args
@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as owners_folder:
         if args.policy is not None:
-            from train.evaluate import load_trained
+            from jaxmg.runs.trained import load_trained
             from validate.cosim.owner_policy import export_owner_policies
 
             case, env, _, trainer, state, _ = load_trained(args.policy)

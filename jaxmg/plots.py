@@ -53,3 +53,21 @@ def gfm_bus_voltages(
 
 
 __all__ = ["gfm_bus_voltages"]
+
+
+def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    bins = np.linspace(min(controlled.min(), uncontrolled.min()), 0.0, 40)
+    ax.hist(uncontrolled, bins=bins, alpha=0.6, label="no controller")
+    ax.hist(controlled, bins=bins, alpha=0.6, label="trained agents")
+    ax.set_xlabel("episode reward (sum over agents)")
+    ax.set_ylabel("test cases")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -15,7 +15,7 @@ from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.environment import make
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import DataError
-from train.evaluate import recovered
+from jaxmg.runs.evaluation import recovered
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +139,7 @@ def test_budgets_are_checked_and_a_bad_table_names_its_field(tmp_path):
 
 
 def test_the_attack_cli_refuses_bad_input_in_one_line_before_writing(tmp_path, capsys):
-    from train.attack import main
+    from evaluate.attack import main
 
     out = tmp_path / "attack"
     assert main(["--out", str(out)]) == 2
@@ -160,7 +160,7 @@ def test_the_attack_cli_refuses_bad_input_in_one_line_before_writing(tmp_path, c
 def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
     import json
 
-    from train.attack import main
+    from evaluate.attack import main
 
     out = tmp_path / "attack"
     argv = ["--controller", "integral", "--budget", "meter", "--cases", "2", "--steps", "2", "--restarts", "2"]

@@ -1,4 +1,4 @@
-"""The evaluation suite (``python -m train.benchmark``): its figures on rollouts whose answers are known, the
+"""The evaluation suite (``python -m evaluate.benchmark``): its figures on rollouts whose answers are known, the
 normalised score, and the command end to end on a few cases."""
 
 from __future__ import annotations
@@ -8,10 +8,11 @@ import json
 import jax
 import pytest
 
+from evaluate import benchmark
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller, no_control
-from train import benchmark
-from train.evaluate import rollouts
+from jaxmg.runs import suite
+from jaxmg.runs.evaluation import rollouts
 
 
 def test_the_score_is_zero_for_no_control_one_for_perfect_and_skips_families_survived_without_control():
@@ -19,14 +20,14 @@ def test_the_score_is_zero_for_no_control_one_for_perfect_and_skips_families_sur
         "hard": {"no control": {"recovery_rate": 0.2}, "a": {"recovery_rate": 1.0}, "b": {"recovery_rate": 0.6}},
         "easy": {"no control": {"recovery_rate": 1.0}, "a": {"recovery_rate": 1.0}, "b": {"recovery_rate": 0.0}},
     }
-    assert benchmark.normalised_scores(table) == {"no control": 0.0, "a": 1.0, "b": pytest.approx(0.5)}
+    assert suite.normalised_scores(table) == {"no control": 0.0, "a": 1.0, "b": pytest.approx(0.5)}
 
 
 def test_figures_on_an_attack_without_control_and_with_the_integral_controller(env_and_params):
     env, params = env_and_params
     attack = scenarios(gfm_index=[1, 1], dv=[-0.05, 0.005], dp=[0.0, 0.0], start_s=[1.0, 1.0], duration_s=[10.0, 10.0])
-    none = benchmark.family_metrics(env, params, rollouts(env, params, attack, *no_control(env)), attack, 60.0)
-    integral = benchmark.family_metrics(
+    none = suite.family_metrics(env, params, rollouts(env, params, attack, *no_control(env)), attack, 60.0)
+    integral = suite.family_metrics(
         env, params, rollouts(env, params, attack, *integral_controller(env, params)), attack, 60.0
     )
     # Without control the -5 % attack never comes back (outside the band from shortly after 1 s to the end),
@@ -86,8 +87,8 @@ def test_a_pset_attack_is_recovered_by_the_voltage_band_but_not_the_frequency_ba
     # +0.2 pu on GFM 4's Pset: the voltages stay inside the band, the frequency settles ~0.04 Hz off nominal.
     attack = scenarios(gfm_index=[1], dv=[0.0], dp=[0.2], start_s=[1.0], duration_s=[10.0])
     none = rollouts(env, params, attack, *no_control(env))
-    by_voltage = benchmark.family_metrics(env, params, none, attack, 60.0)
-    by_both = benchmark.family_metrics(env, params, none, attack, 60.0, "voltage_and_frequency")
+    by_voltage = suite.family_metrics(env, params, none, attack, 60.0)
+    by_both = suite.family_metrics(env, params, none, attack, 60.0, "voltage_and_frequency")
     assert by_voltage["recovery_rate"] == 1.0 and by_voltage["time_outside_band_s"] == 0.0
     assert by_both["recovery_rate"] == 0.0 and by_both["never_reenter_rate"] == 1.0
     assert 0.03 < by_both["max_frequency_deviation_hz"] < 0.1
@@ -95,14 +96,14 @@ def test_a_pset_attack_is_recovered_by_the_voltage_band_but_not_the_frequency_ba
     pset = Family(
         "pset", Distribution(1, (0,), (0.0, 0.0), (0.1, 0.3), (0.5, 1.5), (3.5, 6.0)), 4, (), "voltage_and_frequency"
     )
-    assert benchmark.out_of_vset_reach(pset)
-    assert not benchmark.out_of_vset_reach(Family("v", pset.attacks, 4, ()))
+    assert suite.out_of_vset_reach(pset)
+    assert not suite.out_of_vset_reach(Family("v", pset.attacks, 4, ()))
     table = {
         "hard": {"no control": {"recovery_rate": 0.2}, "a": {"recovery_rate": 1.0}},
         "pset": {"no control": {"recovery_rate": 0.0}, "a": {"recovery_rate": 0.0}},
     }
-    assert benchmark.normalised_scores(table, skip=["pset"]) == {"no control": 0.0, "a": 1.0}
-    assert benchmark.normalised_scores(table)["a"] == 0.5
+    assert suite.normalised_scores(table, skip=["pset"]) == {"no control": 0.0, "a": 1.0}
+    assert suite.normalised_scores(table)["a"] == 0.5
     rows = {"shipped": {"no control": by_voltage, "a": by_voltage}, "pset": {"no control": by_both, "a": by_both}}
     text = benchmark.markdown(rows, {"no control": None, "a": None}, "case", ["pset"])
     assert "Out of every Vset-only controller's reach" in text and text.rstrip().endswith("pset.")

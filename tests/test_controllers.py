@@ -1,5 +1,5 @@
 """The classical baselines: the distributed consensus secondary voltage controller, its communication graph
-from the case's tie switches, and the gain tuning on training attacks (``python -m train.tune_baselines``)."""
+from the case's tie switches, and the gain tuning on training attacks (``python -m evaluate.tune_baselines``)."""
 
 from __future__ import annotations
 
@@ -133,8 +133,8 @@ def test_batch_rollouts_matches_single_rollouts(env_and_params, adjacency):
 
 @pytest.mark.slow  # 150 s on 2 cores: one compiled grid per part, controller and alarm level
 def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeypatch, env_and_params, capsys, case):
-    from train import tune_baselines
-    from train.validation import BENIGN, validation_table
+    from evaluate import tune_baselines
+    from evaluate.selection import BENIGN, validation_table
 
     monkeypatch.setattr(tune_baselines, "make", lambda case: env_and_params)
     out = tmp_path / "tuned"
@@ -155,7 +155,7 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
         (row["validation_score"], row["mean_reward"]) <= (chosen["validation_score"], chosen["mean_reward"])
         for row in report["consensus"]["grid"]
     )
-    # A grid point, rolled out with the others in one vmap, scores what train.validation gives it alone.
+    # A grid point, rolled out with the others in one vmap, scores what evaluate.selection gives it alone.
     armed_env = env.with_arming_level(0.008)
     for level, point_env in ((0.0, env), (0.008, armed_env)):
         controller = (point_env, params, integral_controller(point_env, params, gain=0.8))
@@ -170,7 +170,7 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
 
 @pytest.mark.parametrize("bad", ["", "0.4,", "a", "nan", "-0.1", "0.4,inf"])
 def test_tune_baselines_refuses_a_bad_gain_list(tmp_path, capsys, bad):
-    from train import tune_baselines
+    from evaluate import tune_baselines
 
     assert tune_baselines.main(["--error-gains", bad, "--out", str(tmp_path / "o")]) == 2
     assert capsys.readouterr().err.count("\n") == 1

@@ -1,4 +1,4 @@
-"""train.evaluate: the recovery rule, the summary and the figures, on a policy trained by the CLI tests."""
+"""evaluate.policy: the recovery rule, the summary and the figures, on a policy trained by the CLI tests."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.grid.case import load_case, network_data_root
-from train import checkpoint as ckpt
-from train.evaluate import recovered, rollouts
+from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.evaluation import recovered, rollouts
 
 
 def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):
@@ -35,7 +35,7 @@ def test_recovery_rule_counts_from_ten_steps_after_the_attack(env_and_params):
 
 @pytest.mark.slow
 def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_params, capsys, train_args):
-    import train.evaluate as evaluate
+    import evaluate.policy as evaluate
     from jaxmg.rl.trainer import make_trainer
     from train.fedsac import main as train_main
 
@@ -71,7 +71,7 @@ def _one_line_error(capsys) -> str:
 
 
 def test_evaluate_refuses_bad_input_in_one_line_and_writes_nothing(tmp_path, capsys):
-    from train.evaluate import main
+    from evaluate.policy import main
 
     run = tmp_path / "run"
     (run / "checkpoints" / "200").mkdir(parents=True)  # a run's layout; the step folder's content is not read
@@ -125,7 +125,7 @@ def test_a_run_records_its_own_case_folder_and_finds_it_again(tmp_path):
 @pytest.mark.slow
 def test_a_users_own_case_trains_evaluates_and_runs_experiments(tmp_path, monkeypatch, capsys):
     import train.experiments as experiments
-    from train.evaluate import main as evaluate_main
+    from evaluate.policy import main as evaluate_main
     from train.fedsac import main as train_main
 
     folder = _own_case(tmp_path)

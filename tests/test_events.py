@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evaluate import benchmark
 from jaxmg.dynamics.model import SetPoints, advance
 from jaxmg.env.attacks import scenarios, set_point_offsets
 from jaxmg.env.controllers import integral_controller, no_control
@@ -28,7 +29,7 @@ from jaxmg.errors import DataError
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.network import build_network
 from jaxmg.grid.steady_state import solve_islanded
-from train import benchmark
+from jaxmg.runs import suite
 
 GFL_NUMBERS = (2, 3, 5, 6, 8, 9)
 
@@ -269,7 +270,7 @@ def test_the_suite_counts_unnecessary_actions(env_and_params):
     )
     controllers = {"none": no_control(env), "integral": integral_controller(env, params, gain=1.5)}
     rows = {
-        name: benchmark.benign_metrics(params, benchmark.benign_rollouts(env, params, table, *c))
+        name: suite.benign_metrics(params, suite.benign_rollouts(env, params, table, *c))
         for name, c in controllers.items()
     }
     assert rows["none"] == {

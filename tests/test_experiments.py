@@ -142,8 +142,8 @@ def test_the_seeds_batched_evaluation_is_the_suites_evaluation_of_each_seed(env_
     from jaxmg.grid.case import load_case
     from jaxmg.rl.seeds import SeedTrainer, seed_keys, select_seed
     from jaxmg.rl.trainer import MODES, TrainConfig, Trainer
-    from train.benchmark import suite_table
-    from train.evaluate import policy_fn
+    from jaxmg.runs.suite import suite_table
+    from jaxmg.runs.trained import policy_fn
     from train.seeds import evaluate_seeds
 
     env, params = env_and_params

@@ -16,11 +16,8 @@ import numpy as np
 import pytest
 
 from jaxmg.errors import UsageError
-from jaxmg.rl.aggregators import AGGREGATORS
-from jaxmg.rl.secure_aggregation import FRACTION_BITS
-from train import federated
-from train.federation.links import Packet
-from train.federation.server import (
+from jaxmg.federation.links import Packet
+from jaxmg.federation.server import (
     FEDERATED_AGGREGATORS,
     aggregate_vectors,
     flower_rounds,
@@ -29,6 +26,9 @@ from train.federation.server import (
     pair_keys_from,
     public_key,
 )
+from jaxmg.rl.aggregators import AGGREGATORS
+from jaxmg.rl.secure_aggregation import FRACTION_BITS
+from train import federated
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -125,7 +125,7 @@ def _alive(pids_file: Path) -> list[int]:
 @pytest.mark.slow
 @pytest.mark.cosim
 def test_a_federated_run_trains_and_leaves_a_run_folder_that_evaluation_reads(tmp_path):
-    from train.evaluate import load_trained
+    from jaxmg.runs.trained import load_trained
 
     out = tmp_path / "run"
     done = subprocess.run(
@@ -205,7 +205,7 @@ def test_killing_an_owner_mid_run_stops_the_run_and_leaves_no_process(tmp_path):
 
 
 def _final_agents(run: Path):
-    from train.evaluate import load_trained
+    from jaxmg.runs.trained import load_trained
 
     *_, state, _ = load_trained(run)
     return jax.tree_util.tree_leaves((state.agents, state.stats))

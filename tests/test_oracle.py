@@ -10,13 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evaluate import benchmark
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller
 from jaxmg.env.environment import make
 from jaxmg.env.oracle import TARGET_SHARE_OF_BAND, best_corrections
 from jaxmg.env.recovery import RECOVERY_STEPS, band_excess, judged_steps, recovered_mask
-from train import benchmark
-from train.evaluate import recovered, rollouts
+from jaxmg.runs import suite
+from jaxmg.runs.evaluation import recovered, rollouts
 
 
 def test_the_judged_window_is_one_rule_for_numpy_and_traced_jax():
@@ -102,7 +103,7 @@ def test_recoverable_cases_are_those_some_controller_recovers_when_the_oracle_is
     family = env.config.test_families[0]
     attack = scenarios(gfm_index=[0, 0, 0], dv=[0.05] * 3, dp=[0.0] * 3, start_s=[1.0] * 3, duration_s=[10.0] * 3)
     rows = {"a": {"recovered_cases": [1, 0, 0]}, "b": {"recovered_cases": [1, 1, 0]}}
-    report = benchmark.recoverability(env, params, family, attack, rows, 60.0, steps=0)
+    report = suite.recoverability(env, params, family, attack, rows, 60.0, steps=0)
     assert report["recoverable_rate"] == pytest.approx(2 / 3) and report["oracle_searched"] == 0
     assert report["recovery_of_recoverable"] == {"a": 0.5, "b": 1.0}
     assert "| " + family.name in benchmark.recoverability_markdown({family.name: report}, 0)

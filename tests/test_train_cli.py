@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from jaxmg.grid.case import network_data_root
-from train import checkpoint as ckpt
+from jaxmg.runs import checkpoint as ckpt
 
 FINAL = 3200 // 8
 

@@ -1,4 +1,4 @@
-"""Validation on training draws (train.validation): its draws are neither training rows nor test draws, a
+"""Validation on training draws (evaluate.selection): its draws are neither training rows nor test draws, a
 validation seed on a test seed is refused, and its score is the mean of what it reports."""
 
 from __future__ import annotations
@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evaluate.selection import BENIGN, VALIDATION_SEED_OFFSET, validation_scores, validation_seeds, validation_table
 from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.environment import make
 from jaxmg.env.training import load_training_distribution
 from jaxmg.errors import DataError
 from jaxmg.grid.case import load_case
-from train.validation import BENIGN, VALIDATION_SEED_OFFSET, validation_scores, validation_seeds, validation_table
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,11 @@
     python tools/import_graph.py [--check]
 
 Every ``import`` statement counts, those inside functions too (a lazy import is still a dependency).
-``--check`` exits 1 if the graph has a cycle or a module imports from a layer above its own; the layers,
-lowest first, are the order data flows in: errors/cli -> grid (+ provenance) -> dynamics -> env (+ plots)
--> rl -> train -> validate -> benchmarks.
+``--check`` exits 1 if the graph has a cycle, a library module imports from a layer above its own, or a
+command package imports another command package. The library's layers, lowest first, are the order data flows
+in: errors/cli -> grid (+ provenance) -> dynamics -> env (+ plots) -> rl -> runs (+ federation). The command
+packages (train, evaluate, validate, benchmarks) sit above the library and import only ``jaxmg`` and their own
+modules, except that a benchmark may time a validation engine (``benchmarks`` may import ``validate``).
 """
 
 from __future__ import annotations
@@ -16,16 +18,17 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("jaxmg", "train", "validate", "benchmarks")
+COMMANDS = ("train", "evaluate", "validate", "benchmarks")
+PACKAGES = ("jaxmg", *COMMANDS)
+# The command packages a command package may import besides its own.
+COMMAND_IMPORTS = {"benchmarks": {"validate"}}
 LAYERS = (
     ("jaxmg.errors", "jaxmg.cli", "jaxmg"),
     ("jaxmg.grid", "jaxmg.provenance"),
     ("jaxmg.dynamics",),
     ("jaxmg.env", "jaxmg.plots"),
     ("jaxmg.rl",),
-    ("train",),
-    ("validate",),
-    ("benchmarks",),
+    ("jaxmg.runs", "jaxmg.federation"),
 )
 
 
@@ -115,8 +118,22 @@ def graph() -> dict[str, set[str]]:
     return {name: imports_of(name, path, modules) for name, path in modules.items()}
 
 
+def command_of(module: str) -> str | None:
+    """The command package ``module`` belongs to (None for the library)."""
+    top = module.partition(".")[0]
+    return top if top in COMMANDS else None
+
+
 def upward_edges(edges: dict[str, set[str]]) -> list[tuple[str, str]]:
-    return [(a, b) for a in sorted(edges) for b in sorted(edges[a]) if layer_of(b) > layer_of(a)]
+    """Imports that break the layering: a library module importing a higher layer or any command package, and a
+    command package importing another one."""
+
+    def breaks(a: str, b: str) -> bool:
+        if command_of(b) is not None:
+            return command_of(a) != command_of(b) and command_of(b) not in COMMAND_IMPORTS.get(command_of(a) or "", ())
+        return command_of(a) is None and layer_of(b) > layer_of(a)
+
+    return [(a, b) for a in sorted(edges) for b in sorted(edges[a]) if breaks(a, b)]
 
 
 def main(argv: list[str] | None = None) -> int:

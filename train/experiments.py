@@ -32,10 +32,11 @@ from jaxmg.env.environment import make
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
-from train import checkpoint as ckpt
+from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.evaluation import rollouts, summarize
+from jaxmg.runs.trained import policy_fn
 from train import poisoning as poisoning_experiment
 from train import seeds as seeds_experiment
-from train.evaluate import policy_fn, rollouts, summarize
 
 COMPARED = ("fed", "decentralized")  # names of trainer.MODES
 

@@ -7,13 +7,13 @@
 starts on loopback a HELICS broker, the grid process (every environment, vmapped and jitted, publishing each
 owner's observations, rewards and terminations and applying its actions), one process per owner (its own
 actor, critics, replay buffer and statistics, jitted locally) and a Flower server that aggregates the critics
-on the FedSAC schedule (``--fed-start``, ``--fed-every``); see ``train.federation``. ``secagg`` masks every
+on the FedSAC schedule (``--fed-start``, ``--fed-every``); see ``jaxmg.federation``. ``secagg`` masks every
 critic (pairwise masks from an X25519 key agreement between the owners); the server only sees their sum.
 Krum needs at least five owners, so it is refused for the three-microgrid case.
 
 When every process has finished, ``OUT`` holds a run folder like ``train.fedsac``'s (``run.json``,
 ``checkpoints``: the owners' actors and statistics, assembled for evaluation and replay, so
-``python -m train.evaluate --policy OUT`` and ``python -m validate.gridlabd --policy OUT`` read it unchanged),
+``python -m evaluate.policy --policy OUT`` and ``python -m validate.gridlabd --policy OUT`` read it unchanged),
 ``owners/`` (each owner's own file and its timings), ``aggregation.jsonl`` (the server's per-round latency)
 and ``processes/`` (every process's log and PID). Every process is killed on success, failure, timeout,
 Ctrl-C, SIGHUP and SIGTERM, and by the kernel if this program is killed outright; if one process dies, the run
@@ -48,13 +48,13 @@ from tqdm import tqdm
 
 from jaxmg import cli
 from jaxmg.errors import RunError, UsageError
+from jaxmg.federation.server import FEDERATED_AGGREGATORS
 from jaxmg.grid.case import load_case
 from jaxmg.processes import ProcessGroup, broker_executable, free_port, interrupt_on_termination
 from jaxmg.rl.normalization import RunningStats
 from jaxmg.rl.trainer import Trainer, make_trainer
-from train import checkpoint as ckpt
+from jaxmg.runs import checkpoint as ckpt
 from train import fedsac
-from train.federation.server import FEDERATED_AGGREGATORS
 
 ROLES = ("all", "grid", "owner", "server")
 NOT_FORWARDED = {
@@ -165,16 +165,16 @@ def work(args: argparse.Namespace) -> int:
     aggregations = trainer.config.aggregation_rounds
     first = args.resume_aggregation
     if args.role == "server":
-        from train.federation.server import serve
+        from jaxmg.federation.server import serve
 
         serve(args.server, args.aggregator, trainer.env.n_agents, aggregations, out / "aggregation.jsonl", first or 0)
     elif args.role == "grid":
-        from train.federation.grid import run_grid
+        from jaxmg.federation.grid import run_grid
 
         iteration = None if first is None else resume_point(out, trainer, first)
         run_grid(trainer, params, args.seed, args.broker, HELICS_TIMEOUT_S, out, args.interface, iteration)
     else:
-        from train.federation.owner import run_owner
+        from jaxmg.federation.owner import run_owner
 
         run_owner(
             trainer,
@@ -276,8 +276,8 @@ def orchestrate(args: argparse.Namespace, case, trainer: Trainer, params) -> int
 
 def resume_point(out: Path, trainer: Trainer, aggregation: int) -> int:
     """The grid iteration at which every owner's snapshot for ``aggregation`` stands (they agree by schedule)."""
-    from train.federation.owner import OwnerRun
-    from train.federation.owner import snapshot_path as owner_snapshot
+    from jaxmg.federation.owner import OwnerRun
+    from jaxmg.federation.owner import snapshot_path as owner_snapshot
 
     name = trainer.env.microgrid_names[0]
     return OwnerRun.iteration_of(owner_snapshot(out, name, aggregation))
@@ -285,8 +285,8 @@ def resume_point(out: Path, trainer: Trainer, aggregation: int) -> int:
 
 def latest_snapshot(out: Path, trainer: Trainer) -> int | None:
     """The newest aggregation for which every owner and the grid saved their state."""
-    from train.federation.grid import snapshot_path as grid_snapshot
-    from train.federation.owner import snapshot_path as owner_snapshot
+    from jaxmg.federation.grid import snapshot_path as grid_snapshot
+    from jaxmg.federation.owner import snapshot_path as owner_snapshot
 
     names = trainer.env.microgrid_names
     folder = out / "owners" / names[0]
@@ -306,7 +306,7 @@ def _last_line(group: ProcessGroup, name: str) -> str:
 
 
 def _progress(log: Path) -> int:
-    from train.federation.grid import PROGRESS
+    from jaxmg.federation.grid import PROGRESS
 
     if not log.exists():
         return 0
@@ -316,7 +316,7 @@ def _progress(log: Path) -> int:
 
 def assemble_checkpoint(out: Path, trainer: Trainer, params, record: dict, seed: int) -> None:
     """A train.fedsac checkpoint of the owners' actors, critics and statistics (for evaluation and replay)."""
-    from train.federation import snapshots
+    from jaxmg.federation import snapshots
 
     template = trainer.init(jax.random.key(seed), params)
     pieces = []

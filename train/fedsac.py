@@ -30,7 +30,7 @@ What the agents face and see is a second, orthogonal choice, ``--preset`` (expli
 ``--adversarial-sensor PU`` trains the actors against false data on the meters (adversarial training): on every
 batch, PGD finds the perturbation of every reading within ``PU`` that changes the deterministic policy's action
 most, and the actor's loss pays ``--adversarial-weight`` times the squared change (the smoothness regulariser
-of SA-DDPG, inside the jitted loop; ``python -m train.attack`` measures what it buys).
+of SA-DDPG, inside the jitted loop; ``python -m evaluate.attack`` measures what it buys).
 
 ``--poisoning NAME`` makes owner ``--poisoned-owner`` a compromised one: it sends that poisoning
 (``jaxmg.rl.poisoning``) to every aggregation in place of its critic; ``python -m train.experiments poisoning``
@@ -40,7 +40,7 @@ owner's critic update to C and adds Gaussian noise of Z C to their sum (``jaxmg.
 accounted by ``dp_accounting``.
 
 Hyper-parameters, reward variants and training lengths are chosen on training draws with
-``python -m train.validation`` (never on the test families of ``train.benchmark``).
+``python -m evaluate.selection`` (never on the test families of ``evaluate.benchmark``).
 
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
@@ -90,7 +90,7 @@ from jaxmg.rl.trainer import (
     make_trainer,
     nonconverged_share,
 )
-from train import checkpoint as ckpt
+from jaxmg.runs import checkpoint as ckpt
 
 CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes", "nonconverged"]
 DEFAULT_MODE = "fed"
@@ -273,7 +273,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def resolve_total_steps(args: argparse.Namespace) -> None:
-    """``--total-steps`` left out: the preset's training length (chosen on training draws, ``train.validation``)."""
+    """``--total-steps`` left out: the preset's training length (chosen on training draws, ``evaluate.selection``)."""
     if args.total_steps is None:
         args.total_steps = PRESETS[args.preset or DEFAULT_PRESET]["total_env_steps"]
 

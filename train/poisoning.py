@@ -6,7 +6,7 @@
 
 Each (aggregator, poisoning) is a FedSAC training (``train.fedsac --aggregator A --poisoning P``, the other
 training flags from that command's parser, as ``train.experiments seeds`` takes them) of ``--seeds`` seeds in
-one vmapped program, and each seed's deterministic policy runs the evaluation suite (``train.benchmark``'s
+one vmapped program, and each seed's deterministic policy runs the evaluation suite (``evaluate.benchmark``'s
 families, their own seeds). The compromised owner (``--poisoned-owner``) controls its grid as trained; only
 what it sends to the aggregation is poisoned (``jaxmg.rl.poisoning``), so the suite measures what the honest
 owners' training kept.
@@ -38,10 +38,10 @@ from jaxmg.rl.aggregators import AGGREGATORS, check_learners
 from jaxmg.rl.poisoning import POISONINGS
 from jaxmg.rl.seeds import train_seeds
 from jaxmg.rl.trainer import make_trainer
-from train import checkpoint as ckpt
+from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.suite import out_of_vset_reach, suite_table
 from train import fedsac
 from train import seeds as seeds_experiment
-from train.benchmark import out_of_vset_reach, suite_table
 
 DEFAULT_AGGREGATORS = ("mean", "median", "trimmed", "geometric_median", "centered_clip", "clipped_secagg")
 NOT_FORWARDED = seeds_experiment.NOT_FORWARDED | {"poisoning"}

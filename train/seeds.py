@@ -18,8 +18,8 @@ Memory: the replay buffer is per seed. Its capacity is ``min(--buffer-size, --to
 one method's seeds is computed before training and a run needing more than half the machine's memory is
 refused (lower ``--buffer-size`` or ``--seeds``). Only one method's buffers exist at a time.
 
-Evaluation: each seed's deterministic policy (``train.evaluate.policy_fn``, through ``rollouts``) on every
-family of the suite (``train.benchmark.family_inputs``; the figures are ``train.benchmark.family_metrics``,
+Evaluation: each seed's deterministic policy (``jaxmg.runs.trained.policy_fn``, through ``rollouts``) on every
+family of the suite (``jaxmg.runs.evaluation.family_inputs``; the figures are ``jaxmg.runs.suite.family_metrics``,
 the normalised score ``normalised_scores`` against the grid without control), the seeds of a method vmapped
 in one program per family.
 
@@ -54,10 +54,11 @@ from jaxmg.errors import UsageError
 from jaxmg.grid.case import load_case
 from jaxmg.rl.seeds import select_seed, state_bytes, train_seeds
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, make_trainer
-from train import checkpoint as ckpt
+from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.evaluation import family_inputs, rollouts
+from jaxmg.runs.suite import family_metrics, normalised_scores, out_of_vset_reach, suite_table
+from jaxmg.runs.trained import policy_fn
 from train import fedsac
-from train.benchmark import family_inputs, family_metrics, normalised_scores, out_of_vset_reach, suite_table
-from train.evaluate import policy_fn, rollouts
 
 METHODS = ("fed", "decentralized", "centralized")
 LABELS = {"fed": "FedSAC", "decentralized": "decentralized SAC", "centralized": "centralized SAC"}

@@ -8,9 +8,9 @@ arming level (pu of V / V_ss, ``EnvConfig.arming_level``), and stays armed to th
 an attack may be under way, the correction must be free to follow it back and forth). Until then the
 correction it sends is 0, whatever the controller computes.
 
-The level is a setting of the controller, chosen on training draws (``train.validation``): ``train.fedsac
+The level is a setting of the controller, chosen on training draws (``evaluate.selection``): ``train.fedsac
 --arming-level`` gives the level the trained agents are deployed behind (they train without it), and
-``train.tune_baselines --arming-levels`` searches it with the reference controllers' gains.
+``evaluate.tune_baselines --arming-levels`` searches it with the reference controllers' gains.
 
 The filtered deviation of a bus is its observed V / V_ss averaged over its three phases, minus 1, through a
 first-order low-pass of time constant ``[action] arming_filter_s`` (the case's meters):

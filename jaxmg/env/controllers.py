@@ -12,7 +12,7 @@ lines, :func:`microgrid_adjacency`.
 
 :func:`batch_rollouts` rolls one controller family over a grid of gains and a batch of attacks in one
 ``vmap`` (the gains are traced, so a whole grid is one compiled program); the tuning that scores it with
-the project's recovery rule is ``python -m train.tune_baselines``.
+the project's recovery rule is ``python -m evaluate.tune_baselines``.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ def consensus_controller(
     The price is the classical one of distributed averaging: at equilibrium ``error_gain e / scale =
     consensus_gain L u`` (``L`` the graph Laplacian), so only the errors' sum is driven to zero, not each
     one; a single attacked GFM keeps a residual error of roughly ``(consensus_gain / error_gain) (L d)_i``
-    for an attack ``d``. The gains are tuned (``python -m train.tune_baselines``) so that this residual
+    for an attack ``d``. The gains are tuned (``python -m evaluate.tune_baselines``) so that this residual
     stays inside the band.
 
     The gains may be traced (a ``vmap`` over a grid of them, :func:`batch_rollouts`).

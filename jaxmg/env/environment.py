@@ -123,7 +123,7 @@ class EnvConfig:
     voltage_weight: float
     band: float
     test_attacks: TestDistribution
-    test_families: tuple[TestFamily, ...]  # the evaluation suite's held-out families (train.benchmark)
+    test_families: tuple[TestFamily, ...]  # the evaluation suite's held-out families (evaluate.benchmark)
     # +-Hz around the nominal frequency that a family judged by "voltage_and_frequency" must return inside
     # (``[evaluation] frequency_band_hz``; None when the case gives none, and then no family may ask for it)
     frequency_band_hz: float | None = None

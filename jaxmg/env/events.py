@@ -5,7 +5,7 @@ a controller should leave the set-points alone while nothing is wrong. Attacks a
 before an attack the grid sits still at its steady state. A benign event moves the voltages without anyone
 falsifying anything: the load level steps by a fraction of itself, or one grid-following inverter's output
 steps (a cloud over its PV, a re-dispatch). The GFMs' droops absorb such a step by themselves; a controller
-that corrects a GFM's Vset in reply makes an unnecessary action. ``train.benchmark`` runs the case's
+that corrects a GFM's Vset in reply makes an unnecessary action. ``evaluate.benchmark`` runs the case's
 ``[benign_families.<name>]`` (episodes with an event and no attack) and reports the unnecessary-action rate.
 
 An event is one row of :class:`BenignEvent` (or a table of them on a leading axis): a load step ``load_step``

@@ -73,14 +73,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "observation_scaling": "band",
         "randomize": True,
         "benign_episodes": True,
-        # Deployed behind the owners' voltage alarm at 0.6 % (jaxmg.env.arming), the level train.validation
+        # Deployed behind the owners' voltage alarm at 0.6 % (jaxmg.env.arming), the level evaluate.selection
         # scores best (seed 0: always armed 0.657, 0.6 % 0.733, 0.8 % 0.707; the tuned baselines chose it too).
         "arming_level": 0.006,
         "reward_margin": 0.0,
         "tracking_weight": 10.0,
         "actor_sees_correction": False,
         "observation_history": 3,
-        # Both chosen on training draws (train.validation's score, FedSAC seeds 0-2): the score falls with longer
+        # Both chosen on training draws (evaluate.selection's score, FedSAC seeds 0-2): the score falls with longer
         # training (without benign episodes 150k 0.59-0.64, 300k 0.59, 500k 0.56, 1M 0.48), as the learnt gain
         # grows and late links turn it into oscillations; below 100k the agents have not learnt yet (75k 0.39).
         # Benign episodes raise it (150k 0.63-0.66; 200k 0.57-0.59; 1M 0.51).

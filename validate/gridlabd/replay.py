@@ -5,23 +5,23 @@
     python -m validate.gridlabd --policy ckpt/ --attacks attack/worst_test_magnitude_ckpt.json [--cases 5]
     python -m validate.gridlabd --fidelity [--case CASE] [--workers 2] [--out DIR]
 
-Replay: the test attacks of ``train.evaluate`` (same distribution, seed and recovery rule) run on GridLAB-D
+Replay: the test attacks of ``evaluate.policy`` (same distribution, seed and recovery rule) run on GridLAB-D
 twice, with every owner's policy federate and without a controller, and in JAX with the same policy. Writes
 ``summary.json`` (recovery rates and rewards on both engines, per-case agreement, wall times),
 ``reward_histogram.png``, ``bus_voltages.png`` (GridLAB-D, the median controlled case, with and without the
 agents) and ``jax_vs_gridlabd.png`` (the same case on both engines). On GridLAB-D a case's observations are
 normalized by the voltages GridLAB-D itself shows before the attack, as an owner would measure them.
 
-Suite (``--suite``): every test family of the evaluation suite (``train.benchmark``; each family's own seed and
+Suite (``--suite``): every test family of the evaluation suite (``evaluate.benchmark``; each family's own seed and
 faults) whose faults the replay expresses, ``--cases-per-family`` cases each, on GridLAB-D with the owners'
 policy federates and with owners running the integral controller (its gain and alarm from ``--baselines``, as in
-``train.benchmark``), and in JAX on the same cases. Meter noise is added to the readings the owners receive and
+``evaluate.benchmark``), and in JAX on the same cases. Meter noise is added to the readings the owners receive and
 the corrections travel over a link that is late or lossy as the family says (``validate.cosim.protocol``); a
 family with other faults (bias, dropout, stuck or spoofed meters) is listed as not replayed. Writes
 ``suite.json`` (per family and controller: recovery on both engines and whether the verdicts agree, case by
 case; the median case's cost by part) and ``suite.md``.
 
-Searched attacks: the worst attacks that ``train.attack`` found against the same run (``--attacks``, its
+Searched attacks: the worst attacks that ``evaluate.attack`` found against the same run (``--attacks``, its
 ``worst_<budget>_<run>.json``; those that broke the policy in JAX first, the deepest first) run on GridLAB-D with
 the owners' policy federates: their Vset and Pset sequences added to the GFMs' set-points interval by interval,
 their false data to the readings the owners receive. Writes ``summary.json`` (recovery on both engines, per case
@@ -149,8 +149,10 @@ def replay(args) -> int:
     from jaxmg import plots
     from jaxmg.env.controllers import no_control
     from jaxmg.env.recovery import recovered_mask
-    from train import checkpoint as ckpt
-    from train.evaluate import load_trained, plot_histogram, policy_fn, recovered, rollouts
+    from jaxmg.plots import plot_histogram
+    from jaxmg.runs import checkpoint as ckpt
+    from jaxmg.runs.evaluation import recovered, rollouts
+    from jaxmg.runs.trained import load_trained, policy_fn
     from validate.cosim.owner_policy import export_owner_policies
 
     case, env, params, trainer, state, step = load_trained(args.policy)
@@ -199,7 +201,7 @@ def replay(args) -> int:
         "seed": env.config.test_attacks.seed if args.seed is None else args.seed,
         "scenarios": rows,
         "recovery_rule": f"inside +-{band:.0%} of the pre-attack voltages from 10 control steps after the attack "
-        "to the episode end (train.evaluate's rule)",
+        "to the episode end (evaluate.policy's rule)",
         "gridlabd": {"controller": report["agents"], "no_controller": report["none"]},
         "jax": {
             "controller": {
@@ -262,7 +264,7 @@ SEARCHED_CHANNELS = ("v_set", "p_set", "sensor")  # the fields of jaxmg.env.atta
 
 
 def _read_attacks(path: Path, policy: Path, iteration: int) -> dict:
-    """The worst attacks ``train.attack`` found against the run ``policy`` (its ``worst_<budget>_<controller>.json``),
+    """The worst attacks ``evaluate.attack`` found against the run ``policy`` (``worst_<budget>_<controller>.json``),
     refused in one line when the file is not one, or was found against another controller or checkpoint."""
     import json
 
@@ -270,10 +272,10 @@ def _read_attacks(path: Path, policy: Path, iteration: int) -> dict:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as error:
-        raise UsageError(f"{where}: not a worst-attack file of train.attack ({error})") from None
+        raise UsageError(f"{where}: not a worst-attack file of evaluate.attack ({error})") from None
     if not isinstance(data, dict) or not isinstance(data.get("attacks"), list) or not data["attacks"]:
         raise UsageError(
-            f"{where}: field 'attacks' is missing or empty (train.attack writes worst_<budget>_<run>.json)"
+            f"{where}: field 'attacks' is missing or empty (evaluate.attack writes worst_<budget>_<run>.json)"
         )
     if "policy" not in data:
         raise UsageError(f"{where}: field 'policy' is missing: found against {data.get('controller')!r}, not a run")
@@ -345,9 +347,10 @@ def replay_suite(args) -> int:
     from jaxmg.env.controllers import integral_controller
     from jaxmg.env.environment import make
     from jaxmg.env.recovery import frequency_inside_band, recovered_mask
-    from train import checkpoint as ckpt
-    from train.benchmark import family_inputs, load_gains
-    from train.evaluate import load_trained, policy_fn, recovered, rollouts
+    from jaxmg.runs import checkpoint as ckpt
+    from jaxmg.runs.baselines import load_gains
+    from jaxmg.runs.evaluation import family_inputs, recovered, rollouts
+    from jaxmg.runs.trained import load_trained, policy_fn
     from validate.cosim.owner_policy import export_integral_owners, export_owner_policies
 
     case, env, params, trainer, state, step = load_trained(args.policy)
@@ -458,8 +461,9 @@ def replay_attacks(args) -> int:
     from jaxmg import plots
     from jaxmg.env.recovery import judged_steps, recovered_mask
     from jaxmg.env.rollout import run_episode
-    from train import checkpoint as ckpt
-    from train.evaluate import load_trained, policy_fn, recovered
+    from jaxmg.runs import checkpoint as ckpt
+    from jaxmg.runs.evaluation import recovered
+    from jaxmg.runs.trained import load_trained, policy_fn
     from validate.cosim.owner_policy import export_owner_policies
 
     case, env, params, trainer, state, step = load_trained(args.policy)
@@ -534,7 +538,7 @@ def replay_attacks(args) -> int:
         "budget_description": data.get("budget_description"),
         "search": {key: data.get(key) for key in ("steps", "restarts")},
         "recovery_rule": f"inside +-{band:.0%} of the pre-attack voltages from 10 control steps after the attack "
-        "to the episode end (train.evaluate's rule)",
+        "to the episode end (evaluate.policy's rule)",
         "gridlabd": {"recovery_rate": float(gld_recovered.mean())},
         "jax": {"recovery_rate": float(jax_recovered.mean())},
         "verdicts_agree": float(np.mean(gld_recovered == jax_recovered)),
@@ -613,7 +617,7 @@ def fidelity(args) -> int:
     from jaxmg.env.environment import make
     from jaxmg.grid.case import load_case
     from jaxmg.grid.network import build_network
-    from train import checkpoint as ckpt
+    from jaxmg.runs import checkpoint as ckpt
     from validate.gridlabd.jax_reference import set_point_schedule, steady_node_voltages, trace
 
     case = load_case(args.case)
@@ -738,7 +742,7 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument(
         "--attacks",
         type=Path,
-        help="replay the worst attacks train.attack found against --policy (its worst_<budget>_<run>.json) instead",
+        help="replay the worst attacks evaluate.attack found against --policy (its worst_<budget>_<run>.json) instead",
     )
     parser.add_argument(
         "--cases",
@@ -763,7 +767,7 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument(
         "--suite",
         action="store_true",
-        help="replay the evaluation suite's test families (train.benchmark) with the agents and the integral "
+        help="replay the evaluation suite's test families (evaluate.benchmark) with the agents and the integral "
         "controller, beside JAX on the same cases",
     )
     parser.add_argument(
@@ -775,7 +779,7 @@ def build_parser() -> cli.ArgumentParser:
         help="with --suite: only these test families (comma-separated names)",
     )
     parser.add_argument(
-        "--baselines", type=Path, help="with --suite: the integral controller's gain (train.tune_baselines's file)"
+        "--baselines", type=Path, help="with --suite: the integral controller's gain (evaluate.tune_baselines's file)"
     )
     parser.add_argument("--out", type=Path, help="report folder (default: POLICY/gridlabd, or fidelity/)")
     return parser
@@ -792,7 +796,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if args.attacks is not None and args.policy is None:
         raise UsageError("--attacks: give the run they were found against with --policy DIR")
     if args.policy is not None:
-        from train.checkpoint import check_run_folder
+        from jaxmg.runs.checkpoint import check_run_folder
 
         check_run_folder(args.policy, "--policy")
     if args.suite and (args.policy is None or args.attacks is not None):

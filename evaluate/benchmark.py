@@ -1,10 +1,10 @@
 """The evaluation suite: every held-out family of a case, for every controller, in one table.
 
-    python -m train.benchmark [--policy ckpt/ ...] [--baselines baselines.json] [--cases N] [--out suite/]
+    python -m evaluate.benchmark [--policy ckpt/ ...] [--baselines baselines.json] [--cases N] [--out suite/]
 
 The families are the case's ``[test_families.<name>]`` tables (``environment.toml``): each draws its
 attacks from a seed of its own, never a training or tuning seed. The controllers are the grid without
-control, the local integral controller (its gain from ``--baselines``, the file ``train.tune_baselines``
+control, the local integral controller (its gain from ``--baselines``, the file ``evaluate.tune_baselines``
 writes from training draws, else the defaults), the distributed consensus controller (likewise) and
 each trained policy given with ``--policy``. Per family
 and controller the suite reports the recovery rate (the paper's rule: inside the band from 10 control steps
@@ -35,119 +35,32 @@ Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of th
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from jaxmg import cli
-from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency, no_control
-from jaxmg.env.environment import EnvParams, MicrogridEnv, make, with_faults
-from jaxmg.env.events import BenignFamily, load_benign_families, never_attacked
-from jaxmg.env.oracle import best_corrections
-from jaxmg.env.recovery import RECOVERY_STEPS, inside_band
-from jaxmg.env.rollout import Trajectory, run_episode
+from jaxmg.env.environment import EnvParams, MicrogridEnv, make
+from jaxmg.env.events import load_benign_families
+from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
-from train import checkpoint as ckpt
-from train.evaluate import criterion_inside, load_trained, policy_fn, recovered, rollouts
-
-# Gains used when no --baselines file is given: the integral controller's default, and the same error gain
-# with a small consensus term (train.tune_baselines picks both from training draws).
-# Neither has the owners' voltage alarm (arming_level 0: always armed, jaxmg.env.arming).
-DEFAULT_GAINS = {
-    "integral": {"gain": 0.8, "arming_level": 0.0},
-    "consensus": {"error_gain": 0.8, "consensus_gain": 0.1, "arming_level": 0.0},
-}
-
-
-def family_metrics(
-    env: MicrogridEnv,
-    params: EnvParams,
-    trajectory: Trajectory,
-    scenarios,
-    base_hz: float,
-    criterion: str = "voltage",
-) -> dict:
-    """The suite's figures for one family and controller, from its rollouts (a failed solve is never a success).
-    ``criterion`` is the family's: with ``"voltage_and_frequency"`` "inside the band" means the voltage band and
-    the frequency band alike, for the recovery rate and the time-outside and re-entry figures."""
-    interval = env.config.control_interval_s
-    ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, inverters, 3)
-    inside = inside_band(ratio, float(params.band))  # (cases, T)
-    also = criterion_inside(env, trajectory, criterion, base_hz)
-    if also is not None:
-        inside = inside & also
-    time = (np.arange(inside.shape[1]) + 1) * interval
-    first_start = np.asarray(scenarios.first_start_s)
-    after = time[None, :] > first_start[:, None]
-    outside_after = ~inside & after
-    # The first step from which every later observation is inside the band (T if it never settles inside).
-    settled_from = inside.shape[1] - np.argmax(np.cumsum(~inside[:, ::-1], axis=1) > 0, axis=1)
-    settled_from = np.where(np.all(inside, axis=1), 0, settled_from)
-    attack_step = np.floor(first_start / interval).astype(int)
-    reenters = settled_from < inside.shape[1]
-    deviation = np.where(after[:, :, None, None, None], np.abs(ratio - 1.0), 0.0).max(axis=(1, 2, 3, 4))
-    frequency = np.abs(np.asarray(trajectory.frequency) - 1.0).max(axis=(1, 2)) * base_hz
-    total = np.asarray(trajectory.reward).sum(axis=(1, 2))
-    before = np.asarray(trajectory.attacked) == 0
-    action = np.abs(np.asarray(trajectory.action))
-    steps_to_band = np.maximum(settled_from - attack_step, 0)[reenters]
-    recovered_cases = recovered(env, params, trajectory, scenarios, criterion, base_hz)
-    return {
-        "recovery_rate": float(recovered_cases.mean()),
-        "recovered_cases": recovered_cases.astype(int).tolist(),
-        "mean_reward": float(total.mean()),
-        "time_outside_band_s": float(outside_after.sum(axis=1).mean() * interval),
-        "steps_to_reenter_band": float(steps_to_band.mean()) if steps_to_band.size else None,
-        "never_reenter_rate": float(1.0 - reenters.mean()),
-        "max_abs_dv_pu": float(deviation.mean()),
-        "max_frequency_deviation_hz": float(frequency.mean()),
-        "mean_abs_action_before_attack": float(action[before].mean()) if before.any() else 0.0,
-        "converged": bool(np.all(np.asarray(trajectory.converged))),
-    }
-
+from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.baselines import baseline_controllers, load_gains
+from jaxmg.runs.evaluation import family_inputs
+from jaxmg.runs.suite import (
+    UNNECESSARY_CORRECTION_PU,
+    benign_table,
+    normalised_scores,
+    out_of_vset_reach,
+    recoverability,
+    suite_table,
+)
+from jaxmg.runs.trained import load_trained, policy_fn
 
 # --- physical recoverability: the clairvoyant oracle on the cases no controller recovered ------------------
-
-ORACLE_SEED = 0  # the oracle's random restarts: a search, not a draw of cases
-
-
-def recoverability(
-    env: MicrogridEnv, params: EnvParams, family, scenarios, rows: dict[str, dict], base_hz: float, steps: int
-) -> dict:
-    """Which of a family's cases are physically recoverable: those some controller of ``rows`` (the family's
-    :func:`family_metrics` per controller) recovered, and those the clairvoyant oracle (:mod:`jaxmg.env.oracle`,
-    ``steps`` Adam steps, 2 restarts) recovers among the rest. ``env`` takes absolute actions without the alarm
-    and ``params`` carries no faults: the oracle meets the grid, not the family's meters and links. With the
-    controllers' recovery over the recoverable cases (None where none is)."""
-    union = np.any([row["recovered_cases"] for row in rows.values()], axis=0)
-    missed = np.flatnonzero(~union)
-    by_oracle = np.zeros_like(union)
-    if missed.size and steps > 0:
-        subset = scenarios.take(missed)
-        band = None if family.criterion == "voltage" else env.config.frequency_band_hz / base_hz
-
-        def search(scenario, key):
-            return best_corrections(env, params, scenario, key, steps=steps, frequency_band_pu=band)
-
-        keys = jax.random.split(jax.random.key(ORACLE_SEED), missed.size)
-        result = jax.jit(jax.vmap(search))(subset, keys)
-        by_oracle[missed] = recovered(env, params, result.trajectory, subset, family.criterion, base_hz)
-    recoverable = union | by_oracle
-    return {
-        "recoverable_rate": float(recoverable.mean()),
-        "recovered_by_a_controller_rate": float(union.mean()),
-        "oracle_searched": int(missed.size) if steps > 0 else 0,
-        "oracle_recovered": int(by_oracle.sum()),
-        "recovery_of_recoverable": {
-            name: (float(np.asarray(row["recovered_cases"])[recoverable].mean()) if recoverable.any() else None)
-            for name, row in rows.items()
-        },
-    }
 
 
 def recoverability_markdown(recoverable: dict[str, dict], steps: int) -> str:
@@ -177,48 +90,6 @@ def recoverability_markdown(recoverable: dict[str, dict], steps: int) -> str:
 
 # --- benign families: the unnecessary-action rate ---------------------------------------------------------
 
-# A correction counts as an action when its magnitude exceeds this, pu: a tenth of the +-1 % band. Below it a
-# correction cannot move a bus by more than about a tenth of the band (the GFM's Vset moves its own bus at most
-# one for one), and it is under 2 % of an agent's +-6 % authority: the idle jitter of a policy (the FedSAC
-# agents' mean |action| before an attack is 0.0117 of the scale, 7e-4 pu) stays below it, a reaction does not.
-UNNECESSARY_CORRECTION_PU = 1e-3
-
-
-def benign_rollouts(env: MicrogridEnv, params: EnvParams, events, policy, carry) -> Trajectory:
-    """Episodes with the benign ``events`` (a table) and no attack at all, one per event, one ``jit``."""
-    attacks = never_attacked(len(events), params.v_steady.dtype)
-    run = jax.vmap(lambda attack, event: run_episode(env, params, attack, policy, carry, event=event))
-    return jax.jit(run)(attacks, events)
-
-
-def benign_metrics(params: EnvParams, trajectory: Trajectory, threshold: float = UNNECESSARY_CORRECTION_PU) -> dict:
-    """The figures of one benign family and controller, from its rollouts. The correction is the sent action
-    times the scale: a benign family has no communication fault, so it is also what the GFM applied."""
-    correction = np.abs(np.asarray(trajectory.action)) * float(params.v_correction_scale)  # (cases, T, agents)
-    ratio = np.asarray(trajectory.voltage / params.v_steady)
-    return {
-        "unnecessary_action_rate": float((correction.max(axis=(1, 2)) > threshold).mean()),
-        "mean_abs_correction_pu": float(correction.mean()),
-        "mean_reward": float(np.asarray(trajectory.reward).sum(axis=(1, 2)).mean()),
-        "outside_band_rate": float((~inside_band(ratio, float(params.band))).any(axis=1).mean()),
-        "converged": bool(np.all(np.asarray(trajectory.converged))),
-    }
-
-
-def benign_table(controllers: dict, families: Sequence[BenignFamily], cases: int | None) -> dict[str, dict[str, dict]]:
-    """{family: {controller: :func:`benign_metrics`}} over the benign families, ``cases`` each (default: the
-    family's own); ``controllers`` maps a name to (env, params, (policy, carry))."""
-    table: dict[str, dict[str, dict]] = {}
-    for family in families:
-        events = family.events.sample(cases or family.cases)
-        table[family.name] = {
-            name: benign_metrics(params, benign_rollouts(env, params, events, *controller))
-            for name, (env, params, controller) in controllers.items()
-        }
-        rates = ", ".join(f"{n} {r['unnecessary_action_rate']:.0%}" for n, r in table[family.name].items())
-        print(f"{family.name} (benign): unnecessary actions {rates}", flush=True)
-    return table
-
 
 def benign_markdown(table: dict[str, dict[str, dict]]) -> str:
     """The benign families' table of ``suite.md`` (empty when the case has none)."""
@@ -241,60 +112,6 @@ def benign_markdown(table: dict[str, dict[str, dict]]) -> str:
         "charged as invalid: no attack ever starts).",
     ]
     return "\n".join(lines) + "\n"
-
-
-def family_inputs(params: EnvParams, family, cases: int | None = None) -> tuple[EnvParams, object]:
-    """A family's environment parameters (its faults) and its attacks (``cases`` of them, default its own)."""
-    return with_faults(params, **dict(family.faults)), family.attacks.sample(cases or family.cases)
-
-
-def suite_table(
-    env: MicrogridEnv, params: EnvParams, case, controllers: dict, cases: int | None = None, report: bool = False
-) -> dict[str, dict[str, dict]]:
-    """``{family: {controller: family_metrics}}`` for every family of the case and every ``(policy, carry)``
-    in ``controllers``: one policy (a ``train.evaluate.policy_fn``) on all families is ``{name: policy}``.
-    With ``report`` one line per family names its best controller."""
-    table: dict[str, dict[str, dict]] = {}
-    for family in env.config.test_families:
-        family_params, scenarios = family_inputs(params, family, cases)
-        table[family.name] = {
-            name: family_metrics(
-                env,
-                family_params,
-                rollouts(env, family_params, scenarios, *controller),
-                scenarios,
-                case.base.frequency_hz,
-                family.criterion,
-            )
-            for name, controller in controllers.items()
-        }
-        if report:
-            best = max(table[family.name].items(), key=lambda item: item[1]["recovery_rate"])
-            print(f"{family.name}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
-    return table
-
-
-def out_of_vset_reach(family) -> bool:
-    """Whether ``family`` (a :class:`jaxmg.env.attacks.TestFamily`) is beyond every Vset-only controller: its
-    attacks offset Pset and its criterion judges the frequency (module docstring)."""
-    return family.criterion == "voltage_and_frequency" and family.attacks.dp_magnitude[1] > 0.0
-
-
-def normalised_scores(
-    table: dict[str, dict[str, dict]], baseline: str = "no control", skip: Sequence[str] = ()
-) -> dict[str, float | None]:
-    """Per controller: the mean over families of its recovery gain over no control, as a share of what was
-    left to gain. A family the grid survives without control does not count, nor one in ``skip`` (out of every
-    controller's reach); None if no family counts."""
-    scores: dict[str, list[float]] = {}
-    for family, rows in table.items():
-        floor = rows[baseline]["recovery_rate"]
-        if floor >= 1.0 or family in skip:
-            continue
-        for name, row in rows.items():
-            scores.setdefault(name, []).append((row["recovery_rate"] - floor) / (1.0 - floor))
-    names = next(iter(table.values())).keys() if table else ()
-    return {name: (float(np.mean(scores[name])) if name in scores else None) for name in names}
 
 
 def markdown(
@@ -360,7 +177,7 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags that name the controllers to compare: ``--policy`` runs, ``--case``, ``--baselines``."""
     parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="the case, when no --policy gives one")
-    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (train.tune_baselines's JSON)")
+    parser.add_argument("--baselines", type=Path, help="tuned baseline gains (evaluate.tune_baselines's JSON)")
 
 
 def check_controller_arguments(args: argparse.Namespace) -> None:
@@ -394,54 +211,6 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     return cli.run(lambda: benchmark(parse_args(argv)))
-
-
-def load_gains(path: Path | None) -> dict[str, dict[str, float]]:
-    """The baselines' gains: from train.tune_baselines's JSON, else :data:`DEFAULT_GAINS`."""
-    if path is None:
-        return DEFAULT_GAINS
-    try:
-        data = json.loads(path.read_text())
-        gains = {name: {key: data[name][key] for key in keys} for name, keys in DEFAULT_GAINS.items()}
-    except (OSError, ValueError, KeyError, TypeError) as error:
-        raise UsageError(f"--baselines {path}: not a train.tune_baselines file ({error!r})") from None
-    for name, values in gains.items():
-        for key, value in values.items():
-            if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value < 0:
-                raise UsageError(f"--baselines {path}: {name}.{key} {value!r} must be a non-negative number")
-    return gains
-
-
-def baseline_controllers(
-    case, env: MicrogridEnv, params: EnvParams, gains: dict[str, dict[str, float]]
-) -> dict[str, tuple[MicrogridEnv, EnvParams, tuple]]:
-    """No control, the integral and the consensus controller at ``gains`` (:func:`load_gains`), each as
-    ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env`` with its own alarm level."""
-    integral, consensus = dict(gains["integral"]), dict(gains["consensus"])
-    for name, values in (("integral", integral), ("consensus", consensus)):
-        if values["arming_level"] >= env.config.band:
-            raise UsageError(
-                f"--baselines: {name}.arming_level {values['arming_level']!r} must be below the band {env.config.band}"
-            )
-    integral_env, consensus_env = (env.with_arming_level(g.pop("arming_level")) for g in (integral, consensus))
-    return {
-        "no control": (env, params, no_control(env)),
-        f"integral (k {integral['gain']:g}{_alarm(integral_env)})": (
-            integral_env,
-            params,
-            integral_controller(integral_env, params, **integral),
-        ),
-        f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g}{_alarm(consensus_env)})": (
-            consensus_env,
-            params,
-            consensus_controller(consensus_env, params, microgrid_adjacency(case, env), **consensus),
-        ),
-    }
-
-
-def _alarm(env: MicrogridEnv) -> str:
-    level = env.config.arming_level
-    return f", alarm {level:.2%}" if level > 0 else ""
 
 
 def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvParams, dict]:

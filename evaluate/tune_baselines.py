@@ -1,9 +1,9 @@
 """Tune the classical baselines' gains on training draws only, never on the test draws.
 
-    python -m train.tune_baselines [--case CASE] [--cases 100] [--integral-gains G,G,...]
+    python -m evaluate.tune_baselines [--case CASE] [--cases 100] [--integral-gains G,G,...]
         [--error-gains G,...] [--consensus-gains G,...] [--arming-levels L,...] --out DIR
 
-The tuning set is the validation set of ``train.validation``: every ``[training_families.<name>]`` of the
+The tuning set is the validation set of ``evaluate.selection``: every ``[training_families.<name>]`` of the
 case drawn on its validation seed, each episode with faults from ``[training_faults]`` (meter noise, bias,
 stale readings, late and dropped corrections), and the benign episodes of ``[training_events]``; ``--cases``
 draws per family. A gain that the test families' faults would punish is punished here by the same kinds
@@ -14,8 +14,8 @@ one ``vmap`` per family:
 - the distributed consensus controller (``consensus_controller``, the tie lines' communication graph), over
   ``--error-gains`` x ``--consensus-gains``.
 
-Each point is scored with the validation score (:func:`train.validation.validation_scores`: the mean over
-the families of the recovery rate, ``train.evaluate``'s rule, and of one minus the unnecessary-action rate on
+Each point is scored with the validation score (:func:`evaluate.selection.validation_scores`: the mean over
+the families of the recovery rate, ``evaluate.policy``'s rule, and of one minus the unnecessary-action rate on
 the benign episodes); the chosen gains maximise it, then the mean global reward over the attack families.
 Each grid is searched at every level of the owners' voltage alarm in ``--arming-levels`` (:mod:`jaxmg.env.arming`;
 0 is always armed): the alarm is one more setting of each controller, chosen with its gains.
@@ -34,14 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg import cli
-from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency
-from jaxmg.env.environment import load_env_config, make
-from jaxmg.env.recovery import RECOVERY_STEPS
-from jaxmg.errors import UsageError
-from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
-from train import checkpoint as ckpt
-from train.validation import (
+from evaluate.selection import (
     BENIGN,
     DEFAULT_CASES,
     VALIDATION_SEED_OFFSET,
@@ -50,6 +43,13 @@ from train.validation import (
     validation_parts,
     validation_scores,
 )
+from jaxmg import cli
+from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency
+from jaxmg.env.environment import load_env_config, make
+from jaxmg.env.recovery import RECOVERY_STEPS
+from jaxmg.errors import UsageError
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
+from jaxmg.runs import checkpoint as ckpt
 
 DEFAULT_INTEGRAL_GAINS = (0.1, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5)
 DEFAULT_ERROR_GAINS = (0.4, 0.6, 0.8, 1.0, 1.2, 1.5)
@@ -62,7 +62,7 @@ GAINS = cli.number_list()  # the argparse type of a gain list, e.g. 0.4,0.8
 
 def score_grid(env, params, make_policy, gains: np.ndarray, parts) -> list[dict]:
     """Per row of ``gains`` (G, k): the validation score, the mean reward over the attack families and the
-    figures of every part (``train.validation``), each grid in one ``vmap`` per part."""
+    figures of every part (``evaluate.selection``), each grid in one ``vmap`` per part."""
     gains_array = jnp.asarray(gains, params.v_steady.dtype)
 
     def grid(part):

@@ -18,14 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from jaxmg.federation import server as federation_server
+from jaxmg.federation import snapshots
+from jaxmg.federation.learner import OwnerLearner
+from jaxmg.federation.links import Packet, action_topic, await_vector, grid_topic
 from jaxmg.processes import ValueFederate
 from jaxmg.rl.aggregators import is_aggregation_step
 from jaxmg.rl.replay import Transition
 from jaxmg.rl.trainer import Trainer
-from train.federation import server as federation_server
-from train.federation import snapshots
-from train.federation.learner import OwnerLearner
-from train.federation.links import Packet, action_topic, await_vector, grid_topic
 
 
 class OwnerRun:

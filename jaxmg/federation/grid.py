@@ -17,10 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg.federation import snapshots
+from jaxmg.federation.links import Packet, action_topic, await_vector, grid_topic
 from jaxmg.processes import ValueFederate
 from jaxmg.rl.trainer import Trainer, check_solves
-from train.federation import snapshots
-from train.federation.links import Packet, action_topic, await_vector, grid_topic
 
 PROGRESS = "PROGRESS"
 LOG_EVERY = 50  # iterations per progress row

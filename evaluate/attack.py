@@ -1,6 +1,6 @@
 """Worst-case attacks by gradient through the grid, against trained policies and the reference controllers.
 
-    python -m train.attack [--policy ckpt/ ...] [--controller integral|consensus ...] [--baselines B.json]
+    python -m evaluate.attack [--policy ckpt/ ...] [--controller integral|consensus ...] [--baselines B.json]
                            [--budget NAME ...] [--coordinated] [--cases 32] [--steps 60] [--restarts 4]
                            [--out attack/]
                            [--tolerable-set [--magnitudes 0.01,0.02,0.03,0.05] [--rates 0.02,0.05,0.1,0.2,inf]
@@ -9,7 +9,7 @@
 
 For every named budget of the case (``[attack_budgets.<name>]`` in its ``environment.toml``; ``--budget``
 picks some; ``--coordinated`` opens each to every GFM) and every controller (each ``--policy`` run as deployed,
-and each ``--controller`` at the gains and alarm of ``--baselines``, the file ``train.tune_baselines`` writes),
+and each ``--controller`` at the gains and alarm of ``--baselines``, the file ``evaluate.tune_baselines`` writes),
 the search of :mod:`jaxmg.env.adversary` looks for the worst attack on each of ``--cases`` held-out test cases
 (drawn from ``[test_attacks]`` with its own seed, or ``--seed``) and reports the recovery under the worst
 attacks found beside the recovery under random attacks of the same budget (the search's unoptimised starts),
@@ -41,6 +41,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
 from jaxmg import cli, plots
 from jaxmg.env.adversary import (
     AttackBudget,
@@ -56,8 +57,7 @@ from jaxmg.env.attacks import scenario_row
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case, load_case
-from train import checkpoint as ckpt
-from train.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
+from jaxmg.runs import checkpoint as ckpt
 
 BASELINES = ("integral", "consensus")
 DEFAULT_MAGNITUDES = (0.01, 0.02, 0.03, 0.05)
@@ -129,7 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def load_targets(args: argparse.Namespace):
     """The case, the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed (the
-    ``--policy`` runs, then the ``--controller`` baselines: :func:`train.benchmark.load_controllers`), and which
+    ``--policy`` runs, then the ``--controller`` baselines: :func:`evaluate.benchmark.load_controllers`), and which
     run each trained controller is, ``name: (folder, checkpoint iteration)``."""
     case, _, _, controllers = load_controllers(args)
     names = list(controllers)

@@ -1,8 +1,8 @@
 """Validation on training draws: how a controller does on the case's training distribution, never on a test draw.
 
-    python -m train.validation --policy ckpt/ [--policy ...] [--baselines baselines.json] [--cases 100] [--out DIR]
+    python -m evaluate.selection --policy ckpt/ [--policy ...] [--baselines baselines.json] [--cases 100] [--out DIR]
 
-The evaluation suite (``train.benchmark``) judges controllers on the held-out test families; choosing a
+The evaluation suite (``evaluate.benchmark``) judges controllers on the held-out test families; choosing a
 hyper-parameter, a reward variant or a training length by those figures would tune to the test draws. This
 module is where such choices are made instead. It draws every ``[training_families.<name>]`` of the case
 (``jaxmg.env.training``) again, from a validation seed of its own (the family's training seed plus
@@ -10,8 +10,8 @@ module is where such choices are made instead. It draws every ``[training_famili
 drawn from ``[training_faults]`` (per episode and agent, as in training, from a fixed key), and, where the case
 has ``[training_events]``, draws benign episodes (an event, no attack) from its ranges on its validation seed.
 
-Per family and controller it reports the recovery rate (the suite's rule, :func:`train.evaluate.recovered`),
-on the benign episodes the unnecessary-action rate (:func:`train.benchmark.benign_metrics`), and one
+Per family and controller it reports the recovery rate (the suite's rule, :func:`jaxmg.runs.evaluation.recovered`),
+on the benign episodes the unnecessary-action rate (:func:`jaxmg.runs.suite.benign_metrics`), and one
 validation score per controller: the mean over the families of the recovery rate and, for the benign part,
 of one minus the unnecessary-action rate. Writes ``validation.json`` into ``--out``.
 """
@@ -28,6 +28,7 @@ import jax
 import numpy as np
 from flax import struct
 
+from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
 from jaxmg import cli
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes
@@ -36,9 +37,9 @@ from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import DataError
 from jaxmg.grid.case import Case
-from train import checkpoint as ckpt
-from train.benchmark import add_controller_arguments, benign_metrics, check_controller_arguments, load_controllers
-from train.evaluate import recovered
+from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.evaluation import recovered
+from jaxmg.runs.suite import benign_metrics
 
 # A validation draw's seed is its training seed plus this: far from the training seeds (1001...) and from the
 # test seeds (2026xxxx), so the three never meet; load_validation checks it for the case at hand.
@@ -111,7 +112,7 @@ def part_rollouts(env: MicrogridEnv, params: EnvParams, part: ValidationPart, po
 
 
 def part_figures(env: MicrogridEnv, params: EnvParams, part: ValidationPart, trajectory: Trajectory) -> dict:
-    """The benign part's :func:`train.benchmark.benign_metrics`, else the recovery rate and mean global reward."""
+    """The benign part's :func:`jaxmg.runs.suite.benign_metrics`, else the recovery rate and mean global reward."""
     if part.name == BENIGN:
         return benign_metrics(params, trajectory)
     total = np.asarray(trajectory.reward).sum(axis=(1, 2))
