@@ -1,8 +1,18 @@
-"""Shared fixtures: cases and networks are built once per test session (they are immutable)."""
+"""Shared fixtures: cases and networks are built once per test session (they are immutable).
+
+The tests share one persistent JAX compilation cache (``.jax_cache`` in the checkout, or
+``$JAX_COMPILATION_CACHE_DIR``): the commands that tests start as subprocesses, and the test workers, compile
+the same programs, and a program compiled once is read back by the others. It is set before JAX is imported,
+in the environment, so that subprocesses inherit it.
+"""
 
 from __future__ import annotations
 
+import os
 import shutil
+from pathlib import Path
+
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
 
 import pytest
 

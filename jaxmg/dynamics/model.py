@@ -375,11 +375,11 @@ def build_model(
         gfm_positions=gfm_positions,
         gfl_positions=gfl_positions,
         terminal_order=terminal_order,
-        emf_follows_set_points=any(g.gfm.kpv != 0 for g in case.gfms),
+        emf_follows_set_points=any(g.forming.kpv != 0 for g in case.gfms),
     )
     gfm_rows = _real_rows(network, tuple(g.node for g in case.gfms))
     z_filter = np.array(
-        [complex(g.gfm.r_filter_pu, g.gfm.x_filter_pu) * case.base.kva / g.rating_kva for g in case.gfms]
+        [complex(g.forming.r_filter_pu, g.forming.x_filter_pu) * case.base.kva / g.rating_kva for g in case.gfms]
     )
     with jax.enable_x64(True):
         f64 = jnp.float64

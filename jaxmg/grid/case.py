@@ -104,6 +104,20 @@ class Inverter:
     gfm: GridFormingControls | None
     gfl: GridFollowingControls | None
 
+    @property
+    def forming(self) -> GridFormingControls:
+        """The grid-forming controls of a GFM (a ``TypeError`` for a grid-following inverter)."""
+        if self.gfm is None:
+            raise TypeError(f"inverter {self.number} is grid-following: it has no grid-forming controls")
+        return self.gfm
+
+    @property
+    def following(self) -> GridFollowingControls:
+        """The grid-following controls of a GFL (a ``TypeError`` for a grid-forming inverter)."""
+        if self.gfl is None:
+            raise TypeError(f"inverter {self.number} is grid-forming: it has no grid-following controls")
+        return self.gfl
+
 
 @dataclass(frozen=True)
 class Case:

@@ -88,7 +88,7 @@ def grid_following_params(case: Case, dtype: jnp.dtype = jnp.float32) -> GridFol
     s_set = np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in gfls])
     return GridFollowingParams(
         s_set=jnp.asarray(np.stack([s_set.real, s_set.imag]), dtype),
-        t_current=_array([g.gfl.t_current_s for g in gfls], dtype),
+        t_current=_array([g.following.t_current_s for g in gfls], dtype),
     )
 
 

@@ -404,7 +404,7 @@ def _check_node_carries(
 
 
 def _reject_duplicate_segments(path: Path, segments: list[tuple[str, str, int]]) -> None:
-    seen = {}
+    seen: dict[frozenset[str], int] = {}
     for a, b, row in segments:
         key = frozenset((a, b))
         if key in seen:
@@ -413,7 +413,7 @@ def _reject_duplicate_segments(path: Path, segments: list[tuple[str, str, int]])
 
 
 def _reject_duplicate_nodes(path: Path, nodes: list[tuple[str, int]]) -> None:
-    seen = {}
+    seen: dict[str, int] = {}
     for node, row in nodes:
         if node in seen:
             raise DataError(path, row, "node", node, f"node already listed on row {seen[node]}")

@@ -30,7 +30,10 @@ branch injections: the power flow only iterates on the branch voltages.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Hashable
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -281,19 +284,20 @@ def _node_phases(case: Case, lines: list[Line], links: list[Link], transformers)
     return {node: "".join(sorted(p)) for node, p in phases.items()}
 
 
-Graph = dict[object, list[tuple[object, float]]]
+Vertex = TypeVar("Vertex", bound=Hashable)
+Graph = dict[Vertex, list[tuple[Vertex, float]]]
 
 
-def _graph(edges: list[tuple[object, object, float]]) -> Graph:
+def _graph(edges: list[tuple[Vertex, Vertex, float]]) -> Graph[Vertex]:
     """Undirected graph whose edge a->b carries ``ratio`` and b->a its inverse."""
-    graph: Graph = {}
+    graph: Graph[Vertex] = {}
     for a, b, ratio in edges:
         graph.setdefault(a, []).append((b, ratio))
         graph.setdefault(b, []).append((a, 1.0 / ratio))
     return graph
 
 
-def _flood(graph: Graph, start: object) -> dict[object, float]:
+def _flood(graph: Graph[Vertex], start: Vertex) -> dict[Vertex, float]:
     """Everything reachable from ``start``, with the product of edge ratios along the way (start: 1)."""
     reached = {start: 1.0}
     queue = deque([start])
@@ -306,7 +310,9 @@ def _flood(graph: Graph, start: object) -> dict[object, float]:
     return reached
 
 
-def _node_pairs(lines, links, transformers, *, skip: set[frozenset[str]] = frozenset()):
+def _node_pairs(
+    lines, links, transformers, *, skip: AbstractSet[frozenset[str]] = frozenset()
+) -> list[tuple[str, str, float]]:
     """(a, b, 1.0) for every element joining two nodes, except the segments in ``skip``."""
     pairs = [(ln.node_a, ln.node_b) for ln in lines] + [(lk.parent, lk.child) for lk in links]
     pairs += [(x.node_high, x.node_low) for x in transformers]
@@ -514,7 +520,7 @@ def build_network(case: Case) -> Network:
         terminal = np.zeros((n_full, 3 * len(case.gfms)))
         y_filter = np.zeros(3 * len(case.gfms), dtype=complex)
         for g, inv in enumerate(case.gfms):
-            z_filter = complex(inv.gfm.r_filter_pu, inv.gfm.x_filter_pu) * case.base.kva / inv.rating_kva
+            z_filter = complex(inv.forming.r_filter_pu, inv.forming.x_filter_pu) * case.base.kva / inv.rating_kva
             for k, p in enumerate(PHASES):
                 sources.append(SourceTerminal(inv.node, p))
                 terminal[index[(inv.node, p)], 3 * g + k] = 1.0

@@ -115,13 +115,13 @@ def solve_islanded(case: Case, network: Network, *, tol: float = 1e-10, max_newt
         else:
             raise RuntimeError(f"{case.name}: droop steady state not found (mismatch {mismatch:.3g})")
         inputs, solution, p, q, v = jax.jit(state)(x)
-        x = np.asarray(x)
+        unknowns = np.asarray(x)
         return IslandedSteadyState(
             inputs=inputs,
             solution=solution,
-            emf_magnitude=x[:n],
-            emf_angle_rad=np.concatenate([[0.0], x[n : 2 * n - 1]]),
-            frequency_pu=float(x[2 * n - 1]),
+            emf_magnitude=unknowns[:n],
+            emf_angle_rad=np.concatenate([[0.0], unknowns[n : 2 * n - 1]]),
+            frequency_pu=float(unknowns[2 * n - 1]),
             p_pu=np.asarray(p),
             q_pu=np.asarray(q),
             v_meas_pu=np.asarray(v),
