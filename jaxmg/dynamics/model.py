@@ -23,11 +23,10 @@ Integration: the state is stiff (10 ms filters, a ~10 Hz angle-power mode at -50
 rule ``x_{n+1} = x_n + dt (I - dt/2 J)^-1 f(x_n)`` (the one-stage Rosenbrock method with gamma = 1/2), with
 ``J`` the Jacobian of the state derivative at the steady state, taken once through the network solution.
 For linear dynamics it is the trapezoidal rule (A-stable, second order); the attacks keep the grid in a
-mildly non-linear regime, where the frozen Jacobian costs little accuracy: halving the step changes the
-observed voltages of the training attacks by under 1e-5 pu, and 20 ms steps agree with Heun's method at
-1 ms (no Jacobian involved) to 1e-5 pu (``tests/test_dynamics.py``). Each step costs
-one network solve, warm-started from a first-order prediction; every solve's convergence is tracked and
-reported, never hidden.
+mildly non-linear regime, where the frozen Jacobian costs little accuracy: ``tests/test_dynamics.py`` checks
+the step against half the step and against Heun's method at 1 ms (no Jacobian involved); the measured
+differences are in ``docs/results.md``. Each step costs one network solve, warm-started from a first-order
+prediction; every solve's convergence is tracked and reported, never hidden.
 """
 
 from __future__ import annotations
@@ -49,7 +48,7 @@ from jaxmg.grid.steady_state import emf_phasors, solve_islanded, terminal_power
 
 # A solve stops when an iteration moves no branch voltage by more than this. The Z-bus map's Jacobian has
 # max-norm 0.28 at the steady state (spectral radius 0.046), so the voltages are then within
-# 0.28 / (1 - 0.28) * tol = 1e-5 pu of the fixed point (in practice ~1e-6), a tenth of the 1e-4 pu the
+# 0.28 / (1 - 0.28) * tol = 1e-5 pu of the fixed point, a tenth of the 1e-4 pu the
 # observations need; the predicted warm start meets it in one iteration unless the set-points jump.
 DEFAULT_SOLVE_TOL = 2.5e-5
 
@@ -74,9 +73,9 @@ class SetPoints:
     ``load_scale`` multiplies the case's constant-power and constant-current loads (``PowerFlowInputs.
     load_scale``; the constant-impedance loads are folded into the network's admittances and stay as they
     are) and ``gfl_scale`` each GFL's ``S_set`` (P and Q alike: a change of its primary resource or dispatch).
-    ``None`` (the default) is the case's own value, 1, computed exactly as before these inputs existed, so
-    every caller that gives only ``v_set``/``p_set`` gets the same numbers to the bit (and an explicit 1
-    does too: ``x * 1.0 == x``).
+    ``None`` (the default) is the case's own value, 1, and skips the scaling, so every caller that gives
+    only ``v_set``/``p_set`` gets the numbers of an unscaled model to the bit (and an explicit 1 does too:
+    ``x * 1.0 == x``).
     """
 
     v_set: jax.Array  # (n_gfm,) per unit

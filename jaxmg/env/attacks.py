@@ -90,9 +90,9 @@ class TestDistribution:
     def sample(self, n: int, seed: int | None = None) -> AttackScenario:
         """``n`` test cases, drawn from the distribution's own seed unless another is given.
 
-        A one-GFM step distribution draws exactly what it drew before attacks had shapes (sign, GFM, dv, dp,
-        start, duration from one generator), so the shipped test cases are unchanged; the ramp times or periods
-        come after them.
+        A one-GFM step distribution draws sign, GFM, dv, dp, start and duration from one generator, in that
+        order, and the ramp times or periods come after them, so a shape leaves the step cases' draws as they
+        are.
         """
         rng = np.random.default_rng(self.seed if seed is None else seed)
         k = self.attacked_gfms

@@ -141,8 +141,8 @@ def consensus_controller(
     its own ``+-scale`` authority, and it trusts only its own sensor. With the consensus term, (1) an
     attacked GFM's neighbours share the correction burden: their corrections are pulled towards the
     attacked one's, so they push voltage into the tie lines from their side and the attacked microgrid
-    needs less authority of its own (a -5 % attack on GFM 4 of the default case ends with GFM 4 at about
-    half the correction the local integral needs, its neighbours taking the rest); (2) a microgrid whose own
+    needs less authority of its own (its neighbours take part of the correction the local integral would
+    leave to it alone); (2) a microgrid whose own
     sensor is spoofed (or whose controller is fed a false error) is pulled back by its neighbours, whose
     corrections do not follow the false error. With local integrals alone, the spoofed owner winds its
     correction to the limit and its neighbours wind theirs the other way to hold their own buses (a

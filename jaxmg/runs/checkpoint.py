@@ -39,7 +39,7 @@ def config_to_json(config: TrainConfig) -> dict[str, Any]:
 def from_json(cls: type[T], data: Any, where: str = "config") -> T:
     """The dataclass ``cls`` from its ``dataclasses.asdict`` JSON, nested dataclasses and tuples by type hint.
 
-    A field missing from ``data`` takes its default (a run saved before the field existed); an unknown
+    A field missing from ``data`` takes its default (a run saved by a version without that field); an unknown
     one is refused.
     """
     if not isinstance(data, dict):
@@ -69,7 +69,7 @@ def _decode(hint: Any, value: Any, where: str) -> Any:
 
 
 def config_from_json(data: dict[str, Any]) -> TrainConfig:
-    if "mode" in data:  # a run saved before learners x aggregator: its mode was exactly one of the presets
+    if "mode" in data:  # a run saved with a single mode field: it names one of the presets
         rest = {k: v for k, v in data.items() if k != "mode"}
         data = {**rest, **MODES[data["mode"]]}
     return from_json(TrainConfig, data)

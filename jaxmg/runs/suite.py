@@ -102,8 +102,8 @@ def recoverability(
 
 # A correction counts as an action when its magnitude exceeds this, pu: a tenth of the +-1 % band. Below it a
 # correction cannot move a bus by more than about a tenth of the band (the GFM's Vset moves its own bus at most
-# one for one), and it is under 2 % of an agent's +-6 % authority: the idle jitter of a policy (the FedSAC
-# agents' mean |action| before an attack is 0.0117 of the scale, 7e-4 pu) stays below it, a reaction does not.
+# one for one), and it is under 2 % of an agent's +-6 % authority: a policy's idle jitter before an attack
+# (its measured mean |action|: docs/results.md) stays below it, a reaction does not.
 UNNECESSARY_CORRECTION_PU = 1e-3
 
 
