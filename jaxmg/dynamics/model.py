@@ -433,7 +433,7 @@ def _settle(model: Model, jacobian: np.ndarray, iterations: int = 4) -> Model:
     one drift rate ``w`` (the islanded frequency offset); GFM 1's angle stays put.
 
     The PQ steady state the model starts from is the equilibrium of per-phase constant-power GFLs; with
-    balanced current sources the equilibrium moves by ~1e-4 pu, and this finds it.
+    balanced current sources the equilibrium moves slightly, and this finds it.
     """
     set_points = model.nominal_set_points()
     solve = jax.jit(solve_network)
