@@ -53,8 +53,7 @@ from jaxmg.grid.steady_state import emf_phasors, solve_islanded, terminal_power
 DEFAULT_SOLVE_TOL = 2.5e-5
 
 
-@struct.dataclass
-class DeviceState:
+class DeviceState(struct.PyTreeNode):
     """The dynamic state of every inverter."""
 
     angle: jax.Array  # (n_gfm,) EMF angle, rad, in a frame turning at the nominal frequency
@@ -65,8 +64,7 @@ class DeviceState:
     gfl_current: jax.Array  # (2, n_gfl) per-phase d + jq current of each GFL, per unit
 
 
-@struct.dataclass
-class SetPoints:
+class SetPoints(struct.PyTreeNode):
     """The time-varying inputs of an integration step: the GFMs' total set-points (nominal + correction +
     attack, before the limiter), and the operating conditions the devices do not control.
 
@@ -84,8 +82,7 @@ class SetPoints:
     gfl_scale: jax.Array | None = None  # (n_gfl,) multiplies each GFL's S_set, 1 = its set-point
 
 
-@struct.dataclass
-class Outputs:
+class Outputs(struct.PyTreeNode):
     """Algebraic quantities of one network solution."""
 
     terminal_voltage: jax.Array  # (n_inv, 3) phase magnitudes at every inverter's terminal, inverter order
@@ -97,8 +94,7 @@ class Outputs:
     iterations: jax.Array  # int32
 
 
-@struct.dataclass
-class WarmStart:
+class WarmStart(struct.PyTreeNode):
     """The last network solution and the inputs it was solved for: the next solve's predictor."""
 
     branch_voltage: jax.Array  # (2, n_b)
@@ -122,8 +118,7 @@ class ModelInfo:
         return hash((self.case_name, self.dt, self.solve_tol, self.inverter_numbers))
 
 
-@struct.dataclass
-class Model:
+class Model(struct.PyTreeNode):
     """Everything one integration step needs; a pytree, so parameters can be batched or differentiated."""
 
     network: Network  # GFLs as constant-current branches
@@ -256,8 +251,7 @@ def derivative(model: Model, state: DeviceState, set_points: SetPoints, outputs:
     )
 
 
-@struct.dataclass
-class StepStatus:
+class StepStatus(struct.PyTreeNode):
     converged: jax.Array  # bool: every network solve of the step(s) converged
     max_iterations: jax.Array  # int32: the most fixed-point iterations one solve took
 

@@ -72,8 +72,7 @@ def _field_problem(name: str, value: Any) -> str | None:
     return None
 
 
-@struct.dataclass
-class AttackBudget:
+class AttackBudget(struct.PyTreeNode):
     """How much the adversary may do (module docstring); 0 disables a channel, ``rate_pu_per_s`` inf is no limit.
     A pytree: its fields may be arrays with a leading axis (a grid of budgets, :func:`budget_grid`), and Python
     numbers are checked when it is built."""
@@ -153,8 +152,7 @@ def load_attack_budgets(case: Case) -> dict[str, AttackBudget]:
     return budgets
 
 
-@struct.dataclass
-class SearchResult:
+class SearchResult(struct.PyTreeNode):
     """The outcome of one case's search (every field per case when ``vmap``ped)."""
 
     sequences: AttackSequences  # the worst attack found

@@ -35,8 +35,7 @@ DEFAULT_N_GFM = 3
 SHAPES = ("step", "ramp", "oscillating")
 
 
-@struct.dataclass
-class AttackScenario:
+class AttackScenario(struct.PyTreeNode):
     """One attack, or a table of them: every field has shape ``(..., n_gfm)`` (one entry per GFM)."""
 
     attacked: jax.Array  # bool: which GFMs the attack falsifies
@@ -257,8 +256,7 @@ def set_point_offsets_numpy(
     return np.where(active, dv * level, out), np.where(active, dp * level, out)
 
 
-@struct.dataclass
-class AttackSequences:
+class AttackSequences(struct.PyTreeNode):
     """False data as free sequences on the control grid, added to what a scenario's rule gives: the searched
     attacks of :mod:`jaxmg.env.adversary`, which no parametric shape can express. Entry ``k`` acts during control
     interval ``k`` (a set-point offset, held over its integration steps) or on the reading taken at its end (a

@@ -46,8 +46,7 @@ from jaxmg.grid.case import Case
 CONFIG_FILE = "environment.toml"  # the case's environment file, as jaxmg.env.environment reads it
 
 
-@struct.dataclass
-class BenignEvent:
+class BenignEvent(struct.PyTreeNode):
     """One benign event, or a table of them (every field with the same leading axis)."""
 
     load_step: jax.Array  # fraction of the (non-impedance) load added at load_start_s: 0.1 = +10 %

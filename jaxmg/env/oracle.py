@@ -37,8 +37,7 @@ from jaxmg.env.rollout import Trajectory, run_episode
 TARGET_SHARE_OF_BAND = 0.8
 
 
-@struct.dataclass
-class OracleResult:
+class OracleResult(struct.PyTreeNode):
     """The best correction sequence found for one attack."""
 
     action: jax.Array  # (T, n_agents) in [-1, 1], times the action scale = the correction (pu)

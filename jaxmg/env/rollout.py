@@ -10,8 +10,7 @@ from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.env.events import BenignEvent
 
 
-@struct.dataclass
-class Trajectory:
+class Trajectory(struct.PyTreeNode):
     """One episode, time-major: every field has a leading axis of ``episode_steps``."""
 
     obs: jax.Array  # (T, n_agents, obs) the observation the action was chosen from

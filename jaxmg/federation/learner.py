@@ -24,8 +24,7 @@ from jaxmg.rl.sac import AgentState
 from jaxmg.rl.trainer import Trainer
 
 
-@struct.dataclass
-class OwnerState:
+class OwnerState(struct.PyTreeNode):
     agent: AgentState
     buffer: ReplayBuffer
     stats: RunningStats

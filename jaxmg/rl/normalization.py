@@ -11,8 +11,7 @@ from flax import struct
 CLIP = 10.0
 
 
-@struct.dataclass
-class RunningStats:
+class RunningStats(struct.PyTreeNode):
     count: jax.Array  # ()
     mean: jax.Array  # (n_agents, obs)
     m2: jax.Array  # sum of squared deviations

@@ -8,8 +8,7 @@ import jax.numpy as jnp
 from flax import struct
 
 
-@struct.dataclass
-class Transition:
+class Transition(struct.PyTreeNode):
     """One step of every agent: leading axes (..., n_agents, ...)."""
 
     obs: jax.Array
@@ -19,8 +18,7 @@ class Transition:
     done: jax.Array  # 1.0 where the next state is terminal (no bootstrap); time limits are not terminal
 
 
-@struct.dataclass
-class ReplayBuffer:
+class ReplayBuffer(struct.PyTreeNode):
     data: Transition  # every leaf has a leading capacity axis
     position: jax.Array  # int32: where the next transition goes
     size: jax.Array  # int32: how many slots are filled

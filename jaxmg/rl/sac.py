@@ -30,8 +30,7 @@ class SACConfig:
     initial_alpha: float = 1.0
 
 
-@struct.dataclass
-class AgentState:
+class AgentState(struct.PyTreeNode):
     actor: dict
     critic: dict
     target_critic: dict
