@@ -62,7 +62,7 @@ def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path)
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    bins = np.linspace(min(controlled.min(), uncontrolled.min()), 0.0, 40)
+    bins = np.linspace(min(controlled.min(), uncontrolled.min()), 0.0, 40).tolist()  # hist declares a Sequence
     ax.hist(uncontrolled, bins=bins, alpha=0.6, label="no controller")
     ax.hist(controlled, bins=bins, alpha=0.6, label="trained agents")
     ax.set_xlabel("episode reward (sum over agents)")

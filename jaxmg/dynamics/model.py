@@ -31,7 +31,9 @@ prediction; every solve's convergence is tracked and reported, never hidden.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import cast
 
 import chex
 import jax
@@ -316,7 +318,8 @@ def _real_rows(network: Network, nodes: tuple[str, ...]) -> np.ndarray:
 def _with_current_source_gfls(network: Network) -> Network:
     n_gfl_branches = 3 * network.n_gfl
     is_current = network.branch_is_current.at[network.n_branches - n_gfl_branches :].set(1.0)
-    return network.replace(branch_is_current=is_current)
+    # What Network.replace does (a struct.dataclass, whose replace mypy does not see).
+    return dataclasses.replace(network, branch_is_current=is_current)
 
 
 def _branch_sensitivity(network: Network, inputs: pf.PowerFlowInputs, branch_voltage: jax.Array) -> jax.Array:
@@ -325,7 +328,8 @@ def _branch_sensitivity(network: Network, inputs: pf.PowerFlowInputs, branch_vol
     n_src = inputs.source.size
 
     def unstack(flat: jax.Array) -> pf.PowerFlowInputs:
-        return inputs.replace(source=flat[:n_src].reshape(2, -1), gfl_power=flat[n_src:].reshape(2, -1))
+        # What PowerFlowInputs.replace does (a struct.dataclass, whose replace mypy does not see).
+        return dataclasses.replace(inputs, source=flat[:n_src].reshape(2, -1), gfl_power=flat[n_src:].reshape(2, -1))
 
     def fixed_point_map(u: jax.Array, flat: jax.Array) -> jax.Array:
         return pf.fixed_point_map(u, (network, unstack(flat))).reshape(-1)
@@ -401,7 +405,8 @@ def build_model(
             omega_base=jnp.asarray(2.0 * np.pi * case.base.frequency_hz),
             w_inverse=jnp.zeros((0, 0)),
             steady_state=state,
-            steady_outputs=None,
+            # Filled in by _settle below; nothing before it reads the steady outputs.
+            steady_outputs=cast(Outputs, None),
             steady_warm=WarmStart(steady.solution.branch_voltage, jnp.zeros(0)),
             info=info,
         )
@@ -445,7 +450,7 @@ def _settle(model: Model, jacobian: np.ndarray, iterations: int = 4) -> Model:
         x, unravel = ravel_pytree(state)
         f, _ = ravel_pytree(derivative(model, state, set_points, outputs))
         step = np.linalg.solve(system, np.concatenate([-(np.asarray(f) - drift * is_angle), [0.0]]))
-        state, drift = unravel(x + step[:n_x]), drift + step[n_x]
+        state, drift = unravel(x + step[:n_x]), drift + float(step[n_x])
     outputs, warm = solve(model, state, set_points, warm)
     return model.replace(steady_state=state, steady_outputs=outputs, steady_warm=warm)
 

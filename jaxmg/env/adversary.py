@@ -35,6 +35,7 @@ The same starts, not optimised, are the *random attacks of the same budget* that
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from typing import Any
@@ -130,7 +131,10 @@ def parse_attack_budget(table: dict[str, Any], path: Any, section: str = "attack
         problem = _field_problem(key, value)
         if problem:
             raise DataError(path, None, f"{section}.{key}", value, problem)
-    fields = {key: float(v) if key not in ("stealth_steps", "coordinated") else v for key, v in table.items()}
+    # TOML values, each checked by _field_problem above
+    fields: dict[str, Any] = {
+        key: float(v) if key not in ("stealth_steps", "coordinated") else v for key, v in table.items()
+    }
     try:
         return AttackBudget(**fields)
     except ValueError as error:
@@ -233,7 +237,7 @@ def attack_search(
     start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
     stealth = (jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps)
 
-    def offsets(increments: jax.Array, magnitude: float) -> jax.Array:
+    def offsets(increments: jax.Array, magnitude: float | jax.Array) -> jax.Array:
         return jnp.clip(jnp.cumsum(increments * window, axis=0), -magnitude, magnitude) * window
 
     def sequences_of(raw: dict[str, jax.Array]) -> AttackSequences:
@@ -244,7 +248,8 @@ def attack_search(
         )
 
     def episode(raw: dict[str, jax.Array]) -> Trajectory:
-        attacked_params = params.replace(attack_sequences=sequences_of(raw))
+        # What EnvParams.replace does (a struct.dataclass, whose replace mypy does not see).
+        attacked_params = dataclasses.replace(params, attack_sequences=sequences_of(raw))
         return run_episode(env, attacked_params, base, policy, carry)
 
     def worst_share(trajectory: Trajectory) -> jax.Array:

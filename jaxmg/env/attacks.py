@@ -62,7 +62,7 @@ class AttackScenario(struct.PyTreeNode):
     def __len__(self) -> int:
         return int(np.shape(self.dv)[0])
 
-    def take(self, index: jax.Array) -> AttackScenario:
+    def take(self, index: int | np.ndarray | jax.Array) -> AttackScenario:
         return jax.tree_util.tree_map(lambda leaf: leaf[index], self)
 
 
@@ -431,7 +431,8 @@ def parse_test_families(data: dict[str, Any], gfm_numbers: tuple[int, ...], path
     if not isinstance(families, dict):
         raise DataError(path, None, "test_families", None, "must be a table of [test_families.<name>] tables")
     base = data.get("test_attacks", {})
-    parsed, seeds = [], {}
+    parsed: list[TestFamily] = []
+    seeds: dict[int, str] = {}  # a family's seed -> the section that took it
     for name, table in families.items():
         section = f"test_families.{name}"
         if not isinstance(table, dict):

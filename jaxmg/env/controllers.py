@@ -18,6 +18,7 @@ the project's recovery rule is ``python -m evaluate.tune_baselines``.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -31,10 +32,14 @@ from jaxmg.errors import DataError
 from jaxmg.grid.case import Case
 from jaxmg.grid.network import build_network
 
-Policy = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+PolicyCarry = TypeVar("PolicyCarry")
+# ``policy(obs, carry) -> (action, carry)``: the carry is whatever state the controller keeps between steps
+# (a pytree of arrays), one type per controller; a bare ``Policy`` is ``Policy[Any]``.
+Policy = Callable[[jax.Array, PolicyCarry], tuple[jax.Array, PolicyCarry]]
+Carry = tuple[jax.Array, jax.Array, jax.Array]  # corrections (action units), alarm latch, alarm filter
 
 
-def no_control(env: MicrogridEnv) -> tuple[Policy, jax.Array]:
+def no_control(env: MicrogridEnv) -> tuple[Policy[jax.Array], jax.Array]:
     """The nominal grid: every correction zero."""
 
     def policy(obs: jax.Array, carry: jax.Array):
@@ -45,7 +50,7 @@ def no_control(env: MicrogridEnv) -> tuple[Policy, jax.Array]:
 
 def integral_controller(
     env: MicrogridEnv, params: EnvParams, *, gain: float = 0.8, agents: tuple[int, ...] | None = None
-) -> tuple[Policy, jax.Array]:
+) -> tuple[Policy[Carry], Carry]:
     """Integral correction on each agent in ``agents`` (all by default); returns (policy, initial carry: the
     corrections and the owners' alarm latch, :mod:`jaxmg.env.arming`)."""
     dtype = params.v_steady.dtype
@@ -60,9 +65,6 @@ def integral_controller(
         return _silenced(correction, on)
 
     return policy, _initial_carry(env, dtype)
-
-
-Carry = tuple[jax.Array, jax.Array, jax.Array]  # corrections (action units), alarm latch, alarm filter
 
 
 def _initial_carry(env: MicrogridEnv, dtype: jnp.dtype) -> Carry:
@@ -123,7 +125,7 @@ def consensus_controller(
     *,
     error_gain: float | jax.Array,
     consensus_gain: float | jax.Array,
-) -> tuple[Policy, jax.Array]:
+) -> tuple[Policy[Carry], Carry]:
     """Distributed consensus secondary voltage control; returns (policy, initial carry: the corrections and
     the owners' alarm latch).
 
@@ -176,7 +178,7 @@ def consensus_controller(
 def batch_rollouts(
     env: MicrogridEnv,
     params: EnvParams,
-    make_policy: Callable[[jax.Array], tuple[Policy, jax.Array]],
+    make_policy: Callable[[jax.Array], tuple[Policy[Any], Any]],
     gains: jax.Array,
     scenarios: AttackScenario,
 ) -> Trajectory:

@@ -226,7 +226,8 @@ def parse_benign_families(data: dict[str, Any], gfl_numbers: tuple[int, ...], pa
     families = data.get("benign_families", {})
     if not isinstance(families, dict):
         raise DataError(path, None, "benign_families", None, "must be a table of [benign_families.<name>] tables")
-    parsed, seeds = [], {}
+    parsed: list[BenignFamily] = []
+    seeds: dict[int, str] = {}  # a family's seed -> the section that took it
     for name, table in families.items():
         section = f"benign_families.{name}"
         distribution = parse_benign_distribution(table, gfl_numbers, path, section, frozenset({"cases"}))

@@ -21,6 +21,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -201,6 +202,8 @@ def simulate(args: argparse.Namespace) -> int:
         scenario = env.config.test_attacks.sample(1, seed=args.seed).take(0)
     if args.plot:
         cli.output_file(args.plot, "--plot")  # before the episode: a folder that cannot be made ends it now
+    policy: controllers.Policy[Any]  # each controller keeps its own carry
+    carry: Any
     if args.controller == "integral":
         policy, carry = controllers.integral_controller(env, params)
     else:

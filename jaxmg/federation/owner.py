@@ -62,6 +62,8 @@ class OwnerRun:
 
     def snapshot(self) -> dict:
         """Everything this owner needs to go on exactly from here (``can_snapshot`` must hold)."""
+        if self.previous is None or self.to_act is None:
+            raise RuntimeError(f"owner {self.owner}: no snapshot before it has acted once and read the next packet")
         obs, action = self.previous
         return {
             "state": self.state,
@@ -111,6 +113,8 @@ class OwnerRun:
             packet = self._read(self.next_packet)
             if self.next_packet > 0:
                 learning = not learner.exploring(self.state)  # the iteration whose step the packet ends
+                if self.previous is None:
+                    raise RuntimeError(f"owner {self.owner}: packet {self.next_packet} arrived before it acted once")
                 obs, action = self.previous
                 transition = Transition(
                     obs=jnp.asarray(obs, jnp.float32),
@@ -138,7 +142,8 @@ def make_client(run: OwnerRun, aggregator: str, out: Path, checkpoint_every: int
         def __init__(self) -> None:
             self.private, self.public = federation_server.public_key() if aggregator == "secagg" else (None, b"")
             self.pair_keys: dict = {}
-            self.waiting_s, self.returned_at, self.started = 0.0, None, time.perf_counter()
+            self.waiting_s, self.started = 0.0, time.perf_counter()
+            self.returned_at: float | None = None  # when fit last returned
             self.finished = False
 
         def get_parameters(self, config):

@@ -8,11 +8,13 @@ critic and its target are used and trained (FedSAC's second half), with every sh
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from flax.typing import VariableDict
 
 from jaxmg.rl.networks import Actor, TwinCritic, sample_action
 from jaxmg.rl.replay import Transition
@@ -31,9 +33,9 @@ class SACConfig:
 
 
 class AgentState(struct.PyTreeNode):
-    actor: dict
-    critic: dict
-    target_critic: dict
+    actor: VariableDict  # the actor's flax variables
+    critic: VariableDict  # the twin critics'
+    target_critic: VariableDict
     log_alpha: jax.Array
     actor_opt: optax.OptState
     critic_opt: optax.OptState
@@ -89,20 +91,30 @@ class SAC:
             alpha_opt=self.optimizer.init(log_alpha),
         )
 
+    def actor_output(self, actor: VariableDict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The actor's (mean, log_std) on ``obs``, through :meth:`actor_obs`."""
+        # Module.apply's declared return also covers a call with ``mutable`` (output, updated variables); this
+        # call has none, so it returns the module's output alone.
+        return cast(tuple[jax.Array, jax.Array], self.actor_net.apply(actor, self.actor_obs(obs)))
+
+    def critic_output(self, critic: VariableDict, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """The twin critics' (2, ...) values of ``action`` at ``obs`` (no ``mutable``: the output alone)."""
+        return cast(jax.Array, self.critic_net.apply(critic, obs, action))
+
     def act(self, agent: AgentState, obs: jax.Array, key: jax.Array, deterministic: bool = False) -> jax.Array:
-        mean, log_std = self.actor_net.apply(agent.actor, self.actor_obs(obs))
+        mean, log_std = self.actor_output(agent.actor, obs)
         if deterministic:
             return jnp.tanh(mean)
         return sample_action(mean, log_std, key)[0]
 
-    def _policy(self, actor: dict, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mean, log_std = self.actor_net.apply(actor, self.actor_obs(obs))
+    def _policy(self, actor: VariableDict, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        mean, log_std = self.actor_output(actor, obs)
         return sample_action(mean, log_std, key)
 
-    def _mean_action(self, actor: dict, obs: jax.Array) -> jax.Array:
-        return jnp.tanh(self.actor_net.apply(actor, self.actor_obs(obs))[0])
+    def _mean_action(self, actor: VariableDict, obs: jax.Array) -> jax.Array:
+        return jnp.tanh(self.actor_output(actor, obs)[0])
 
-    def sensitivity(self, actor: dict, obs: jax.Array, key: jax.Array) -> jax.Array:
+    def sensitivity(self, actor: VariableDict, obs: jax.Array, key: jax.Array) -> jax.Array:
         """The smoothness penalty: the mean over ``obs`` of ``|mu(o + d) - mu(o)|^2``, ``d`` the worst perturbation
         inside ``smoothness_radius`` found by signed-gradient ascent from a uniform start (``d`` held constant for
         the actor's gradient, as in SA-DDPG)."""
@@ -110,7 +122,7 @@ class SAC:
         clean = jax.lax.stop_gradient(self._mean_action(actor, obs))
         frozen = jax.lax.stop_gradient(actor)
 
-        def gap(delta: jax.Array, params: dict) -> jax.Array:
+        def gap(delta: jax.Array, params: VariableDict) -> jax.Array:
             return jnp.sum((self._mean_action(params, obs + delta) - clean) ** 2, axis=-1)
 
         delta = radius * jax.random.uniform(key, obs.shape, obs.dtype, -1.0, 1.0)
@@ -134,12 +146,12 @@ class SAC:
         alpha = jnp.exp(agent.log_alpha)
 
         next_action, next_log_prob = self._policy(agent.actor, batch.next_obs, target_key)
-        next_q = self._value(self.critic_net.apply(agent.target_critic, batch.next_obs, next_action), twin)
+        next_q = self._value(self.critic_output(agent.target_critic, batch.next_obs, next_action), twin)
         target = batch.reward + config.gamma * (1.0 - batch.done) * (next_q - alpha * next_log_prob)
         target = jax.lax.stop_gradient(target)
 
         def critic_loss(critic):
-            q = self.critic_net.apply(critic, batch.obs, batch.action)
+            q = self.critic_output(critic, batch.obs, batch.action)
             errors = jnp.mean((q - target) ** 2, axis=-1)
             return jnp.where(twin, errors[0] + errors[1], errors[0]), jnp.mean(q[0])
 
@@ -149,7 +161,7 @@ class SAC:
 
         def actor_loss(actor):
             action, log_prob = self._policy(actor, batch.obs, actor_key)
-            q = self._value(self.critic_net.apply(critic, batch.obs, action), twin)
+            q = self._value(self.critic_output(critic, batch.obs, action), twin)
             loss = jnp.mean(alpha * log_prob - q)
             if self.smoothness_radius is not None:
                 loss = loss + self.smoothness_weight * self.sensitivity(actor, batch.obs, smooth_key)

@@ -53,12 +53,18 @@ def baseline_controllers(
         f"integral (k {integral['gain']:g}{_alarm(integral_env)})": (
             integral_env,
             params,
-            integral_controller(integral_env, params, **integral),
+            integral_controller(integral_env, params, gain=integral["gain"]),
         ),
         f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g}{_alarm(consensus_env)})": (
             consensus_env,
             params,
-            consensus_controller(consensus_env, params, microgrid_adjacency(case, env), **consensus),
+            consensus_controller(
+                consensus_env,
+                params,
+                microgrid_adjacency(case, env),
+                error_gain=consensus["error_gain"],
+                consensus_gain=consensus["consensus_gain"],
+            ),
         ),
     }
 

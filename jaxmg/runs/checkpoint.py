@@ -15,7 +15,7 @@ import dataclasses
 import json
 import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import jax
 import orbax.checkpoint as ocp
@@ -25,7 +25,10 @@ from jaxmg.grid.case import Case, load_case
 from jaxmg.provenance import case_fingerprint, git_revision
 from jaxmg.rl.trainer import MODES, TrainConfig, TrainState
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")  # a dataclass
 
 
 class CheckpointError(InputError):
@@ -56,7 +59,7 @@ def from_json(cls: type[T], data: Any, where: str = "config") -> T:
 
 
 def _decode(hint: Any, value: Any, where: str) -> Any:
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return from_json(hint, value, where)
     if typing.get_origin(hint) is tuple:
         args = typing.get_args(hint)
@@ -165,6 +168,8 @@ def recorded_case(record: dict[str, Any], folder: Path) -> Case:
     name; checked against the recorded fingerprint."""
     recorded = record.get("case_folder")
     source = recorded if recorded and Path(recorded).is_dir() else record.get("case")
+    if not isinstance(source, str):
+        raise CheckpointError(f"{folder}: the run's record names no case (case {source!r})")
     try:
         case = load_case(source)
     except DataError as error:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from jaxmg.env.attacks import AttackScenario
+from jaxmg.env.attacks import AttackScenario, TestFamily
 from jaxmg.env.environment import EnvParams, MicrogridEnv, with_faults
 from jaxmg.env.recovery import frequency_inside_band, recovered_mask
 from jaxmg.env.rollout import Trajectory, run_episode
@@ -67,6 +67,6 @@ def summarize(env, params, scenarios, trajectory: Trajectory) -> dict:
     }
 
 
-def family_inputs(params: EnvParams, family, cases: int | None = None) -> tuple[EnvParams, object]:
+def family_inputs(params: EnvParams, family: TestFamily, cases: int | None = None) -> tuple[EnvParams, AttackScenario]:
     """A family's environment parameters (its faults) and its attacks (``cases`` of them, default its own)."""
-    return with_faults(params, **dict(family.faults)), family.attacks.sample(cases or family.cases)
+    return with_faults(params, params.faults, **dict(family.faults)), family.attacks.sample(cases or family.cases)

@@ -79,7 +79,13 @@ def recoverability(
     by_oracle = np.zeros_like(union)
     if missed.size and steps > 0:
         subset = scenarios.take(missed)
-        band = None if family.criterion == "voltage" else env.config.frequency_band_hz / base_hz
+        band = None
+        if family.criterion != "voltage":
+            if env.config.frequency_band_hz is None:
+                raise ValueError(
+                    f"family {family.name}: criterion {family.criterion!r} needs the case's frequency band"
+                )
+            band = env.config.frequency_band_hz / base_hz
 
         def search(scenario, key):
             return best_corrections(env, params, scenario, key, steps=steps, frequency_band_pu=band)
