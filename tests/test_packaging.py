@@ -34,6 +34,7 @@ def test_the_wheel_holds_only_the_library_and_its_data(wheel):
     assert wheel.name.startswith("jaxmg_microgrids-")
     for required in ("ieee123/line_segments.csv", "ieee123_3mg/case.toml", "ieee123_3mg/environment.toml"):
         assert f"jaxmg/network_data/{required}" in names
+    assert "jaxmg/py.typed" in names  # PEP 561: type checkers read the wheel's annotations
 
 
 def test_an_installed_wheel_loads_both_cases_outside_the_repository(wheel, tmp_path):
