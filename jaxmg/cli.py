@@ -47,11 +47,16 @@ class ArgumentParser(argparse.ArgumentParser):
         return namespace, extras
 
 
-def _integer(text: str, minimum: int) -> int:
+def integer(text: str) -> int:
+    """An argparse type: an integer."""
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+
+
+def _integer(text: str, minimum: int) -> int:
+    value = integer(text)
     if value < minimum:
         raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
     return value
@@ -214,6 +219,7 @@ __all__ = [
     "check_output_file",
     "check_output_folder",
     "finite_float",
+    "integer",
     "non_negative_int",
     "one_line",
     "output_file",

@@ -14,20 +14,28 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from jaxmg.rl import options
 from jaxmg.rl.networks import Actor, TwinCritic, sample_action
+from jaxmg.rl.options import option
 from jaxmg.rl.replay import Transition
 
 
 @dataclass(frozen=True)
 class SACConfig:
-    """The paper's values by default."""
+    """The paper's values by default; the fields declared with :func:`jaxmg.rl.options.option` are options
+    of the command line and of config files."""
 
-    learning_rate: float = 3e-4
+    learning_rate: float = option(
+        3e-4, help="Adam's step size of the actor, critics and temperature", group="SAC", above=0
+    )
     gamma: float = 0.99
     tau: float = 0.005
-    batch_size: int = 256
+    batch_size: int = option(256, help="transitions per gradient step", group="SAC", low=1)
     hidden: tuple[int, ...] = (64, 64)
-    initial_alpha: float = 1.0
+    initial_alpha: float = option(1.0, help="the entropy temperature at the start", group="SAC", above=0)
+
+    def __post_init__(self):
+        options.check(self)
 
 
 @struct.dataclass

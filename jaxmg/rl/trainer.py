@@ -17,7 +17,9 @@ updates and one critic afterwards. ``MODES`` names the paper's three methods as 
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -29,8 +31,8 @@ from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, Mic
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import RunError
 from jaxmg.grid.case import Case
+from jaxmg.rl import options, privacy
 from jaxmg.rl import poisoning as poisonings
-from jaxmg.rl import privacy
 from jaxmg.rl.aggregators import (
     AGGREGATORS,
     NEEDS_REFERENCE,
@@ -40,6 +42,7 @@ from jaxmg.rl.aggregators import (
     round_key,
 )
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
+from jaxmg.rl.options import ConfigError, option
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
 
@@ -52,40 +55,11 @@ MODES: dict[str, dict[str, Any]] = {
     "decentralized": {"learners": "per_agent", "aggregator": "none", "twin_fraction": 1.0},
     "centralized": {"learners": "central", "aggregator": "none", "twin_fraction": 1.0},
 }
-# What the agents face and how they see it, orthogonal to the method. "paper": the paper's setting (its pool,
-# no faults, absolute actions, running normalisation); "robust": randomised attacks and faults, incremental
-# actions, observations in units of the band, and a reward that tracks the voltage inside the band too.
+# What the agents face and how they see it, orthogonal to the method: one TOML file of TrainConfig fields per
+# preset in PRESET_FOLDER (robust.toml, paper.toml), the file's comments saying why.
+PRESET_FOLDER = Path(__file__).resolve().parent / "presets"
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {
-        "action_mode": "absolute",
-        "observation_scaling": "running",
-        "randomize": False,
-        "benign_episodes": False,
-        "arming_level": 0.0,
-        "reward_margin": 0.0,
-        "tracking_weight": 0.0,
-        "actor_sees_correction": True,
-        "observation_history": 1,
-        "total_env_steps": 1_000_000,
-    },
-    "robust": {
-        "action_mode": "incremental",
-        "observation_scaling": "band",
-        "randomize": True,
-        "benign_episodes": True,
-        # Deployed behind the owners' voltage alarm at 0.6 % (jaxmg.env.arming), the level evaluate.selection
-        # scores best (seed 0: always armed 0.657, 0.6 % 0.733, 0.8 % 0.707; the tuned baselines chose it too).
-        "arming_level": 0.006,
-        "reward_margin": 0.0,
-        "tracking_weight": 10.0,
-        "actor_sees_correction": False,
-        "observation_history": 3,
-        # Both chosen on training draws (evaluate.selection's score, FedSAC seeds 0-2): the score falls with longer
-        # training (without benign episodes 150k 0.59-0.64, 300k 0.59, 500k 0.56, 1M 0.48), as the learnt gain
-        # grows and late links turn it into oscillations; below 100k the agents have not learnt yet (75k 0.39).
-        # Benign episodes raise it (150k 0.63-0.66; 200k 0.57-0.59; 1M 0.51).
-        "total_env_steps": 150_000,
-    },
+    path.stem: tomllib.loads(path.read_text()) for path in sorted(PRESET_FOLDER.glob("*.toml"))
 }
 
 
@@ -95,101 +69,140 @@ class SolveFailureError(RunError):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    learners: str = "per_agent"
-    aggregator: str = "mean"
-    n_envs: int = 256
-    total_env_steps: int = 1_000_000
-    updates_per_iteration: int = 4
-    random_env_steps: int = 10_240  # uniform random actions until this many env-steps are collected
-    buffer_size: int = 1_000_000
-    fed_start: int = 100
-    fed_every: int = 10
-    twin_fraction: float = 0.5  # clipped double-Q for this fraction of the updates, one critic afterwards
-    max_nonconverged_fraction: float = 0.01  # of the solves of a logged chunk, before training stops
-    action_mode: str = "absolute"  # jaxmg.env.environment.ACTION_MODES: what the agents' action means
-    observation_scaling: str = "running"  # OBSERVATION_SCALINGS
-    reward_margin: float = 0.0  # pu of V / V_ss: the training reward's band is this much narrower
-    tracking_weight: float = 0.0  # per pu: the training reward's penalty on deviations inside the band (env docs)
-    # Whether the actor sees the previous correction in its observation (the critics always do). Hidden, with
-    # incremental actions, the policy can only move the correction as a function of the voltages: an integral
-    # controller with a learnt, nonlinear gain, which cannot jump to a level and stop there.
-    actor_sees_correction: bool = True
-    observation_history: int = 1  # readings of its voltages an agent observes (the env's observation_history)
-    randomize: bool = False  # train on the case's training families and fault ranges (jaxmg.env.training)
-    benign_episodes: bool = False  # with randomize: also [training_events]' unattacked episodes and benign events
-    # pu: the owners' voltage alarm (jaxmg.env.arming) the trained agents act behind once deployed (evaluation, the
-    # suite, validation, the GridLAB-D replay: ``Trainer.deployed_env``); 0: always armed. Training always sees
-    # every correction act: agents trained behind the alarm learnt less (validation 0.624 at 0.6 %, vs 0.733
-    # for the same agents trained without it and deployed behind it).
-    arming_level: float = 0.0
-    # Adversarial training against false data on the meters: pu of V / V_ss, the radius of the perturbations of
-    # every reading that the actor is trained not to react to (the smoothness regulariser of SA-DDPG, the worst
-    # perturbation found by PGD on every batch inside the jitted loop; jaxmg.rl.sac.SAC.sensitivity), 0: off; and
-    # the weight of that penalty against the actor's SAC loss. Needs the band scaling (a fixed unit per reading).
-    adversarial_sensor_pu: float = 0.0
-    adversarial_weight: float = 1.0
-    # A compromised owner (jaxmg.rl.poisoning): learner ``poisoned_owner`` sends ``poisoning`` to every aggregation.
-    poisoning: str = "none"
-    poisoned_owner: int = 0
-    # Differential privacy of the shared critics (jaxmg.rl.privacy): every owner's update clipped to this norm
-    # (0: off) and Gaussian noise of this multiplier of it on their sum (0: none).
-    dp_clip_norm: float = 0.0
-    dp_noise_multiplier: float = 0.0
+    """One training run's method, environment and learning settings.
+
+    Every field but ``sac`` is an option declared with :func:`jaxmg.rl.options.option`: its help, bounds and
+    choices make ``train.fedsac``'s flags, the keys of a preset file and the checks of ``__post_init__``.
+    """
+
+    learners: str = option(
+        "per_agent", help="one learner per microgrid, or one central learner", group="method", choices=LEARNERS
+    )
+    aggregator: str = option(
+        "mean", help="how the per-agent critics are combined", group="method", choices=tuple(AGGREGATORS)
+    )
+    n_envs: int = option(256, help="environments stepped together", group="run", low=1)
+    total_env_steps: int = option(
+        1_000_000, help="env-steps over all environments", group="run", flag="total-steps", low=1
+    )
+    updates_per_iteration: int = option(4, help="gradient steps of every agent per iteration", group="run", low=1)
+    random_env_steps: int = option(
+        10_240, help="env-steps of uniform random actions before any update", group="run", flag="random-steps", low=0
+    )
+    buffer_size: int = option(1_000_000, help="replay buffer slots (at most the run's env-steps)", group="SAC", low=1)
+    fed_start: int = option(100, help="updates before the first aggregation", group="method", low=0)
+    fed_every: int = option(10, help="updates between aggregations", group="method", low=1)
+    twin_fraction: float = option(
+        0.5, help="share of the updates with clipped double-Q (one critic afterwards)", group="method", low=0, high=1
+    )
+    max_nonconverged_fraction: float = option(
+        0.01,
+        help="share of failed solves in a logged chunk that stops training",
+        group="run",
+        flag="max-nonconverged",
+        low=0,
+        high=1,
+    )
+    action_mode: str = option(
+        "absolute", help="absolute corrections or increments of them", group="environment", choices=ACTION_MODES
+    )
+    observation_scaling: str = option(
+        "running",
+        help="running mean and variance, or V / V_ss - 1 in units of the band",
+        group="environment",
+        choices=OBSERVATION_SCALINGS,
+    )
+    reward_margin: float = option(
+        0.0, help="pu by which the training reward's band is narrower", group="environment", low=0, below=0.01
+    )
+    tracking_weight: float = option(
+        0.0, help="per pu: the training reward's penalty on deviations inside the band", group="environment", low=0
+    )
+    # Hidden, with incremental actions, the policy can only move the correction as a function of the voltages: an
+    # integral controller with a learnt, nonlinear gain, which cannot jump to a level and stop there.
+    actor_sees_correction: bool = option(
+        True, help="whether the actor observes its previous correction (the critics always do)", group="environment"
+    )
+    observation_history: int = option(1, help="voltage readings per observation", group="environment", low=1)
+    randomize: bool = option(
+        False, help="train on the case's training families and fault ranges (jaxmg.env.training)", group="environment"
+    )
+    benign_episodes: bool = option(
+        False,
+        help="when randomized, also the unattacked episodes and benign events of [training_events]",
+        group="environment",
+    )
+    # The alarm acts once the agents are deployed (evaluation, the suite, validation, the GridLAB-D replay:
+    # ``Trainer.deployed_env``); training always sees every correction act.
+    arming_level: float = option(
+        0.0,
+        help="pu: the owners' voltage alarm the trained agents are deployed behind (0: always armed)",
+        group="environment",
+        low=0,
+        below=0.01,
+    )
+    # Adversarial training: the smoothness regulariser of SA-DDPG, the worst perturbation of every reading found
+    # by PGD on every batch inside the jitted loop (jaxmg.rl.sac.SAC.sensitivity). Needs the band scaling (a fixed
+    # unit per reading).
+    adversarial_sensor_pu: float = option(
+        0.0,
+        help="pu: adversarial training against false data of this size on every reading (0: off)",
+        group="robustness",
+        flag="adversarial-sensor",
+        low=0,
+        below=0.01,
+    )
+    adversarial_weight: float = option(
+        1.0, help="weight of that penalty against the actor's SAC loss", group="robustness", low=0
+    )
+    poisoning: str = option(
+        "none",
+        help="what a compromised owner sends to every aggregation in place of its critic (jaxmg.rl.poisoning)",
+        group="robustness",
+        choices=poisonings.POISONINGS,
+    )
+    poisoned_owner: int = option(0, help="the compromised owner's index", group="robustness", low=0)
+    dp_clip_norm: float = option(
+        0.0,
+        help="differential privacy (jaxmg.rl.privacy): every owner's critic update clipped to this L2 norm (0: off)",
+        group="privacy",
+        low=0,
+    )
+    dp_noise_multiplier: float = option(
+        0.0, help="Gaussian noise on the sum of the clipped updates, in units of the clip norm", group="privacy", low=0
+    )
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
-        if self.learners not in LEARNERS:
-            raise ValueError(f"learners must be one of {LEARNERS}, got {self.learners!r}")
-        if self.aggregator not in AGGREGATORS:
-            raise ValueError(f"aggregator must be one of {tuple(AGGREGATORS)}, got {self.aggregator!r}")
-        for name in ("n_envs", "updates_per_iteration", "buffer_size", "fed_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("random_env_steps", "fed_start"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
-        for name in ("twin_fraction", "max_nonconverged_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
-        if self.observation_scaling not in OBSERVATION_SCALINGS:
-            raise ValueError(
-                f"observation_scaling must be one of {OBSERVATION_SCALINGS}, got {self.observation_scaling!r}"
-            )
-        if not 0.0 <= self.reward_margin < 0.01:
-            raise ValueError(f"reward_margin must be in [0, 0.01) pu, got {self.reward_margin}")
-        if self.observation_history < 1:
-            raise ValueError(f"observation_history must be at least 1, got {self.observation_history}")
-        if not self.tracking_weight >= 0.0:
-            raise ValueError(f"tracking_weight must not be negative, got {self.tracking_weight}")
-        if not 0.0 <= self.arming_level < 1.0:
-            raise ValueError(f"arming_level must be in [0, 1) pu, got {self.arming_level}")
-        if not 0.0 <= self.adversarial_sensor_pu < 0.05:
-            raise ValueError(f"adversarial_sensor_pu must be in [0, 0.05) pu, got {self.adversarial_sensor_pu}")
-        if not self.adversarial_weight >= 0.0:
-            raise ValueError(f"adversarial_weight must not be negative, got {self.adversarial_weight}")
+        options.check(self)
         if self.adversarial_sensor_pu > 0 and self.observation_scaling != "band":
-            raise ValueError("adversarial_sensor_pu needs observation_scaling 'band' (a fixed unit per reading)")
-        if self.total_env_steps < self.n_envs:
-            raise ValueError(f"total_env_steps {self.total_env_steps} is less than one step of n_envs {self.n_envs}")
-        if self.poisoning not in poisonings.POISONINGS:
-            raise ValueError(f"poisoning must be one of {poisonings.POISONINGS}, got {self.poisoning!r}")
-        if self.poisoning != "none" and (self.learners != "per_agent" or self.aggregator == "none"):
-            raise ValueError("a poisoning needs per-agent learners whose critics are aggregated")
-        if self.poisoned_owner < 0:
-            raise ValueError(f"poisoned_owner must not be negative, got {self.poisoned_owner}")
-        if not (self.dp_clip_norm >= 0.0 and self.dp_noise_multiplier >= 0.0):
-            raise ValueError(
-                f"dp_clip_norm and dp_noise_multiplier must not be negative, got {self.dp_clip_norm}, "
-                f"{self.dp_noise_multiplier}"
+            raise ConfigError(
+                lambda name: (
+                    f"{name('adversarial_sensor_pu')} needs {name('observation_scaling')} 'band' "
+                    "(a fixed unit per reading)"
+                )
             )
+        if self.total_env_steps < self.n_envs:
+            raise ConfigError(
+                lambda name: (
+                    f"{name('total_env_steps')} {self.total_env_steps}: less than one step of the "
+                    f"{name('n_envs')} {self.n_envs} environments"
+                )
+            )
+        if self.poisoning != "none" and (self.learners != "per_agent" or self.aggregator == "none"):
+            raise ConfigError(lambda name: "a poisoning needs per-agent learners whose critics are aggregated")
         if self.dp_noise_multiplier > 0 and not self.dp_clip_norm > 0:
-            raise ValueError("dp_noise_multiplier needs a dp_clip_norm (the noise is a multiple of it)")
+            raise ConfigError(
+                lambda name: (
+                    f"{name('dp_noise_multiplier')} needs a {name('dp_clip_norm')} (the noise is a multiple of it)"
+                )
+            )
         if self.dp_clip_norm > 0 and (self.learners != "per_agent" or self.aggregator not in privacy.DP_AGGREGATORS):
-            raise ValueError(
-                f"dp_clip_norm needs per-agent learners and a mean ({', '.join(sorted(privacy.DP_AGGREGATORS))}), "
-                f"got aggregator {self.aggregator!r}"
+            raise ConfigError(
+                lambda name: (
+                    f"{name('dp_clip_norm')} needs per-agent learners and a mean "
+                    f"({', '.join(sorted(privacy.DP_AGGREGATORS))}), got aggregator {self.aggregator!r}"
+                )
             )
 
     @property
