@@ -1,1 +1,2 @@
-"""Training commands: FedSAC and its variants in one process (``fedsac``), with owners as processes (``federated``), and the training experiments (``experiments``: seeds, poisoning)."""
+"""Training commands: FedSAC and its variants in one process (``fedsac``), with owners as processes
+(``federated``), and the training experiments (``experiments``: seeds, poisoning)."""
