@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 
+from jaxmg.errors import UsageError
 from jaxmg.grid.case import network_data_root
 from jaxmg.runs import checkpoint as ckpt
 
@@ -294,3 +295,199 @@ def test_training_stops_past_the_share_of_failed_solves(tmp_path, monkeypatch, c
     assert main([*TINY, "--out", str(tmp_path / "run")]) == 1
     line = _one_line_error(capsys)
     assert "5.00% of the solves did not converge" in line and "max_nonconverged_fraction 1.00%" in line
+
+
+# --- the options: declared once, presets and users' config files ---
+
+# The configs the named presets resolved to before they were files (captured from that code's config_from_args).
+SHARED = {
+    "learners": "per_agent",
+    "aggregator": "mean",
+    "twin_fraction": 0.5,
+    "n_envs": 256,
+    "updates_per_iteration": 4,
+    "random_env_steps": 10240,
+    "buffer_size": 1000000,
+    "fed_start": 100,
+    "fed_every": 10,
+    "max_nonconverged_fraction": 0.01,
+    "adversarial_sensor_pu": 0.0,
+    "adversarial_weight": 1.0,
+    "poisoning": "none",
+    "poisoned_owner": 0,
+    "dp_clip_norm": 0.0,
+    "dp_noise_multiplier": 0.0,
+    "reward_margin": 0.0,
+    "sac": {
+        "batch_size": 256,
+        "gamma": 0.99,
+        "hidden": (64, 64),
+        "initial_alpha": 1.0,
+        "learning_rate": 0.0003,
+        "tau": 0.005,
+    },
+}
+PRESET_CONFIGS = {
+    "robust": {
+        **SHARED,
+        "action_mode": "incremental",
+        "observation_scaling": "band",
+        "randomize": True,
+        "benign_episodes": True,
+        "arming_level": 0.006,
+        "tracking_weight": 10.0,
+        "actor_sees_correction": False,
+        "observation_history": 3,
+        "total_env_steps": 150000,
+    },
+    "paper": {
+        **SHARED,
+        "action_mode": "absolute",
+        "observation_scaling": "running",
+        "randomize": False,
+        "benign_episodes": False,
+        "arming_level": 0.0,
+        "tracking_weight": 0.0,
+        "actor_sees_correction": True,
+        "observation_history": 1,
+        "total_env_steps": 1000000,
+    },
+}
+
+
+def _extending_parsers():
+    """train.fedsac's parser and those of the commands that take its training flags."""
+    import train.experiments as experiments
+    from train import federated, fedsac
+
+    commands = experiments.build_parser()._subparsers._group_actions[0].choices
+    return {
+        "train.fedsac": fedsac.build_parser(),
+        "train.experiments seeds": commands["seeds"],
+        "train.experiments poisoning": commands["poisoning"],
+        "train.experiments paper": commands["paper"],
+        "train.federated": federated.build_parser(),
+    }
+
+
+def test_every_option_is_declared_once():
+    import ast
+    import dataclasses
+    import inspect
+
+    from jaxmg.rl import options
+    from jaxmg.rl.sac import SACConfig
+    from jaxmg.rl.trainer import TrainConfig
+    from train import fedsac
+
+    fields = [f for f in dataclasses.fields(TrainConfig) if f.name != "sac"]
+    assert all(options.METADATA_KEY in f.metadata for f in fields)  # every field but the nested config
+    declared = list(options.declared(TrainConfig))
+    assert [d.path for d in declared] == [f.name for f in fields] + [
+        "sac.learning_rate",
+        "sac.batch_size",
+        "sac.initial_alpha",
+    ]
+    config_flags = {d.flag for d in declared}
+    assert len(config_flags) == len(declared) == len(fedsac.FLAGS)
+    # Each option is one flag of train.fedsac (booleans with their --no- form), and no parser that takes
+    # train.fedsac's flags holds a flag twice.
+    actions = {a.dest: a for a in fedsac.build_parser()._actions}
+    for item in declared:
+        expected = [item.flag, f"--no-{item.flag[2:]}"] if item.kind is bool else [item.flag]
+        assert actions[item.dest].option_strings == expected
+    for name, parser in _extending_parsers().items():
+        strings = [s for a in parser._actions for s in a.option_strings]
+        assert len(strings) == len(set(strings)), name
+    # No add_argument names an option's flag outside the generator (jaxmg.rl.options.add_flags).
+    root = Path(__file__).resolve().parents[1]
+    for path in sorted([*(root / "train").rglob("*.py"), *(root / "jaxmg").rglob("*.py")]):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "add_argument" and node.args:
+                first = node.args[0]
+                assert not (isinstance(first, ast.Constant) and first.value in config_flags), (path, first.value)
+    # No bound is checked by hand: the configs' __post_init__ keep only the rules between fields.
+    for source in (inspect.getsource(TrainConfig.__post_init__), inspect.getsource(SACConfig.__post_init__)):
+        assert "must" not in source and "< 0" not in source and "< 1" not in source
+
+
+def test_a_bound_is_checked_by_the_config_and_named_by_its_flag():
+    from jaxmg.rl.sac import SACConfig
+    from jaxmg.rl.trainer import TrainConfig
+    from train.fedsac import parse_args
+
+    with pytest.raises(ValueError, match=r"^twin_fraction must be in \[0, 1\], got 1.5$"):
+        TrainConfig(twin_fraction=1.5)
+    with pytest.raises(ValueError, match=r"^batch_size must be at least 1, got 0$"):
+        SACConfig(batch_size=0)
+    with pytest.raises(ValueError, match=r"^arming_level must be in \[0, 0.01\), got 0.02$"):
+        TrainConfig(arming_level=0.02)
+    with pytest.raises(UsageError, match=r"^--total-steps 4: less than one step of the --n-envs 8 environments$"):
+        parse_args(["--n-envs", "8", "--total-steps", "4"])
+    with pytest.raises(UsageError, match=r"^--adversarial-sensor needs --observation-scaling 'band'"):
+        parse_args(["--preset", "paper", "--adversarial-sensor", "0.002"])
+
+
+@pytest.mark.parametrize("name", sorted(PRESET_CONFIGS))
+def test_every_preset_file_resolves_to_the_presets_config(name):
+    import dataclasses
+
+    from jaxmg.rl.trainer import PRESET_FOLDER, PRESETS, TrainConfig
+    from train.fedsac import config_from_args, parse_args
+
+    assert sorted(PRESETS) == sorted(PRESET_CONFIGS)
+    by_name = dataclasses.asdict(config_from_args(parse_args(["--preset", name])))
+    as_file = dataclasses.asdict(config_from_args(parse_args(["--config", str(PRESET_FOLDER / f"{name}.toml")])))
+    assert by_name == as_file == PRESET_CONFIGS[name]
+    assert dataclasses.asdict(TrainConfig(**PRESETS[name], twin_fraction=0.5)) == PRESET_CONFIGS[name]
+
+
+def test_a_users_config_file_goes_over_the_preset_and_under_the_mode_and_flags(tmp_path):
+    from train.fedsac import config_from_args, parse_args
+
+    path = tmp_path / "mine.toml"
+    path.write_text("n_envs = 64\ntwin_fraction = 0.25\ntracking_weight = 3\n[sac]\nbatch_size = 32\n")
+    config = config_from_args(parse_args(["--config", str(path)]))
+    assert (config.n_envs, config.twin_fraction, config.sac.batch_size) == (64, 0.25, 32)
+    assert config.tracking_weight == 3.0 and isinstance(config.tracking_weight, float)
+    assert config.observation_scaling == "band" and config.total_env_steps == 150_000  # the robust preset's
+    paper = config_from_args(parse_args(["--config", str(path), "--preset", "paper"]))
+    assert paper.observation_scaling == "running" and paper.n_envs == 64
+    assert config_from_args(parse_args(["--config", str(path), "--mode", "decentralized"])).twin_fraction == 1.0
+    assert config_from_args(parse_args(["--config", str(path), "--n-envs", "16"])).n_envs == 16
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('colour = "blue"', "field 'colour', value 'blue': not an option of TrainConfig"),
+        ('n_envs = "many"', "field 'n_envs', value 'many': must be an integer"),
+        ("randomize = 1", "field 'randomize', value 1: must be true or false"),
+        ("twin_fraction = 1.5", "field 'twin_fraction', value 1.5: must be in [0, 1]"),
+        ('aggregator = "bulyan"', "field 'aggregator', value 'bulyan': must be one of"),
+        ("[sac]\ngamma = 0.9", "field 'sac.gamma', value 0.9: not an option of TrainConfig"),
+        ("n_envs = [", "field '(toml)'"),
+    ],
+)
+def test_a_bad_config_file_gets_one_line_naming_the_file_key_and_value(text, message, tmp_path, capsys):
+    from train.fedsac import main
+
+    path = tmp_path / "mine.toml"
+    path.write_text(text + "\n")
+    assert main(["--config", str(path), "--out", str(tmp_path / "run")]) == 2
+    assert _one_line_error(capsys).startswith(f"error: {path}, {message}")
+    missing = tmp_path / "none.toml"
+    assert main(["--config", str(missing), "--out", str(tmp_path / "run")]) == 2
+    assert _one_line_error(capsys) == f"error: --config {missing}: cannot read the file (No such file or directory)"
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_help_is_one_paragraph_and_the_grouped_options():
+    from train.fedsac import build_parser
+
+    text = build_parser().format_help()
+    usage, description, *sections = text.split("\n\n")
+    assert usage.startswith("usage: python -m train.fedsac") and "--resume" in description
+    titles = [section.splitlines()[0] for section in sections]
+    assert titles == ["options:", "run:", "method:", "environment:", "SAC:", "robustness:", "privacy:"]
+    assert "--twin-fraction X" in sections[2] and "--batch-size N" in sections[4]

@@ -31,6 +31,7 @@ from jaxmg import cli
 from jaxmg.env.environment import make
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
+from jaxmg.rl import options
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.evaluation import rollouts, summarize
@@ -151,9 +152,12 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
     parser.add_argument("--seeds", type=cli.positive_int, default=3)
     parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--n-envs", type=cli.positive_int, default=256)
-    parser.add_argument("--total-steps", type=cli.positive_int, default=1_000_000)
-    parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4)
+    options.add_flags(
+        parser,
+        TrainConfig,
+        paths=("n_envs", "total_env_steps", "updates_per_iteration"),
+        default_from_field=True,
+    )
     parser.add_argument("--cases", type=cli.positive_int, default=600, help="test cases per trained policy")
     parser.add_argument("--chunk", type=cli.positive_int, default=50)
     parser.add_argument("--out", type=Path, default=Path("experiments"))

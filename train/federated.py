@@ -51,8 +51,9 @@ from jaxmg.errors import RunError, UsageError
 from jaxmg.federation.server import FEDERATED_AGGREGATORS
 from jaxmg.grid.case import load_case
 from jaxmg.processes import ProcessGroup, broker_executable, free_port, interrupt_on_termination
+from jaxmg.rl import options
 from jaxmg.rl.normalization import RunningStats
-from jaxmg.rl.trainer import Trainer, make_trainer
+from jaxmg.rl.trainer import TrainConfig, Trainer, make_trainer
 from jaxmg.runs import checkpoint as ckpt
 from train import fedsac
 
@@ -80,7 +81,9 @@ def build_parser() -> cli.ArgumentParser:
         if action.dest not in NOT_FORWARDED:
             parser._add_action(action)
     parser.add_argument("--owners", type=cli.positive_int, required=True, help="owners (the case's microgrids)")
-    parser.add_argument("--aggregator", choices=FEDERATED_AGGREGATORS, default="mean", help="how critics combine")
+    options.add_flags(
+        parser, TrainConfig, paths=("aggregator",), aggregator={"choices": FEDERATED_AGGREGATORS, "default": "mean"}
+    )
     parser.add_argument("--out", type=Path, required=True, help="the run folder")
     parser.add_argument("--role", choices=ROLES, default="all", help="all (on loopback) or one part of the run")
     parser.add_argument("--owner", type=cli.non_negative_int, help="with --role owner: which owner (0-based)")
@@ -103,9 +106,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv
-    fedsac.resolve_total_steps(args)
-    if args.total_steps < args.n_envs:
-        raise UsageError(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs}")
+    run_config(args)
     if args.role == "owner" and args.owner is None:
         raise UsageError("--role owner needs --owner K")
     if args.role in ("grid", "owner") and not args.broker:
@@ -121,7 +122,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def run_config(args: argparse.Namespace):
+def run_config(args: argparse.Namespace) -> TrainConfig:
+    """The owners' TrainConfig: ``train.fedsac``'s of the same flags, in the FedSAC mode without poisoning or
+    differential privacy."""
     run_args = argparse.Namespace(
         **{
             **vars(args),

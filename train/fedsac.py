@@ -1,31 +1,25 @@
 """Train the microgrid agents with FedSAC (or decentralized / centralized SAC) on the JAX environment.
 
-    python -m train.fedsac --n-envs 256 [--preset robust|paper] [--learners per_agent|central] [--aggregator NAME]
-                           [--fed-start 100] [--fed-every 10] [--twin-fraction 0.5]
-                           [--total-steps N] [--seed S] [--out ckpt/] [--resume]
-                           [--adversarial-sensor PU [--adversarial-weight W]]
-                           [--poisoning sign_flip|gaussian|stale|normalized [--poisoned-owner K]]
-                           [--dp-clip-norm C [--dp-noise-multiplier Z] [--dp-delta D]]
+    python -m train.fedsac [--preset robust|paper] [--config FILE] [--mode fed|decentralized|centralized]
+                           [any option of TrainConfig] [--seed S] [--out ckpt/] [--resume]
+
+Every option of a run is a field of ``jaxmg.rl.trainer.TrainConfig`` (``jaxmg.rl.options`` makes the flags,
+their help and bounds from the fields' declarations). A run's configuration is resolved in four layers, each
+over the one before: the fields' defaults (the paper's), the preset (``--preset``, a TOML file of
+``jaxmg/rl/presets/``, by default ``robust``) with a user's TOML file of fields over it (``--config FILE``; a
+copy of a preset file is a good start), the method (``--mode``), and last the flags given on the command line.
 
 A method is a choice of learners (one per microgrid, or one central learner on everything) and of the
 aggregator that combines the per-agent critics after ``--fed-start`` updates and every ``--fed-every``
 updates; clipped double-Q serves the first ``--twin-fraction`` of the updates. ``--mode`` names the paper's
-methods (explicit flags override its values):
+methods (``jaxmg.rl.trainer.MODES``): ``fed`` (the default) is per-agent learners averaging their critics
+with twin critics for half the updates, ``decentralized`` and ``centralized`` plain SAC without aggregation.
 
-    --mode fed            = --learners per_agent --aggregator mean --twin-fraction 0.5 (the default)
-    --mode decentralized  = --learners per_agent --aggregator none --twin-fraction 1
-    --mode centralized    = --learners central   --aggregator none --twin-fraction 1
-
-What the agents face and see is a second, orthogonal choice, ``--preset`` (explicit flags override it):
-
-    --preset robust  = --action-mode incremental --observation-scaling band --tracking-weight 10 --randomize
-                       --no-actor-sees-correction --observation-history 3 --benign-episodes --arming-level 0.006
-                       --total-steps 150000
-                       (the default: randomised attacks, faults and benign episodes, see jaxmg.env.training)
-    --preset paper   = --action-mode absolute --observation-scaling running --tracking-weight 0 --no-randomize
-                       --actor-sees-correction --observation-history 1 --no-benign-episodes --arming-level 0
-                       --total-steps 1000000
-                       (the paper's pool in a fault-free grid)
+What the agents face and see is a second, orthogonal choice, the preset: ``robust`` trains on randomised
+attacks, faults and benign episodes (``jaxmg.env.training``) with incremental actions, observations in units of
+the band and a tracking reward, behind the owners' voltage alarm once deployed; ``paper`` is the paper's pool in
+a fault-free grid. The presets' training lengths, like the other hyper-parameters, are chosen on training draws
+with ``python -m evaluate.selection`` (never on the test families of ``evaluate.benchmark``).
 
 ``--adversarial-sensor PU`` trains the actors against false data on the meters (adversarial training): on every
 batch, PGD finds the perturbation of every reading within ``PU`` that changes the deterministic policy's action
@@ -39,16 +33,13 @@ owner's critic update to C and adds Gaussian noise of Z C to their sum (``jaxmg.
 ``--aggregator mean`` or ``secagg``); ``run.json`` records the owner-level (epsilon, delta) of the run,
 accounted by ``dp_accounting``.
 
-Hyper-parameters, reward variants and training lengths are chosen on training draws with
-``python -m evaluate.selection`` (never on the test families of ``evaluate.benchmark``).
-
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
 agents' mean episode returns, losses and the share of solves that did not converge to ``OUT/progress.csv``
 and to TensorBoard (``OUT/tb``); past ``--max-nonconverged`` of them it stops. Every ``--checkpoint-every``
 iterations it saves the whole train state (orbax, ``OUT/checkpoints``). ``--resume`` continues the newest
 complete checkpoint in ``OUT`` exactly as the uninterrupted run would have; its configuration comes from
-the checkpoint: a larger ``--total-steps`` extends the run, any other training flag that differs from the
+the checkpoint: a larger ``--total-steps`` extends the run, any other training option that differs from the
 checkpoint's is ignored, with one line saying so.
 """
 
@@ -58,7 +49,6 @@ import argparse
 import csv
 import dataclasses
 import math
-import re
 import sys
 import time
 from collections.abc import Sequence
@@ -72,17 +62,14 @@ import optax
 from tqdm import tqdm
 
 from jaxmg import cli
-from jaxmg.env.environment import ACTION_MODES, load_env_config
+from jaxmg.env.environment import load_env_config
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
-from jaxmg.rl import privacy
-from jaxmg.rl.aggregators import AGGREGATORS
-from jaxmg.rl.poisoning import POISONINGS
-from jaxmg.rl.sac import SACConfig
+from jaxmg.rl import options, privacy
+from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import (
-    LEARNERS,
     MODES,
-    OBSERVATION_SCALINGS,
+    PRESET_FOLDER,
     PRESETS,
     IterationMetrics,
     TrainConfig,
@@ -92,160 +79,71 @@ from jaxmg.rl.trainer import (
 )
 from jaxmg.runs import checkpoint as ckpt
 
+DESCRIPTION = (
+    "Train the microgrid agents with FedSAC, decentralized or centralized SAC. A run's options are resolved from "
+    "the defaults, then --preset (a file of jaxmg/rl/presets/) and --config FILE over it, then --mode, then the "
+    "flags given; python -m pydoc train.fedsac tells the methods, the outputs and --resume."
+)
 CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes", "nonconverged"]
 DEFAULT_MODE = "fed"
 DEFAULT_PRESET = "robust"
-
-# argparse dest -> TrainConfig field ("sac.x" for SACConfig's): the flags a checkpoint's config answers.
-CONFIG_FLAGS = {
-    "learners": "learners",
-    "aggregator": "aggregator",
-    "n_envs": "n_envs",
-    "total_steps": "total_env_steps",
-    "updates_per_iteration": "updates_per_iteration",
-    "random_steps": "random_env_steps",
-    "buffer_size": "buffer_size",
-    "fed_start": "fed_start",
-    "fed_every": "fed_every",
-    "twin_fraction": "twin_fraction",
-    "max_nonconverged": "max_nonconverged_fraction",
-    "action_mode": "action_mode",
-    "observation_scaling": "observation_scaling",
-    "reward_margin": "reward_margin",
-    "tracking_weight": "tracking_weight",
-    "actor_sees_correction": "actor_sees_correction",
-    "observation_history": "observation_history",
-    "randomize": "randomize",
-    "benign_episodes": "benign_episodes",
-    "arming_level": "arming_level",
-    "adversarial_sensor": "adversarial_sensor_pu",
-    "adversarial_weight": "adversarial_weight",
-    "poisoning": "poisoning",
-    "poisoned_owner": "poisoned_owner",
-    "dp_clip_norm": "dp_clip_norm",
-    "dp_noise_multiplier": "dp_noise_multiplier",
-    "batch_size": "sac.batch_size",
-    "learning_rate": "sac.learning_rate",
-    "initial_alpha": "sac.initial_alpha",
-}
+# The headings of --help, in order; a TrainConfig option names its own (jaxmg.rl.options.option's group).
+GROUPS = ("run", "method", "environment", "SAC", "robustness", "privacy")
+FLAGS = options.flags(TrainConfig)
 
 
-def fraction(text: str) -> float:
-    """An argparse type: a number in [0, 1]."""
-    value = cli.finite_float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
-    return value
-
-
-def margin(text: str) -> float:
-    """An argparse type: a voltage deviation in [0, 0.01) pu (inside the +-1 % band: a margin, an alarm level)."""
-    value = cli.finite_float(text)
-    if not 0.0 <= value < 0.01:
-        raise argparse.ArgumentTypeError(f"must be in [0, 0.01) pu, got {text!r}")
-    return value
+def _shown_default(item: options.Declared) -> str:
+    """The default of an option as ``--help`` shows it: the mode's or the presets' where they set it."""
+    if item.path in MODES[DEFAULT_MODE]:
+        return f"{MODES[DEFAULT_MODE][item.path]} by --mode {DEFAULT_MODE}"
+    if any(item.path in values for values in PRESETS.values()):
+        return "by --preset: " + ", ".join(f"{name} {values[item.path]}" for name, values in PRESETS.items())
+    return f"{item.default}"
 
 
 def build_parser() -> cli.ArgumentParser:
-    parser = cli.ArgumentParser(description=__doc__, allow_abbrev=False)
-    parser.add_argument(
+    parser = cli.ArgumentParser(
+        usage="python -m train.fedsac [--preset NAME] [--config FILE] [--mode NAME] [OPTION ...]",
+        description=DESCRIPTION,
+        allow_abbrev=False,
+        formatter_class=argparse.HelpFormatter,
+    )
+    groups = {title: parser.add_argument_group(title) for title in GROUPS}
+    run = groups["run"]
+    run.add_argument(
         "--case", default=DEFAULT_ISLANDED_CASE, help=f"a case name or a case folder (default {DEFAULT_ISLANDED_CASE})"
     )
-    parser.add_argument("--n-envs", type=cli.positive_int, default=256, help="environments stepped together")
-    parser.add_argument("--mode", choices=tuple(MODES), help="the paper's methods by name (default fed)")
-    parser.add_argument("--learners", choices=LEARNERS, help="one learner per microgrid, or one central learner")
-    parser.add_argument("--aggregator", choices=tuple(AGGREGATORS), help="how the per-agent critics are combined")
-    parser.add_argument(
-        "--preset", choices=tuple(PRESETS), help=f"what the agents face and see, by name (default {DEFAULT_PRESET})"
+    run.add_argument(
+        "--preset",
+        choices=tuple(PRESETS),
+        help=f"what the agents face and see, by name: a file of jaxmg/rl/presets/ (default {DEFAULT_PRESET})",
     )
-    parser.add_argument("--action-mode", choices=ACTION_MODES, help="absolute corrections or increments of them")
-    parser.add_argument("--observation-scaling", choices=OBSERVATION_SCALINGS, help="running statistics or the band")
-    parser.add_argument("--reward-margin", type=margin, help="pu by which the training reward's band is narrower")
-    parser.add_argument(
-        "--tracking-weight", type=cli.non_negative_float, help="per pu: training penalty on deviations inside the band"
+    run.add_argument(
+        "--config", type=Path, metavar="FILE", help="a TOML file of TrainConfig fields, over the preset's values"
     )
-    parser.add_argument(
-        "--actor-sees-correction",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="whether the actor observes its previous correction (the critics always do)",
+    run.add_argument(
+        "--mode",
+        choices=tuple(MODES),
+        help=f"the paper's methods: learners, aggregator and twin fraction (default {DEFAULT_MODE})",
     )
-    parser.add_argument(
-        "--observation-history", type=cli.positive_int, help="voltage readings per observation (robust 3, paper 1)"
+    run.add_argument("--seed", type=int, default=0, metavar="S", help="the run's random seed (default 0)")
+    run.add_argument("--out", type=Path, default=Path("ckpt"), help="output folder (default ckpt/)")
+    run.add_argument("--resume", action="store_true", help="continue the newest checkpoint in --out")
+    run.add_argument(
+        "--chunk", type=cli.positive_int, default=50, metavar="N", help="iterations per jitted call and log row"
     )
-    parser.add_argument(
-        "--randomize",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="train on the case's training families and fault ranges",
+    run.add_argument(
+        "--checkpoint-every", type=cli.positive_int, default=500, metavar="N", help="iterations between checkpoints"
     )
-    parser.add_argument(
-        "--benign-episodes",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="with --randomize, also the unattacked episodes and benign events of [training_events]",
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    options.add_flags(parser, TrainConfig, groups=groups, shown_default=_shown_default)
+    groups["privacy"].add_argument(
+        "--dp-delta",
+        type=cli.positive_float,
+        default=1e-5,
+        metavar="X",
+        help="the delta at which the run's epsilon is reported (default 1e-05)",
     )
-    parser.add_argument(
-        "--arming-level",
-        type=margin,
-        help="pu: the owners' voltage alarm the trained agents are deployed behind (0: off; robust 0.006, paper 0)",
-    )
-    parser.add_argument(
-        "--adversarial-sensor",
-        type=margin,
-        default=0.0,
-        help="pu: adversarial training against false data of this size on every reading (0: off)",
-    )
-    parser.add_argument(
-        "--adversarial-weight", type=cli.non_negative_float, default=1.0, help="weight of that penalty (default 1)"
-    )
-    parser.add_argument(
-        "--poisoning",
-        choices=POISONINGS,
-        default="none",
-        help="what a compromised owner sends to every aggregation in place of its critic (jaxmg.rl.poisoning)",
-    )
-    parser.add_argument(
-        "--poisoned-owner", type=cli.non_negative_int, default=0, help="the compromised owner's index (default 0)"
-    )
-    parser.add_argument(
-        "--dp-clip-norm",
-        type=cli.non_negative_float,
-        default=0.0,
-        help="differential privacy: every owner's critic update clipped to this L2 norm (0: off)",
-    )
-    parser.add_argument(
-        "--dp-noise-multiplier",
-        type=cli.non_negative_float,
-        default=0.0,
-        help="Gaussian noise on the sum of the clipped updates, in units of --dp-clip-norm (0: none)",
-    )
-    parser.add_argument(
-        "--dp-delta", type=cli.positive_float, default=1e-5, help="the delta at which the run's epsilon is reported"
-    )
-    parser.add_argument("--fed-start", type=cli.non_negative_int, default=100, help="updates before aggregating")
-    parser.add_argument("--fed-every", type=cli.positive_int, default=10, help="updates between aggregations")
-    parser.add_argument("--twin-fraction", type=fraction, help="share of the updates with clipped double-Q")
-    parser.add_argument(
-        "--total-steps",
-        type=cli.positive_int,
-        help="env-steps over all envs (default: the preset's; robust 150k, paper 1M)",
-    )
-    parser.add_argument("--updates-per-iteration", type=cli.positive_int, default=4, help="gradient steps per it")
-    parser.add_argument("--random-steps", type=cli.non_negative_int, default=10_240, help="uniform-action steps first")
-    parser.add_argument("--buffer-size", type=cli.positive_int, default=1_000_000)
-    parser.add_argument("--batch-size", type=cli.positive_int, default=256)
-    parser.add_argument("--learning-rate", type=cli.positive_float, default=3e-4)
-    parser.add_argument("--initial-alpha", type=cli.positive_float, default=1.0)
-    parser.add_argument(
-        "--max-nonconverged", type=fraction, default=0.01, help="share of failed solves in a chunk that stops training"
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("ckpt"), help="output folder (default ckpt/)")
-    parser.add_argument("--resume", action="store_true", help="continue the newest checkpoint in --out")
-    parser.add_argument("--chunk", type=cli.positive_int, default=50, help="iterations per jitted call and log row")
-    parser.add_argument("--checkpoint-every", type=cli.positive_int, default=500, help="iterations between checkpoints")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -256,81 +154,64 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     flags = {token.split("=", 1)[0] for token in argv if token.startswith("--")}
     args.given = {a.dest for a in parser._actions if flags & set(a.option_strings)}
-    resolve_total_steps(args)
-    if args.total_steps < args.n_envs:
-        parser.error(f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments")
-    if args.adversarial_sensor > 0:
-        scaling = args.observation_scaling or PRESETS[args.preset or DEFAULT_PRESET]["observation_scaling"]
-        if scaling != "band":
-            parser.error(f"--adversarial-sensor needs --observation-scaling band (the preset's is {scaling!r})")
-    try:
-        config_from_args(args)
-    except ValueError as error:  # named by the config's fields: say the flags
-        flags = {path: f"--{dest.replace('_', '-')}" for dest, path in CONFIG_FLAGS.items() if "_" in path}
-        parser.error(re.sub(r"\b\w+_\w+\b", lambda word: flags.get(word[0], word[0]), str(error)))
+    config_from_args(args)
     cli.check_output_folder(args.out, "--out")
     return args
 
 
-def resolve_total_steps(args: argparse.Namespace) -> None:
-    """``--total-steps`` left out: the preset's training length (chosen on training draws, ``evaluate.selection``)."""
-    if args.total_steps is None:
-        args.total_steps = PRESETS[args.preset or DEFAULT_PRESET]["total_env_steps"]
+def file_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The options the preset (``--preset``, default robust) and the ``--config`` file over it set, by dotted
+    path, each file checked (a bad key or value is one line naming the file, the key and the value)."""
+    preset = PRESET_FOLDER / f"{getattr(args, 'preset', None) or DEFAULT_PRESET}.toml"
+    values = options.from_toml(TrainConfig, preset.read_text(), preset)
+    path = getattr(args, "config", None)
+    if path is not None:
+        try:
+            text = path.read_text()
+        except (OSError, ValueError) as error:  # ValueError: not UTF-8, or an embedded NUL in the name
+            why = getattr(error, "strerror", None) or error
+            raise UsageError(f"--config {path}: cannot read the file ({why})") from None
+        values |= options.from_toml(TrainConfig, text, path)
+    return values
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    chosen = {}
-    for preset in (MODES[args.mode or DEFAULT_MODE], PRESETS[args.preset or DEFAULT_PRESET]):
-        chosen |= {k: preset[k] if getattr(args, k, None) is None else getattr(args, k) for k in preset}
-    chosen.pop("total_env_steps", None)  # the flag is --total-steps (resolve_total_steps)
-    return TrainConfig(
-        **chosen,
-        n_envs=args.n_envs,
-        total_env_steps=args.total_steps,
-        updates_per_iteration=args.updates_per_iteration,
-        random_env_steps=args.random_steps,
-        buffer_size=args.buffer_size,
-        fed_start=args.fed_start,
-        fed_every=args.fed_every,
-        max_nonconverged_fraction=args.max_nonconverged,
-        adversarial_sensor_pu=args.adversarial_sensor,
-        adversarial_weight=args.adversarial_weight,
-        poisoning=args.poisoning,
-        poisoned_owner=args.poisoned_owner,
-        dp_clip_norm=args.dp_clip_norm,
-        dp_noise_multiplier=args.dp_noise_multiplier,
-        sac=SACConfig(batch_size=args.batch_size, learning_rate=args.learning_rate, initial_alpha=args.initial_alpha),
-    )
-
-
-def _field(config: TrainConfig, path: str) -> Any:
-    value: Any = config
-    for name in path.split("."):
-        value = getattr(value, name)
-    return value
+    """The run's TrainConfig: the fields' defaults with ``--mode fed``'s, the preset and ``--config`` file
+    (:func:`file_values`), the ``--mode`` given and the flags given, each over the one before; a refused
+    combination is a :class:`UsageError` naming the flags."""
+    mode = getattr(args, "mode", None)
+    values = {**MODES[DEFAULT_MODE], **file_values(args), **(MODES[mode] if mode else {})}
+    try:
+        return options.build(TrainConfig, values | options.given_values(TrainConfig, args))
+    except ConfigError as error:
+        raise UsageError(error.naming(FLAGS)) from None
 
 
 def resumed_config(saved: TrainConfig, args: argparse.Namespace) -> tuple[TrainConfig, list[str]]:
-    """The checkpoint's config, extended by a larger explicit ``--total-steps``, and one note per explicit
-    flag whose value differs from the checkpoint's and is therefore ignored."""
+    """The checkpoint's config, extended by a larger explicit ``--total-steps``, and one note per option
+    given (by its flag, ``--mode``, ``--preset`` or ``--config``) whose value differs from the checkpoint's and
+    is therefore ignored."""
     requested = config_from_args(args)
-    given = set(args.given) | ({"learners", "aggregator", "twin_fraction"} if "mode" in args.given else set())
-    given |= set(PRESETS[DEFAULT_PRESET]) if "preset" in args.given else set()
+    given = set(options.given_values(TrainConfig, args))
+    given |= set(MODES[DEFAULT_MODE]) if "mode" in args.given else set()
+    if "preset" in args.given or "config" in args.given:  # only an explicit --total-steps extends the run
+        given |= set(file_values(args)) - {"total_env_steps"}
+    old_values, new_values = options.values_of(saved), options.values_of(requested)
     notes = []
-    for dest, path in CONFIG_FLAGS.items():
-        old, new = _field(saved, path), _field(requested, path)
-        if dest not in given or old == new:
+    for item in options.declared(TrainConfig):
+        old, new = old_values[item.path], new_values[item.path]
+        if item.path not in given or old == new:
             continue
-        if dest == "total_steps" and new > old:
+        if item.path == "total_env_steps" and new > old:
             notes.append(
-                f"note: --total-steps {new} extends the run from {old} env-steps "
+                f"note: {item.flag} {new} extends the run from {old} env-steps "
                 f"(clipped double-Q now for the first {saved.twin_fraction:g} of the longer run's updates)"
             )
             # The replay buffer keeps its slots (its capacity follows the total for short runs).
             capacity = min(saved.buffer_size, max(old, saved.n_envs))
             saved = dataclasses.replace(saved, total_env_steps=new, buffer_size=capacity)
         else:
-            notes.append(f"note: --{dest.replace('_', '-')} {new} ignored: the checkpoint's run has {old}")
+            notes.append(f"note: {item.flag} {new} ignored: the checkpoint's run has {old}")
     return saved, notes
 
 
@@ -386,7 +267,8 @@ def train(args: argparse.Namespace) -> int:
         # A rule that needs more learners than the case has, or a compromised owner it does not have.
         if not str(error).startswith(("aggregator ", "poisoned_owner ")):
             raise
-        raise UsageError(f"--{str(error).replace('poisoned_owner', 'poisoned-owner', 1)}") from None
+        field, why = str(error).split(" ", 1)
+        raise UsageError(f"{FLAGS[field]} {why}") from None
     cli.output_folder(out, "--out")
     env = trainer.env
     names = list(env.microgrid_names) if trainer.n_learners > 1 else ["central"]

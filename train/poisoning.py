@@ -72,11 +72,7 @@ def add_flags(parser: argparse.ArgumentParser) -> None:
 
 def check_args(args: argparse.Namespace) -> None:
     """The checks of ``parse_args`` (writing nothing); ``args.configs`` gets every cell's TrainConfig."""
-    fedsac.resolve_total_steps(args)
-    if args.total_steps < args.n_envs:
-        raise UsageError(
-            f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments"
-        )
+    fedsac.config_from_args(args)  # the training flags' own checks, before any cell's
     args.configs = {}
     for aggregator in args.aggregators:
         for poisoning in args.poisonings:
@@ -87,7 +83,7 @@ def check_args(args: argparse.Namespace) -> None:
             )
             try:
                 args.configs[aggregator, poisoning] = fedsac.config_from_args(cell)
-            except ValueError as error:
+            except UsageError as error:
                 raise UsageError(f"--aggregators {aggregator} with --poisonings {poisoning}: {error}") from None
     cli.check_output_folder(args.out, "--out")
 
@@ -102,8 +98,9 @@ def run(args: argparse.Namespace) -> int:
             check_learners(aggregator, env.n_agents)
         except ValueError as error:
             raise UsageError(f"--aggregators: {error}") from None
-    if args.poisoned_owner >= env.n_agents:
-        raise UsageError(f"--poisoned-owner {args.poisoned_owner}: case {case.name} has {env.n_agents} owners")
+    owner = next(iter(args.configs.values())).poisoned_owner  # every cell's
+    if owner >= env.n_agents:
+        raise UsageError(f"--poisoned-owner {owner}: case {case.name} has {env.n_agents} owners")
     out = cli.output_folder(args.out, "--out")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     baseline = {
@@ -114,8 +111,8 @@ def run(args: argparse.Namespace) -> int:
     report: dict = {
         "case": case.name,
         "seeds": seeds,
-        "poisoned_owner": args.poisoned_owner,
-        "poisoned_microgrid": env.microgrid_names[args.poisoned_owner],
+        "poisoned_owner": owner,
+        "poisoned_microgrid": env.microgrid_names[owner],
         "no_control": baseline,
         "out_of_reach": skip,
         "cells": {},

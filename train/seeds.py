@@ -120,18 +120,15 @@ def configs(args: argparse.Namespace) -> dict[str, TrainConfig]:
         run_args.twin_fraction = None
         try:
             out[method] = fedsac.config_from_args(run_args)
-        except ValueError as error:
+        except UsageError as error:
             raise UsageError(f"{method}: {error}") from None
     return out
 
 
 def check_args(args: argparse.Namespace) -> None:
-    """The checks of ``parse_args`` (writing nothing)."""
-    fedsac.resolve_total_steps(args)
-    if args.total_steps < args.n_envs:
-        raise UsageError(
-            f"--total-steps {args.total_steps}: less than one step of the --n-envs {args.n_envs} environments"
-        )
+    """The checks of ``parse_args`` (writing nothing): the training flags' own (through
+    ``train.fedsac.config_from_args``), then every method's config."""
+    fedsac.config_from_args(args)
     args.configs = configs(args)
     cli.check_output_folder(args.out, "--out")
 
@@ -313,10 +310,11 @@ def run(args: argparse.Namespace) -> int:
     env, params = make(case)
     if not env.config.test_families:
         raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
-    if args.total_steps // args.n_envs < env.config.episode_steps:  # no episode would end: no curve to draw
+    length = next(iter(args.configs.values()))  # every method's n_envs and total_env_steps
+    if length.iterations < env.config.episode_steps:  # no episode would end: no curve to draw
         raise UsageError(
-            f"--total-steps {args.total_steps}: with --n-envs {args.n_envs} no {env.config.episode_steps}-step "
-            f"episode ends; need at least {env.config.episode_steps * args.n_envs}"
+            f"--total-steps {length.total_env_steps}: with --n-envs {length.n_envs} no {env.config.episode_steps}-step "
+            f"episode ends; need at least {env.config.episode_steps * length.n_envs}"
         )
     trainers = {m: make_trainer(case, c, base=(env, params))[0] for m, c in args.configs.items()}
     sizes = {m: state_bytes(t, params) for m, t in trainers.items()}
