@@ -6,10 +6,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
 import import_graph  # noqa: E402
+
+pytestmark = pytest.mark.unit
 
 
 def test_the_import_graph_has_no_cycle():

@@ -22,6 +22,8 @@ from jaxmg.env.attacks import (
 )
 from jaxmg.env.attacks import TestDistribution as Distribution
 
+pytestmark = pytest.mark.unit
+
 N_SCENARIOS = 3000
 N_GFM = 3
 DT = 0.02

@@ -15,6 +15,8 @@ from jaxmg.errors import DataError
 from jaxmg.grid.case import load_case, network_data_root
 from jaxmg.grid.network import build_network
 
+pytestmark = pytest.mark.unit
+
 NOT_A_NUMBER = st.sampled_from(["", "abc", "nan", "inf", "1,5", "--2"])
 NEGATIVE = st.floats(min_value=-1e4, max_value=-1e-3, allow_nan=False).map(lambda x: f"{x:.4g}")
 NON_POSITIVE = st.one_of(NEGATIVE, st.just("0"))

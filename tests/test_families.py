@@ -13,6 +13,8 @@ from jaxmg.env.attacks import parse_test_distribution, parse_test_families
 from jaxmg.errors import DataError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, network_data_root
 
+pytestmark = pytest.mark.unit
+
 PATH = network_data_root() / DEFAULT_ISLANDED_CASE / "environment.toml"
 GFM_NUMBERS = (1, 4, 7)
 

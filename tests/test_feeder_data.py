@@ -7,6 +7,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.unit
+
 
 def test_table_sizes(standard_case):
     feeder = standard_case.feeder

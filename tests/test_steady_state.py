@@ -11,6 +11,8 @@ from jaxmg.grid import powerflow as pf
 from jaxmg.grid.devices import grid_forming_params
 from jaxmg.grid.steady_state import gfm_terminal_quantities, gfm_terminal_rows
 
+pytestmark = pytest.mark.unit
+
 
 def test_droop_equations_hold(islanded_case, islanded_network, islanded_steady):
     with jax.enable_x64(True):
