@@ -93,45 +93,80 @@ def export_glm(
 ) -> str:
     """GLM text for the islanded ``case``.
 
-    ``gfm_terminal_voltage``: (n_gfm, 3) complex per-unit phase voltages at the GFM terminals that the initial
-    power flow holds (e.g. the JAX droop steady state). ``stop_s``: simulated seconds the run must cover.
-    ``trigger_file``: where GridLAB-D finds :func:`trigger_player`'s text. ``time_accurate``: give every
-    ``inverter_dyn`` convergence criteria it always meets (see the module docstring); ``False`` keeps
-    GridLAB-D's defaults, whose API steps compress transients.
+    Args:
+        case: an islanded case (no stiff source).
+        gfm_terminal_voltage: (n_gfm, 3) complex per-unit phase voltages at the GFM terminals that the initial
+            power flow holds (e.g. the JAX droop steady state).
+        stop_s: simulated seconds the run must cover.
+        dt_s: the deltamode step.
+        trigger_file: where GridLAB-D finds :func:`trigger_player`'s text.
+        time_accurate: give every ``inverter_dyn`` convergence criteria it always meets (see the module
+            docstring); ``False`` keeps GridLAB-D's defaults, whose API steps compress transients.
+
+    Returns:
+        The model: header and clock, line configurations, nodes, lines, switches and regulators, transformers,
+        capacitors, loads, inverters and the deltamode trigger, in that order.
+
+    Raises:
+        ValueError: for a case with a stiff source, terminal voltages of another shape, or a regulator off
+            its neutral tap.
     """
-    criteria = TIME_ACCURATE_CRITERIA if time_accurate else {}
     if case.source is not None:
         raise ValueError(f"case {case.name} has a stiff source; the GridLAB-D export is for islanded cases")
     gfm_terminal_voltage = np.asarray(gfm_terminal_voltage, complex)
     if gfm_terminal_voltage.shape != (len(case.gfms), 3):
         raise ValueError(f"gfm_terminal_voltage must be ({len(case.gfms)}, 3), got {gfm_terminal_voltage.shape}")
-    base = case.base
-    v_ln = base.kv_ll * 1000.0 / math.sqrt(3.0)
-    frequency = base.frequency_hz
+    v_ln = case.base.kv_ll * 1000.0 / math.sqrt(3.0)
     topo = topology(case)
-    dt_ns = round(dt_s * 1e9)
-    out = [
-        f"// {case.name}: {case.description}. Written by validate.gridlabd.glm_export from network_data/{case.name}.\n",
-        _clock(stop_s),
-        "#set double_format=%+.12lg\n#set complex_format=%+.12lg%+.12lg%c\n",
-        "#set relax_naming_rules=1\n",
-        f"#set deltamode_timestep={dt_ns}\n",
-        "#set deltamode_iteration_limit=10\n",
-        "module tape;\n",
-        _object_module(
-            "powerflow",
-            {
-                "solver_method": "NR",
-                "line_capacitance": "true",
-                "enable_subsecond_models": "true",
-                "all_powerflow_delta": "true",
-                "deltamode_timestep": f"{dt_ns}",
-                "NR_iteration_limit": 100,
-            },
-        ),
-        _object_module("generators", {"enable_subsecond_models": "true", "deltamode_timestep": f"{dt_ns}"}),
-    ]
+    phases = _node_phases(topo)
+    return "".join(
+        [
+            _header(case, stop_s, round(dt_s * 1e9)),
+            *_line_configurations(case, topo),
+            *_nodes(case, topo, phases, gfm_terminal_voltage, v_ln),
+            *_lines(case, topo),
+            *_links(topo, phases, v_ln),
+            *_transformers(topo),
+            *_capacitors(case, topo, phases, v_ln),
+            *_loads(case, topo, v_ln),
+            *_inverters(case, TIME_ACCURATE_CRITERIA if time_accurate else {}),
+            *_deltamode_trigger(topo, phases, v_ln, trigger_file),
+        ]
+    )
 
+
+def _header(case: Case, stop_s: float, dt_ns: int) -> str:
+    """The provenance comment, the clock, the global settings and the powerflow, generators and tape modules."""
+    return "".join(
+        [
+            f"// {case.name}: {case.description}. Written by validate.gridlabd.glm_export from "
+            f"network_data/{case.name}.\n",
+            _clock(stop_s),
+            "#set double_format=%+.12lg\n#set complex_format=%+.12lg%+.12lg%c\n",
+            "#set relax_naming_rules=1\n",
+            f"#set deltamode_timestep={dt_ns}\n",
+            "#set deltamode_iteration_limit=10\n",
+            "module tape;\n",
+            _object_module(
+                "powerflow",
+                {
+                    "solver_method": "NR",
+                    "line_capacitance": "true",
+                    "enable_subsecond_models": "true",
+                    "all_powerflow_delta": "true",
+                    "deltamode_timestep": f"{dt_ns}",
+                    "NR_iteration_limit": 100,
+                },
+            ),
+            _object_module("generators", {"enable_subsecond_models": "true", "deltamode_timestep": f"{dt_ns}"}),
+        ]
+    )
+
+
+def _line_configurations(case: Case, topo) -> list[str]:
+    """One ``line_configuration`` per line configuration in use: the phase impedance matrix (Ohm/mile) and the
+    shunt capacitances (nF/mile) of the phases it has."""
+    out = []
     for config in sorted({ln.segment.config for ln in topo.lines}, key=int):
         cfg = case.feeder.configurations[config]
         props: dict[str, object] = {"name": f"cfg{config}"}
@@ -139,35 +174,41 @@ def export_glm(
             for j, pj in enumerate(PHASES):
                 if pi in cfg.phases and pj in cfg.phases:
                     props[f"z{i + 1}{j + 1}"] = _complex(complex(cfg.z_ohm_per_mile[i][j]))
-                    c_nf = cfg.b_us_per_mile[i][j] * 1e3 / (2.0 * math.pi * frequency)
+                    c_nf = cfg.b_us_per_mile[i][j] * 1e3 / (2.0 * math.pi * case.base.frequency_hz)
                     props[f"c{i + 1}{j + 1}"] = f"{c_nf:.12g}"
         out.append(_object("line_configuration", props))
+    return out
 
+
+def _nodes(case: Case, topo, phases: dict[str, str], gfm_terminal_voltage: np.ndarray, v_ln: float) -> list[str]:
+    """Every energized node at its nominal voltage (a transformer's secondary at its own); the GFMs' as swing
+    meters started at ``gfm_terminal_voltage`` (GFM 1 ``SWING``, the others ``SWING_PQ``)."""
     nominal = {node: v_ln for node in topo.energized}
     for x in topo.transformers:
         nominal[x.node_low] = x.kv_low * 1000.0 / math.sqrt(3.0)
-    phases = _node_phases(topo)
-    gfm_nodes = {g.node: (k, g) for k, g in enumerate(case.gfms)}
+    gfm_nodes = {g.node: k for k, g in enumerate(case.gfms)}
+    out = []
     for node in sorted(topo.energized, key=_node_key):
         props = {"name": node_name(node), "phases": phases[node] + "N", "nominal_voltage": f"{nominal[node]:.12g}"}
         kind = "node"
         if node in gfm_nodes:
-            k, _ = gfm_nodes[node]
+            k = gfm_nodes[node]
             kind = "meter"
             props["bustype"] = "SWING" if k == 0 else "SWING_PQ"
             for p, v in zip(PHASES, gfm_terminal_voltage[k], strict=True):
                 props[f"voltage_{p}"] = _complex(v * v_ln)
         out.append(_object(kind, props))
+    return out
 
+
+def _lines(case: Case, topo) -> list[str]:
+    """Each line segment as an ``overhead_line`` or ``underground_line`` on its configuration."""
+    out = []
     for ln in topo.lines:
-        kind = (
-            "underground_line"
-            if case.feeder.configurations[ln.segment.config].construction.startswith("u")
-            else ("overhead_line")
-        )
+        underground = case.feeder.configurations[ln.segment.config].construction.startswith("u")
         out.append(
             _object(
-                kind,
+                "underground_line" if underground else "overhead_line",
                 {
                     "name": f"line_{ln.node_a}_{ln.node_b}",
                     "phases": ln.phases,
@@ -178,10 +219,17 @@ def export_glm(
                 },
             )
         )
+    return out
+
+
+def _links(topo, phases: dict[str, str], v_ln: float) -> list[str]:
+    """Each switch as a closed ``switch``, each regulator as a ``regulator`` under manual control at its neutral
+    tap (the only one the export maps; any other is refused)."""
+    out = []
     for link in topo.links:
-        link_phases = "".join(p for p in PHASES if p in phases[link.parent] and p in phases[link.child])
         name = link.name.replace(" ", "_")
         if link.name.startswith("switch"):
+            link_phases = "".join(p for p in PHASES if p in phases[link.parent] and p in phases[link.child])
             out.append(
                 _object(
                     "switch",
@@ -196,62 +244,63 @@ def export_glm(
             )
             continue
         if any(abs(ratio - 1.0) > 1e-12 for ratio in link.ratios.values()):
-            # GridLAB-D's type-B tap sign convention is not yet mapped onto the case's; refuse, don't guess.
+            # GridLAB-D's type-B tap sign convention is not mapped onto the case's; refuse, don't guess.
             raise ValueError(f"{link.name}: the GLM export supports regulators at neutral (tap 0) only")
-        config = {
-            "name": f"{name}_config",
-            "connect_type": "WYE_WYE",
-            "Control": "MANUAL",
-            "raise_taps": 16,
-            "lower_taps": 16,
-            "regulation": 0.1,
-            "band_center": f"{v_ln:.12g}",
-            "band_width": 2.0,
-        }
-        config.update({f"tap_pos_{p}": 0 for p in PHASES})
-        out.append(_object("regulator_configuration", config))
-        out.append(
-            _object(
-                "regulator",
-                {
-                    "name": name,
-                    "phases": "".join(sorted(link.ratios)),
-                    "from": node_name(link.parent),
-                    "to": node_name(link.child),
-                    "configuration": f"{name}_config",
-                },
-            )
-        )
-    for x in topo.transformers:
-        connect = f"{x.conn_high.upper()}_{x.conn_low.upper()}"
-        out.append(
-            _object(
-                "transformer_configuration",
-                {
-                    "name": f"{x.name}_config",
-                    "connect_type": connect,
-                    "install_type": "PADMOUNT",
-                    "power_rating": f"{x.kva:g} kVA",
-                    "primary_voltage": f"{x.kv_high * 1000:g} V",
-                    "secondary_voltage": f"{x.kv_low * 1000:g} V",
-                    "resistance": f"{x.r_pct / 100:.12g}",
-                    "reactance": f"{x.x_pct / 100:.12g}",
-                },
-            )
-        )
-        out.append(
-            _object(
-                "transformer",
-                {
-                    "name": x.name,
-                    "phases": "ABC",
-                    "from": node_name(x.node_high),
-                    "to": node_name(x.node_low),
-                    "configuration": f"{x.name}_config",
-                },
-            )
-        )
+        out += _regulator(link, name, v_ln)
+    return out
 
+
+def _regulator(link, name: str, v_ln: float) -> list[str]:
+    """A regulator at its neutral tap: its ``regulator_configuration`` and the ``regulator`` itself."""
+    config = {
+        "name": f"{name}_config",
+        "connect_type": "WYE_WYE",
+        "Control": "MANUAL",
+        "raise_taps": 16,
+        "lower_taps": 16,
+        "regulation": 0.1,
+        "band_center": f"{v_ln:.12g}",
+        "band_width": 2.0,
+    }
+    config.update({f"tap_pos_{p}": 0 for p in PHASES})
+    regulator = {
+        "name": name,
+        "phases": "".join(sorted(link.ratios)),
+        "from": node_name(link.parent),
+        "to": node_name(link.child),
+        "configuration": f"{name}_config",
+    }
+    return [_object("regulator_configuration", config), _object("regulator", regulator)]
+
+
+def _transformers(topo) -> list[str]:
+    """Each transformer (XFM-1) on its own kVA base: its ``transformer_configuration`` and the ``transformer``."""
+    out = []
+    for x in topo.transformers:
+        config = {
+            "name": f"{x.name}_config",
+            "connect_type": f"{x.conn_high.upper()}_{x.conn_low.upper()}",
+            "install_type": "PADMOUNT",
+            "power_rating": f"{x.kva:g} kVA",
+            "primary_voltage": f"{x.kv_high * 1000:g} V",
+            "secondary_voltage": f"{x.kv_low * 1000:g} V",
+            "resistance": f"{x.r_pct / 100:.12g}",
+            "reactance": f"{x.x_pct / 100:.12g}",
+        }
+        transformer = {
+            "name": x.name,
+            "phases": "ABC",
+            "from": node_name(x.node_high),
+            "to": node_name(x.node_low),
+            "configuration": f"{x.name}_config",
+        }
+        out += [_object("transformer_configuration", config), _object("transformer", transformer)]
+    return out
+
+
+def _capacitors(case: Case, topo, phases: dict[str, str], v_ln: float) -> list[str]:
+    """Each energized capacitor bank as a fixed ``capacitor`` (manual control, its phases' switches closed)."""
+    out = []
     for cap in case.feeder.capacitors:
         if cap.node not in topo.energized:
             continue
@@ -270,7 +319,13 @@ def export_glm(
                 props[f"capacitor_{p}"] = f"{kvar * 1000:.12g}"
                 props[f"switch{p}"] = "CLOSED"
         out.append(_object("capacitor", props))
+    return out
 
+
+def _loads(case: Case, topo, v_ln: float) -> list[str]:
+    """Each energized spot load as a ``load`` in GridLAB-D's ZIP form: per loaded phase its apparent power
+    (scaled by the case's load scale), the whole of it in the load's own model, and its power factor."""
+    out = []
     for load in case.feeder.loads:
         if load.node not in topo.energized:
             continue
@@ -294,63 +349,57 @@ def export_glm(
             for pf_name in ("power_pf", "current_pf", "impedance_pf"):
                 props[f"{pf_name}_{p}"] = f"{pf if s.imag >= 0 else -pf:.12g}"
         out.append(_object("load", props))
+    return out
 
+
+def _inverters(case: Case, criteria: dict[str, str]) -> list[str]:
+    """The GFMs as grid-forming ``inverter_dyn`` objects (P-f and Q-V droops, voltage loop, filters, EMF
+    limits), then the GFLs as current sources; each with the convergence ``criteria``."""
+    frequency = case.base.frequency_hz
+    out = []
     for inv in case.gfms:
         g = inv.gfm
-        out.append(
-            _object(
-                "inverter_dyn",
-                {
-                    **_inverter(inv),
-                    "control_mode": "GRID_FORMING",
-                    "grid_forming_mode": "CONSTANT_DC_BUS",
-                    "P_f_droop_setting_mode": "PSET_MODE",
-                    "Rfilter": f"{g.r_filter_pu:.12g}",
-                    "Xfilter": f"{g.x_filter_pu:.12g}",
-                    "mp": f"{g.freq_droop_pct / 100 * 2 * math.pi * frequency:.12g}",
-                    "mq": f"{g.volt_droop_pct / 100:.12g}",
-                    "kpv": f"{g.kpv:.12g}",
-                    "kiv": f"{g.kiv:.12g}",
-                    "Tp": f"{g.tp_s:.12g}",
-                    "Tq": f"{g.tq_s:.12g}",
-                    "Tv": f"{g.tv_s:.12g}",
-                    "E_max": f"{g.e_max_pu:.12g}",
-                    "E_min": f"{g.e_min_pu:.12g}",
-                    **criteria,
-                },
-            )
-        )
+        gfm = {
+            **_inverter(inv),
+            "control_mode": "GRID_FORMING",
+            "grid_forming_mode": "CONSTANT_DC_BUS",
+            "P_f_droop_setting_mode": "PSET_MODE",
+            "Rfilter": f"{g.r_filter_pu:.12g}",
+            "Xfilter": f"{g.x_filter_pu:.12g}",
+            "mp": f"{g.freq_droop_pct / 100 * 2 * math.pi * frequency:.12g}",
+            "mq": f"{g.volt_droop_pct / 100:.12g}",
+            "kpv": f"{g.kpv:.12g}",
+            "kiv": f"{g.kiv:.12g}",
+            "Tp": f"{g.tp_s:.12g}",
+            "Tq": f"{g.tq_s:.12g}",
+            "Tv": f"{g.tv_s:.12g}",
+            "E_max": f"{g.e_max_pu:.12g}",
+            "E_min": f"{g.e_min_pu:.12g}",
+            **criteria,
+        }
+        out.append(_object("inverter_dyn", gfm))
     for inv in case.gfls:
-        out.append(
-            _object(
-                "inverter_dyn",
-                {
-                    **_inverter(inv),
-                    "control_mode": GFL_MODE,
-                    "Tif": f"{inv.gfl.t_current_s:.12g}",
-                    **criteria,
-                },
-            )
-        )
+        gfl = {**_inverter(inv), "control_mode": GFL_MODE, "Tif": f"{inv.gfl.t_current_s:.12g}", **criteria}
+        out.append(_object("inverter_dyn", gfl))
+    return out
 
+
+def _deltamode_trigger(topo, phases: dict[str, str], v_ln: float, trigger_file: str) -> list[str]:
+    """An unloaded probe load on the first energized node and the player that writes it from ``trigger_file``
+    (:func:`trigger_player`), which puts GridLAB-D into deltamode."""
     probe = sorted(topo.energized, key=_node_key)[0]
-    out.append(
-        _object(
-            "load",
-            {
-                "name": TRIGGER_OBJECT,
-                "parent": node_name(probe),
-                "phases": phases[probe] + "N",
-                "nominal_voltage": f"{v_ln:.12g}",
-            },
-        )
-    )
-    out.append(
+    load = {
+        "name": TRIGGER_OBJECT,
+        "parent": node_name(probe),
+        "phases": phases[probe] + "N",
+        "nominal_voltage": f"{v_ln:.12g}",
+    }
+    player = (
         "object player {\n"
         f"    parent {TRIGGER_OBJECT};\n    property constant_power_{phases[probe][0]};\n    flags DELTAMODE;\n"
         f"    file {trigger_file};\n}}\n"
     )
-    return "".join(out)
+    return [_object("load", load), player]
 
 
 def _inverter(inv: Inverter) -> dict[str, object]:
