@@ -105,11 +105,126 @@ def _gfm_fields(obs) -> dict[str, np.ndarray]:
     return {"p": obs.gfm_p, "q": obs.gfm_q, "frequency": obs.gfm_frequency, "emf": obs.gfm_emf}
 
 
+class _SetPoints:
+    """The GFMs' (Vset, Pset) as the federate drives them: nominal + correction + attack (Vset) and nominal +
+    attack (Pset), through the case's set-point limiter (paper eqs. 3-5), written to GridLAB-D when they change."""
+
+    def __init__(self, case, grid) -> None:
+        gfms = case.gfms
+        self.nominal = np.array([[g.gfm.v_set_pu, g.p_set_kw / g.rating_kva] for g in gfms])  # (n_gfm, 2)
+        self.low = np.array([[g.gfm.v_set_min_pu, g.gfm.p_set_min_pu] for g in gfms])
+        self.high = np.array([[g.gfm.v_set_max_pu, g.gfm.p_set_max_pu] for g in gfms])
+        self.written = self.nominal.copy()
+        self.writers = (grid.set_v_set, grid.set_p_set)
+
+    def apply(self, correction: np.ndarray, dv: np.ndarray, dp: np.ndarray) -> None:
+        """Drive every GFM at ``correction`` (Vset, per GFM) plus the attack's offsets ``dv`` and ``dp``."""
+        target = np.clip(self.nominal + np.stack([correction + dv, dp], axis=-1), self.low, self.high)
+        for k, which in zip(*np.nonzero(np.abs(target - self.written) > 1e-12), strict=True):
+            self.writers[which](int(k), float(target[k, which]))
+        self.written = target
+
+
+class _Episode:
+    """One case's episode on a warmed-up grid, interval by interval, and the arrays it keeps: per interval end,
+    per trace point (every ``trace_every_steps`` 1 ms steps) and at the spec's snapshot instants."""
+
+    def __init__(self, spec: CaseSpec, case, grid, node_phases: list) -> None:
+        from validate.gridlabd.grid import STEP_S
+
+        self.spec, self.grid, self.node_phases = spec, grid, node_phases
+        self.agents = [list(a) for a in spec.agent_inverters]
+        self.n_gfm = len(case.gfms)
+        self.owner_gfm = np.array(
+            [next(k for k, g in enumerate(case.gfms) if g.number == case.inverters[a[0]].number) for a in self.agents]
+        )
+        self.steps_per_interval = round(spec.control_interval_s / STEP_S)
+        self.searched = [spec.sequence(name, self.n_gfm) for name in ("v_set_sequence", "p_set_sequence")]
+        widths = spec.topic_widths()
+        self.false_data = np.split(spec.sequence("sensor_sequence", sum(widths)), np.cumsum(widths)[:-1], axis=1)
+        self.set_points = _SetPoints(case, grid)
+        self.noise = np.random.default_rng(spec.fault_seed)
+        self.sent_at: list[np.ndarray] = []  # per interval, per owner: the interval its applied correction was sent for
+        self.first = grid.observe()
+        self.record: dict[str, list] = {k: [] for k in ("voltage", "correction", "p", "q", "frequency", "emf")}
+        self.trace: dict[str, list] = {k: [] for k in ("time", "voltage", "emf", "frequency", "p", "q")}
+        self.snapshots, self.snapshot_times = [], list(spec.snapshot_times_s)
+        self.voltage_now = self.first.terminal_voltage
+        if self.snapshot_times and self.snapshot_times[0] <= 0.0:
+            self.snapshots.append(grid.all_node_voltages(node_phases))
+            self.snapshot_times.pop(0)
+
+    def readings(self, n: int) -> list[np.ndarray]:
+        """What each owner receives at the start of interval ``n``: its voltages at the last interval's end, with
+        that interval's false data and meter noise on every reading after the first (each owner's reference,
+        taken before the attack, as it would average its meter over the steady state), both in units of the
+        owner's own pre-attack voltages (it divides by them, as the environment's offsets act on V / V_ss)."""
+        readings = [self.voltage_now[a] for a in self.agents]
+        if n == 0:
+            return readings
+        noise_std, reference = self.spec.noise_std, self.first.terminal_voltage
+        return [
+            v + (np.reshape(fake[n - 1], v.shape) + noise_std * self.noise.standard_normal(v.shape)) * reference[a]
+            for v, fake, a in zip(readings, self.false_data, self.agents, strict=True)
+        ]
+
+    def interval(self, n: int, owners: OwnerExchange | None) -> None:
+        """Control interval ``n``: the owners' corrections (none without HELICS), then its 1 ms steps under the
+        attack's offsets (the rule's per step, a searched sequence's held over the interval, as in the
+        environment), then the interval's end."""
+        from jaxmg.env.attacks import set_point_offsets_numpy
+        from validate.gridlabd.grid import STEP_S
+
+        spec, grid = self.spec, self.grid
+        correction = np.zeros(self.n_gfm)
+        if owners is not None:
+            correction[self.owner_gfm] = owners.exchange(n, n * spec.control_interval_s, self.readings(n))
+            self.sent_at.append(owners.sent_at.copy())
+        times = (n * self.steps_per_interval + np.arange(self.steps_per_interval)) * STEP_S
+        dv, dp = set_point_offsets_numpy(spec, times, spec.jax_step_s, self.n_gfm)
+        dv, dp = dv + self.searched[0][n], dp + self.searched[1][n]
+        for s in range(self.steps_per_interval):
+            self.set_points.apply(correction, dv[s], dp[s])
+            grid.step()
+            if (s + 1) % spec.trace_every_steps == 0:
+                obs = grid.observe()
+                for key, value in (_gfm_fields(obs) | {"time": obs.time_s, "voltage": obs.terminal_voltage}).items():
+                    self.trace[key].append(value)
+            if self.snapshot_times and grid.time_s >= self.snapshot_times[0] - 1e-9:
+                self.snapshots.append(grid.all_node_voltages(self.node_phases))
+                self.snapshot_times.pop(0)
+        obs = grid.observe()
+        self.voltage_now = obs.terminal_voltage
+        fields = _gfm_fields(obs) | {"voltage": self.voltage_now[self.agents], "correction": correction[self.owner_gfm]}
+        for key, value in fields.items():
+            self.record[key].append(value)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The episode's arrays, as :func:`run` returns them (without the timings)."""
+        spec, agents = self.spec, self.agents
+        result = {f"interval_{k}": np.array(v) for k, v in self.record.items()}
+        result |= {f"trace_{k}": np.array(v) for k, v in self.trace.items()}
+        result["v_pre"] = self.first.terminal_voltage[agents]
+        result["interval_correction_sent_for"] = np.array(self.sent_at, np.int64).reshape(-1, len(agents))
+        result["attack_window_s"] = np.array(spec.attack_window())
+        result["interval_time_s"] = (np.arange(spec.episode_steps) + 1) * spec.control_interval_s
+        empty = np.zeros((0, len(self.node_phases)), complex)
+        result["snapshots"] = np.array(self.snapshots) if self.snapshots else empty
+        result["snapshot_times_s"] = np.array(spec.snapshot_times_s)
+        return result
+
+
 def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
-    from jaxmg.env.attacks import set_point_offsets_numpy
+    """One case on GridLAB-D in ``workdir``: load, connect to the owners (a controlled case), warm up, run the
+    episode, printing a progress line per interval.
+
+    Returns:
+        The episode's arrays (``interval_*``, ``trace_*``, ``v_pre``, the snapshots...), its wall time and
+        ``cost_s``: where that time went (model load, HELICS connection, warm-up, episode).
+    """
     from jaxmg.grid.case import load_case
     from jaxmg.grid.network import build_network
-    from validate.gridlabd.grid import STEP_S, GridLabDGrid
+    from validate.gridlabd.grid import GridLabDGrid
     from validate.gridlabd.jax_reference import gfm_terminal_phasors
 
     wall = time.perf_counter()
@@ -129,84 +244,14 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
     try:
         grid.start(spec.warmup_s, write_grid_s=spec.jax_step_s)
         warmed = time.perf_counter()
-        agents = [list(a) for a in spec.agent_inverters]
-        gfms = case.gfms
-        nominal = np.array([[g.gfm.v_set_pu, g.p_set_kw / g.rating_kva] for g in gfms])  # (n_gfm, Vset/Pset)
-        low = np.array([[g.gfm.v_set_min_pu, g.gfm.p_set_min_pu] for g in gfms])
-        high = np.array([[g.gfm.v_set_max_pu, g.gfm.p_set_max_pu] for g in gfms])
-        owner_gfm = np.array(
-            [next(k for k, g in enumerate(gfms) if g.number == case.inverters[a[0]].number) for a in agents]
-        )
-        steps_per_interval = round(spec.control_interval_s / STEP_S)
-        searched_v, searched_p = (spec.sequence(name, len(gfms)) for name in ("v_set_sequence", "p_set_sequence"))
-        widths = spec.topic_widths()
-        false_data = np.split(spec.sequence("sensor_sequence", sum(widths)), np.cumsum(widths)[:-1], axis=1)
-        written = nominal.copy()
-        noise = np.random.default_rng(spec.fault_seed)
-        sent_at: list[np.ndarray] = []  # per interval, per owner: the interval its applied correction was sent for
-        writers = (grid.set_v_set, grid.set_p_set)
-        first = grid.observe()
-        record: dict[str, list] = {k: [] for k in ("voltage", "correction", "p", "q", "frequency", "emf")}
-        trace: dict[str, list] = {k: [] for k in ("time", "voltage", "emf", "frequency", "p", "q")}
-        snapshots, snapshot_times = [], list(spec.snapshot_times_s)
-        voltage_now = first.terminal_voltage
-        if snapshot_times and snapshot_times[0] <= 0.0:
-            snapshots.append(grid.all_node_voltages(node_phases))
-            snapshot_times.pop(0)
+        episode = _Episode(spec, case, grid, node_phases)
         for n in range(spec.episode_steps):
-            t0 = n * spec.control_interval_s
-            correction = np.zeros(len(gfms))
-            if owners is not None:
-                # False data on the reading taken at the last interval's end, in units of the owner's own
-                # pre-attack voltages (it divides by them, as the environment's offsets act on V / V_ss).
-                # Meter noise likewise, on every reading after the first (each owner's reference, taken before the
-                # attack, as it would average its meter over the steady state).
-                readings = [voltage_now[a] for a in agents]
-                if n > 0:
-                    readings = [
-                        v
-                        + (np.reshape(fake[n - 1], v.shape) + spec.noise_std * noise.standard_normal(v.shape))
-                        * first.terminal_voltage[a]
-                        for v, fake, a in zip(readings, false_data, agents, strict=True)
-                    ]
-                correction[owner_gfm] = owners.exchange(n, t0, readings)
-                sent_at.append(owners.sent_at.copy())
-            times = (n * steps_per_interval + np.arange(steps_per_interval)) * STEP_S
-            dv, dp = set_point_offsets_numpy(spec, times, spec.jax_step_s, len(gfms))
-            dv, dp = dv + searched_v[n], dp + searched_p[n]  # held over the interval, as in the environment
-            for s in range(steps_per_interval):
-                offset = np.stack([correction + dv[s], dp[s]], axis=-1)
-                target = np.clip(nominal + offset, low, high)
-                for k, which in zip(*np.nonzero(np.abs(target - written) > 1e-12), strict=True):
-                    writers[which](int(k), float(target[k, which]))
-                written = target
-                grid.step()
-                if (s + 1) % spec.trace_every_steps == 0:
-                    obs = grid.observe()
-                    for key, value in (
-                        _gfm_fields(obs) | {"time": obs.time_s, "voltage": obs.terminal_voltage}
-                    ).items():
-                        trace[key].append(value)
-                if snapshot_times and grid.time_s >= snapshot_times[0] - 1e-9:
-                    snapshots.append(grid.all_node_voltages(node_phases))
-                    snapshot_times.pop(0)
-            obs = grid.observe()
-            voltage_now = obs.terminal_voltage
-            fields = _gfm_fields(obs) | {"voltage": voltage_now[agents], "correction": correction[owner_gfm]}
-            for key, value in fields.items():
-                record[key].append(value)
+            episode.interval(n, owners)
             print(f"{PROGRESS} {(n + 1) * spec.control_interval_s:.3f}", flush=True)
     finally:
         if owners is not None:
             owners.close()
-    result = {f"interval_{k}": np.array(v) for k, v in record.items()}
-    result |= {f"trace_{k}": np.array(v) for k, v in trace.items()}
-    result["v_pre"] = first.terminal_voltage[agents]
-    result["interval_correction_sent_for"] = np.array(sent_at, np.int64).reshape(-1, len(agents))
-    result["attack_window_s"] = np.array(spec.attack_window())
-    result["interval_time_s"] = (np.arange(spec.episode_steps) + 1) * spec.control_interval_s
-    result["snapshots"] = np.array(snapshots) if snapshots else np.zeros((0, len(node_phases)), complex)
-    result["snapshot_times_s"] = np.array(spec.snapshot_times_s)
+    result = episode.arrays()
     finished = time.perf_counter()
     result["wall_s"] = np.array(finished - wall)
     # Where a case's wall time goes: model load (case, GLM export, GridLAB-D's load and initial power flow),
