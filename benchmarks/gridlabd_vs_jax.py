@@ -26,7 +26,7 @@ from jaxmg.env.environment import MicrogridEnv, make
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from validate.cosim.orchestrator import run_case
 from validate.cosim.protocol import CaseSpec
-from validate.gridlabd.replay import WARMUP_S
+from validate.gridlabd.pipeline import WARMUP_S
 
 INTERVAL_S = 0.1
 

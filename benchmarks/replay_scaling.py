@@ -30,7 +30,7 @@ from jaxmg.env.environment import make
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
 from validate.cosim.protocol import CaseSpec
 from validate.cosim.scheduling import Job, run_cases
-from validate.gridlabd.replay import CASE_TIMEOUT_S, COST_PARTS, TRACE_EVERY_STEPS, WARMUP_S
+from validate.gridlabd.pipeline import CASE_TIMEOUT_S, COST_PARTS, TRACE_EVERY_STEPS, WARMUP_S
 
 PAPER_TEST_RUNS = 1200  # the paper's 600 test cases, each with and without the controller
 

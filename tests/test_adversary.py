@@ -184,7 +184,7 @@ def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
         sensor = np.asarray(entry["sensor"])
         assert "v_set" not in entry and sensor.shape == (40, 3, 3, 3) and np.abs(sensor).max() <= 0.002 + 1e-7
     from jaxmg.errors import UsageError
-    from validate.gridlabd.replay import _read_attacks
+    from validate.gridlabd.attacks import read_attacks
 
     with pytest.raises(UsageError, match=r"field 'policy' is missing: found against 'integral"):
-        _read_attacks(out / "worst_meter_integral.json", tmp_path, 0)
+        read_attacks(out / "worst_meter_integral.json", tmp_path, 0)

@@ -52,6 +52,16 @@ def test_every_experiment_answers_help(command):
     assert "--total-steps" in done.stdout
 
 
+@pytest.mark.parametrize("command", ["replay", "suite", "attacks", "fidelity"])
+def test_every_gridlabd_report_answers_help(command):
+    done = subprocess.run(
+        [sys.executable, "-m", "validate.gridlabd", command, "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0
+    assert done.stdout.startswith("usage: ") and f" {command} " in done.stdout.splitlines()[0]
+    assert all(flag in done.stdout for flag in ("--workers", "--scheduler", "--out"))
+
+
 def test_powerflow_csv_has_one_row_per_node_phase(capsys, standard_network):
     assert powerflow_main(["--case", "ieee123", "--format", "csv"]) == 0
     captured = capsys.readouterr()

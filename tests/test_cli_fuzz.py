@@ -34,7 +34,7 @@ MODULES = (
     "evaluate.attack",
     "train.federated",
     "validate.opendss.crosscheck",
-    "validate.gridlabd.replay",
+    "validate.gridlabd.__main__",
     "validate.gridlabd.federate",
     "validate.cosim.policy_federate",
     "benchmarks.powerflow",
@@ -62,6 +62,8 @@ FIXED_VALUES = (
     "--",
     "paper",  # train.experiments' subcommands
     "seeds",
+    "replay",  # validate.gridlabd's
+    "fidelity",
     "gfm=1,dv=-0.05,t=1.0",
     "gfm=1,dv=nan,t=1",
     "Ωμέγα ∞ 電網",
@@ -162,7 +164,7 @@ DATA_LOADING = [
     ("train.experiments", "paper"),
     ("train.experiments", "seeds"),
     ("validate.opendss",),
-    ("validate.gridlabd", "--fidelity"),
+    ("validate.gridlabd", "fidelity"),
     ("benchmarks.powerflow",),
     ("benchmarks.env_throughput",),
     ("benchmarks.train_throughput",),

@@ -155,12 +155,12 @@ def test_worst_attacks_found_against_another_run_are_refused_in_one_line(tmp_pat
     import json
 
     from jaxmg.errors import UsageError
-    from validate.gridlabd.replay import _read_attacks
+    from validate.gridlabd.attacks import read_attacks
 
     run = tmp_path / "run"
     path = tmp_path / "worst.json"
     for text, message in (
-        ("{", r"not a worst-attack file of train\.attack"),
+        ("{", r"not a worst-attack file of evaluate\.attack"),
         (json.dumps({"attacks": []}), r"field 'attacks' is missing or empty"),
         (json.dumps({"attacks": [{}], "policy": str(tmp_path / "other"), "checkpoint_iteration": 5}), r"another run"),
         (
@@ -170,8 +170,8 @@ def test_worst_attacks_found_against_another_run_are_refused_in_one_line(tmp_pat
     ):
         path.write_text(text)
         with pytest.raises(UsageError, match=rf"^--attacks {path}: .*{message}"):
-            _read_attacks(path, run, 5)
-    assert _read_attacks(path, run, 4)["checkpoint_iteration"] == 4
+            read_attacks(path, run, 5)
+    assert read_attacks(path, run, 4)["checkpoint_iteration"] == 4
 
 
 def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_path):

@@ -86,10 +86,31 @@ def test_fault_fields_out_of_range_are_refused_naming_the_field():
 
 
 def test_workers_and_a_scheduler_together_are_refused_in_one_line(tmp_path):
-    from validate.gridlabd.replay import parse_args
+    from validate.gridlabd.__main__ import parse_args
 
-    with pytest.raises(UsageError, match="--workers"):
-        parse_args(["--fidelity", "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786", "--out", str(tmp_path)])
+    for command in ("fidelity", "replay --policy RUN", "suite --policy RUN", "attacks --policy RUN --attacks A"):
+        argv = [*command.split(), "--workers", "2", "--scheduler", "tcp://127.0.0.1:8786", "--out", str(tmp_path)]
+        with pytest.raises(UsageError, match=r"^--workers: a --scheduler's cluster has its own workers"):
+            parse_args(argv)
+
+
+def test_each_report_takes_its_own_flags_and_defaults_to_its_own_folder(tmp_path):
+    from validate.gridlabd.__main__ import parse_args
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    replay = parse_args(["replay", "--policy", str(run)])
+    assert (replay.out, replay.cases, replay.seed, replay.workers) == (run / "gridlabd", 4, None, 2)
+    suite = parse_args(["suite", "--policy", str(run), "--scheduler", "tcp://127.0.0.1:8786"])
+    assert (suite.out, suite.cases_per_family, suite.scheduler) == (run / "gridlabd_suite", 5, "tcp://127.0.0.1:8786")
+    attacks = parse_args(["attacks", "--policy", str(run), "--attacks", "worst.json", "--cases", "6"])
+    assert (attacks.out, attacks.cases, attacks.attacks) == (run / "gridlabd_attacks", 6, Path("worst.json"))
+    assert parse_args(["fidelity", "--workers", "1"]).out == Path("fidelity")
+    for argv, flag in ((["suite"], "--policy"), (["attacks", "--policy", str(run)], "--attacks")):
+        with pytest.raises(UsageError, match=f"^the following arguments are required: {flag}$"):
+            parse_args(argv)
+    with pytest.raises(UsageError, match=r"unrecognized arguments: --seed 3"):
+        parse_args(["suite", "--policy", str(run), "--seed", "3"])  # a flag of another subcommand
 
 
 def _without_timings(result: dict) -> dict:
