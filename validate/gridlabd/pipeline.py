@@ -78,6 +78,7 @@ class Owners:
 
     @classmethod
     def of(cls, paths: list[Path]) -> Owners:
+        """The files ``paths`` (in the owners' order) and the sha256 of their bytes."""
         return cls(tuple(paths), hashlib.sha256(b"".join(path.read_bytes() for path in paths)).hexdigest())
 
 
