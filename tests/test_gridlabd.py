@@ -499,3 +499,41 @@ def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax
     # share, 30 % of the largest settled change; the GFM powers to 1 % of rating, as the Pset replay's.
     assert gap_v.max() < 0.3 * np.abs(jax_change[-1]).max()
     assert gap_p.max() < 0.01 and gap_q.max() < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.cosim
+def test_the_replay_subcommand_replays_a_trained_run_on_gridlabd_and_resumes(tmp_path):
+    """``python -m validate.gridlabd replay`` end to end on one test case (two GridLAB-D episodes): the report,
+    its figures, and a second run that reads both cases back from ``cases/`` and writes the same verdicts."""
+    import json
+
+    from train.fedsac import main as train_main
+    from validate.gridlabd.__main__ import main
+
+    run = tmp_path / "run"
+    tiny = ["--n-envs", "2", "--total-steps", "200", "--chunk", "25", "--checkpoint-every", "100"]
+    tiny += ["--random-steps", "40", "--batch-size", "16", "--buffer-size", "200", "--quiet"]
+    assert train_main([*tiny, "--out", str(run)]) == 0
+    argv = ["replay", "--policy", str(run), "--cases", "1", "--workers", "1"]
+    assert main(argv) == 0
+    out = run / "gridlabd"
+    summary = json.loads((out / "summary.json").read_text())
+    assert sorted(p.name for p in (out / "cases").glob("*.npz")) == ["case000_agents.npz", "case000_none.npz"]
+    assert sorted(p.name for p in (out / "owners").iterdir()) == ["MG1.npz", "MG2.npz", "MG3.npz"]
+    for png in ("reward_histogram.png", "bus_voltages.png", "jax_vs_gridlabd.png"):
+        assert (out / png).stat().st_size > 10_000
+    gridlabd = summary["gridlabd"]
+    print(f"\nGridLAB-D {gridlabd}\nJAX {summary['jax']}\ngap {summary['jax_vs_gridlabd_controlled']}")
+    for mode in ("controller", "no_controller"):
+        assert gridlabd[mode]["recovery_rate"] == float(np.mean(gridlabd[mode]["recovered"]))
+        assert len(gridlabd[mode]["recovered"]) == 1 and gridlabd[mode]["wall_s_per_case"] > 0
+    # The controlled episode on both engines: within the fidelity report's settled gaps (a few 1e-3 pu), with margin.
+    assert (
+        len(summary["jax_vs_gridlabd_controlled"]) == 1 and summary["jax_vs_gridlabd_controlled"][0]["rms_dv_pu"] < 0.02
+    )
+    assert main(argv) == 0  # resumed: both cases read back
+    again = json.loads((out / "summary.json").read_text())
+    assert again["gridlabd"]["controller"]["recovered"] == gridlabd["controller"]["recovered"]
+    assert again["jax_vs_gridlabd_controlled"] == summary["jax_vs_gridlabd_controlled"]
+    assert again["wall_s"] < summary["wall_s"] / 5
