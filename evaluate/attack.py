@@ -22,7 +22,7 @@ at least ``--tolerated`` (90 %)).
 
 Writes ``attack.json`` (every figure), ``worst_<budget>_<controller>.png`` (the GFM-bus voltages of the case
 whose worst attack hurt most, under it and under the test case's own attack), ``worst_<budget>_<controller>.json``
-(every case's worst attack, its sequences and verdict: what ``python -m validate.gridlabd --policy RUN --attacks
+(every case's worst attack, its sequences and verdict: what ``python -m validate.gridlabd attacks --policy RUN --attacks
 FILE`` replays on GridLAB-D) and, with the set,
 ``tolerable_<controller>.png`` and ``tolerable_frontier.png``. An attack whose episode failed to solve is
 counted apart (``worst_case_failed_solves``), never as a broken case.
@@ -214,7 +214,7 @@ def _slug(name: str) -> str:
 
 
 def worst_attacks(cases, result: SearchResult, budget: AttackBudget) -> list[dict]:
-    """Per case, the worst attack found, as ``validate.gridlabd --attacks`` replays it: the scenario its
+    """Per case, the worst attack found, as ``validate.gridlabd attacks --attacks`` replays it: the scenario its
     sequences add to (:func:`jaxmg.env.adversary.searched_scenario`), the sequences of the channels the budget
     opens (pu; Vset and Pset per interval and GFM, false data per reading, owner, inverter and phase) and the
     search's verdict by the exact rule."""

@@ -13,7 +13,7 @@ Krum needs at least five owners, so it is refused for the three-microgrid case.
 
 When every process has finished, ``OUT`` holds a run folder like ``train.fedsac``'s (``run.json``,
 ``checkpoints``: the owners' actors and statistics, assembled for evaluation and replay, so
-``python -m evaluate.policy --policy OUT`` and ``python -m validate.gridlabd --policy OUT`` read it unchanged),
+``python -m evaluate.policy --policy OUT`` and ``python -m validate.gridlabd replay --policy OUT`` read it unchanged),
 ``owners/`` (each owner's own file and its timings), ``aggregation.jsonl`` (the server's per-round latency)
 and ``processes/`` (every process's log and PID). Every process is killed on success, failure, timeout,
 Ctrl-C, SIGHUP and SIGTERM, and by the kernel if this program is killed outright; if one process dies, the run
