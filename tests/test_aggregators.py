@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from jaxmg.rl.aggregators import AGGREGATORS, check_learners, krum, trimmed_mean
+from jaxmg.rl.aggregation import aggregation_round
+from jaxmg.rl.aggregators import AGGREGATORS, check_learners, krum, mean_over_agents, trimmed_mean
 from jaxmg.rl.sac import SAC, SACConfig
 from jaxmg.rl.secure_aggregation import FRACTION_BITS, masked_critics, pair_masks, secure_mean, unmasked_mean
 
@@ -29,6 +30,19 @@ def _critics(n: int, poisoned: bool, key: int = 0):
     return stacked, honest
 
 
+def _aggregate(name: str, stacked, reference=None):
+    """The rule ``name`` applied (jitted) to one stacked critic; ``reference``: the last aggregate, for a rule that
+    keeps one (its initial state otherwise)."""
+    rule = AGGREGATORS[name]
+    state = rule.init((stacked,))
+    if reference is not None:  # the state after a round whose aggregate was ``reference``
+        state = rule.record(
+            state, (jax.tree_util.tree_map(lambda r, x: jnp.broadcast_to(r, x.shape), reference, stacked),)
+        )
+    out, _ = jax.jit(lambda c, s, k: aggregation_round(rule, c, s, k))((stacked,), state, jax.random.key(0))
+    return out[0]
+
+
 def _norm(tree) -> float:
     return float(jnp.sqrt(sum(jnp.sum(leaf**2) for leaf in jax.tree_util.tree_leaves(tree))))
 
@@ -44,10 +58,10 @@ def test_every_rule_gives_every_owner_one_critic_and_is_the_mean_when_the_owners
     stacked, _ = _critics(5, poisoned=False)
     same = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x[:1], x.shape), stacked)
     reference = jax.tree_util.tree_map(lambda x: 0.9 * jnp.mean(x, axis=0), stacked)  # a last aggregate
-    out = jax.jit(AGGREGATORS[name])(same, jax.random.key(0), reference)
+    out = _aggregate(name, same, reference)
     for new, old in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(same), strict=True):
         np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-5, atol=2.0**-FRACTION_BITS)
-    out = jax.jit(AGGREGATORS[name])(stacked, jax.random.key(0), reference)
+    out = _aggregate(name, stacked, reference)
     for leaf in jax.tree_util.tree_leaves(out):
         np.testing.assert_array_equal(np.asarray(leaf), np.broadcast_to(np.asarray(leaf[0]), leaf.shape))
 
@@ -56,15 +70,15 @@ def test_every_rule_gives_every_owner_one_critic_and_is_the_mean_when_the_owners
 def test_one_poisoned_owner_of_five_moves_a_robust_rule_little_and_the_mean_far(name):
     stacked, honest = _critics(5, poisoned=True)
     scale = _norm(honest)
-    assert _distance(AGGREGATORS["mean"](stacked), honest) > scale  # the mean is dragged past the critic itself
-    assert _distance(jax.jit(AGGREGATORS[name])(stacked), honest) < 0.05 * scale
+    assert _distance(mean_over_agents(stacked), honest) > scale  # the mean is dragged past the critic itself
+    assert _distance(_aggregate(name, stacked), honest) < 0.05 * scale
 
 
 @pytest.mark.parametrize("name", ("median", "trimmed", "geometric_median", "centered_clip"))
 def test_with_three_owners_one_liar_is_outvoted(name):
     stacked, honest = _critics(3, poisoned=True)
     scale = _norm(honest)
-    assert _distance(jax.jit(AGGREGATORS[name])(stacked), honest) < 0.05 * scale
+    assert _distance(_aggregate(name, stacked), honest) < 0.05 * scale
 
 
 def test_rules_that_need_more_owners_say_how_many():

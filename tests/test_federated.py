@@ -62,8 +62,10 @@ def test_a_grid_packet_round_trips_and_a_wrong_size_is_refused():
 def test_the_server_applies_the_registrys_rule(name):
     rows = np.random.default_rng(1).normal(size=(5, 30)).astype(np.float32)
     key = jax.random.key(0)
-    expected = np.asarray(AGGREGATORS[name](jnp.asarray(rows), key, None)[0])
-    np.testing.assert_array_equal(aggregate_vectors(name, rows, key), expected)
+    rule = AGGREGATORS[name]
+    expected, _ = rule.update((jnp.asarray(rows), jnp.asarray(2 * rows)), (), key)
+    for vector, aggregate in zip(aggregate_vectors(name, [rows, 2 * rows], key), expected, strict=True):
+        np.testing.assert_array_equal(vector, np.asarray(aggregate[0]))
 
 
 def test_masks_from_the_owners_key_agreement_cancel_and_hide_each_critic():
@@ -81,7 +83,7 @@ def test_masks_from_the_owners_key_agreement_cancel_and_hide_each_critic():
     for i in range(owners):
         seen = masked[i].astype(np.float64)
         assert abs(np.corrcoef(seen, critics[i])[0, 1]) < 0.1
-    mean = aggregate_vectors("secagg", masked, jax.random.key(0))
+    (mean,) = aggregate_vectors("secagg", [masked], jax.random.key(0))
     np.testing.assert_allclose(mean, critics.mean(axis=0), atol=2.0**-FRACTION_BITS)
     # Both sides of a pair derive the same key.
     np.testing.assert_array_equal(

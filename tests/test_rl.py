@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.rl.aggregators import AGGREGATORS, aggregate_critics, fedsac_round, is_aggregation_step, mean_over_agents
+from jaxmg.rl.aggregation import aggregation_round
+from jaxmg.rl.aggregators import AGGREGATORS, is_aggregation_step, mean_over_agents
 from jaxmg.rl.normalization import init_stats, normalize, update_stats
 from jaxmg.rl.replay import Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, SACConfig
@@ -46,15 +47,20 @@ def test_running_stats_match_numpy():
     np.testing.assert_allclose(z.std(0), 1.0, atol=1e-2)
 
 
-def test_fedsac_round_averages_only_critics():
-    sac = SAC(SACConfig(), obs_size=4, action_size=1)
-    agents = jax.vmap(sac.init)(jax.random.split(jax.random.key(0), 3))
-    averaged = fedsac_round(agents)
-    for leaf, original in zip(
-        jax.tree_util.tree_leaves(averaged.critic), jax.tree_util.tree_leaves(agents.critic), strict=True
-    ):
-        np.testing.assert_allclose(np.asarray(leaf[0]), np.asarray(leaf[2]))
-        np.testing.assert_allclose(np.asarray(leaf[1]), np.asarray(original).mean(0), rtol=1e-6)
+def test_a_fedsac_round_averages_only_critics(env_and_params):
+    env, _ = env_and_params
+    trainer = Trainer(env, _tiny(**MODES["fed"]))
+    agents = jax.vmap(trainer.sac.init)(jax.random.split(jax.random.key(0), trainer.n_learners))
+    state = trainer.aggregation.init((agents.critic, agents.target_critic))
+    averaged, _ = trainer.aggregate(agents, jnp.int32(0), state)
+    for name in ("critic", "target_critic"):
+        for leaf, original in zip(
+            jax.tree_util.tree_leaves(getattr(averaged, name)),
+            jax.tree_util.tree_leaves(getattr(agents, name)),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(leaf[2]))
+            np.testing.assert_allclose(np.asarray(leaf[1]), np.asarray(original).mean(0), rtol=1e-6)
     for name in ("actor", "actor_opt", "critic_opt", "log_alpha"):
         for a, b in zip(
             jax.tree_util.tree_leaves(getattr(averaged, name)),
@@ -69,17 +75,17 @@ def test_fedsac_round_averages_only_critics():
 def test_every_registered_aggregator_maps_stacked_critics_to_their_shapes():
     sac = SAC(SACConfig(), obs_size=4, action_size=1)
     agents = jax.vmap(sac.init)(jax.random.split(jax.random.key(0), 5))  # enough learners for every rule (Krum)
-    for name, aggregator in AGGREGATORS.items():
-        reference = jax.tree_util.tree_map(lambda x: x[0], agents.critic)  # a last aggregate, for those that read it
-        out = jax.jit(aggregator)(agents.critic, jax.random.key(1), reference)
-        assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(agents.critic), name
-        for new, old in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(agents.critic), strict=True):
+    critics = (agents.critic, agents.target_critic)
+    for name, rule in AGGREGATORS.items():
+        out, state = jax.jit(lambda c, s, k, rule=rule: aggregation_round(rule, c, s, k))(
+            critics, rule.init(critics), jax.random.key(1)
+        )
+        assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(critics), name
+        for new, old in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(critics), strict=True):
             assert new.shape == old.shape and new.dtype == old.dtype, name
-    kept = aggregate_critics(agents, AGGREGATORS["none"])
-    for new, old in zip(jax.tree_util.tree_leaves(kept), jax.tree_util.tree_leaves(agents), strict=True):
-        np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
-    averaged, fedsac = aggregate_critics(agents, AGGREGATORS["mean"]), fedsac_round(agents)
-    for new, old in zip(jax.tree_util.tree_leaves(averaged), jax.tree_util.tree_leaves(fedsac), strict=True):
+        assert jax.tree_util.tree_structure(state) == jax.tree_util.tree_structure(rule.init(critics)), name
+    kept, _ = AGGREGATORS["none"].update(critics, (), jax.random.key(1))
+    for new, old in zip(jax.tree_util.tree_leaves(kept), jax.tree_util.tree_leaves(critics), strict=True):
         np.testing.assert_array_equal(np.asarray(new), np.asarray(old))
 
 
@@ -190,12 +196,16 @@ def test_a_compromised_owner_or_private_updates_run_in_the_training_loop(env_and
     trainer = Trainer(env, _tiny(**{**MODES["fed"], **fields}))
     state, metrics = jax.jit(trainer.run, static_argnums=2)(trainer.init(jax.random.key(0), params), params, 60)
     assert np.all(np.isfinite(np.asarray(metrics.critic_loss)))
-    # The last update (80) is an aggregation step: every owner holds the aggregate, which the state keeps.
-    for leaf, kept in zip(
-        jax.tree_util.tree_leaves(state.agents.critic), jax.tree_util.tree_leaves(state.last_aggregate[0]), strict=True
-    ):
-        np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(leaf[2]))
-        np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(kept))
+    # The last update (80) is an aggregation step: every owner holds the aggregate, which every transform that
+    # reads the last aggregate keeps.
+    keeping = [own for own in state.aggregation if jax.tree_util.tree_leaves(own)]
+    assert keeping
+    for own in keeping:
+        for leaf, kept in zip(
+            jax.tree_util.tree_leaves(state.agents.critic), jax.tree_util.tree_leaves(own[0]), strict=True
+        ):
+            np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(leaf[2]))
+            np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(kept))
 
 
 def test_failed_solves_are_counted_and_past_the_threshold_stop_training(env_and_params):

@@ -3,9 +3,9 @@
 Each Flower round is one FedSAC aggregation: every owner trains until the schedule's next aggregation step
 (``jaxmg.rl.aggregators.is_aggregation_step``), sends its critic and target critic, and receives the
 aggregate in the next round's instructions; the last round only delivers the last aggregate (the owners then
-train to the end of the run). The plain rules are the registry's own functions
-(``jaxmg.rl.aggregators.AGGREGATORS``), applied to the owners' vectors in owner order, so a rule is written
-once for the in-process trainer and for this server.
+train to the end of the run). The plain rules are the registry's own transforms
+(``jaxmg.rl.aggregators.AGGREGATORS``), applied to the owners' vectors in owner order with the round's key, so a
+rule is written once for the in-process trainer and for this server.
 
 With ``secagg`` a first round carries the owners' X25519 public keys; every pair of owners derives a shared
 key (X25519, then HKDF-SHA256), and each owner sends its quantised critics plus its pairwise masks
@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg.rl.aggregation import aggregation_round
 from jaxmg.rl.aggregators import AGGREGATORS
 from jaxmg.rl.secure_aggregation import owner_mask, quantise, unmasked_mean
 
@@ -34,12 +35,16 @@ FEDERATED_AGGREGATORS = ("mean", "median", "trimmed", "krum", SECURE)
 ROUND_TIMEOUT_S = 3600.0
 
 
-def aggregate_vectors(name: str, rows: np.ndarray, key: jax.Array) -> np.ndarray:
-    """The aggregate of the owners' vectors ``rows`` (owners, size) by the rule ``name``: float rows through
-    the registry's rule, or, for ``secagg``, masked uint32 rows through their sum modulo 2^32."""
+def aggregate_vectors(name: str, rows: list[np.ndarray], key: jax.Array) -> list[np.ndarray]:
+    """The aggregates of the owners' vectors, one (owners, size) array of ``rows`` per critic, by the rule ``name``
+    with the round's ``key``: float rows through the registry's stateless rule, or, for ``secagg``, masked uint32
+    rows through their sum modulo 2^32."""
     if name == SECURE:
-        return np.asarray(unmasked_mean(jnp.asarray(rows, jnp.uint32)))
-    return np.asarray(AGGREGATORS[name](jnp.asarray(rows, jnp.float32), key, None)[0])
+        return [np.asarray(unmasked_mean(jnp.asarray(vectors, jnp.uint32))) for vectors in rows]
+    critics = tuple(jnp.asarray(vectors, jnp.float32) for vectors in rows)
+    rule = AGGREGATORS[name]
+    aggregate, _ = aggregation_round(rule, critics, rule.init(critics), key)
+    return [np.asarray(vectors[0]) for vectors in aggregate]
 
 
 def public_key() -> tuple[object, bytes]:
@@ -122,10 +127,7 @@ def make_strategy(aggregator: str, owners: int, rounds: int, log: Path, first: i
                 return None, {}
             start = time.perf_counter()
             key = jax.random.fold_in(jax.random.key(0), aggregation)
-            self.aggregate = [
-                aggregate_vectors(aggregator, np.stack([a[k] for a in arrays]), jax.random.fold_in(key, k))
-                for k in range(2)
-            ]
+            self.aggregate = aggregate_vectors(aggregator, [np.stack([a[k] for a in arrays]) for k in range(2)], key)
             done = time.perf_counter()
             with log.open("a") as handle:
                 handle.write(

@@ -1,14 +1,13 @@
-"""Aggregation of the learners' critics over the leading agent axis (FedSAC, paper Algorithm 2).
+"""The aggregation rules of the learners' critics and the chain a training config makes (FedSAC, paper Algorithm 2).
 
-An aggregator is a pure function ``fn(stacked, key, reference) -> stacked`` of a pytree whose every leaf has a
-leading agent axis, returning a pytree of the same structure and shapes (each agent's row is what that agent
-keeps); ``key`` is the round's PRNG key, which only the rules that draw (secure aggregation's masks) use, and
-``reference`` the last aggregate (one critic, no agent axis), which only the rules in ``NEEDS_REFERENCE`` read. Only
-critics are shared: ``aggregate_critics`` applies one to every agent's critic and target critic and leaves
-actors, temperatures and optimizer states private. A new rule is one entry of ``AGGREGATORS``; one with
-hyperparameters registers a ``functools.partial`` of them.
+A rule is a :class:`jaxmg.rl.aggregation.CriticTransform` that maps the critics stacked on their leading owner
+axis to the aggregate given back to every owner (each owner's row is what it keeps). Only critics are shared:
+the trainer applies the chain to every agent's critic and target critic and leaves actors, temperatures and
+optimizer states private. A new rule is one entry of ``AGGREGATORS``; one with hyperparameters registers a
+transform built with them. :func:`aggregation_chain` puts a config's compromised owner
+(:mod:`jaxmg.rl.poisoning`) and differential privacy (:mod:`jaxmg.rl.privacy`) before its rule.
 
-The robust rules answer an owner whose critic is poisoned (a compromised owner, issue 13):
+The robust rules answer an owner whose critic is poisoned (a compromised owner):
 
 - ``median``: the coordinate-wise median (Yin et al. 2018);
 - ``trimmed``: the coordinate-wise mean after dropping the largest and the smallest value (one owner of three
@@ -23,10 +22,11 @@ The robust rules answer an owner whose critic is poisoned (a compromised owner, 
 ``secagg`` is the mean through pairwise-masked critics (:mod:`jaxmg.rl.secure_aggregation`): the aggregation
 step receives only masked vectors, so it cannot be robust (no rule above can read a critic it never sees).
 ``clipped_secagg`` is the compromise shipped for both: every owner's update (its critic minus the last
-aggregate, the ``reference``) is clipped to the median of the owners' update lengths before the masked sum, so
-a poisoned owner moves the mean by at most that length over the number of owners. The lengths are revealed
-(one number per owner and round, not the critics), and the clipping must run in code the owner cannot change
-(the secure-aggregation client, or a proof of the bound as in RoFL); here the one process plays every client.
+aggregate, which the rule keeps in its state) is clipped to the median of the owners' update lengths before the
+masked sum, so a poisoned owner moves the mean by at most that length over the number of owners. The lengths are
+revealed (one number per owner and round, not the critics), and the clipping must run in code the owner cannot
+change (the secure-aggregation client, or a proof of the bound as in RoFL); here the one process plays every
+client.
 
 The rules that compare whole critics (Krum, the geometric median, centered clipping) read each learner's
 critic as one vector (``jax.flatten_util.ravel_pytree``).
@@ -36,46 +36,41 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from jaxmg.rl.sac import AgentState
+from jaxmg.rl import poisoning, privacy
+from jaxmg.rl.aggregation import Critics, CriticTransform, chain, critic_transform, reference_transform
 from jaxmg.rl.secure_aggregation import secure_mean
 
-Aggregator = Callable[[Any, jax.Array | None, Any], Any]
 AGGREGATION_SEED = 7  # the rounds' keys (round_key)
 WEISZFELD_ITERATIONS = 10
 WEISZFELD_FLOOR = 1e-8  # a distance below which a point counts as on the median (Weiszfeld's singularity)
 
 
-def no_aggregation(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
-    """Every agent keeps its own parameters (decentralized learning)."""
-    return stacked
-
-
-def _broadcast(rule: Callable[[jax.Array], jax.Array]) -> Aggregator:
+def _broadcast(rule: Callable[[jax.Array], jax.Array]) -> Callable[[Any], Any]:
     """A leaf-wise rule over axis 0, its result given back to every agent."""
 
-    def aggregate(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
+    def aggregate(stacked: Any) -> Any:
         return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(rule(x), x.shape), stacked)
 
     return aggregate
 
 
-def mean_over_agents(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
+def mean_over_agents(stacked: Any) -> Any:
     """Every leaf replaced by its mean over axis 0, broadcast back to all agents."""
     return _broadcast(lambda x: jnp.mean(x, axis=0))(stacked)
 
 
-def coordinate_median(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
+def coordinate_median(stacked: Any) -> Any:
     """Every coordinate replaced by its median over the agents."""
     return _broadcast(lambda x: jnp.median(x, axis=0))(stacked)
 
 
-def trimmed_mean(stacked: Any, key: jax.Array | None = None, reference: Any = None, trimmed: int = 1) -> Any:
+def trimmed_mean(stacked: Any, trimmed: int = 1) -> Any:
     """Every coordinate's mean over the agents after dropping its ``trimmed`` largest and smallest values."""
 
     def rule(x: jax.Array) -> jax.Array:
@@ -89,10 +84,10 @@ def trimmed_mean(stacked: Any, key: jax.Array | None = None, reference: Any = No
     return _broadcast(rule)(stacked)
 
 
-def _vector_rule(rule: Callable[[jax.Array], jax.Array]) -> Aggregator:
+def _vector_rule(rule: Callable[[jax.Array], jax.Array]) -> Callable[[Any], Any]:
     """A rule on the (agents, parameters) matrix of whole critics, its vector given back to every agent."""
 
-    def aggregate(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
+    def aggregate(stacked: Any) -> Any:
         rows = jax.vmap(lambda agent: ravel_pytree(agent)[0])(stacked)
         _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda x: x[0], stacked))
         combined = unravel(rule(rows))
@@ -112,9 +107,7 @@ def _krum(rows: jax.Array, byzantine: int, selected: int) -> jax.Array:
     return jnp.mean(rows[chosen], axis=0)
 
 
-def krum(
-    stacked: Any, key: jax.Array | None = None, reference: Any = None, byzantine: int = 1, selected: int = 1
-) -> Any:
+def krum(stacked: Any, byzantine: int = 1, selected: int = 1) -> Any:
     """Multi-Krum: the mean of the ``selected`` critics whose ``n - byzantine - 2`` nearest others lie closest."""
     return _vector_rule(functools.partial(_krum, byzantine=byzantine, selected=selected))(stacked)
 
@@ -127,7 +120,7 @@ def _weiszfeld(rows: jax.Array) -> jax.Array:
     return jax.lax.fori_loop(0, WEISZFELD_ITERATIONS, step, jnp.median(rows, axis=0))
 
 
-def geometric_median(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
+def geometric_median(stacked: Any) -> Any:
     """The geometric median of the critics, from the coordinate-wise median by Weiszfeld's iterations."""
     return _vector_rule(_weiszfeld)(stacked)
 
@@ -141,12 +134,12 @@ def _centered_clip(rows: jax.Array) -> jax.Array:
     return center + jnp.mean(deviation * scale[:, None], axis=0)
 
 
-def centered_clip(stacked: Any, key: jax.Array | None = None, reference: Any = None) -> Any:
+def centered_clip(stacked: Any) -> Any:
     """The coordinate-wise median plus the mean deviation, each clipped to the median deviation's length."""
     return _vector_rule(_centered_clip)(stacked)
 
 
-def clipped_secure_mean(stacked: Any, key: jax.Array, reference: Any) -> Any:
+def clipped_secure_mean(stacked: Any, reference: Any, key: jax.Array) -> Any:
     """The masked mean of the owners' critics after clipping each update (critic minus ``reference``, the last
     aggregate) to the median update length."""
     rows = jax.vmap(lambda agent: ravel_pytree(agent)[0])(stacked)
@@ -157,46 +150,69 @@ def clipped_secure_mean(stacked: Any, key: jax.Array, reference: Any) -> Any:
     return secure_mean(jax.vmap(unravel)(centre + updates * scale[:, None]), key)
 
 
-AGGREGATORS: dict[str, Aggregator] = {
-    "none": no_aggregation,
-    "mean": mean_over_agents,
-    "median": coordinate_median,
-    "trimmed": functools.partial(trimmed_mean, trimmed=1),
-    "krum": functools.partial(krum, byzantine=1, selected=1),
-    "geometric_median": geometric_median,
-    "centered_clip": centered_clip,
-    "secagg": secure_mean,
-    "clipped_secagg": clipped_secure_mean,
+def rule(fn: Callable[[Any], Any]) -> CriticTransform:
+    """The stateless transform of a rule ``fn(stacked) -> stacked`` that draws nothing."""
+    return critic_transform(lambda stacked, key: fn(stacked))
+
+
+def no_aggregation() -> CriticTransform:
+    """Every agent keeps its own parameters (decentralized learning)."""
+    return CriticTransform(lambda critics: (), lambda critics, state, key: (critics, state))
+
+
+AGGREGATORS: dict[str, CriticTransform] = {
+    "none": no_aggregation(),
+    "mean": rule(mean_over_agents),
+    "median": rule(coordinate_median),
+    "trimmed": rule(functools.partial(trimmed_mean, trimmed=1)),
+    "krum": rule(functools.partial(krum, byzantine=1, selected=1)),
+    "geometric_median": rule(geometric_median),
+    "centered_clip": rule(centered_clip),
+    "secagg": critic_transform(secure_mean),
+    "clipped_secagg": reference_transform(clipped_secure_mean),
 }
-# The rules that read the last aggregate (the trainer keeps it only for them and the poisonings that need it).
-NEEDS_REFERENCE = frozenset({"clipped_secagg"})
 
 
 def check_learners(name: str, learners: int) -> None:
     """Raise ValueError, naming the rule, if the aggregator ``name`` cannot combine ``learners`` critics (Krum and
     the trimmed mean need several): checked on a one-parameter stand-in, before any training is traced."""
+    transform = AGGREGATORS[name]
+    stand_in = ({"stand_in": jnp.zeros((learners, 1))},)
     try:
-        AGGREGATORS[name]({"stand_in": jnp.zeros((learners, 1))}, jax.random.key(0), {"stand_in": jnp.zeros(1)})
+        transform.update(stand_in, transform.init(stand_in), jax.random.key(0))
     except ValueError as error:
         raise ValueError(f"aggregator {name!r}: {error}") from None
 
 
-def aggregate_critics(
-    agents: AgentState, aggregator: Aggregator, key: jax.Array | None = None, reference: tuple[Any, Any] | None = None
-) -> AgentState:
-    """The critics and the target critics aggregated (each with its own stream of ``key``, the round's;
-    ``reference``: the last aggregate's critic and target critic, for the rules that read it)."""
-    keys = (None, None) if key is None else (jax.random.fold_in(key, 0), jax.random.fold_in(key, 1))
-    critic_reference, target_reference = (None, None) if reference is None else reference
-    return agents.replace(
-        critic=aggregator(agents.critic, keys[0], critic_reference),
-        target_critic=aggregator(agents.target_critic, keys[1], target_reference),
-    )
+class AggregationSettings(Protocol):
+    """The fields of a training config that choose its aggregation (``jaxmg.rl.trainer.TrainConfig``'s)."""
+
+    aggregator: str
+    poisoning: str
+    poisoned_owner: int
+    dp_clip_norm: float
+    dp_noise_multiplier: float
 
 
-def fedsac_round(agents: AgentState) -> AgentState:
-    """FedSAC's round: critics and target critics averaged over agents."""
-    return aggregate_critics(agents, mean_over_agents)
+def aggregation_chain(config: AggregationSettings, first_critics: Callable[[], Critics]) -> CriticTransform:
+    """The aggregation of ``config``: the compromised owner's poisoning, then every update clipped and noised for
+    differential privacy (in the owners' own code), then the rule.
+
+    Args:
+        config: the aggregator, the poisoning and its owner, and the privacy's clip norm and noise multiplier.
+        first_critics: the critics a ``stale`` owner sends every round (its initial ones), computed when traced.
+
+    Returns:
+        The chain, one transform over the critic and the target critic.
+    """
+    transforms = []
+    if config.poisoning != "none":
+        transforms.append(poisoning.poison(config.poisoning, config.poisoned_owner, first_critics))
+    if config.dp_clip_norm > 0:
+        transforms.append(privacy.clip(config.dp_clip_norm))
+        transforms.append(privacy.noise(config.dp_clip_norm, config.dp_noise_multiplier))
+    transforms.append(AGGREGATORS[config.aggregator])
+    return chain(*transforms)
 
 
 def round_key(update: jax.Array) -> jax.Array:
@@ -212,19 +228,18 @@ def is_aggregation_step(update: jax.Array, start: int, every: int) -> jax.Array:
 
 __all__ = [
     "AGGREGATORS",
-    "NEEDS_REFERENCE",
-    "Aggregator",
-    "aggregate_critics",
+    "AggregationSettings",
+    "aggregation_chain",
     "centered_clip",
     "check_learners",
     "clipped_secure_mean",
     "coordinate_median",
-    "fedsac_round",
     "geometric_median",
     "is_aggregation_step",
     "krum",
     "mean_over_agents",
     "no_aggregation",
     "round_key",
+    "rule",
     "trimmed_mean",
 ]

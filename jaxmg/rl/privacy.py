@@ -7,6 +7,8 @@ that the sum over the n owners carries noise ``noise_multiplier * clip_norm``: t
 of sensitivity ``clip_norm`` (distributed DP, which composes with secure aggregation: no single noisy update
 is needed in the clear). The aggregation must then be a mean (``mean``, ``secagg``), whose sensitivity this
 is; a robust rule has another. Each round releases two aggregates (critic and target critic), both counted.
+The clipping (:func:`clip`) and the noise (:func:`noise`) are transforms of the aggregation's chain
+(:mod:`jaxmg.rl.aggregation`), before the rule.
 
 The accounting is Google's ``dp_accounting`` (Rényi DP of the self-composed Gaussian mechanism, no
 subsampling: every owner takes part in every round), not a formula of this project's own.
@@ -20,21 +22,38 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+from jaxmg.rl.aggregation import NOISE_STREAM, CriticTransform, critic_transform, reference_transform
+
 RELEASES_PER_ROUND = 2  # the critic and the target critic
 DP_AGGREGATORS = frozenset({"mean", "secagg"})  # the rules whose sensitivity is clip_norm over the owners
 
 
-def noisy_clipped(stacked: Any, reference: Any, key: jax.Array, clip_norm: float, noise_multiplier: float) -> Any:
-    """Every owner's critic as it sends it: the last aggregate plus its update clipped to ``clip_norm``,
-    plus its share of the Gaussian noise (the shares of all owners add up to ``noise_multiplier * clip_norm``)."""
+def _clip(stacked: Any, reference: Any, clip_norm: float) -> Any:
     rows = jax.vmap(lambda agent: ravel_pytree(agent)[0])(stacked)
     centre, unravel = ravel_pytree(reference)
     updates = rows - centre
     lengths = jnp.linalg.norm(updates, axis=1, keepdims=True)
     clipped = updates * jnp.minimum(1.0, clip_norm / jnp.maximum(lengths, 1e-12))
+    return jax.vmap(unravel)(centre + clipped)
+
+
+def clip(clip_norm: float) -> CriticTransform:
+    """Every owner's critic as the last aggregate (kept in the state) plus its update clipped to ``clip_norm``."""
+    return reference_transform(lambda stacked, reference, key: _clip(stacked, reference, clip_norm))
+
+
+def _noise(stacked: Any, key: jax.Array, clip_norm: float, noise_multiplier: float) -> Any:
+    rows = jax.vmap(lambda agent: ravel_pytree(agent)[0])(stacked)
+    _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda x: x[0], stacked))
     owners = rows.shape[0]
     noise = noise_multiplier * clip_norm / jnp.sqrt(owners) * jax.random.normal(key, rows.shape, rows.dtype)
-    return jax.vmap(unravel)(centre + clipped + noise)
+    return jax.vmap(unravel)(rows + noise)
+
+
+def noise(clip_norm: float, noise_multiplier: float) -> CriticTransform:
+    """Every owner's critic plus its share of the Gaussian noise, drawn from the noise's key stream: the shares
+    of all owners add up to ``noise_multiplier * clip_norm`` (a multiplier of 0 adds zeros)."""
+    return critic_transform(lambda stacked, key: _noise(stacked, key, clip_norm, noise_multiplier), NOISE_STREAM)
 
 
 def epsilon(noise_multiplier: float, rounds: int, delta: float) -> float:
@@ -60,4 +79,4 @@ def aggregation_rounds(total_updates: int, fed_start: int, fed_every: int) -> in
     return 0 if total_updates < first else (total_updates - first) // fed_every + 1
 
 
-__all__ = ["DP_AGGREGATORS", "RELEASES_PER_ROUND", "aggregation_rounds", "epsilon", "noisy_clipped"]
+__all__ = ["DP_AGGREGATORS", "RELEASES_PER_ROUND", "aggregation_rounds", "clip", "epsilon", "noise"]

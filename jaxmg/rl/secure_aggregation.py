@@ -9,7 +9,7 @@ whatever the critic (a one-time pad) and the sum is exact up to the quantisation
 
 What this does not do: the owners' pairwise seeds would come from a key agreement (Diffie-Hellman) and the
 dropout recovery of SecAgg+ from secret sharing; here one process plays every owner, so ``key`` stands for the
-seeds they agreed. Flower's SecAgg+ (issue 13's deployment) does the rest. A robust rule needs the individual
+seeds they agreed. Flower's SecAgg+ (the federated deployment) does the rest. A robust rule needs the individual
 critics that masking hides: a masked sum can only be a mean.
 """
 
@@ -70,8 +70,8 @@ def unmasked_mean(masked: jax.Array) -> jax.Array:
     return dequantise(jnp.sum(masked, axis=0, dtype=jnp.uint32)) / masked.shape[0]
 
 
-def secure_mean(stacked: Any, key: jax.Array, reference: Any = None) -> Any:
-    """The owners' mean critic through masked vectors only, given back to every owner (an aggregator)."""
+def secure_mean(stacked: Any, key: jax.Array) -> Any:
+    """The owners' mean critic through masked vectors only, given back to every owner (the ``secagg`` rule)."""
     _, unravel = ravel_pytree(jax.tree_util.tree_map(lambda x: x[0], stacked))
     mean = unravel(unmasked_mean(masked_critics(stacked, key)))
     return jax.tree_util.tree_map(lambda m, x: jnp.broadcast_to(m, x.shape).astype(x.dtype), mean, stacked)

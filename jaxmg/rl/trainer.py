@@ -17,6 +17,7 @@ updates and one critic afterwards. ``MODES`` names the paper's three methods as 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,14 +32,8 @@ from jaxmg.errors import RunError
 from jaxmg.grid.case import Case
 from jaxmg.rl import poisoning as poisonings
 from jaxmg.rl import privacy
-from jaxmg.rl.aggregators import (
-    AGGREGATORS,
-    NEEDS_REFERENCE,
-    aggregate_critics,
-    check_learners,
-    is_aggregation_step,
-    round_key,
-)
+from jaxmg.rl.aggregation import CriticTransform, aggregation_round
+from jaxmg.rl.aggregators import AGGREGATORS, aggregation_chain, check_learners, is_aggregation_step, round_key
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
@@ -193,13 +188,6 @@ class TrainConfig:
             )
 
     @property
-    def keeps_last_aggregate(self) -> bool:
-        """Whether the aggregator or the poisoning reads the last aggregate (TrainStateWithLastAggregate)."""
-        return (
-            self.aggregator in NEEDS_REFERENCE or self.poisoning in poisonings.NEEDS_REFERENCE or self.dp_clip_norm > 0
-        )
-
-    @property
     def exploring_iterations(self) -> int:
         """The first iterations, of uniform random actions and no updates (``random_env_steps``)."""
         return min(self.iterations, -(-self.random_env_steps // self.n_envs))
@@ -235,14 +223,7 @@ class TrainState:
     iteration: jax.Array  # int32
     updates: jax.Array  # int32
     episode_return: jax.Array  # (n_envs, n_learners) return of the running episodes
-
-
-@struct.dataclass
-class TrainStateWithLastAggregate(TrainState):
-    """The train state of a config that keeps the last aggregate (``TrainConfig.keeps_last_aggregate``): a
-    subclass, so that every other run saves and restores the same tree as before it existed."""
-
-    last_aggregate: tuple[Any, Any]  # the last aggregation's critic and target critic (no learner axis)
+    aggregation: Any  # the aggregation chain's state (``Trainer.aggregation``; no leaves for a stateless chain)
 
 
 @struct.dataclass
@@ -348,6 +329,12 @@ class Trainer:
         )
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
+    @functools.cached_property
+    def aggregation(self) -> CriticTransform:
+        """The config's aggregation chain (``jaxmg.rl.aggregators.aggregation_chain``) over the critic and the
+        target critic; a stale owner replays SAC's initial critics."""
+        return aggregation_chain(self.config, lambda: poisonings.stale_critics(self.sac.init))
+
     @property
     def sac(self) -> SAC:
         env = self.env
@@ -439,9 +426,7 @@ class Trainer:
             done=jnp.zeros(self.n_learners),
         )
         capacity = min(config.buffer_size, max(config.total_env_steps, config.n_envs))
-        fields = {"last_aggregate": self._first_reference(agents)} if config.keeps_last_aggregate else {}
-        state = (TrainStateWithLastAggregate if fields else TrainState)(
-            **fields,
+        state = TrainState(
             agents=agents,
             buffer=init_buffer(capacity, example),
             stats=self.initial_stats(learner.shape, case_params),
@@ -452,41 +437,19 @@ class Trainer:
             iteration=jnp.int32(0),
             updates=jnp.int32(0),
             episode_return=jnp.zeros((config.n_envs, self.n_learners)),
+            aggregation=self.aggregation.init((agents.critic, agents.target_critic)),
         )
         # Distinct buffers for every leaf (a target starts as its critic), so the state can be donated.
         return jax.tree_util.tree_map(jnp.copy, state)
 
-    @staticmethod
-    def _first_reference(agents: AgentState) -> tuple[Any, Any]:
-        """The reference before any aggregation: the mean of the learners' initial critics and targets."""
-        return _over_learners(jnp.mean, agents.critic), _over_learners(jnp.mean, agents.target_critic)
-
-    def aggregate(self, agents: AgentState, updates: jax.Array, reference: tuple[Any, Any] | None) -> AgentState:
+    def aggregate(self, agents: AgentState, updates: jax.Array, aggregation: Any) -> tuple[AgentState, Any]:
         """The round after ``updates`` updates: every learner's critics replaced by the aggregate of what the
-        learners send (the compromised owner's poisoned, ``config.poisoning``; every update clipped and noised
-        for differential privacy, ``config.dp_clip_norm``, in the owners' own code)."""
-        config, key = self.config, round_key(updates)
-        if config.poisoning != "none":
-            stale = poisonings.stale_critic(self.sac.init) if config.poisoning == "stale" else (None, None)
-            references = (None, None) if reference is None else reference
-            sent = [
-                poisonings.poison(
-                    config.poisoning, stacked, ref, config.poisoned_owner, jax.random.fold_in(key, 2 + k), old
-                )
-                for k, (stacked, ref, old) in enumerate(
-                    zip((agents.critic, agents.target_critic), references, stale, strict=True)
-                )
-            ]
-            agents = agents.replace(critic=sent[0], target_critic=sent[1])
-        if config.dp_clip_norm > 0:
-            sent = [
-                privacy.noisy_clipped(
-                    stacked, ref, jax.random.fold_in(key, 4 + k), config.dp_clip_norm, config.dp_noise_multiplier
-                )
-                for k, (stacked, ref) in enumerate(zip((agents.critic, agents.target_critic), reference, strict=True))
-            ]
-            agents = agents.replace(critic=sent[0], target_critic=sent[1])
-        return aggregate_critics(agents, AGGREGATORS[config.aggregator], key, reference)
+        learners send (``Trainer.aggregation``: a compromised owner's poisoning, the owners' clipping and noise for
+        differential privacy, then the rule), and the chain's next state."""
+        critics, aggregation = aggregation_round(
+            self.aggregation, (agents.critic, agents.target_critic), aggregation, round_key(updates)
+        )
+        return agents.replace(critic=critics[0], target_critic=critics[1]), aggregation
 
     def step_environments(
         self, env_state: EnvState, env_faults: Faults, action: jax.Array, reset_key: jax.Array, params: EnvParams
@@ -550,36 +513,31 @@ class Trainer:
         finished = done.astype(jnp.float32)[:, None]
 
         def update(carry, key):
-            agents, updates, last = carry
+            agents, updates, aggregation = carry
             sample_key, step_key = jax.random.split(key)
             batch = sample(buffer, sample_key, config.sac.batch_size)
             batch = batch.replace(obs=normalize(stats, batch.obs), next_obs=normalize(stats, batch.next_obs))
             twin = updates < config.twin_fraction * config.total_updates
             keys = jax.random.split(step_key, n_learners)
             agents, metrics = jax.vmap(self.sac.update, in_axes=(0, 1, 0, None))(agents, batch, keys, twin)
-            aggregated = self.aggregate(agents, updates, last)
+            aggregated = self.aggregate(agents, updates, aggregation)
             aggregate = is_aggregation_step(updates + 1, config.fed_start, config.fed_every)
-            agents = jax.tree_util.tree_map(lambda a, b: jnp.where(aggregate, a, b), aggregated, agents)
-            if last is not None:
-                shared = (_first_learner(aggregated.critic), _first_learner(aggregated.target_critic))
-                last = jax.tree_util.tree_map(lambda a, b: jnp.where(aggregate, a, b), shared, last)
-            return (agents, updates + 1, last), metrics
+            agents, aggregation = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(aggregate, a, b), aggregated, (agents, aggregation)
+            )
+            return (agents, updates + 1, aggregation), metrics
 
         learning = ~exploring
-        (agents, updates, last_aggregate), metrics = jax.lax.scan(
+        (agents, updates, aggregation), metrics = jax.lax.scan(
             update,
-            (state.agents, state.updates, getattr(state, "last_aggregate", None)),
+            (state.agents, state.updates, state.aggregation),
             jax.random.split(update_key, config.updates_per_iteration),
         )
-        agents = jax.tree_util.tree_map(lambda new, old: jnp.where(learning, new, old), agents, state.agents)
+        agents, aggregation = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(learning, new, old), (agents, aggregation), (state.agents, state.aggregation)
+        )
         updates = jnp.where(learning, updates, state.updates)
-        kept = {}
-        if last_aggregate is not None:
-            kept["last_aggregate"] = jax.tree_util.tree_map(
-                lambda new, old: jnp.where(learning, new, old), last_aggregate, state.last_aggregate
-            )
-        new_state = type(state)(
-            **kept,
+        new_state = TrainState(
             agents=agents,
             buffer=buffer,
             stats=stats,
@@ -590,6 +548,7 @@ class Trainer:
             iteration=state.iteration + 1,
             updates=updates,
             episode_return=episode_return * (1.0 - finished),
+            aggregation=aggregation,
         )
         last = jax.tree_util.tree_map(lambda m: m[-1], metrics)
         return new_state, IterationMetrics(
@@ -605,16 +564,6 @@ class Trainer:
     def run(self, state: TrainState, params: EnvParams, iterations: int) -> tuple[TrainState, IterationMetrics]:
         """``iterations`` iterations inside one ``lax.scan`` (jit this with ``iterations`` static)."""
         return jax.lax.scan(lambda s, _: self.iterate(s, params), state, None, length=iterations)
-
-
-def _over_learners(reduce, stacked: Any) -> Any:
-    """Every leaf of a learner-stacked pytree reduced over its learner axis (``reduce(x, axis=0)``)."""
-    return jax.tree_util.tree_map(lambda x: reduce(x, axis=0), stacked)
-
-
-def _first_learner(stacked: Any) -> Any:
-    """The first learner's row of a learner-stacked pytree (after an aggregation, every learner's)."""
-    return jax.tree_util.tree_map(lambda x: x[0], stacked)
 
 
 def make_trainer(

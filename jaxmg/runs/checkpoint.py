@@ -129,16 +129,58 @@ def latest_record(folder: Path) -> tuple[int, dict[str, Any]]:
 
 
 def restore(folder: Path, step: int, template: TrainState) -> TrainState:
-    """The train state of checkpoint ``step``, checked against ``template``'s structure and shapes."""
+    """The train state of checkpoint ``step``, checked against ``template``'s structure and shapes.
+
+    A checkpoint of the layout without an ``aggregation`` field restores too: its ``last_aggregate`` field (which
+    that layout held for the configs that read the last aggregate) becomes the state of every step of the
+    aggregation chain that keeps one.
+    """
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
     checkpoints = _reader(folder)
     try:
-        restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    except Exception as error:
-        raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
+        stored = _stored_fields(folder, step)
+        before_chain_state = "aggregation" not in stored
+        if before_chain_state:
+            abstract = _without_chain_state(abstract, "last_aggregate" in stored, f"{folder}: checkpoint {step}")
+        try:
+            restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+        except Exception as error:
+            raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
     finally:
         checkpoints.close()
-    return restored["state"]
+    state = restored["state"]
+    if not before_chain_state:
+        return state
+    last = state.pop("last_aggregate", None)
+    kept = tuple(last if jax.tree_util.tree_leaves(own) else own for own in template.aggregation)
+    return template.replace(**state, aggregation=kept)
+
+
+def _stored_fields(folder: Path, step: int) -> set[str]:
+    """The top-level fields of the train state that checkpoint ``step`` holds."""
+    try:
+        metadata = ocp.StandardCheckpointer().metadata(folder.resolve() / "checkpoints" / str(step) / "state")
+        return set(metadata.item_metadata.keys())
+    except Exception as error:
+        raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
+
+
+def _without_chain_state(abstract: TrainState, has_last_aggregate: bool, where: str) -> dict[str, Any]:
+    """The abstract state of a checkpoint without an ``aggregation`` field: the other fields, and the
+    ``last_aggregate`` that every step of the chain with a state (a top-level one) keeps."""
+    fields = {f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract) if f.name != "aggregation"}
+    keeping = [own for own in abstract.aggregation if jax.tree_util.tree_leaves(own)]
+    if has_last_aggregate and not keeping:
+        raise CheckpointError(
+            f"{where}: written with the train state's `last_aggregate` field, which lives in `aggregation` for the "
+            "configs that read it, and this config's aggregation reads none"
+        )
+    if keeping and not has_last_aggregate:
+        raise CheckpointError(
+            f"{where}: written without the train state's `aggregation` field or a `last_aggregate`, which this "
+            "config's aggregation reads"
+        )
+    return {**fields, "last_aggregate": keeping[0]} if keeping else fields
 
 
 def check_record(record: dict[str, Any], case: Case, folder: Path) -> None:
