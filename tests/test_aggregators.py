@@ -118,3 +118,18 @@ def test_secure_aggregation_receives_only_masked_critics_and_still_gets_their_me
     for k in range(3):  # every owner keeps that mean
         kept = ravel_pytree(jax.tree_util.tree_map(lambda x, k=k: x[k], out))[0]
         np.testing.assert_array_equal(np.asarray(kept), mean)
+
+
+def test_norm_bounding_clips_every_update_to_the_median_length_before_the_mean():
+    stacked, honest = _critics(3, poisoned=True)
+    reference = jax.tree_util.tree_map(lambda x: 0.9 * x, honest)  # the last aggregate
+    rows = np.stack(
+        [np.asarray(ravel_pytree(jax.tree_util.tree_map(lambda x, k=k: x[k], stacked))[0]) for k in range(3)]
+    )
+    centre = np.asarray(ravel_pytree(reference)[0])
+    lengths = np.linalg.norm(rows - centre, axis=1)
+    clipped = centre + (rows - centre) * np.minimum(1.0, np.median(lengths) / lengths)[:, None]
+    out = ravel_pytree(jax.tree_util.tree_map(lambda x: x[1], _aggregate("norm_bounded", stacked, reference)))[0]
+    np.testing.assert_allclose(np.asarray(out), clipped.mean(axis=0), rtol=1e-5, atol=1e-6)
+    # The poisoned owner's update, ten times an honest critic's length, counts with the median length only.
+    assert np.linalg.norm(np.asarray(out) - centre) <= np.median(lengths) * (1 + 1e-5)

@@ -26,7 +26,8 @@ aggregate, which the rule keeps in its state) is clipped to the median of the ow
 masked sum, so a poisoned owner moves the mean by at most that length over the number of owners. The lengths are
 revealed (one number per owner and round, not the critics), and the clipping must run in code the owner cannot
 change (the secure-aggregation client, or a proof of the bound as in RoFL); here the one process plays every
-client.
+client. ``norm_bounded`` is the same clipping before a plain mean (norm bounding, Sun et al. 2019), where the
+aggregation may read the critics.
 
 The rules that compare whole critics (Krum, the geometric median, centered clipping) read each learner's
 critic as one vector (``jax.flatten_util.ravel_pytree``).
@@ -139,15 +140,27 @@ def centered_clip(stacked: Any) -> Any:
     return _vector_rule(_centered_clip)(stacked)
 
 
-def clipped_secure_mean(stacked: Any, reference: Any, key: jax.Array) -> Any:
-    """The masked mean of the owners' critics after clipping each update (critic minus ``reference``, the last
-    aggregate) to the median update length."""
+def clip_to_median_update(stacked: Any, reference: Any) -> Any:
+    """Every owner's critic as ``reference`` (the last aggregate) plus its update clipped to the median of the
+    owners' update lengths."""
     rows = jax.vmap(lambda agent: ravel_pytree(agent)[0])(stacked)
     centre, unravel = ravel_pytree(reference)
     updates = rows - centre
     lengths = jnp.linalg.norm(updates, axis=1)
     scale = jnp.minimum(1.0, jnp.median(lengths) / jnp.maximum(lengths, WEISZFELD_FLOOR))
-    return secure_mean(jax.vmap(unravel)(centre + updates * scale[:, None]), key)
+    return jax.vmap(unravel)(centre + updates * scale[:, None])
+
+
+def clipped_secure_mean(stacked: Any, reference: Any, key: jax.Array) -> Any:
+    """The masked mean of the owners' critics after clipping each update (critic minus ``reference``, the last
+    aggregate) to the median update length."""
+    return secure_mean(clip_to_median_update(stacked, reference), key)
+
+
+def norm_bound() -> CriticTransform:
+    """Every owner's update clipped to the median update length (:func:`clip_to_median_update`), the last
+    aggregate kept in the state: before a rule, it bounds how far one owner's update can pull the aggregate."""
+    return reference_transform(lambda stacked, reference, key: clip_to_median_update(stacked, reference))
 
 
 def rule(fn: Callable[[Any], Any]) -> CriticTransform:
@@ -170,6 +183,7 @@ AGGREGATORS: dict[str, CriticTransform] = {
     "centered_clip": rule(centered_clip),
     "secagg": critic_transform(secure_mean),
     "clipped_secagg": reference_transform(clipped_secure_mean),
+    "norm_bounded": chain(norm_bound(), rule(mean_over_agents)),
 }
 
 
@@ -232,6 +246,7 @@ __all__ = [
     "aggregation_chain",
     "centered_clip",
     "check_learners",
+    "clip_to_median_update",
     "clipped_secure_mean",
     "coordinate_median",
     "geometric_median",
@@ -239,6 +254,7 @@ __all__ = [
     "krum",
     "mean_over_agents",
     "no_aggregation",
+    "norm_bound",
     "round_key",
     "rule",
     "trimmed_mean",
