@@ -225,10 +225,9 @@ def test_a_checkpoint_with_the_last_aggregate_as_a_field_of_the_train_state_rest
     tiny = {"n_envs": 4, "total_env_steps": 8, "random_env_steps": 8, "sac": SACConfig(batch_size=8)}
     tiny["observation_history"] = 3
 
-    def template(**fields):
-        return Trainer(env, TrainConfig(**tiny, **fields)).init(jax.random.key(0), params)
-
-    reading = template(aggregator="clipped_secagg", poisoning="sign_flip")
+    reading = Trainer(env, TrainConfig(**tiny, aggregator="clipped_secagg", poisoning="sign_flip")).init(
+        jax.random.key(0), params
+    )
     fields = {name: getattr(reading, name) for name in reading.__dataclass_fields__ if name != "aggregation"}
     last = jax.tree_util.tree_map(lambda x: x + 1.0, reading.aggregation[0])
     _write_checkpoint(tmp_path / "reading", {**fields, "last_aggregate": last})
@@ -236,7 +235,8 @@ def test_a_checkpoint_with_the_last_aggregate_as_a_field_of_the_train_state_rest
     _assert_equal(restored.aggregation, (last, last))  # the poisoning's and the rule's
     _assert_equal(restored.agents, reading.agents)
 
-    plain = template()
+    critics = (reading.agents.critic, reading.agents.target_critic)
+    plain = reading.replace(aggregation=Trainer(env, TrainConfig(**tiny)).aggregation.init(critics))  # the mean's
     fields = {name: getattr(plain, name) for name in plain.__dataclass_fields__ if name != "aggregation"}
     _write_checkpoint(tmp_path / "plain", fields)
     _assert_equal(ckpt.restore(tmp_path / "plain", 1, plain), plain)

@@ -158,11 +158,15 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
 
 def _stored_fields(folder: Path, step: int) -> set[str]:
     """The top-level fields of the train state that checkpoint ``step`` holds."""
+    handlers = {"state": ocp.StandardCheckpointHandler(), "record": ocp.JsonCheckpointHandler()}
+    options = ocp.CheckpointManagerOptions(create=False)
+    reader = ocp.CheckpointManager(folder.resolve() / "checkpoints", options=options, item_handlers=handlers)
     try:
-        metadata = ocp.StandardCheckpointer().metadata(folder.resolve() / "checkpoints" / str(step) / "state")
-        return set(metadata.item_metadata.keys())
+        return set(reader.item_metadata(step)["state"].keys())
     except Exception as error:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
+    finally:
+        reader.close()
 
 
 def _without_chain_state(abstract: TrainState, has_last_aggregate: bool, where: str) -> dict[str, Any]:
