@@ -436,13 +436,41 @@ def build_network(case: Case) -> Network:
     """Assemble the network model of ``case`` (float32 arrays; see :meth:`Network.astype`)."""
     lines, links, transformers, node_phases, energized = _energized_elements(case)
     source_nodes = {case.source.node} if case.source else {inv.node for inv in case.gfms}
-    deenergized = tuple(sorted(set(node_phases) - energized))
-
     full = tuple((node, p) for node in _sorted_nodes(energized) for p in node_phases[node])
     index = {np_: k for k, np_ in enumerate(full)}
-    n_full = len(full)
-    bases = _voltage_bases(case, lines, links, transformers, energized)
+    y_full = _admittance_matrix(case, lines, transformers, energized, index)
+    injections, n_load_injections = _injections(case, energized)
+    t_other, t_slack = _merge_maps(case, links, node_phases, source_nodes, index)
+    incidence = _incidence(injections, index)
+    if case.source:
+        sources = [SourceTerminal(case.source.node, p) for p in PHASES]
+        nominal_source = balanced(case.source.v_pu, np.deg2rad(case.source.angle_deg))
+        maps = _stiff_source_maps(y_full, t_other, t_slack, incidence)
+    else:
+        sources = [SourceTerminal(inv.node, p) for inv in case.gfms for p in PHASES]
+        nominal_source = np.concatenate([balanced(1.0) for _ in case.gfms])
+        maps = _grid_forming_maps(case, y_full, t_other, incidence, index, sources)
+    info = NetworkInfo(
+        case_name=case.name,
+        islanded=case.islanded,
+        node_phases=full,
+        node_phase_index=index,
+        base_kv=_voltage_bases(case, lines, links, transformers, energized),
+        injections=tuple(injections),
+        sources=tuple(sources),
+        gfl_numbers=tuple(inv.number for inv in case.gfls),
+        deenergized_nodes=tuple(sorted(set(node_phases) - energized)),
+        microgrid_of_node=_microgrids(case, lines, links, transformers, energized),
+    )
+    return _as_network(case, maps, incidence, injections[:n_load_injections], nominal_source, info)
 
+
+def _admittance_matrix(
+    case: Case, lines: list[Line], transformers: list[Transformer], energized: set[str], index: dict[NodePhase, int]
+) -> np.ndarray:
+    """The full node-phase admittance matrix of the constant admittances: lines, transformers, capacitors,
+    constant-impedance loads and the grounding of floating delta secondaries (without source filters)."""
+    n_full = len(index)
     y_full = np.zeros((n_full, n_full), dtype=complex)
     for line in lines:
         ia = [index[(line.node_a, p)] for p in line.phases]
@@ -461,36 +489,62 @@ def build_network(case: Case) -> Network:
             if kvar:
                 k = index[(cap.node, p)]
                 y_full[k, k] += 1j * kvar / case.base.kva_per_phase
+    for node, phases, kind, s, v_nominal in _load_terms(case, energized):
+        if kind == "Z":
+            _stamp_load_admittance(y_full, index, node, phases, np.conj(s) / v_nominal**2)
+    # A delta secondary floats: ground it weakly so its zero-sequence voltage is defined (zero).
+    for xfm in transformers:
+        for p in PHASES:
+            k = index[(xfm.node_low, p)]
+            y_full[k, k] += FLOATING_DELTA_SHUNT_PU
+    return y_full
 
-    injections: list[NonlinearInjection] = []
-    scale = case.load_scale
+
+def _load_terms(case: Case, energized: set[str]) -> list[tuple[str, str, str, complex, float]]:
+    """Every non-zero per-phase term of the energized loads: node, phases (one for wye, a pair for delta),
+    kind, scaled per-unit power and nominal terminal voltage."""
+    terms = []
     for load in case.feeder.loads:
         if load.node not in energized:
             continue
         for k in range(3):
-            s = complex(load.kw[k], load.kvar[k]) * scale / case.base.kva_per_phase
+            s = complex(load.kw[k], load.kvar[k]) * case.load_scale / case.base.kva_per_phase
             if s == 0:
                 continue
             phases = PHASES[k] if load.connection == "wye" else PHASES[k] + PHASES[(k + 1) % 3]
             v_nominal = 1.0 if load.connection == "wye" else np.sqrt(3.0)
-            if load.kind == "Z":
-                _stamp_load_admittance(y_full, index, load.node, phases, np.conj(s) / v_nominal**2)
-            else:
-                injections.append(NonlinearInjection(load.node, phases, load.kind, s, v_nominal))
+            terms.append((load.node, phases, load.kind, s, v_nominal))
+    return terms
+
+
+def _injections(case: Case, energized: set[str]) -> tuple[list[NonlinearInjection], int]:
+    """The non-linear injections, the constant-power and constant-current loads first and then three per GFL,
+    with the number of load injections."""
+    injections = [
+        NonlinearInjection(node, phases, kind, s, v_nominal)
+        for node, phases, kind, s, v_nominal in _load_terms(case, energized)
+        if kind != "Z"
+    ]
     n_load_injections = len(injections)
     for inv in case.gfls:
         for p in PHASES:
             injections.append(NonlinearInjection(inv.node, p, "PQ", 0j, 1.0))
+    return injections, n_load_injections
 
-    # Merge switch- and regulator-joined node-phases; T maps reduced voltages to full ones.
+
+def _merge_maps(
+    case: Case, links: list[Link], node_phases: dict[str, str], source_nodes: set[str], index: dict[NodePhase, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The maps from the reduced voltages (switch- and regulator-joined node-phases merged) to the full ones:
+    ``t_other`` from the non-slack roots and ``t_slack`` from the stiff source's phases (none when islanded)."""
     root_of = _merge_factors(links, node_phases, source_nodes)
-    roots = sorted({root_of.get(np_, (np_, 1.0))[0] for np_ in full}, key=index.__getitem__)
+    roots = sorted({root_of.get(np_, (np_, 1.0))[0] for np_ in index}, key=index.__getitem__)
     slack_roots = []
     if case.source:
         slack_roots = [root_of.get((case.source.node, p), ((case.source.node, p), 1.0))[0] for p in PHASES]
     other_roots = [r for r in roots if r not in slack_roots]
-    t_other = np.zeros((n_full, len(other_roots)))
-    t_slack = np.zeros((n_full, len(slack_roots)))
+    t_other = np.zeros((len(index), len(other_roots)))
+    t_slack = np.zeros((len(index), len(slack_roots)))
     other_col = {r: k for k, r in enumerate(other_roots)}
     slack_col = {r: k for k, r in enumerate(slack_roots)}
     for np_, row in index.items():
@@ -499,62 +553,75 @@ def build_network(case: Case) -> Network:
             t_slack[row, slack_col[root]] = factor
         else:
             t_other[row, other_col[root]] = factor
+    return t_other, t_slack
 
-    incidence = np.zeros((len(injections), n_full))
+
+def _incidence(injections: list[NonlinearInjection], index: dict[NodePhase, int]) -> np.ndarray:
+    """The injection-by-node-phase incidence: +1 on an injection's first phase, -1 on a delta one's second."""
+    incidence = np.zeros((len(injections), len(index)))
     for k, injection in enumerate(injections):
         incidence[k, index[(injection.node, injection.phases[0])]] = 1.0
         if len(injection.phases) == 2:
             incidence[k, index[(injection.node, injection.phases[1])]] = -1.0
+    return incidence
 
-    # A delta secondary floats: ground it weakly so its zero-sequence voltage is defined (zero).
-    for xfm in transformers:
-        for p in PHASES:
-            k = index[(xfm.node_low, p)]
-            y_full[k, k] += FLOATING_DELTA_SHUNT_PU
 
-    sources: list[SourceTerminal] = []
-    if case.source:
-        sources = [SourceTerminal(case.source.node, p) for p in PHASES]
-        nominal_source = balanced(case.source.v_pu, np.deg2rad(case.source.angle_deg))
-    else:
-        terminal = np.zeros((n_full, 3 * len(case.gfms)))
-        y_filter = np.zeros(3 * len(case.gfms), dtype=complex)
-        for g, inv in enumerate(case.gfms):
-            z_filter = complex(inv.forming.r_filter_pu, inv.forming.x_filter_pu) * case.base.kva / inv.rating_kva
-            for k, p in enumerate(PHASES):
-                sources.append(SourceTerminal(inv.node, p))
-                terminal[index[(inv.node, p)], 3 * g + k] = 1.0
-                y_filter[3 * g + k] = 1.0 / z_filter
-        nominal_source = np.concatenate([balanced(1.0) for _ in case.gfms])
-        y_full = y_full + terminal @ np.diag(y_filter) @ terminal.T
+LinearMaps = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""node_from_source, node_from_branch, current_from_source, current_from_branch (complex, float64)."""
 
+
+def _stiff_source_maps(
+    y_full: np.ndarray, t_other: np.ndarray, t_slack: np.ndarray, incidence: np.ndarray
+) -> LinearMaps:
+    """The linear maps of a network fed by a stiff source, whose phase voltages are the slack."""
     z = np.linalg.inv(t_other.T @ y_full @ t_other)
     node_from_branch = t_other @ z @ (incidence @ t_other).T
-    if case.source:
-        y_os = t_other.T @ y_full @ t_slack
-        y_so = t_slack.T @ y_full @ t_other
-        node_from_source = t_other @ z @ (-y_os) + t_slack
-        current_from_source = y_so @ z @ (-y_os) + t_slack.T @ y_full @ t_slack
-        current_from_branch = y_so @ z @ (incidence @ t_other).T - (incidence @ t_slack).T
-    else:
-        y_f = np.diag(y_filter)
-        node_from_source = t_other @ z @ (t_other.T @ terminal @ y_f)
-        rows = [index[(s.node, s.phase)] for s in sources]
-        current_from_source = y_f @ (np.eye(len(sources)) - node_from_source[rows])
-        current_from_branch = -y_f @ node_from_branch[rows]
+    y_os = t_other.T @ y_full @ t_slack
+    y_so = t_slack.T @ y_full @ t_other
+    node_from_source = t_other @ z @ (-y_os) + t_slack
+    current_from_source = y_so @ z @ (-y_os) + t_slack.T @ y_full @ t_slack
+    current_from_branch = y_so @ z @ (incidence @ t_other).T - (incidence @ t_slack).T
+    return node_from_source, node_from_branch, current_from_source, current_from_branch
 
-    info = NetworkInfo(
-        case_name=case.name,
-        islanded=case.islanded,
-        node_phases=full,
-        node_phase_index=index,
-        base_kv=bases,
-        injections=tuple(injections),
-        sources=tuple(sources),
-        gfl_numbers=tuple(inv.number for inv in case.gfls),
-        deenergized_nodes=deenergized,
-        microgrid_of_node=_microgrids(case, lines, links, transformers, energized),
-    )
+
+def _grid_forming_maps(
+    case: Case,
+    y_full: np.ndarray,
+    t_other: np.ndarray,
+    incidence: np.ndarray,
+    index: dict[NodePhase, int],
+    sources: list[SourceTerminal],
+) -> LinearMaps:
+    """The linear maps of an islanded network: each GFM's EMF behind its filter, folded in as a Norton shunt."""
+    terminal = np.zeros((len(index), 3 * len(case.gfms)))
+    y_filter = np.zeros(3 * len(case.gfms), dtype=complex)
+    for g, inv in enumerate(case.gfms):
+        z_filter = complex(inv.forming.r_filter_pu, inv.forming.x_filter_pu) * case.base.kva / inv.rating_kva
+        for k, p in enumerate(PHASES):
+            terminal[index[(inv.node, p)], 3 * g + k] = 1.0
+            y_filter[3 * g + k] = 1.0 / z_filter
+    y_full = y_full + terminal @ np.diag(y_filter) @ terminal.T
+    z = np.linalg.inv(t_other.T @ y_full @ t_other)
+    node_from_branch = t_other @ z @ (incidence @ t_other).T
+    y_f = np.diag(y_filter)
+    node_from_source = t_other @ z @ (t_other.T @ terminal @ y_f)
+    rows = [index[(s.node, s.phase)] for s in sources]
+    current_from_source = y_f @ (np.eye(len(sources)) - node_from_source[rows])
+    current_from_branch = -y_f @ node_from_branch[rows]
+    return node_from_source, node_from_branch, current_from_source, current_from_branch
+
+
+def _as_network(
+    case: Case,
+    maps: LinearMaps,
+    incidence: np.ndarray,
+    load_injections: list[NonlinearInjection],
+    nominal_source: np.ndarray,
+    info: NetworkInfo,
+) -> Network:
+    """The float32 :class:`Network` of the linear maps, the injections' parameters and the nominal sources."""
+    node_from_source, node_from_branch, current_from_source, current_from_branch = maps
+    injections = info.injections
     f32 = np.float32
     return Network(
         branch_from_source=jnp.asarray(complex_block(incidence @ node_from_source), f32),
@@ -563,7 +630,7 @@ def build_network(case: Case) -> Network:
         node_from_branch=jnp.asarray(complex_block(node_from_branch), f32),
         source_current_from_source=jnp.asarray(complex_block(current_from_source), f32),
         source_current_from_branch=jnp.asarray(complex_block(current_from_branch), f32),
-        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in injections[:n_load_injections]])), f32),
+        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in load_injections])), f32),
         branch_is_current=jnp.asarray([b.kind == "I" for b in injections], f32),
         branch_v_nominal=jnp.asarray([b.v_nominal for b in injections], f32),
         nominal_source=jnp.asarray(split(nominal_source), f32),
