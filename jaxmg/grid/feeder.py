@@ -260,7 +260,25 @@ def load_feeder(folder: str | Path) -> Feeder:
     """Read and cross-validate every table in ``folder``."""
     folder = Path(folder)
     configurations = _read_configurations(folder)
+    lines = _read_lines(folder, configurations)
+    switches = _read_switches(folder)
+    transformers = _read_transformers(folder)
+    regulators = _read_regulators(folder)
+    node_phases = _carried_phases(lines, configurations, switches, transformers, regulators)
+    return Feeder(
+        folder=folder,
+        lines=lines,
+        configurations=configurations,
+        loads=_read_loads(folder, node_phases),
+        capacitors=_read_capacitors(folder, node_phases),
+        switches=switches,
+        regulators=regulators,
+        transformers=transformers,
+    )
 
+
+def _read_lines(folder: Path, configurations: dict[str, LineConfiguration]) -> tuple[LineSegment, ...]:
+    """The line segments, each of a known configuration between two different nodes, no segment twice."""
     line_path = folder / "line_segments.csv"
     lines = []
     for row, r in read_table(
@@ -279,7 +297,11 @@ def load_feeder(folder: str | Path) -> Feeder:
             raise DataError(line_path, row, "node_b", r["node_b"], "a line must join two different nodes")
         lines.append(LineSegment(r["node_a"], r["node_b"], r["length_ft"], r["config"], r["note"], row))
     _reject_duplicate_segments(line_path, [(seg.node_a, seg.node_b, seg.row) for seg in lines])
+    return tuple(lines)
 
+
+def _read_switches(folder: Path) -> tuple[Switch, ...]:
+    """The switches with their normal state, no segment twice."""
     switch_path = folder / "switches.csv"
     switches = tuple(
         Switch(r["node_a"], r["node_b"], r["normal_state"], row)
@@ -289,12 +311,15 @@ def load_feeder(folder: str | Path) -> Feeder:
         )
     )
     _reject_duplicate_segments(switch_path, [(s.node_a, s.node_b, s.row) for s in switches])
+    return switches
 
-    transformer_path = folder / "transformers.csv"
-    transformers = tuple(
+
+def _read_transformers(folder: Path) -> tuple[Transformer, ...]:
+    """The transformers with their ratings, connections and impedances."""
+    return tuple(
         Transformer(row=row, **r)
         for row, r in read_table(
-            transformer_path,
+            folder / "transformers.csv",
             {
                 "name": parse_text,
                 "node_high": parse_text,
@@ -309,9 +334,17 @@ def load_feeder(folder: str | Path) -> Feeder:
             },
         )
     )
-    regulators = _read_regulators(folder)
 
-    # Phases each node has, from the elements that carry conductors to it.
+
+def _carried_phases(
+    lines: tuple[LineSegment, ...],
+    configurations: dict[str, LineConfiguration],
+    switches: tuple[Switch, ...],
+    transformers: tuple[Transformer, ...],
+    regulators: tuple[Regulator, ...],
+) -> dict[str, set[str]]:
+    """The phases each node has, from the elements that carry conductors to it (switches and transformers
+    carry all three)."""
     node_phases: dict[str, set[str]] = {}
     for seg in lines:
         for node in (seg.node_a, seg.node_b):
@@ -323,7 +356,11 @@ def load_feeder(folder: str | Path) -> Feeder:
     for reg in regulators:
         node_phases.setdefault(reg.node_a, set()).update(reg.phases)
         node_phases.setdefault(reg.node_b, set()).update(reg.phases)
+    return node_phases
 
+
+def _read_loads(folder: Path, node_phases: dict[str, set[str]]) -> tuple[SpotLoad, ...]:
+    """The spot loads, each on phases its node carries, one row per node."""
     load_path = folder / "spot_loads.csv"
     loads = []
     for row, r in read_table(
@@ -349,7 +386,11 @@ def load_feeder(folder: str | Path) -> Feeder:
         _check_node_carries(load_path, row, load.node, node_phases, _load_phases(load))
         loads.append(load)
     _reject_duplicate_nodes(load_path, [(ld.node, ld.row) for ld in loads])
+    return tuple(loads)
 
+
+def _read_capacitors(folder: Path, node_phases: dict[str, set[str]]) -> tuple[Capacitor, ...]:
+    """The shunt capacitors, each phase's kvar on a phase its node carries, one row per node."""
     capacitor_path = folder / "capacitors.csv"
     capacitors = []
     for row, r in read_table(
@@ -366,17 +407,7 @@ def load_feeder(folder: str | Path) -> Feeder:
         _check_node_carries(capacitor_path, row, cap.node, node_phases, needed)
         capacitors.append(cap)
     _reject_duplicate_nodes(capacitor_path, [(c.node, c.row) for c in capacitors])
-
-    return Feeder(
-        folder=folder,
-        lines=tuple(lines),
-        configurations=configurations,
-        loads=tuple(loads),
-        capacitors=tuple(capacitors),
-        switches=switches,
-        regulators=regulators,
-        transformers=transformers,
-    )
+    return tuple(capacitors)
 
 
 def _load_phases(load: SpotLoad) -> set[tuple[str, str, float]]:
