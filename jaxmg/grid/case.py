@@ -267,6 +267,8 @@ def _read_taps(table: dict[str, Any], feeder: Feeder, path: Path) -> dict[str, d
 
 
 def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inverter, ...]:
+    """The inverters of ``inverters.csv`` in number order, each with its controls from ``gfm.csv`` or
+    ``gfl.csv`` (one row there per inverter of that kind, none for another)."""
     path = folder / "inverters.csv"
     rows = read_table(
         path,
@@ -280,6 +282,45 @@ def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inve
             "q_set_kvar": parse_number,
         },
     )
+    controls = _read_controls(folder)
+    inverters = []
+    numbers = set()
+    for row, r in rows:
+        number = r["inverter"]
+        if number in numbers:
+            raise DataError(path, row, "inverter", number, "duplicate inverter number")
+        numbers.add(number)
+        if microgrid_names and r["microgrid"] not in microgrid_names:
+            raise DataError(path, row, "microgrid", r["microgrid"], f"not among {sorted(microgrid_names)}")
+        if abs(complex(r["p_set_kw"], r["q_set_kvar"])) > r["rating_kva"]:
+            raise DataError(path, row, "p_set_kw", r["p_set_kw"], "set-point exceeds the rating")
+        gfm, gfl = _controls_of(path, row, r, controls)
+        inverters.append(
+            Inverter(
+                number,
+                r["microgrid"],
+                r["kind"],
+                r["node"],
+                r["rating_kva"],
+                r["p_set_kw"],
+                r["q_set_kvar"],
+                gfm,
+                gfl,
+            )
+        )
+    for table_path, table in controls.values():
+        for number, (row, _) in table.items():
+            if number not in numbers:
+                raise DataError(table_path, row, "inverter", number, "not in inverters.csv")
+    return tuple(sorted(inverters, key=lambda inv: inv.number))
+
+
+ControlRows = dict[int, tuple[int, dict[str, Any]]]
+"""One controls table's rows by inverter number: (line number, parsed row)."""
+
+
+def _read_controls(folder: Path) -> dict[str, tuple[Path, ControlRows]]:
+    """The ``gfm.csv`` and ``gfl.csv`` tables by inverter kind, each with its path."""
     gfm_path, gfl_path = folder / "gfm.csv", folder / "gfl.csv"
     gfm_rows = {
         r["inverter"]: (row, r)
@@ -310,56 +351,33 @@ def _read_inverters(folder: Path, microgrid_names: dict[int, str]) -> tuple[Inve
         r["inverter"]: (row, r)
         for row, r in read_table(gfl_path, {"inverter": parse_positive_int, "t_current_s": parse_positive})
     }
-    inverters = []
-    numbers = set()
-    for row, r in rows:
-        number = r["inverter"]
-        if number in numbers:
-            raise DataError(path, row, "inverter", number, "duplicate inverter number")
-        numbers.add(number)
-        if microgrid_names and r["microgrid"] not in microgrid_names:
-            raise DataError(path, row, "microgrid", r["microgrid"], f"not among {sorted(microgrid_names)}")
-        if abs(complex(r["p_set_kw"], r["q_set_kvar"])) > r["rating_kva"]:
-            raise DataError(path, row, "p_set_kw", r["p_set_kw"], "set-point exceeds the rating")
-        gfm = gfl = None
-        own, other, other_path = (
-            (gfm_rows, gfl_rows, gfl_path) if r["kind"] == "gfm" else (gfl_rows, gfm_rows, gfm_path)
-        )
-        if number not in own:
-            missing = gfm_path if r["kind"] == "gfm" else gfl_path
-            raise DataError(missing, None, "inverter", number, f"{r['kind']} inverter {number} has no row here")
-        if number in other:
-            raise DataError(other_path, other[number][0], "inverter", number, f"inverter {number} is a {r['kind']}")
-        params = {k: v for k, v in own[number][1].items() if k != "inverter"}
-        if r["kind"] == "gfm":
-            gfm = GridFormingControls(**params)
-            if gfm.e_min_pu >= gfm.e_max_pu:
-                raise DataError(gfm_path, own[number][0], "e_min_pu", gfm.e_min_pu, "must be below e_max_pu")
-            if not gfm.v_set_min_pu <= gfm.v_set_pu <= gfm.v_set_max_pu:
-                raise DataError(gfm_path, own[number][0], "v_set_pu", gfm.v_set_pu, "outside its limiter band")
-            p_set_pu = r["p_set_kw"] / r["rating_kva"]
-            if not gfm.p_set_min_pu <= p_set_pu <= gfm.p_set_max_pu:
-                raise DataError(path, row, "p_set_kw", r["p_set_kw"], "outside the GFM's limiter band")
-        else:
-            gfl = GridFollowingControls(**params)
-        inverters.append(
-            Inverter(
-                number,
-                r["microgrid"],
-                r["kind"],
-                r["node"],
-                r["rating_kva"],
-                r["p_set_kw"],
-                r["q_set_kvar"],
-                gfm,
-                gfl,
-            )
-        )
-    for table_path, table in ((gfm_path, gfm_rows), (gfl_path, gfl_rows)):
-        for number, (row, _) in table.items():
-            if number not in numbers:
-                raise DataError(table_path, row, "inverter", number, "not in inverters.csv")
-    return tuple(sorted(inverters, key=lambda inv: inv.number))
+    return {"gfm": (gfm_path, gfm_rows), "gfl": (gfl_path, gfl_rows)}
+
+
+def _controls_of(
+    path: Path, row: int, r: dict[str, Any], controls: dict[str, tuple[Path, ControlRows]]
+) -> tuple[GridFormingControls | None, GridFollowingControls | None]:
+    """The controls of the inverter on ``row`` of ``inverters.csv``: from its own kind's table, where it must
+    have a row, and not in the other kind's; a GFM's limits must hold its own set-points."""
+    number, kind = r["inverter"], r["kind"]
+    own_path, own = controls[kind]
+    other_path, other = controls["gfl" if kind == "gfm" else "gfm"]
+    if number not in own:
+        raise DataError(own_path, None, "inverter", number, f"{kind} inverter {number} has no row here")
+    if number in other:
+        raise DataError(other_path, other[number][0], "inverter", number, f"inverter {number} is a {kind}")
+    params = {k: v for k, v in own[number][1].items() if k != "inverter"}
+    if kind == "gfl":
+        return None, GridFollowingControls(**params)
+    gfm = GridFormingControls(**params)
+    if gfm.e_min_pu >= gfm.e_max_pu:
+        raise DataError(own_path, own[number][0], "e_min_pu", gfm.e_min_pu, "must be below e_max_pu")
+    if not gfm.v_set_min_pu <= gfm.v_set_pu <= gfm.v_set_max_pu:
+        raise DataError(own_path, own[number][0], "v_set_pu", gfm.v_set_pu, "outside its limiter band")
+    p_set_pu = r["p_set_kw"] / r["rating_kva"]
+    if not gfm.p_set_min_pu <= p_set_pu <= gfm.p_set_max_pu:
+        raise DataError(path, row, "p_set_kw", r["p_set_kw"], "outside the GFM's limiter band")
+    return gfm, None
 
 
 __all__ = [
