@@ -46,7 +46,7 @@ from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
 from jaxmg.grid.devices import GridFollowingParams, GridFormingParams, grid_following_params, grid_forming_params
 from jaxmg.grid.network import Network, build_network
-from jaxmg.grid.steady_state import emf_phasors, solve_islanded, terminal_power
+from jaxmg.grid.steady_state import IslandedSteadyState, emf_phasors, solve_islanded, terminal_power
 
 # A solve stops when an iteration moves no branch voltage by more than this. The Z-bus map's Jacobian has
 # max-norm 0.28 at the steady state (spectral radius 0.046), so the voltages are then within
@@ -358,13 +358,24 @@ def build_model(
         raise ValueError(f"integration step dt must be positive, got {dt}")
     network = build_network(case) if network is None else network
     steady = solve_islanded(case, network)
+    info = _model_info(case, dt, solve_tol)
+    with jax.enable_x64(True):
+        model = _linearized(_steady_model(case, network, steady, info), steady, dt)
+        model = jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if _is_float(leaf) else leaf, model)
+    # The steady outputs again, in ``dtype``'s own arithmetic: what an episode without attack observes.
+    outputs, _ = jax.jit(solve_network)(model, model.steady_state, model.nominal_set_points(), model.steady_warm)
+    return model.replace(steady_outputs=outputs)
+
+
+def _model_info(case: Case, dt: float, solve_tol: float) -> ModelInfo:
+    """The static description of the model: the inverters' numbers and kinds and where their terminals sit."""
     inverters = case.inverters
     gfm_positions = tuple(k for k, inv in enumerate(inverters) if inv.kind == "gfm")
     gfl_positions = tuple(k for k, inv in enumerate(inverters) if inv.kind == "gfl")
     # Terminal phases are computed as [GFM phases..., GFL phases...]; this gathers them into inverter order.
     computed = [3 * k + p for k in gfm_positions + gfl_positions for p in range(3)]
     terminal_order = tuple(int(i) for i in np.argsort(computed))
-    info = ModelInfo(
+    return ModelInfo(
         case_name=case.name,
         dt=float(dt),
         solve_tol=float(solve_tol),
@@ -374,57 +385,63 @@ def build_model(
         terminal_order=terminal_order,
         emf_follows_set_points=any(g.forming.kpv != 0 for g in case.gfms),
     )
+
+
+def _steady_model(case: Case, network: Network, steady: IslandedSteadyState, info: ModelInfo) -> Model:
+    """The float64 model at the PQ steady state, GFLs as current sources at their steady currents; its
+    sensitivity, W-method inverse and steady outputs are left for :func:`_linearized`."""
     gfm_rows = _real_rows(network, tuple(g.node for g in case.gfms))
     z_filter = np.array(
         [complex(g.forming.r_filter_pu, g.forming.x_filter_pu) * case.base.kva / g.rating_kva for g in case.gfms]
     )
-    with jax.enable_x64(True):
-        f64 = jnp.float64
-        net64 = _with_current_source_gfls(network.astype(f64))
-        gfm = grid_forming_params(case, f64)
-        gfl = grid_following_params(case, f64)
-        node_voltage = jax.jit(pf.node_voltages)(network.astype(f64), steady.inputs, steady.solution)
-        gfl_terminal = np.array([[network.info.index(g.node, p) for p in "ABC"] for g in case.gfls])
-        v_gfl = jnp.mean(pf.magnitude(node_voltage[:, gfl_terminal]), axis=-1)
-        state = DeviceState(
-            angle=jnp.asarray(steady.emf_angle_rad),
-            v_integral=jnp.asarray(steady.emf_magnitude),
-            p_meas=jnp.asarray(steady.p_pu),
-            q_meas=jnp.asarray(steady.q_pu),
-            v_meas=jnp.asarray(steady.v_meas_pu),
-            gfl_current=gfl.s_set / v_gfl,
-        )
-        model = Model(
-            network=net64,
-            gfm=gfm,
-            gfl=gfl,
-            gfm_terminal_from_source=net64.node_from_source[gfm_rows],
-            gfm_terminal_from_branch=net64.node_from_branch[gfm_rows],
-            gfm_filter_admittance=jnp.asarray(np.stack([(1 / z_filter).real, (1 / z_filter).imag])),
-            branch_sensitivity=jnp.zeros((0, 0)),
-            omega_base=jnp.asarray(2.0 * np.pi * case.base.frequency_hz),
-            w_inverse=jnp.zeros((0, 0)),
-            steady_state=state,
-            # Filled in by _settle below; nothing before it reads the steady outputs.
-            steady_outputs=cast(Outputs, None),
-            steady_warm=WarmStart(steady.solution.branch_voltage, jnp.zeros(0)),
-            info=info,
-        )
-        inputs = network_inputs(model, state, model.nominal_set_points())
-        # The current-source GFLs at their steady currents deliver the PQ steady state's powers.
-        branch_voltage = jax.jit(pf.solve)(net64, inputs, steady.solution.branch_voltage).branch_voltage
-        model = model.replace(
-            branch_sensitivity=jax.jit(_branch_sensitivity)(net64, inputs, branch_voltage),
-            steady_warm=WarmStart(branch_voltage, _stacked_inputs(inputs)),
-        )
-        jacobian = np.asarray(state_jacobian(model, state, model.nominal_set_points()))
-        model = _settle(model, jacobian)
-        w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * jacobian)
-        model = model.replace(w_inverse=jnp.asarray(w_inverse))
-        model = jax.tree_util.tree_map(lambda leaf: leaf.astype(dtype) if _is_float(leaf) else leaf, model)
-    # The steady outputs again, in ``dtype``'s own arithmetic: what an episode without attack observes.
-    outputs, _ = jax.jit(solve_network)(model, model.steady_state, model.nominal_set_points(), model.steady_warm)
-    return model.replace(steady_outputs=outputs)
+    f64 = jnp.float64
+    net64 = _with_current_source_gfls(network.astype(f64))
+    gfm = grid_forming_params(case, f64)
+    gfl = grid_following_params(case, f64)
+    node_voltage = jax.jit(pf.node_voltages)(network.astype(f64), steady.inputs, steady.solution)
+    gfl_terminal = np.array([[network.info.index(g.node, p) for p in "ABC"] for g in case.gfls])
+    v_gfl = jnp.mean(pf.magnitude(node_voltage[:, gfl_terminal]), axis=-1)
+    state = DeviceState(
+        angle=jnp.asarray(steady.emf_angle_rad),
+        v_integral=jnp.asarray(steady.emf_magnitude),
+        p_meas=jnp.asarray(steady.p_pu),
+        q_meas=jnp.asarray(steady.q_pu),
+        v_meas=jnp.asarray(steady.v_meas_pu),
+        gfl_current=gfl.s_set / v_gfl,
+    )
+    return Model(
+        network=net64,
+        gfm=gfm,
+        gfl=gfl,
+        gfm_terminal_from_source=net64.node_from_source[gfm_rows],
+        gfm_terminal_from_branch=net64.node_from_branch[gfm_rows],
+        gfm_filter_admittance=jnp.asarray(np.stack([(1 / z_filter).real, (1 / z_filter).imag])),
+        branch_sensitivity=jnp.zeros((0, 0)),
+        omega_base=jnp.asarray(2.0 * np.pi * case.base.frequency_hz),
+        w_inverse=jnp.zeros((0, 0)),
+        steady_state=state,
+        # Filled in by _settle; nothing before it reads the steady outputs.
+        steady_outputs=cast(Outputs, None),
+        steady_warm=WarmStart(steady.solution.branch_voltage, jnp.zeros(0)),
+        info=info,
+    )
+
+
+def _linearized(model: Model, steady: IslandedSteadyState, dt: float) -> Model:
+    """``model`` with its network sensitivity and warm start at the current-source GFLs' solution, settled on
+    its own equilibrium, and the W-method inverse for step ``dt`` (float64, inside ``jax.enable_x64``)."""
+    net64, state = model.network, model.steady_state
+    inputs = network_inputs(model, state, model.nominal_set_points())
+    # The current-source GFLs at their steady currents deliver the PQ steady state's powers.
+    branch_voltage = jax.jit(pf.solve)(net64, inputs, steady.solution.branch_voltage).branch_voltage
+    model = model.replace(
+        branch_sensitivity=jax.jit(_branch_sensitivity)(net64, inputs, branch_voltage),
+        steady_warm=WarmStart(branch_voltage, _stacked_inputs(inputs)),
+    )
+    jacobian = np.asarray(state_jacobian(model, state, model.nominal_set_points()))
+    model = _settle(model, jacobian)
+    w_inverse = np.linalg.inv(np.eye(jacobian.shape[0]) - 0.5 * dt * jacobian)
+    return model.replace(w_inverse=jnp.asarray(w_inverse))
 
 
 def _settle(model: Model, jacobian: np.ndarray, iterations: int = 4) -> Model:
