@@ -203,6 +203,165 @@ def searched_scenario(scenario: AttackScenario, budget: AttackBudget) -> AttackS
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class _SearchProblem:
+    """One case's search, set up: the scenario its sequences add to, where and how far they may reach, and
+    the steps its recovery and its stealth are judged on."""
+
+    env: MicrogridEnv
+    params: EnvParams
+    base: AttackScenario  # the searched scenario (searched_scenario)
+    policy: Any
+    carry: Any
+    budget: AttackBudget
+    window: jax.Array  # (T, n_gfm) 1 where each GFM's set-points may be falsified
+    reading_mask: jax.Array  # (T, n_agents, max_inverters, 1) 1 where a reading may be
+    boxes: dict[str, jax.Array]  # per sequence: the box of one raw value (an increment, or a sensor offset)
+    judged: jax.Array  # (T,) bool: the steps recovery is judged on
+    stealth: jax.Array  # (T,) bool: the steps the attack must stay inside the band on
+    frequency_band_pu: float | None
+
+    def sequences_of(self, raw: dict[str, jax.Array]) -> AttackSequences:
+        """The attack sequences of raw increments: set-point offsets summed inside their window and clipped."""
+
+        def offsets(increments: jax.Array, magnitude: float | jax.Array) -> jax.Array:
+            return jnp.clip(jnp.cumsum(increments * self.window, axis=0), -magnitude, magnitude) * self.window
+
+        return AttackSequences(
+            v_set=offsets(raw["v_set"], self.budget.v_set_pu),
+            p_set=offsets(raw["p_set"], self.budget.p_set_pu),
+            sensor=raw["sensor"] * self.reading_mask,
+        )
+
+    def episode(self, raw: dict[str, jax.Array]) -> Trajectory:
+        """The controller's episode under the attack of ``raw``."""
+        # What EnvParams.replace does (a struct.dataclass, whose replace mypy does not see).
+        attacked_params = dataclasses.replace(self.params, attack_sequences=self.sequences_of(raw))
+        return run_episode(self.env, attacked_params, self.base, self.policy, self.carry)
+
+    def worst_share(self, trajectory: Trajectory) -> jax.Array:
+        """(T,) the worst observed phase's |V / V_ss - 1| per step, in band units (the frequency's too)."""
+        params, T = self.params, self.env.config.episode_steps
+        voltage = jnp.abs(trajectory.voltage / params.v_steady - 1.0).reshape(T, -1).max(axis=1) / params.band
+        if self.frequency_band_pu is None:
+            return voltage
+        return jnp.maximum(voltage, jnp.abs(trajectory.frequency - 1.0).max(axis=1) / self.frequency_band_pu)
+
+    def objective(self, raw: dict[str, jax.Array]) -> tuple[jax.Array, Trajectory]:
+        """The surrogate the search ascends (band violation less the stealth penalty), with its episode."""
+        trajectory = self.episode(raw)
+        share = self.worst_share(trajectory)
+        penalty = jnp.sum(jnp.where(self.stealth, jax.nn.relu(share - STEALTH_SHARE_OF_BAND) ** 2, 0.0))
+        return band_violation(share, self.judged) - STEALTH_PENALTY * penalty, trajectory
+
+    def judge(self, trajectory: Trajectory) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Whether the controller recovered (exact rule), every solve converged and the attack stayed stealthy."""
+        share = self.worst_share(trajectory)
+        inside = share <= 1.0
+        converged = jnp.all(trajectory.converged)
+        recovered = jnp.all(inside | ~self.judged) & converged
+        stealthy = jnp.all(jnp.where(self.stealth, share <= 1.0, True))
+        return recovered, converged, stealthy
+
+    def rank_of(self, value: jax.Array, trajectory: Trajectory) -> jax.Array:
+        """The surrogate, raised above every recovered attack's when the attack breaks the controller (solved,
+        stealthy, not recovered): the search keeps the attacks that break it first, the worst of them next."""
+        recovered, converged, stealthy = self.judge(trajectory)
+        return value + jnp.where(~recovered & converged & stealthy, BROKEN_BONUS, 0.0)
+
+    def project(self, raw: dict[str, jax.Array]) -> dict[str, jax.Array]:
+        """``raw`` clipped into its boxes."""
+        return {name: jnp.clip(value, -self.boxes[name], self.boxes[name]) for name, value in raw.items()}
+
+
+def _search_problem(
+    env: MicrogridEnv,
+    params: EnvParams,
+    scenario: AttackScenario,
+    policy: Any,
+    carry: Any,
+    budget: AttackBudget,
+    frequency_band_pu: float | None,
+) -> _SearchProblem:
+    """The search of one case ``scenario`` within ``budget``: its windows, boxes and judged steps."""
+    config = env.config
+    dtype = params.v_steady.dtype
+    T, interval = config.episode_steps, config.control_interval_s
+    base = searched_scenario(scenario, budget)
+    window, after = _windows(env, base)
+    reading_mask = (after[:, None, None, None] & jnp.asarray(env.inverter_mask)[None, ..., None]).astype(dtype)
+    v_box = _step_limit(budget, budget.v_set_pu, interval).astype(dtype)
+    p_box = _step_limit(budget, budget.p_set_pu, interval).astype(dtype)
+    start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
+    return _SearchProblem(
+        env=env,
+        params=params,
+        base=base,
+        policy=policy,
+        carry=carry,
+        budget=budget,
+        window=window.astype(dtype),
+        reading_mask=reading_mask,
+        boxes={"v_set": v_box, "p_set": p_box, "sensor": jnp.asarray(budget.sensor_pu, dtype)},
+        judged=judged_steps(scenario.first_start_s, interval, T),
+        stealth=(jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps),
+        frequency_band_pu=frequency_band_pu,
+    )
+
+
+def _starts(problem: _SearchProblem, scenario: AttackScenario, key: jax.Array, restarts: int) -> dict[str, jax.Array]:
+    """(restarts, ...) raw starts: the first a full-box step in the case's own directions, the rest uniform in
+    the boxes, drawn from ``key``."""
+    env, dtype = problem.env, problem.params.v_steady.dtype
+    T, n_gfm = env.config.episode_steps, scenario.dv.shape[-1]
+    boxes = problem.boxes
+    shapes = {"v_set": (T, n_gfm), "p_set": (T, n_gfm), "sensor": (T, env.n_agents, env.max_inverters_per_agent, 3)}
+    sign = jnp.sign(scenario.dv)[None, :] * jnp.ones((T, n_gfm), dtype)
+    sign_p = jnp.sign(scenario.dp)[None, :] * jnp.ones((T, n_gfm), dtype)
+    first = {
+        "v_set": boxes["v_set"] * sign,
+        "p_set": boxes["p_set"] * sign_p,
+        "sensor": jnp.zeros(shapes["sensor"], dtype),
+    }
+
+    def drawn(k: jax.Array) -> dict[str, jax.Array]:
+        ks = jax.random.split(k, len(shapes))
+        return {
+            name: boxes[name] * jax.random.uniform(kk, shape, dtype, -1.0, 1.0)
+            for kk, (name, shape) in zip(ks, shapes.items(), strict=True)
+        }
+
+    starts = jax.vmap(drawn)(jax.random.split(key, restarts))
+    return jax.tree_util.tree_map(lambda drawn_starts, f: drawn_starts.at[0].set(f), starts, first)
+
+
+def _ascend(
+    problem: _SearchProblem, raw: dict[str, jax.Array], steps: int
+) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
+    """``steps`` projected signed-gradient steps from ``raw``: the best raw attack met, its rank and surrogate."""
+    boxes, dtype = problem.boxes, problem.params.v_steady.dtype
+
+    def keep_better(best, raw, value, trajectory):
+        best_raw, best_rank, best_value = best
+        rank = problem.rank_of(value, trajectory)
+        better = rank > best_rank
+        best_raw = jax.tree_util.tree_map(lambda b, r: jnp.where(better, r, b), best_raw, raw)
+        return best_raw, jnp.where(better, rank, best_rank), jnp.where(better, value, best_value)
+
+    def body(carry, k):
+        raw, best = carry
+        (value, trajectory), grad = jax.value_and_grad(problem.objective, has_aux=True)(raw)
+        best = keep_better(best, raw, value, trajectory)  # the start itself is judged first
+        # Step sizes fall linearly from a quarter of each box to a fortieth.
+        share = 0.25 - (0.25 - 0.025) * k / max(steps - 1, 1)
+        raw = problem.project({name: raw[name] + share * boxes[name] * jnp.sign(grad[name]) for name in raw})
+        return (raw, best), None
+
+    worst = jnp.asarray(-jnp.inf, dtype)
+    (raw, best), _ = jax.lax.scan(body, (raw, (raw, worst, worst)), jnp.arange(steps, dtype=dtype))
+    return keep_better(best, raw, *problem.objective(raw))  # the last update is judged too
+
+
 def attack_search(
     env: MicrogridEnv,
     params: EnvParams,
@@ -222,110 +381,16 @@ def attack_search(
     ``jit`` it with everything but ``scenario`` and ``key`` closed over."""
     if steps < 1 or restarts < 1:
         raise ValueError(f"steps and restarts must be positive, got {steps} and {restarts}")
-    config = env.config
-    dtype = params.v_steady.dtype
-    T, n_gfm = config.episode_steps, scenario.dv.shape[-1]
-    interval = config.control_interval_s
-    base = searched_scenario(scenario, budget)
-    window, after = _windows(env, base)
-    window = window.astype(dtype)
-    reading_mask = (after[:, None, None, None] & jnp.asarray(env.inverter_mask)[None, ..., None]).astype(dtype)
-    v_box = _step_limit(budget, budget.v_set_pu, interval).astype(dtype)
-    p_box = _step_limit(budget, budget.p_set_pu, interval).astype(dtype)
-    boxes = {"v_set": v_box, "p_set": p_box, "sensor": jnp.asarray(budget.sensor_pu, dtype)}
-    judged = judged_steps(scenario.first_start_s, interval, T)
-    start_step = jnp.floor(scenario.first_start_s / interval + 1e-6).astype(jnp.int32)
-    stealth = (jnp.arange(T) >= start_step) & (jnp.arange(T) < start_step + budget.stealth_steps)
-
-    def offsets(increments: jax.Array, magnitude: float | jax.Array) -> jax.Array:
-        return jnp.clip(jnp.cumsum(increments * window, axis=0), -magnitude, magnitude) * window
-
-    def sequences_of(raw: dict[str, jax.Array]) -> AttackSequences:
-        return AttackSequences(
-            v_set=offsets(raw["v_set"], budget.v_set_pu),
-            p_set=offsets(raw["p_set"], budget.p_set_pu),
-            sensor=raw["sensor"] * reading_mask,
-        )
-
-    def episode(raw: dict[str, jax.Array]) -> Trajectory:
-        # What EnvParams.replace does (a struct.dataclass, whose replace mypy does not see).
-        attacked_params = dataclasses.replace(params, attack_sequences=sequences_of(raw))
-        return run_episode(env, attacked_params, base, policy, carry)
-
-    def worst_share(trajectory: Trajectory) -> jax.Array:
-        """(T,) the worst observed phase's |V / V_ss - 1| per step, in band units (the frequency's too)."""
-        voltage = jnp.abs(trajectory.voltage / params.v_steady - 1.0).reshape(T, -1).max(axis=1) / params.band
-        if frequency_band_pu is None:
-            return voltage
-        return jnp.maximum(voltage, jnp.abs(trajectory.frequency - 1.0).max(axis=1) / frequency_band_pu)
-
-    def objective(raw: dict[str, jax.Array]) -> tuple[jax.Array, Trajectory]:
-        trajectory = episode(raw)
-        share = worst_share(trajectory)
-        penalty = jnp.sum(jnp.where(stealth, jax.nn.relu(share - STEALTH_SHARE_OF_BAND) ** 2, 0.0))
-        return band_violation(share, judged) - STEALTH_PENALTY * penalty, trajectory
-
-    def judge(trajectory: Trajectory) -> tuple[jax.Array, jax.Array, jax.Array]:
-        share = worst_share(trajectory)
-        inside = share <= 1.0
-        converged = jnp.all(trajectory.converged)
-        recovered = jnp.all(inside | ~judged) & converged
-        stealthy = jnp.all(jnp.where(stealth, share <= 1.0, True))
-        return recovered, converged, stealthy
-
-    def project(raw: dict[str, jax.Array]) -> dict[str, jax.Array]:
-        return {name: jnp.clip(value, -boxes[name], boxes[name]) for name, value in raw.items()}
-
-    shapes = {"v_set": (T, n_gfm), "p_set": (T, n_gfm), "sensor": (T, env.n_agents, env.max_inverters_per_agent, 3)}
-    sign = jnp.sign(scenario.dv)[None, :] * jnp.ones((T, n_gfm), dtype)
-    sign_p = jnp.sign(scenario.dp)[None, :] * jnp.ones((T, n_gfm), dtype)
-    first = {"v_set": v_box * sign, "p_set": p_box * sign_p, "sensor": jnp.zeros(shapes["sensor"], dtype)}
-
-    def drawn(k: jax.Array) -> dict[str, jax.Array]:
-        ks = jax.random.split(k, len(shapes))
-        return {
-            name: boxes[name] * jax.random.uniform(kk, shape, dtype, -1.0, 1.0)
-            for kk, (name, shape) in zip(ks, shapes.items(), strict=True)
-        }
-
-    starts = jax.vmap(drawn)(jax.random.split(key, restarts))
-    starts = jax.tree_util.tree_map(lambda drawn_starts, f: drawn_starts.at[0].set(f), starts, first)
-
-    def rank_of(value: jax.Array, trajectory: Trajectory) -> jax.Array:
-        """The surrogate, raised above every recovered attack's when the attack breaks the controller (solved,
-        stealthy, not recovered): the search keeps the attacks that break it first, the worst of them next."""
-        recovered, converged, stealthy = judge(trajectory)
-        return value + jnp.where(~recovered & converged & stealthy, BROKEN_BONUS, 0.0)
-
-    def ascend(raw: dict[str, jax.Array]) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
-        def keep_better(best, raw, value, trajectory):
-            best_raw, best_rank, best_value = best
-            rank = rank_of(value, trajectory)
-            better = rank > best_rank
-            best_raw = jax.tree_util.tree_map(lambda b, r: jnp.where(better, r, b), best_raw, raw)
-            return best_raw, jnp.where(better, rank, best_rank), jnp.where(better, value, best_value)
-
-        def body(carry, k):
-            raw, best = carry
-            (value, trajectory), grad = jax.value_and_grad(objective, has_aux=True)(raw)
-            best = keep_better(best, raw, value, trajectory)  # the start itself is judged first
-            # Step sizes fall linearly from a quarter of each box to a fortieth.
-            share = 0.25 - (0.25 - 0.025) * k / max(steps - 1, 1)
-            raw = project({name: raw[name] + share * boxes[name] * jnp.sign(grad[name]) for name in raw})
-            return (raw, best), None
-
-        worst = jnp.asarray(-jnp.inf, dtype)
-        (raw, best), _ = jax.lax.scan(body, (raw, (raw, worst, worst)), jnp.arange(steps, dtype=dtype))
-        return keep_better(best, raw, *objective(raw))  # the last update is judged too
-
-    random_recovered, random_converged, _ = jax.vmap(lambda raw: judge(episode(raw)))(starts)
-    found, ranks, values = jax.vmap(ascend)(starts)
+    problem = _search_problem(env, params, scenario, policy, carry, budget, frequency_band_pu)
+    starts = _starts(problem, scenario, key, restarts)
+    random_recovered, random_converged, _ = jax.vmap(lambda raw: problem.judge(problem.episode(raw)))(starts)
+    found, ranks, values = jax.vmap(lambda raw: _ascend(problem, raw, steps))(starts)
     winner = jnp.argmax(ranks)
     best = jax.tree_util.tree_map(lambda leaf: leaf[winner], found)
-    trajectory = episode(best)
-    recovered, converged, stealthy = judge(trajectory)
+    trajectory = problem.episode(best)
+    recovered, converged, stealthy = problem.judge(trajectory)
     return SearchResult(
-        sequences=sequences_of(best),
+        sequences=problem.sequences_of(best),
         objective=values[winner],
         recovered=recovered,
         converged=converged,
