@@ -53,7 +53,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import flax
 import jax
@@ -62,9 +62,9 @@ import optax
 from tqdm import tqdm
 
 from jaxmg import cli
-from jaxmg.env.environment import load_env_config
+from jaxmg.env.environment import EnvParams, load_env_config
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.rl import options, privacy
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import (
@@ -73,6 +73,8 @@ from jaxmg.rl.trainer import (
     PRESETS,
     IterationMetrics,
     TrainConfig,
+    Trainer,
+    TrainState,
     check_solves,
     make_trainer,
     nonconverged_share,
@@ -237,44 +239,73 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def train(args: argparse.Namespace) -> int:
+    """Train as ``args`` ask, from scratch or (``--resume``) from the newest checkpoint in ``--out``, writing the
+    run's record, progress log, TensorBoard events and checkpoints there."""
     out: Path = args.out
-    start_step = None
     if args.resume:
-        start_step, record = ckpt.latest_record(out)
-        if "case" in args.given:
-            source = args.case
-            case = load_case(source)
-            ckpt.check_record(record, case, out)
-        else:
-            source = record.get("case_folder", record["case"])
-            case = ckpt.recorded_case(record, out)
-        config, notes = resumed_config(ckpt.config_from_json(record["config"]), args)
-        if "seed" in args.given and args.seed != record["seed"]:
-            notes.append(f"note: --seed {args.seed} ignored: the checkpoint's run has {record['seed']}")
-        for note in notes:
-            print(note, file=sys.stderr)
-        seed = record["seed"]
+        start_step, case, source, config, seed = _resumed_run(args)
     else:
-        if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
-            raise UsageError(f"--out {out}: already holds checkpoints: pass --resume or another --out")
+        start_step, case, source, config, seed = None, *_new_run(args)
+    load_env_config(case)  # a bad environment file is reported before a folder is made for the run
+    trainer, params = _trainer(case, config)
+    cli.output_folder(out, "--out")
+    state = trainer.init(jax.random.key(seed), params)
+    if start_step is not None:
+        state = ckpt.restore(out, start_step, state)
+    record = _run_record(case, source, config, seed, args.dp_delta)
+    ckpt.write_json(out / "run.json", record)
+    state, wall = _train_chunks(args, trainer, params, config, state, record)
+    total = config.iterations
+    print(
+        f"trained {total} iterations ({total * config.n_envs} env-steps, {int(state.updates)} updates per agent)"
+        f" in {wall:.0f} s of compute; checkpoint {out / 'checkpoints'}"
+    )
+    return 0
+
+
+def _resumed_run(args: argparse.Namespace) -> tuple[int, Case, str | Path, TrainConfig, int]:
+    """The newest checkpoint's step, case (the one given, checked against the record, or the recorded one),
+    the case's source, config and seed; every option given that the checkpoint overrides is noted on stderr."""
+    out: Path = args.out
+    start_step, record = ckpt.latest_record(out)
+    if "case" in args.given:
         source = args.case
         case = load_case(source)
-        config, seed = config_from_args(args), args.seed
-    load_env_config(case)  # a bad environment file is reported before a folder is made for the run
+        ckpt.check_record(record, case, out)
+    else:
+        source = record.get("case_folder", record["case"])
+        case = ckpt.recorded_case(record, out)
+    config, notes = resumed_config(ckpt.config_from_json(record["config"]), args)
+    if "seed" in args.given and args.seed != record["seed"]:
+        notes.append(f"note: --seed {args.seed} ignored: the checkpoint's run has {record['seed']}")
+    for note in notes:
+        print(note, file=sys.stderr)
+    return start_step, case, source, config, record["seed"]
+
+
+def _new_run(args: argparse.Namespace) -> tuple[Case, str | Path, TrainConfig, int]:
+    """The case, its source, config and seed of a run from scratch (refused where ``--out`` holds checkpoints)."""
+    out: Path = args.out
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+        raise UsageError(f"--out {out}: already holds checkpoints: pass --resume or another --out")
+    return load_case(args.case), args.case, config_from_args(args), args.seed
+
+
+def _trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
+    """The trainer of ``config`` on ``case``; a rule the case cannot serve is a :class:`UsageError` naming its flag."""
     try:
-        trainer, params = make_trainer(case, config)
+        return make_trainer(case, config)
     except ValueError as error:
         # A rule that needs more learners than the case has, or a compromised owner it does not have.
         if not str(error).startswith(("aggregator ", "poisoned_owner ")):
             raise
         field, why = str(error).split(" ", 1)
         raise UsageError(f"{FLAGS[field]} {why}") from None
-    cli.output_folder(out, "--out")
-    env = trainer.env
-    names = list(env.microgrid_names) if trainer.n_learners > 1 else ["central"]
-    state = trainer.init(jax.random.key(seed), params)
-    if start_step is not None:
-        state = ckpt.restore(out, start_step, state)
+
+
+def _run_record(case: Case, source: str | Path, config: TrainConfig, seed: int, dp_delta: float) -> dict[str, Any]:
+    """The run's ``run.json``: its case, config, seed and software, with the privacy it gives each owner when the
+    owners' updates are noised (printed too)."""
     record = {
         **ckpt.case_record(case, source),
         "config": ckpt.config_to_json(config),
@@ -287,19 +318,34 @@ def train(args: argparse.Namespace) -> int:
         record["privacy"] = {
             "unit": "owner",
             "rounds": rounds,
-            "delta": args.dp_delta,
-            "epsilon": privacy.epsilon(config.dp_noise_multiplier, rounds, args.dp_delta),
+            "delta": dp_delta,
+            "epsilon": privacy.epsilon(config.dp_noise_multiplier, rounds, dp_delta),
             "accountant": "dp_accounting RDP, self-composed Gaussian mechanism (jaxmg.rl.privacy)",
         }
         print(
-            f"differential privacy per owner: epsilon {record['privacy']['epsilon']:.3g} at delta {args.dp_delta:g} "
+            f"differential privacy per owner: epsilon {record['privacy']['epsilon']:.3g} at delta {dp_delta:g} "
             f"over {rounds} rounds"
         )
-    ckpt.write_json(out / "run.json", record)
+    return record
+
+
+def _train_chunks(
+    args: argparse.Namespace,
+    trainer: Trainer,
+    params: EnvParams,
+    config: TrainConfig,
+    state: TrainState,
+    record: dict[str, Any],
+) -> tuple[TrainState, float]:
+    """Train from ``state``'s iteration to the config's last, ``--chunk`` iterations per compiled call: log each
+    chunk (progress.csv, TensorBoard, the progress bar) and checkpoint every ``--checkpoint-every``. The final
+    state and the compute time of the whole run (a resumed run's earlier time included)."""
+    out: Path = args.out
     checkpoints = ckpt.manager(out)
 
     from tensorboardX import SummaryWriter
 
+    names = list(trainer.env.microgrid_names) if trainer.n_learners > 1 else ["central"]
     first = int(state.iteration)
     rows = _read_rows(out / "progress.csv", until=first)
     wall = rows[-1]["wall_s"] if rows else 0.0
@@ -331,15 +377,7 @@ def train(args: argparse.Namespace) -> int:
                     "wall_s": round(wall, 3),
                     **log_row(metrics, names, config.n_envs),
                 }
-                table.writerow(row)
-                handle.flush()
-                for key, value in row.items():
-                    if key not in ("iteration", "episodes") and np.isfinite(value):
-                        writer.add_scalar(
-                            key.replace("_", "/", 1) if key.startswith(("return", "critic", "alpha")) else key,
-                            value,
-                            iteration,
-                        )
+                _write_row(table, handle, writer, row)
                 check_solves(row["nonconverged"], config, iteration)
                 bar.update(n)
                 shown = last_finite(shown, row)
@@ -349,11 +387,20 @@ def train(args: argparse.Namespace) -> int:
     finally:
         writer.close()
         checkpoints.close()
-    print(
-        f"trained {total} iterations ({total * config.n_envs} env-steps, {int(state.updates)} updates per agent)"
-        f" in {wall:.0f} s of compute; checkpoint {out / 'checkpoints'}"
-    )
-    return 0
+    return state, wall
+
+
+def _write_row(table: csv.DictWriter, handle: TextIO, writer: Any, row: dict[str, float]) -> None:
+    """One chunk's row to progress.csv (flushed) and its finite values to TensorBoard, at its iteration."""
+    table.writerow(row)
+    handle.flush()
+    for key, value in row.items():
+        if key not in ("iteration", "episodes") and np.isfinite(value):
+            writer.add_scalar(
+                key.replace("_", "/", 1) if key.startswith(("return", "critic", "alpha")) else key,
+                value,
+                row["iteration"],
+            )
 
 
 def _read_rows(path: Path, until: int) -> list[dict[str, float]]:
