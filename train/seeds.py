@@ -42,6 +42,7 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -49,9 +50,9 @@ from tqdm import tqdm
 
 from jaxmg import cli
 from jaxmg.env.controllers import no_control
-from jaxmg.env.environment import make
+from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import load_case
+from jaxmg.grid.case import Case, load_case
 from jaxmg.rl.seeds import select_seed, state_bytes, train_seeds
 from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, make_trainer
 from jaxmg.runs import checkpoint as ckpt
@@ -306,25 +307,11 @@ def _memory() -> int | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Train every method on every seed, evaluate each seed's agents on the test families against no control,
+    and write the report (``seeds.json`` after each method, then ``seeds.md`` and the two figures)."""
     case = load_case(args.case)
     env, params = make(case)
-    if not env.config.test_families:
-        raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
-    length = next(iter(args.configs.values()))  # every method's n_envs and total_env_steps
-    if length.iterations < env.config.episode_steps:  # no episode would end: no curve to draw
-        raise UsageError(
-            f"--total-steps {length.total_env_steps}: with --n-envs {length.n_envs} no {env.config.episode_steps}-step "
-            f"episode ends; need at least {env.config.episode_steps * length.n_envs}"
-        )
-    trainers = {m: make_trainer(case, c, base=(env, params))[0] for m, c in args.configs.items()}
-    sizes = {m: state_bytes(t, params) for m, t in trainers.items()}
-    memory = _memory()
-    for method, size in sizes.items():
-        if memory and size * args.seeds > MEMORY_SHARE * memory:
-            raise UsageError(
-                f"--seeds {args.seeds}: {method}'s train states need {size * args.seeds / 1e9:.1f} GB, more than "
-                f"{MEMORY_SHARE:.0%} of this machine's {memory / 1e9:.1f} GB: lower --buffer-size or --seeds"
-            )
+    trainers, sizes = _checked_trainers(args, case, env, params)
     out = cli.output_folder(args.out, "--out")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     print(f"no control on {len(env.config.test_families)} families", flush=True)
@@ -343,39 +330,8 @@ def run(args: argparse.Namespace) -> int:
     }
     out_of_reach = [family.name for family in env.config.test_families if out_of_vset_reach(family)]
     for method, trainer in trainers.items():
-        config = trainer.config
-        description = f"{method} x{len(seeds)} seeds x{config.n_envs} envs"
-        start = time.perf_counter()
-        with tqdm(total=config.iterations, unit="it", desc=description, disable=args.quiet) as bar:
-            result = train_seeds(trainer, params, seeds, args.chunk, progress=bar.update)
-        wall = time.perf_counter() - start
-        policies = (result.state.agents, result.state.stats)
-        del result.state  # the seeds' replay buffers go before the next method's
-        per_seed = evaluate_seeds(trainer.deployed_env, params, case, trainer, policies, len(seeds), args.cases)
-        summary = summarize(per_seed, baseline, out_of_reach)
-        report["methods"][method] = {
-            "config": ckpt.config_to_json(config),
-            "training": {
-                "seeds": len(seeds),
-                "compile_s": round(result.compile_s, 2),
-                "run_s": round(result.run_s, 2),
-                "wall_s": round(wall, 2),
-                "env_steps_per_s": len(seeds) * config.iterations * config.n_envs / result.run_s,
-                "state_bytes_per_seed": sizes[method],
-                "max_nonconverged_share": float(result.nonconverged.max()),
-            },
-            "curve": {
-                "env_steps": result.env_steps,
-                "return_per_seed": [[_finite(v) for v in row] for row in result.returns.sum(axis=2)],
-            },
-            "per_seed": per_seed,
-            "summary": summary,
-        }
-        score = summary["normalised_score"]
-        print(
-            f"{LABELS.get(method, method)}: median normalised score {_interval(score)} over {len(seeds)} seeds "
-            f"(trained in {wall:.0f} s)",
-            flush=True,
+        report["methods"][method] = _method_report(
+            args, case, params, method, trainer, seeds, sizes[method], baseline, out_of_reach
         )
         ckpt.write_json(out / "seeds.json", report)  # a method at a time: a later failure keeps the earlier ones
     (out / "seeds.md").write_text(markdown(report))
@@ -387,6 +343,80 @@ def run(args: argparse.Namespace) -> int:
         f"{out / 'seeds_recovery.png'}"
     )
     return 0
+
+
+def _checked_trainers(
+    args: argparse.Namespace, case: Case, env: MicrogridEnv, params: EnvParams
+) -> tuple[dict[str, Trainer], dict[str, int]]:
+    """Each method's trainer and the bytes of one seed's train state, refused (:class:`UsageError`) where the
+    case has no test families, no episode would end, or the seeds' states would not fit in memory."""
+    if not env.config.test_families:
+        raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
+    length = next(iter(args.configs.values()))  # every method's n_envs and total_env_steps
+    if length.iterations < env.config.episode_steps:  # no episode would end: no curve to draw
+        raise UsageError(
+            f"--total-steps {length.total_env_steps}: with --n-envs {length.n_envs} no {env.config.episode_steps}-step "
+            f"episode ends; need at least {env.config.episode_steps * length.n_envs}"
+        )
+    trainers = {m: make_trainer(case, c, base=(env, params))[0] for m, c in args.configs.items()}
+    sizes = {m: state_bytes(t, params) for m, t in trainers.items()}
+    memory = _memory()
+    for method, size in sizes.items():
+        if memory and size * args.seeds > MEMORY_SHARE * memory:
+            raise UsageError(
+                f"--seeds {args.seeds}: {method}'s train states need {size * args.seeds / 1e9:.1f} GB, more than "
+                f"{MEMORY_SHARE:.0%} of this machine's {memory / 1e9:.1f} GB: lower --buffer-size or --seeds"
+            )
+    return trainers, sizes
+
+
+def _method_report(
+    args: argparse.Namespace,
+    case: Case,
+    params: EnvParams,
+    method: str,
+    trainer: Trainer,
+    seeds: list[int],
+    size: int,
+    baseline: dict,
+    out_of_reach: list[str],
+) -> dict[str, Any]:
+    """One method's entry of the report: trained on every seed, each seed's agents evaluated, summarised
+    against no control (its median normalised score printed)."""
+    config = trainer.config
+    description = f"{method} x{len(seeds)} seeds x{config.n_envs} envs"
+    start = time.perf_counter()
+    with tqdm(total=config.iterations, unit="it", desc=description, disable=args.quiet) as bar:
+        result = train_seeds(trainer, params, seeds, args.chunk, progress=bar.update)
+    wall = time.perf_counter() - start
+    policies = (result.state.agents, result.state.stats)
+    del result.state  # the seeds' replay buffers go before the next method's
+    per_seed = evaluate_seeds(trainer.deployed_env, params, case, trainer, policies, len(seeds), args.cases)
+    summary = summarize(per_seed, baseline, out_of_reach)
+    score = summary["normalised_score"]
+    print(
+        f"{LABELS.get(method, method)}: median normalised score {_interval(score)} over {len(seeds)} seeds "
+        f"(trained in {wall:.0f} s)",
+        flush=True,
+    )
+    return {
+        "config": ckpt.config_to_json(config),
+        "training": {
+            "seeds": len(seeds),
+            "compile_s": round(result.compile_s, 2),
+            "run_s": round(result.run_s, 2),
+            "wall_s": round(wall, 2),
+            "env_steps_per_s": len(seeds) * config.iterations * config.n_envs / result.run_s,
+            "state_bytes_per_seed": size,
+            "max_nonconverged_share": float(result.nonconverged.max()),
+        },
+        "curve": {
+            "env_steps": result.env_steps,
+            "return_per_seed": [[_finite(v) for v in row] for row in result.returns.sum(axis=2)],
+        },
+        "per_seed": per_seed,
+        "summary": summary,
+    }
 
 
 def _finite(value: float) -> float | None:
