@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,9 @@ import numpy as np
 from jaxmg.rl.aggregation import aggregation_round
 from jaxmg.rl.aggregators import AGGREGATORS
 from jaxmg.rl.secure_aggregation import owner_mask, quantise, unmasked_mean
+
+if TYPE_CHECKING:  # cryptography comes with the federated extra, imported where a key is made
+    from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 SECURE = "secagg"
 FEDERATED_AGGREGATORS = ("mean", "median", "trimmed", "krum", SECURE)
@@ -57,7 +61,7 @@ def public_key() -> tuple[object, bytes]:
     return private, raw
 
 
-def pair_key(private: object, other_public: bytes) -> jax.Array:
+def pair_key(private: X25519PrivateKey, other_public: bytes) -> jax.Array:
     """The JAX key two owners share: X25519 between this owner's private key and the other's public key, HKDF."""
     from cryptography.hazmat.primitives import hashes
     from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PublicKey
@@ -78,7 +82,7 @@ def masked_vectors(owner: int, pair_keys: dict[int, jax.Array], aggregation: int
     return sent
 
 
-def pair_keys_from(config: dict, owner: int, private: object) -> dict[int, jax.Array]:
+def pair_keys_from(config: dict, owner: int, private: X25519PrivateKey) -> dict[int, jax.Array]:
     """The keys owner ``owner`` shares with every other owner, from the public keys in a round's ``config``."""
     prefix = "public_key_"
     others = {int(name[len(prefix) :]): bytes(value) for name, value in config.items() if name.startswith(prefix)}

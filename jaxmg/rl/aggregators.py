@@ -201,11 +201,16 @@ def check_learners(name: str, learners: int) -> None:
 class AggregationSettings(Protocol):
     """The fields of a training config that choose its aggregation (``jaxmg.rl.trainer.TrainConfig``'s)."""
 
-    aggregator: str
-    poisoning: str
-    poisoned_owner: int
-    dp_clip_norm: float
-    dp_noise_multiplier: float
+    @property
+    def aggregator(self) -> str: ...
+    @property
+    def poisoning(self) -> str: ...
+    @property
+    def poisoned_owner(self) -> int: ...
+    @property
+    def dp_clip_norm(self) -> float: ...
+    @property
+    def dp_noise_multiplier(self) -> float: ...
 
 
 def aggregation_chain(config: AggregationSettings, first_critics: Callable[[], Critics]) -> CriticTransform:

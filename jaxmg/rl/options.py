@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import tomllib
 import typing
@@ -132,7 +133,7 @@ def declared(cls: type) -> Iterator[Declared]:
     hints = typing.get_type_hints(cls)
     for item in dataclasses.fields(cls):
         hint = hints[item.name]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             for inner in declared(hint):
                 yield dataclasses.replace(inner, path=f"{item.name}.{inner.path}")
         elif METADATA_KEY in item.metadata:
@@ -165,7 +166,12 @@ def check(config: Any) -> None:
         value = getattr(config, item.name)
         why = None if declaration is None else declaration.problem(value)
         if why is not None:
-            raise ConfigError(lambda name, field=item.name, why=why, value=value: f"{name(field)} {why}, got {value!r}")
+            raise ConfigError(functools.partial(_out_of_bounds, field=item.name, why=why, value=value))
+
+
+def _out_of_bounds(name: Callable[[str], str], field: str, why: str, value: Any) -> str:
+    """The message of an option out of its bounds, its field called by ``name``."""
+    return f"{name(field)} {why}, got {value!r}"
 
 
 def build(cls: type, values: Mapping[str, Any]) -> Any:
@@ -308,7 +314,7 @@ def add_flags(
             keywords["choices"] = item.option.choices
         else:
             keywords |= {"type": _argument_type(item), "metavar": "N" if item.kind is int else "X"}
-        target.add_argument(item.flag, **(keywords | overrides.get(item.dest, {})))
+        target.add_argument(item.flag, **{**keywords, **overrides.get(item.dest, {})})
 
 
 def given_values(cls: type, args: argparse.Namespace) -> dict[str, Any]:

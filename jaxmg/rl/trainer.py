@@ -224,8 +224,7 @@ class TrainConfig:
         return self.iterations * self.updates_per_iteration
 
 
-@struct.dataclass
-class TrainState:
+class TrainState(struct.PyTreeNode):
     agents: AgentState  # stacked on a leading learner axis
     buffer: ReplayBuffer
     stats: RunningStats
@@ -239,8 +238,7 @@ class TrainState:
     aggregation: Any  # the aggregation chain's state (``Trainer.aggregation``; no leaves for a stateless chain)
 
 
-@struct.dataclass
-class SteppedEnvironments:
+class SteppedEnvironments(struct.PyTreeNode):
     """One step of every environment (``Trainer.step_environments``), leading axis n_envs."""
 
     next_obs: jax.Array  # the observations the step ended in (before any reset)
@@ -253,8 +251,7 @@ class SteppedEnvironments:
     info: dict
 
 
-@struct.dataclass
-class IterationMetrics:
+class IterationMetrics(struct.PyTreeNode):
     finished_return: jax.Array  # (n_learners,) sum of the returns of the episodes that ended
     finished_episodes: jax.Array  # () how many episodes ended
     critic_loss: jax.Array  # (n_learners,)
@@ -391,12 +388,19 @@ class Trainer:
 
     # --- the training environment ---
 
+    @property
+    def training_distribution(self) -> TrainingDistribution:
+        """The case's training distribution, which a config with ``randomize`` trains on."""
+        if self.training is None:
+            raise ValueError("the trainer has no training distribution: its config does not randomize")
+        return self.training
+
     def training_params(self, params: EnvParams) -> EnvParams:
         """What the agents train on: with ``randomize`` the training attacks in place of the pool; the
         reward's band narrowed by ``reward_margin`` and its ``tracking_weight`` (the recovery rule keeps the
         case's band and the paper's reward)."""
         if self.config.randomize:
-            params = self.training.params(params)
+            params = self.training_distribution.params(params)
         tracking = jnp.asarray(self.config.tracking_weight, params.tracking_weight.dtype)
         return params.replace(band=params.band - self.config.reward_margin, tracking_weight=tracking)
 
@@ -405,7 +409,8 @@ class Trainer:
         n = self.config.n_envs
         if self.config.randomize:
             keys = jax.random.split(key, n)
-            return jax.vmap(lambda k: self.training.faults.sample(k, self.env.n_agents, params.v_steady.dtype))(keys)
+            faults = self.training_distribution.faults
+            return jax.vmap(lambda k: faults.sample(k, self.env.n_agents, params.v_steady.dtype))(keys)
         return jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (n, *leaf.shape)), params.faults)
 
     def batched_params(self, params: EnvParams, faults: Faults) -> tuple[EnvParams, EnvParams]:
@@ -589,9 +594,14 @@ def make_trainer(
         env, params = make(case, action_mode=config.action_mode, observation_history=config.observation_history)
     else:
         env, params = base
-        settings = {"action_mode": config.action_mode, "observation_history": config.observation_history}
-        settings["arming_level"] = 0.0  # training always sees every correction act (TrainConfig.arming_level)
-        env = dataclasses.replace(env, config=dataclasses.replace(env.config, **settings))
+        # Training always sees every correction act (TrainConfig.arming_level): arming level 0.
+        settings = dataclasses.replace(
+            env.config,
+            action_mode=config.action_mode,
+            observation_history=config.observation_history,
+            arming_level=0.0,
+        )
+        env = dataclasses.replace(env, config=settings)
     training = load_training_distribution(case, env.config) if config.randomize else None
     if training is not None and not config.benign_episodes:
         training = dataclasses.replace(training, events=None)
