@@ -12,7 +12,8 @@ import pytest
 
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller
-from jaxmg.env.environment import MAX_CORRECTION_DELAY, Faults, faults_in_axes, with_faults
+from jaxmg.env.environment import Faults, faults_in_axes, with_faults
+from jaxmg.env.link import MAX_CORRECTION_DELAY
 from jaxmg.env.rollout import run_episode
 
 STEPS = 12  # 1.2 s: an attack at 0.3 s and nine steps after it
@@ -231,6 +232,7 @@ def test_with_faults_checks_shapes_and_names(short):
     with pytest.raises(ValueError):
         with_faults(params, noise_std=jnp.zeros(env.n_agents + 1))
     with pytest.raises(AssertionError):
-        env.reset_to(_attack(), params.replace(faults=params.faults.replace(bias=jnp.zeros(2))))
+        short_bias = params.faults.replace(meters=params.faults.meters.replace(bias=jnp.zeros(2)))
+        env.reset_to(_attack(), params.replace(faults=short_bias))
     same = with_faults(params).faults
     assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(jnp.array_equal, same, params.faults)))

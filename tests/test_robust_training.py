@@ -110,15 +110,15 @@ def test_fault_ranges_draw_inside_their_ranges_with_the_clean_share(case, made):
     faults = load_training_distribution(case, env.config).faults
     ranges = dict(faults.ranges)
     drawn = jax.vmap(lambda k: faults.sample(k, env.n_agents))(jax.random.split(jax.random.key(0), 4000))
-    noise = np.asarray(drawn.noise_std)
-    clean = (noise == 0) & (np.asarray(drawn.correction_delay) == 0) & (np.asarray(drawn.correction_drop_prob) == 0)
+    noise, link = np.asarray(drawn.meters.noise_std), drawn.link
+    clean = (noise == 0) & (np.asarray(link.correction_delay) == 0) & (np.asarray(link.correction_drop_prob) == 0)
     assert abs(clean.mean() - faults.clean_fraction) < 0.03
     assert noise.max() <= ranges["noise_std"][1] and noise.min() >= 0.0
-    delays = np.asarray(drawn.correction_delay)[~clean]
+    delays = np.asarray(link.correction_delay)[~clean]
     assert set(np.unique(delays)) == set(
         range(int(ranges["correction_delay"][0]), int(ranges["correction_delay"][1]) + 1)
     )
-    assert np.all(np.isinf(np.asarray(drawn.stuck_start_s)))  # left out of the ranges: never on
+    assert np.all(np.isinf(np.asarray(drawn.meters.stuck_start_s)))  # left out of the ranges: never on
 
 
 @pytest.mark.parametrize(

@@ -45,7 +45,8 @@ import numpy as np
 from flax import struct
 
 from jaxmg.env.attacks import AttackScenario, AttackSequences, set_point_offsets
-from jaxmg.env.environment import CONFIG_FILE, EnvParams, MicrogridEnv
+from jaxmg.env.config import CONFIG_FILE
+from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.env.recovery import band_violation, judged_steps
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.errors import DataError

@@ -22,10 +22,11 @@ meter arms it as a real deviation would.
 
 A level of 0 disables the alarm (always armed): the paper's setting, and every number is then unchanged.
 
-:func:`alarm` is the one rule: the environment applies it to what every agent sends
-(:meth:`jaxmg.env.environment.MicrogridEnv.step_env`), the reference controllers apply it to their own
-integrators, so that they do not wind up while silent (:mod:`jaxmg.env.controllers`), and the GridLAB-D
-replay's owner federates apply it to the readings they receive (:class:`validate.cosim.owner_policy.OwnerController`).
+:func:`alarm` is the one rule: the environment applies it to what every agent sends, over its
+:class:`AlarmState` (:func:`sound_alarm`, :func:`silenced`, in :meth:`jaxmg.env.environment.MicrogridEnv.step_env`),
+the reference controllers apply it to their own integrators, so that they do not wind up while silent
+(:mod:`jaxmg.env.controllers`), and the GridLAB-D replay's owner federates apply it to the readings they receive
+(:class:`validate.cosim.owner_policy.OwnerController`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 
 def filter_gain(control_interval_s: float, arming_filter_s: float) -> float:
@@ -55,4 +57,28 @@ def alarm(
     return was_armed | (level <= 0) | jnp.any(jnp.abs(filtered) > level, axis=-1), filtered
 
 
-__all__ = ["alarm", "filter_gain"]
+@struct.dataclass
+class AlarmState:
+    """Every owner's alarm: its latch and its buses' filtered deviations."""
+
+    armed: jax.Array  # (n_agents,) bool: whether the owner's alarm has fired; latched
+    filtered: jax.Array  # (n_agents, buses) the filtered bus deviations, pu
+
+    @classmethod
+    def initial(cls, n_agents: int, buses: int, level: float, dtype: jnp.dtype) -> AlarmState:
+        """The alarms at an episode's start, at the steady state: armed only if always armed (``level`` 0)."""
+        return cls(armed=jnp.full(n_agents, level <= 0), filtered=jnp.zeros((n_agents, buses), dtype))
+
+
+def sound_alarm(state: AlarmState, readings: jax.Array, level: float, alpha: float) -> AlarmState:
+    """The alarms after the owners observe ``readings`` (n_agents, buses, 3): :func:`alarm` on ``state``."""
+    armed, filtered = alarm(state.armed, state.filtered, readings, level, alpha)
+    return AlarmState(armed=armed, filtered=filtered)
+
+
+def silenced(state: AlarmState, correction: jax.Array) -> jax.Array:
+    """``correction`` (n_agents,) where the owner's alarm has fired, else 0."""
+    return jnp.where(state.armed, correction, 0.0)
+
+
+__all__ = ["AlarmState", "alarm", "filter_gain", "silenced", "sound_alarm"]

@@ -4,14 +4,11 @@ One agent per microgrid, stacked on a leading agent axis. Agent ``a`` observes t
 magnitudes at its inverter buses (its GFM's bus first, then its GFLs in inverter order) divided by their
 pre-attack steady-state values (and, by default, its previous action), and acts on its GFM's voltage set-point:
 ``V_res = u * v_correction_scale_pu`` with ``u`` in [-1, 1]. In the ``absolute`` action mode (the paper's)
-``u`` is the action; in the ``incremental`` mode the action ``a`` in [-1, 1] moves it,
-``u_t = clip(u_{t-1} + action_increment * a, -1, 1)``: the owner keeps an integrator, so holding a correction
-that cancels a persistent offset needs no exact output, and a small action means a small change. Everywhere
+``u`` is the action; in the ``incremental`` mode the action moves it (:mod:`jaxmg.env.actions`). Everywhere
 below "the action (sent)" is ``u``, the correction the owner sends (its previous one is what it observes).
-One env step is one control interval
-of physics (``advance`` over ``steps_per_interval`` integration steps). Every episode carries one attack (on
-one GFM or several at once, :mod:`jaxmg.env.attacks`), drawn at reset from ``EnvParams.scenarios`` (the
-training pool, or any table such as the test cases).
+One env step is one control interval of physics (``advance`` over ``steps_per_interval`` integration steps).
+Every episode carries one attack (on one GFM or several at once, :mod:`jaxmg.env.attacks`), drawn at reset from
+``EnvParams.scenarios`` (the training pool, or any table such as the test cases).
 
 Reward, per agent over its own buses, exactly the paper's eq. (6), at ``t`` the end of the interval:
 ``-c |V_res|`` while ``t <= t_a``; afterwards ``-Q sum_bus ||V_bus - V_bus,ss||_2`` if any of its phase
@@ -33,38 +30,31 @@ three inverters everywhere (the default case) there is no padding: (3 agents, 9 
 ``converged`` and ``action_valid``; neither ever feeds NaN to a learner: a failed solve keeps the last valid
 voltages, a non-finite action is applied as no correction).
 
-Faults (``EnvParams.faults``, a :class:`Faults`; all off by default, and then every number is the same as
-without them). Every field is per agent, so one agent's sensors or link can fail alone, and every field is a
-leaf, so a batch of environments can each carry its own faults (``vmap`` over ``params.faults``, see
-``faults_in_axes``). Their randomness comes from ``EnvState.key``, a typed PRNG key drawn at reset and split
-every step, so ``step_env`` stays pure and an episode is reproducible from its reset key.
+The owners' extras around the physics, each a module of pure functions over its own slice of the state,
+all off by default (and then every number is the same as without them):
 
-- Measurement faults act on what an agent observes, its V / V_ss (pu), and only on its real buses:
-  Gaussian ``noise_std`` (pu, independent per phase and step), a constant ``bias`` (pu), ``spoof_offset``
-  (pu, false data on all the agent's sensors from ``spoof_start_s`` on), ``stuck_start_s`` (from then on the
-  observation stays frozen at the last one delivered), ``dropout_prob`` (each step, with that probability,
-  the agent gets its previous, stale observation again). A reading is the true ratio plus noise, bias and
-  spoofing; dropout and a stuck sensor then hold the previous observation instead. The reset observation is
-  a fresh reading (noise, bias, spoofing on at ``t = 0``, nothing to hold). The previous action in the
-  observation is the agent's own memory and stays exact.
-- Communication faults act between an owner and its GFM: ``correction_delay`` (control steps, 0 to
-  ``MAX_CORRECTION_DELAY``: the GFM receives the action sent that many steps ago, no correction before
-  the first one arrives) and ``correction_drop_prob`` (each step, with that probability, the correction
-  due is lost and the GFM keeps the last one it received). ``info["applied_correction"]`` is the
-  correction the GFMs applied (pu).
-- The owner's voltage alarm (:mod:`jaxmg.env.arming`, ``EnvConfig.arming_level``, off at 0, the default): until
-  the filtered deviation of one of an agent's observed buses has exceeded that level, the correction it sends
-  is 0 (in the incremental mode its integrator stays at 0), so ordinary operating changes inside the band
-  call for nothing. ``info["armed"]`` says which owners are armed.
-- The reward is computed on the true voltages, and its invalid-action penalty on the action the agent
-  sent (the paper's ``|V_res|`` of the agent's action), not on what a faulty link delivered: faults change
-  what the agent sees and what its GFM does, never the score's definition.
+- :mod:`jaxmg.env.actions`: what an action means (``absolute`` or ``incremental``), a non-finite one as none.
+- :mod:`jaxmg.env.arming`: the owner's voltage alarm (``EnvConfig.arming_level``, off at 0): until the filtered
+  deviation of one of an agent's observed buses has exceeded that level, the correction it sends is 0 (in the
+  incremental mode its integrator stays at 0). ``info["armed"]`` says which owners are armed.
+- :mod:`jaxmg.env.link`: late and lost corrections between an owner and its GFM; ``info["applied_correction"]``
+  is the correction the GFMs applied (pu).
+- :mod:`jaxmg.env.meters`: noisy, biased, spoofed, dropped-out and stuck meters, on what an agent observes.
+- :mod:`jaxmg.env.history`: the last ``observation_history`` readings an agent observes.
+
+Meter and link faults are ``EnvParams.faults`` (:class:`jaxmg.env.faults.Faults`): every field per agent, so one
+agent's meters or link can fail alone, and a leaf, so a batch of environments can each carry its own
+(``vmap`` over ``params.faults``, see ``faults_in_axes``). Their randomness comes from ``EnvState.key``, a typed
+PRNG key drawn at reset and split every step, so ``step_env`` stays pure and an episode is reproducible from its
+reset key. The reset observation is a fresh reading (noise, bias, spoofing on at ``t = 0``, nothing to hold);
+the previous action in the observation is the agent's own memory and stays exact. The reward is computed on
+the true voltages, and its invalid-action penalty on the action the agent sent (the paper's ``|V_res|``), not
+on what a faulty link delivered: faults change what the agent sees and what its GFM does, never the score.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,197 +65,26 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, WarmStart, advance, build_model
-from jaxmg.env.arming import alarm, filter_gain
-from jaxmg.env.attacks import (
-    AttackScenario,
-    AttackSequences,
-    TestDistribution,
-    TestFamily,
-    attack_started,
-    parse_attack_pool,
-    parse_test_distribution,
-    parse_test_families,
-    set_point_offsets,
-)
+from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, StepStatus, WarmStart, advance, build_model
+from jaxmg.env.actions import ACTION_MODES, finite_action, sent_correction
+from jaxmg.env.arming import AlarmState, silenced, sound_alarm
+from jaxmg.env.attacks import AttackScenario, AttackSequences, attack_started, set_point_offsets
+from jaxmg.env.config import EnvConfig, load_env_config
 from jaxmg.env.events import BenignEvent, event_inputs
+from jaxmg.env.faults import Faults
+from jaxmg.env.history import ReadingHistory, push, start_history
+from jaxmg.env.link import LinkState, deliver
+from jaxmg.env.meters import read_meters
 from jaxmg.errors import DataError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.grid.tables import PHASES
 
-CONFIG_FILE = "environment.toml"
 # Where ``make`` lists each agent's GFM among its inverters; its observation's GFM-bus phases follow.
 GFM_SLOT = 0
-# The longest delay of a correction on its way to the GFM, in control steps (the state's buffer holds this many
-# past actions besides the current one).
-MAX_CORRECTION_DELAY = 3
-# "absolute": the action is the correction (the paper's); "incremental": the action moves the correction.
-ACTION_MODES = ("absolute", "incremental")
 # --- benign events (jaxmg.env.events) ---
 # ``reset`` draws the episode's event with ``fold_in(reset key, EVENT_STREAM)``: a stream of its own, so the
-# attack's index and the faults' key are drawn exactly as before events existed.
+# attack's index and the faults' key are drawn independently of the event.
 EVENT_STREAM = 0x6576656E  # "even"
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """The environment's static settings (from the case's ``environment.toml``)."""
-
-    case_name: str
-    control_interval_s: float
-    integration_step_s: float
-    episode_steps: int
-    v_correction_scale_pu: float
-    observe_previous_action: bool
-    action_mode: str  # one of ACTION_MODES: what an action means (module docstring)
-    action_increment: float  # "incremental": the largest change of the correction per step, share of full scale
-    invalid_action_weight: float
-    voltage_weight: float
-    band: float
-    test_attacks: TestDistribution
-    test_families: tuple[TestFamily, ...]  # the evaluation suite's held-out families (evaluate.benchmark)
-    # +-Hz around the nominal frequency that a family judged by "voltage_and_frequency" must return inside
-    # (``[evaluation] frequency_band_hz``; None when the case gives none, and then no family may ask for it)
-    frequency_band_hz: float | None = None
-    observation_history: int = 1  # readings of V / V_ss in an observation: the newest and the ones before it
-    # pu of V / V_ss: an owner's corrections stay 0 until a bus's filtered deviation exceeds it (jaxmg.env.arming);
-    # 0: always armed (the paper's). A controller's setting, not the case's: ``make(..., arming_level=)`` sets it.
-    arming_level: float = 0.0
-    arming_filter_s: float = 0.0  # s: the time constant of the alarm's low-pass (0: the newest reading alone)
-
-    @property
-    def arming_alpha(self) -> float:
-        """The alarm filter's gain per control step (jaxmg.env.arming.filter_gain)."""
-        return filter_gain(self.control_interval_s, self.arming_filter_s)
-
-    @property
-    def steps_per_interval(self) -> int:
-        return round(self.control_interval_s / self.integration_step_s)
-
-
-def _positive(table: dict[str, Any], key: str, path: Path, section: str) -> float:
-    value = table.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise DataError(path, None, f"{section}.{key}", value, "must be a positive number")
-    return float(value)
-
-
-def _section(data: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
-    if not isinstance(data.get(name), dict):
-        raise DataError(path, None, name, None, "missing section")
-    return data[name]
-
-
-def load_env_config(case: Case) -> tuple[EnvConfig, AttackScenario]:
-    """The environment settings and the training attack pool of ``case``."""
-    path = case.folder / CONFIG_FILE
-    if not path.is_file():
-        raise DataError(path, None, "(file)", None, f"case {case.name} has no environment file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as error:
-        raise DataError(path, None, "(toml)", None, str(error)) from None
-    timing, action, reward = (_section(data, name, path) for name in ("timing", "action", "reward"))
-    interval = _positive(timing, "control_interval_s", path, "timing")
-    step = _positive(timing, "integration_step_s", path, "timing")
-    if abs(interval / step - round(interval / step)) > 1e-9 or step > interval:
-        raise DataError(path, None, "timing.integration_step_s", step, f"must divide control_interval_s {interval}")
-    episode_steps = timing.get("episode_steps")
-    if isinstance(episode_steps, bool) or not isinstance(episode_steps, int) or episode_steps < 1:
-        raise DataError(path, None, "timing.episode_steps", episode_steps, "must be a positive integer")
-    observe = action.get("observe_previous_action")
-    if not isinstance(observe, bool):
-        raise DataError(path, None, "action.observe_previous_action", observe, "must be true or false")
-    mode = action.get("mode", "absolute")
-    if mode not in ACTION_MODES:
-        raise DataError(path, None, "action.mode", mode, f"must be one of {list(ACTION_MODES)}")
-    increment = _positive(action, "increment", path, "action") if "increment" in action else 1.0
-    if increment > 1:
-        raise DataError(path, None, "action.increment", increment, "is a share of the full correction: at most 1")
-    band = _positive(reward, "band", path, "reward")
-    if band >= 1:
-        raise DataError(path, None, "reward.band", band, "is a fraction of the voltage: must be below 1")
-    arming_filter_s = action.get("arming_filter_s", 0.0)
-    if isinstance(arming_filter_s, bool) or not isinstance(arming_filter_s, int | float) or not arming_filter_s >= 0:
-        raise DataError(path, None, "action.arming_filter_s", arming_filter_s, "must be a non-negative number of s")
-    gfm_numbers = tuple(g.number for g in case.gfms)
-    test_attacks = parse_test_distribution(data, gfm_numbers, path)  # first: the families inherit its keys
-    families = parse_test_families(data, gfm_numbers, path)
-    frequency_band_hz = None
-    if "evaluation" in data:
-        evaluation = _section(data, "evaluation", path)
-        frequency_band_hz = _positive(evaluation, "frequency_band_hz", path, "evaluation")
-    for family in families:
-        if family.criterion == "voltage_and_frequency" and frequency_band_hz is None:
-            raise DataError(
-                path,
-                None,
-                f"test_families.{family.name}.criterion",
-                family.criterion,
-                "needs [evaluation] frequency_band_hz",
-            )
-    config = EnvConfig(
-        case_name=case.name,
-        control_interval_s=interval,
-        integration_step_s=step,
-        episode_steps=episode_steps,
-        v_correction_scale_pu=_positive(action, "v_correction_scale_pu", path, "action"),
-        observe_previous_action=observe,
-        action_mode=mode,
-        action_increment=increment,
-        invalid_action_weight=_positive(reward, "invalid_action_weight", path, "reward"),
-        voltage_weight=_positive(reward, "voltage_weight", path, "reward"),
-        band=band,
-        test_attacks=test_attacks,
-        test_families=families,
-        frequency_band_hz=frequency_band_hz,
-        arming_filter_s=float(arming_filter_s),
-    )
-    for family in config.test_families:
-        for name, value in family.faults:
-            if name not in Faults.__dataclass_fields__:
-                known = sorted(Faults.__dataclass_fields__)
-                raise DataError(path, None, f"test_families.{family.name}.faults.{name}", value, f"not one of {known}")
-    return config, parse_attack_pool(data, gfm_numbers, path)
-
-
-@struct.dataclass
-class Faults:
-    """Measurement and communication faults, per agent (every field ``(n_agents,)``); see the module docstring."""
-
-    noise_std: jax.Array  # pu of V / V_ss: Gaussian noise on every observed phase voltage, drawn each step
-    bias: jax.Array  # pu of V / V_ss: a constant offset on every observed phase voltage
-    stuck_start_s: jax.Array  # s: observations after this time stay frozen at the last one delivered (inf: never)
-    dropout_prob: jax.Array  # probability per step that the agent gets its previous (stale) observation again
-    spoof_offset: jax.Array  # pu of V / V_ss: false data added to the agent's observed voltages ...
-    spoof_start_s: jax.Array  # s: ... from this time on (inf: never)
-    correction_delay: jax.Array  # int32, control steps (0..MAX_CORRECTION_DELAY): age of the action the GFM receives
-    correction_drop_prob: jax.Array  # probability per step that the correction is lost (the GFM keeps the last one)
-
-    @classmethod
-    def none(cls, n_agents: int, dtype: jnp.dtype = jnp.float32) -> Faults:
-        """No fault at all: the environment behaves, to the bit, as without faults."""
-        zeros = jnp.zeros(n_agents, dtype)
-        never = jnp.full(n_agents, jnp.inf, dtype)
-        return cls(
-            noise_std=zeros,
-            bias=zeros,
-            stuck_start_s=never,
-            dropout_prob=zeros,
-            spoof_offset=zeros,
-            spoof_start_s=never,
-            correction_delay=jnp.zeros(n_agents, jnp.int32),
-            correction_drop_prob=zeros,
-        )
-
-    def check(self, n_agents: int) -> None:
-        """Shapes and dtypes, at the boundary (values are not checked: they may be traced)."""
-        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
-        chex.assert_shape(list(fields.values()), (n_agents,))
-        chex.assert_type(self.correction_delay, jnp.int32)
-        for name, value in fields.items():
-            if name != "correction_delay" and not jnp.issubdtype(jnp.asarray(value).dtype, jnp.floating):
-                raise TypeError(f"Faults.{name} must be floating point, is {jnp.asarray(value).dtype}")
 
 
 @struct.dataclass
@@ -280,7 +99,7 @@ class EnvParams:
     voltage_weight: jax.Array
     band: jax.Array
     tracking_weight: jax.Array  # per pu: after the attack, the penalty on deviations inside the band (0: the paper's)
-    faults: Faults  # measurement and communication faults (all off by default): ``with_faults`` replaces them
+    faults: Faults  # meter and link faults (all off by default): ``with_faults`` replaces them
     # (E,) benign events ``reset`` draws from, uniformly and independently of the attack (jaxmg.env.events);
     # the default, one row "no event", leaves every number as it was.
     events: BenignEvent = struct.field(default_factory=lambda: BenignEvent.none(1))
@@ -293,15 +112,7 @@ def with_faults(params: EnvParams, faults: Faults | None = None, **fields: Any) 
     broadcast to every agent, e.g. ``with_faults(params, noise_std=0.002, correction_delay=1)``."""
     faults = params.faults if faults is None else faults
     n_agents = params.v_steady.shape[0]
-    dtype = params.v_steady.dtype
-    unknown = set(fields) - set(Faults.__dataclass_fields__)
-    if unknown:
-        raise TypeError(f"Faults has no field {sorted(unknown)}")
-    cast = {
-        name: jnp.broadcast_to(jnp.asarray(value, jnp.int32 if name == "correction_delay" else dtype), (n_agents,))
-        for name, value in fields.items()
-    }
-    faults = faults.replace(**cast)
+    faults = faults.with_values(n_agents, params.v_steady.dtype, **fields)
     faults.check(n_agents)
     return params.replace(faults=faults)
 
@@ -315,22 +126,20 @@ def faults_in_axes(params: EnvParams, axis: int = 0) -> EnvParams:
 
 @struct.dataclass
 class EnvState:
+    """One episode's state: the grid's, the owners' (their last action, meters, links, alarms) and the faults' key."""
+
     device: DeviceState
     outputs: Outputs  # the network solution at ``device``
     warm: WarmStart
     scenario: AttackScenario  # this episode's attack
+    event: BenignEvent  # this episode's benign event
     time_step: jax.Array  # int32: control steps taken
     previous_action: jax.Array  # (n_agents,) the action the agent sent last
     voltage: jax.Array  # (n_agents, max_inverters_per_agent, 3) last true terminal magnitudes, pu
     key: jax.Array  # typed PRNG key of the faults' randomness, split every step
-    observed: jax.Array  # (n_agents, max_inverters_per_agent, 3) V / V_ss as last observed, faults included
-    sent_actions: jax.Array  # (n_agents, MAX_CORRECTION_DELAY + 1) the actions sent, newest first
-    applied_action: jax.Array  # (n_agents,) the action whose correction the GFM holds (what reached it)
-    # (n_agents, observation_history - 1, max_inverters_per_agent, 3): the readings before ``observed``, newest first
-    past_observed: jax.Array
-    armed: jax.Array  # (n_agents,) bool: whether the owner's alarm has fired (jaxmg.env.arming); latched
-    alarm_filter: jax.Array  # (n_agents, max_inverters_per_agent) the alarm's filtered bus deviations, pu
-    event: BenignEvent = struct.field(default_factory=BenignEvent.none)  # this episode's benign event
+    history: ReadingHistory  # the readings the agents observe, faults included (jaxmg.env.history)
+    link: LinkState  # the corrections sent and applied (jaxmg.env.link)
+    alarm: AlarmState  # the owners' alarms (jaxmg.env.arming)
 
 
 @dataclass(frozen=True)
@@ -428,28 +237,24 @@ class MicrogridEnv:
         ``event`` is its benign event (default: none)."""
         params.faults.check(self.n_agents)
         model = params.model
+        dtype = params.v_steady.dtype
         key = jax.random.key(0) if key is None else _typed_key(key)
         key, reading_key = jax.random.split(key)
         ratio = params.v_steady / params.v_steady
-        zeros = jnp.zeros(self.n_agents, params.v_steady.dtype)
-        observed = self.measure(ratio, ratio, reading_key, jnp.zeros((), ratio.dtype), params, hold=False)
+        first = self.meter_reading(ratio, ratio, reading_key, jnp.zeros((), ratio.dtype), params, hold=False)
         state = EnvState(
             device=model.steady_state,
             outputs=model.steady_outputs,
             warm=model.steady_warm,
             scenario=scenario,
+            event=BenignEvent.none(dtype=dtype) if event is None else event,
             time_step=jnp.int32(0),
-            previous_action=zeros,
+            previous_action=jnp.zeros(self.n_agents, dtype),
             voltage=params.v_steady,
             key=key,
-            observed=observed,
-            sent_actions=jnp.zeros((self.n_agents, MAX_CORRECTION_DELAY + 1), zeros.dtype),
-            applied_action=zeros,
-            # Before the first step the grid has been at its steady state: every earlier reading is the first.
-            past_observed=jnp.repeat(observed[:, None], self.config.observation_history - 1, axis=1),
-            armed=jnp.full(self.n_agents, self.config.arming_level <= 0),
-            alarm_filter=jnp.zeros(observed.shape[:2], observed.dtype),
-            event=BenignEvent.none(dtype=params.v_steady.dtype) if event is None else event,
+            history=start_history(first, self.config.observation_history),
+            link=LinkState.idle(self.n_agents, dtype),
+            alarm=AlarmState.initial(self.n_agents, first.shape[1], self.config.arming_level, first.dtype),
         )
         return self.observe(state, params), state
 
@@ -490,75 +295,80 @@ class MicrogridEnv:
     def step_env(
         self, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
-        """One control interval without the automatic reset."""
+        """One control interval without the automatic reset: the owners' corrections through their alarms and
+        links, the physics, the reward on the true voltages, and the meters' reading of them."""
         chex.assert_shape(action, (self.n_agents,))
         config = self.config
-        # A non-finite action is a failed step: the physics runs without that agent's correction, so nothing
-        # non-finite enters the state, the observation or the reward, and the episode terminates.
-        action_valid = jnp.all(jnp.isfinite(action))
-        action = jnp.where(jnp.isfinite(action), jnp.clip(action, -1.0, 1.0), 0.0)
-        if config.action_mode == "incremental":
-            # The owner's integrator: the correction it sends moves by at most ``action_increment`` per step.
-            action = jnp.clip(state.previous_action + config.action_increment * action, -1.0, 1.0)
-        # The owner's alarm, on the readings the action was chosen from: silent owners send no correction (and,
-        # incremental, their integrator stays at 0).
-        armed_now, alarm_filter = alarm(
-            state.armed, state.alarm_filter, state.observed, config.arming_level, config.arming_alpha
-        )
-        action = jnp.where(armed_now, action, 0.0)
+        action_valid, action = finite_action(action)
+        action = sent_correction(state.previous_action, action, config.action_mode, config.action_increment)
+        # The alarm reads the readings the action was chosen from; a silent owner sends no correction.
+        alarm = sound_alarm(state.alarm, state.history.newest, config.arming_level, config.arming_alpha)
+        action = silenced(alarm, action)
         key, reading_key, drop_key = jax.random.split(state.key, 3)
-        sent_actions, applied_action = self.deliver(state, action, drop_key, params)
-        device, outputs, warm, status = advance(
-            params.model, state.device, state.outputs, state.warm, self.set_points(state, applied_action, params)
-        )
-        voltage = self.agent_voltages(outputs.terminal_voltage, params)
-        ok = status.converged & jnp.all(jnp.isfinite(voltage))
-        voltage = jnp.where(ok, voltage, state.voltage)
+        link = deliver(state.link, params.faults.link, action, drop_key)
+        set_points = self.set_points(state, link.applied, params)
+        device, outputs, warm, status = advance(params.model, state.device, state.outputs, state.warm, set_points)
+        voltage, converged = self.solved_voltages(outputs, status, state.voltage, params)
         time_step = state.time_step + 1
         t_end = time_step * config.control_interval_s
         attacked = attack_started(state.scenario, t_end, config.integration_step_s)
-        # The reward sees the true voltages and the action the agent sent (module docstring).
-        reward = self.reward(voltage, action, attacked, params)
+        reward = self.reward(voltage, action, attacked, params)  # the true voltages, the action sent
+        false_data = self.sensor_offset(state, params)
         ratio = voltage / params.v_steady
-        next_state = EnvState(
+        reading = self.meter_reading(ratio, state.history.newest, reading_key, t_end, params, false_data=false_data)
+        next_state = state.replace(
             device=device,
             outputs=outputs,
             warm=warm,
-            scenario=state.scenario,
             time_step=time_step,
             previous_action=action,
             voltage=voltage,
             key=key,
-            observed=self.measure(
-                ratio, state.observed, reading_key, t_end, params, hold=True, offset=self.sensor_offset(state, params)
-            ),
-            sent_actions=sent_actions,
-            applied_action=applied_action,
-            past_observed=jnp.concatenate([state.observed[:, None], state.past_observed], axis=1)[
-                :, : self.config.observation_history - 1
-            ],
-            armed=armed_now,
-            alarm_filter=alarm_filter,
-            event=state.event,
+            history=push(state.history, reading),
+            link=link,
+            alarm=alarm,
         )
+        info = self.step_info(next_state, reward, attacked, converged, action_valid, status, params)
+        terminated = ~(converged & action_valid)
         truncated = time_step >= config.episode_steps
-        info = {
-            "global_reward": jnp.sum(reward),
-            "voltage": voltage,
-            "frequency": outputs.frequency,
-            "gfm_p": outputs.p,
-            "gfm_q": outputs.q,
-            "attacked": attacked,
-            "converged": ok,
-            "action_valid": action_valid,
-            "action": action,
-            "armed": armed_now,
-            "applied_correction": applied_action * params.v_correction_scale,
-            "max_iterations": status.max_iterations,
-            "time_s": t_end,
-        }
-        terminated = ~(ok & action_valid)
         return self.observe(next_state, params), next_state, reward, terminated, truncated, info
+
+    def solved_voltages(
+        self, outputs: Outputs, status: StepStatus, last_valid: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, jax.Array]:
+        """(the agents' voltages of ``outputs``, or ``last_valid`` where the interval failed; whether it converged
+        to finite voltages): a failed solve feeds no NaN to the observation or the reward."""
+        voltage = self.agent_voltages(outputs.terminal_voltage, params)
+        converged = status.converged & jnp.all(jnp.isfinite(voltage))
+        return jnp.where(converged, voltage, last_valid), converged
+
+    def step_info(
+        self,
+        state: EnvState,
+        reward: jax.Array,
+        attacked: jax.Array,
+        converged: jax.Array,
+        action_valid: jax.Array,
+        status: StepStatus,
+        params: EnvParams,
+    ) -> dict[str, jax.Array]:
+        """What a step reports besides the observation: the grid after it (``state``), the action sent and the
+        correction applied, the alarms, and whether the step was sound."""
+        return {
+            "global_reward": jnp.sum(reward),
+            "voltage": state.voltage,
+            "frequency": state.outputs.frequency,
+            "gfm_p": state.outputs.p,
+            "gfm_q": state.outputs.q,
+            "attacked": attacked,
+            "converged": converged,
+            "action_valid": action_valid,
+            "action": state.previous_action,
+            "armed": state.alarm.armed,
+            "applied_correction": state.link.applied * params.v_correction_scale,
+            "max_iterations": status.max_iterations,
+            "time_s": state.time_step * self.config.control_interval_s,
+        }
 
     def agent_voltages(self, terminal_voltage: jax.Array, params: EnvParams) -> jax.Array:
         """(n_inverters, 3) terminal magnitudes -> (n_agents, max_inverters_per_agent, 3), padding at steady state."""
@@ -582,21 +392,7 @@ class MicrogridEnv:
         tracking_penalty = params.tracking_weight * jnp.sum(bus_norm, axis=-1)
         return jnp.where(attacked, jnp.where(outside, -voltage_penalty, -tracking_penalty), -invalid_action)
 
-    def deliver(
-        self, state: EnvState, action: jax.Array, key: jax.Array, params: EnvParams
-    ) -> tuple[jax.Array, jax.Array]:
-        """The communication faults: (the actions sent, newest first, with ``action`` pushed; the action each GFM
-        applies this interval), after ``correction_delay`` and ``correction_drop_prob``."""
-        faults = params.faults
-        sent = jnp.concatenate([action[:, None], state.sent_actions[:, :-1]], axis=1)
-        delay = jnp.clip(faults.correction_delay, 0, MAX_CORRECTION_DELAY)
-        arrived = jnp.take_along_axis(sent, delay[:, None], axis=1)[:, 0]
-        dropped = jax.random.uniform(key, (self.n_agents,), faults.correction_drop_prob.dtype) < (
-            faults.correction_drop_prob
-        )
-        return sent, jnp.where(dropped, state.applied_action, arrived)
-
-    def measure(
+    def meter_reading(
         self,
         ratio: jax.Array,
         previous: jax.Array,
@@ -604,24 +400,13 @@ class MicrogridEnv:
         time_s: jax.Array,
         params: EnvParams,
         *,
-        hold: bool,
-        offset: jax.Array | float = 0.0,
+        hold: bool = True,
+        false_data: jax.Array | float = 0.0,
     ) -> jax.Array:
-        """The measurement faults: what the agents observe of the true ``ratio`` V / V_ss at ``time_s``, given
-        their ``previous`` observation (held on dropout or a stuck sensor when ``hold``), real buses only;
-        ``offset`` is a searched false-data offset on the reading (:meth:`sensor_offset`)."""
-        faults = params.faults
-        noise_key, dropout_key = jax.random.split(key)
-        dt = self.config.integration_step_s
-        per_agent = (slice(None), None, None)
-        spoof = jnp.where(time_s > faults.spoof_start_s - 0.5 * dt, faults.spoof_offset, 0.0)
-        noise = faults.noise_std[per_agent] * jax.random.normal(noise_key, ratio.shape, ratio.dtype)
-        reading = ratio + noise + faults.bias[per_agent] + spoof[per_agent] + offset
-        if hold:
-            stale = jax.random.uniform(dropout_key, (self.n_agents,), faults.dropout_prob.dtype) < faults.dropout_prob
-            stuck = time_s > faults.stuck_start_s + 0.5 * dt
-            reading = jnp.where((stale | stuck)[per_agent], previous, reading)
-        return jnp.where(jnp.asarray(self.inverter_mask)[..., None], reading, ratio)
+        """What the agents observe of the true ``ratio`` V / V_ss at ``time_s`` through their faulty meters
+        (:func:`jaxmg.env.meters.read_meters` on this environment's real buses)."""
+        faults, dt, real = params.faults.meters, self.config.integration_step_s, self.inverter_mask
+        return read_meters(faults, ratio, previous, key, time_s, dt, real, hold=hold, false_data=false_data)
 
     def sensor_offset(self, state: EnvState, params: EnvParams) -> jax.Array | float:
         """The searched false data on the reading at the end of this interval (``params.attack_sequences``)."""
@@ -629,13 +414,12 @@ class MicrogridEnv:
         return 0.0 if sequences is None else sequences.sensor[state.time_step]
 
     def observe(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """(n_agents, observation_size): V / V_ss at the agent's (padded) phases as observed (measurement faults
+        """(n_agents, observation_size): V / V_ss at the agent's (padded) phases as observed (meter faults
         included), the newest reading and then the ``observation_history - 1`` before it [, its previous action]."""
-        readings = jnp.concatenate([state.observed[:, None], state.past_observed], axis=1)
-        normalized = readings.reshape(self.n_agents, self.observed_voltage_width)
+        voltages = state.history.flat()
         if self.config.observe_previous_action:
-            return jnp.concatenate([normalized, state.previous_action[:, None]], axis=-1)
-        return normalized
+            return jnp.concatenate([voltages, state.previous_action[:, None]], axis=-1)
+        return voltages
 
 
 def _typed_key(key: jax.Array) -> jax.Array:
@@ -722,7 +506,6 @@ __all__ = [
     "ACTION_MODES",
     "EVENT_STREAM",
     "GFM_SLOT",
-    "MAX_CORRECTION_DELAY",
     "EnvConfig",
     "EnvParams",
     "EnvState",

@@ -40,10 +40,9 @@ import numpy as np
 from flax import struct
 
 from jaxmg.env.attacks import AttackScenario, scenarios, set_point_offsets, set_point_offsets_numpy
+from jaxmg.env.config import CONFIG_FILE
 from jaxmg.errors import DataError
 from jaxmg.grid.case import Case
-
-CONFIG_FILE = "environment.toml"  # the case's environment file, as jaxmg.env.environment reads it
 
 
 @struct.dataclass

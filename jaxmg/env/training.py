@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxmg.env.attacks import AttackScenario, TestFamily, parse_test_distribution
-from jaxmg.env.environment import CONFIG_FILE, MAX_CORRECTION_DELAY, EnvConfig, EnvParams, Faults
+from jaxmg.env.config import CONFIG_FILE, EnvConfig
+from jaxmg.env.environment import EnvParams
 from jaxmg.env.events import (
     BenignDistribution,
     BenignEvent,
@@ -41,6 +42,8 @@ from jaxmg.env.events import (
     parse_benign_families,
     positive_cases,
 )
+from jaxmg.env.faults import Faults
+from jaxmg.env.link import MAX_CORRECTION_DELAY
 from jaxmg.errors import DataError
 from jaxmg.grid.case import Case
 
@@ -74,7 +77,7 @@ class FaultRanges:
             else:
                 value = jax.random.uniform(field_key, (n_agents,), dtype, low, high)
                 drawn[name] = jnp.where(faulty, value, jnp.zeros((), dtype))
-        return Faults.none(n_agents, dtype).replace(**drawn)
+        return Faults.none(n_agents, dtype).with_values(n_agents, dtype, **drawn)
 
 
 @dataclass(frozen=True)
