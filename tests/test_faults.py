@@ -12,7 +12,7 @@ import pytest
 
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import integral_controller
-from jaxmg.env.environment import Faults, faults_in_axes, with_faults
+from jaxmg.env.environment import Faults, faults_in_axes, load_env_config, with_faults
 from jaxmg.env.link import MAX_CORRECTION_DELAY
 from jaxmg.env.rollout import run_episode
 
@@ -236,3 +236,28 @@ def test_with_faults_checks_shapes_and_names(short):
         env.reset_to(_attack(), params.replace(faults=short_bias))
     same = with_faults(params).faults
     assert all(jax.tree_util.tree_leaves(jax.tree_util.tree_map(jnp.array_equal, same, params.faults)))
+
+
+def test_a_quantised_meter_reports_multiples_of_its_resolution_and_changes_nothing_else(short, roll):
+    env, params = short
+    resolution = np.array([0.0, 0.001, 0.005], np.float32)  # agent 0's meters stay exact
+    out = roll(with_faults(params, meter_resolution_pu=resolution), _attack(), _actions(env), jax.random.key(0))
+    clean = roll(params, _attack(), _actions(env), jax.random.key(0))
+    np.testing.assert_array_equal(out["voltage"], clean["voltage"])
+    np.testing.assert_array_equal(out["reward"], clean["reward"])
+    observed, exact = _voltage_obs(env, out["next_obs"]), _voltage_obs(env, clean["next_obs"])
+    np.testing.assert_array_equal(observed[:, 0], exact[:, 0])
+    for agent in (1, 2):
+        steps = observed[:, agent] / resolution[agent]
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-3)  # multiples, to float32 rounding
+        assert np.all(np.abs(observed[:, agent] - exact[:, agent]) <= 0.5 * resolution[agent] + ULP)
+    assert np.any(observed[:, 1:] != exact[:, 1:])
+    first = _voltage_obs(env, out["obs"][0])[2] / resolution[2]  # the reset reading is metered too
+    np.testing.assert_allclose(first, np.round(first), atol=1e-3)
+
+
+def test_a_family_may_ask_for_a_quantised_meter(edited_case, env_and_params):
+    case = edited_case("faults = { noise_std = 0.002 }", "faults = { noise_std = 0.002, meter_resolution_pu = 0.001 }")
+    family = next(f for f in load_env_config(case)[0].test_families if f.name == "noise_0p2")
+    faults = with_faults(env_and_params[1], **dict(family.faults)).faults
+    np.testing.assert_array_equal(faults.meters.meter_resolution_pu, np.full(3, 0.001, np.float32))

@@ -2,10 +2,11 @@
 
 Every fault is per agent (each field ``(n_agents,)``), so one owner's meters can fail alone, and every field is
 a leaf, so a batch of environments can each carry its own. A reading is the true ratio plus Gaussian noise and
-a constant bias (the meter's error), plus spoofed false data from ``spoof_start_s`` on and any searched false
-data (:class:`jaxmg.env.attacks.AttackSequences`); a dropped-out reading (with ``dropout_prob`` each step) and
-a stuck meter (from ``stuck_start_s`` on) deliver the previous reading instead. Only real buses are metered: a
-padded bus reads its true ratio, 1. With :meth:`MeterFaults.none` every reading is the true ratio to the bit.
+a constant bias (the meter's error), rounded to the meter's resolution, plus spoofed false data from
+``spoof_start_s`` on and any searched false data (:class:`jaxmg.env.attacks.AttackSequences`); a dropped-out
+reading (with ``dropout_prob`` each step) and a stuck meter (from ``stuck_start_s`` on) deliver the previous
+reading instead. Only real buses are metered: a padded bus reads its true ratio, 1. With
+:meth:`MeterFaults.none` every reading is the true ratio to the bit.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class MeterFaults:
     dropout_prob: jax.Array  # probability per step that the owner gets its previous (stale) reading again
     spoof_offset: jax.Array  # pu of V / V_ss: false data added to the owner's readings ...
     spoof_start_s: jax.Array  # s: ... from this time on (inf: never)
+    meter_resolution_pu: jax.Array  # pu of V / V_ss: the meters report multiples of this (0: exact)
 
     @classmethod
     def none(cls, n_agents: int, dtype: jnp.dtype = jnp.float32) -> MeterFaults:
@@ -41,6 +43,7 @@ class MeterFaults:
             dropout_prob=zeros,
             spoof_offset=zeros,
             spoof_start_s=never,
+            meter_resolution_pu=zeros,
         )
 
     def check(self, n_agents: int) -> None:
@@ -60,6 +63,15 @@ def spoofing(faults: MeterFaults, time_s: jax.Array, integration_step_s: float) 
 def meter_noise(faults: MeterFaults, key: jax.Array, ratio: jax.Array) -> jax.Array:
     """Gaussian noise of each owner's ``noise_std`` (from ``key``), shaped like ``ratio`` (n_agents, buses, 3)."""
     return faults.noise_std[PER_AGENT] * jax.random.normal(key, ratio.shape, ratio.dtype)
+
+
+def quantised(faults: MeterFaults, reading: jax.Array) -> jax.Array:
+    """``reading`` (n_agents, buses, 3) rounded to the nearest multiple of each owner's ``meter_resolution_pu``
+    (0: as it is): a meter, or its telemetry, that keeps a fixed number of digits."""
+    resolution = faults.meter_resolution_pu[PER_AGENT]
+    on = resolution > 0
+    step = jnp.where(on, resolution, 1.0)  # off, nothing is divided by 0 (nor a NaN left in a gradient)
+    return jnp.where(on, jnp.round(reading / step) * step, reading)
 
 
 def held(
@@ -106,10 +118,11 @@ def read_meters(
     """
     noise_key, dropout_key = jax.random.split(key)
     spoof = spoofing(faults, time_s, integration_step_s)
-    reading = ratio + meter_noise(faults, noise_key, ratio) + faults.bias[PER_AGENT] + spoof[PER_AGENT] + false_data
+    reading = quantised(faults, ratio + meter_noise(faults, noise_key, ratio) + faults.bias[PER_AGENT])
+    reading = reading + spoof[PER_AGENT] + false_data
     if hold:
         reading = held(faults, reading, previous, dropout_key, time_s, integration_step_s)
     return jnp.where(jnp.asarray(real_buses)[..., None], reading, ratio)
 
 
-__all__ = ["MeterFaults", "held", "meter_noise", "read_meters", "spoofing"]
+__all__ = ["MeterFaults", "held", "meter_noise", "quantised", "read_meters", "spoofing"]
