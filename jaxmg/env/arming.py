@@ -57,8 +57,7 @@ def alarm(
     return was_armed | (level <= 0) | jnp.any(jnp.abs(filtered) > level, axis=-1), filtered
 
 
-@struct.dataclass
-class AlarmState:
+class AlarmState(struct.PyTreeNode):
     """Every owner's alarm: its latch and its buses' filtered deviations."""
 
     armed: jax.Array  # (n_agents,) bool: whether the owner's alarm has fired; latched

@@ -65,7 +65,17 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxmg.dynamics.model import DeviceState, Model, Outputs, SetPoints, StepStatus, WarmStart, advance, build_model
+from jaxmg.dynamics.model import (
+    DEFAULT_SOLVE_TOL,
+    DeviceState,
+    Model,
+    Outputs,
+    SetPoints,
+    StepStatus,
+    WarmStart,
+    advance,
+    build_model,
+)
 from jaxmg.env.actions import ACTION_MODES, finite_action, sent_correction
 from jaxmg.env.arming import AlarmState, silenced, sound_alarm
 from jaxmg.env.attacks import AttackScenario, AttackSequences, attack_started, set_point_offsets
@@ -87,8 +97,7 @@ GFM_SLOT = 0
 EVENT_STREAM = 0x6576656E  # "even"
 
 
-@struct.dataclass
-class EnvParams:
+class EnvParams(struct.PyTreeNode):
     """Everything ``reset``/``step`` read that is not static; batch or differentiate any leaf."""
 
     model: Model
@@ -124,8 +133,7 @@ def faults_in_axes(params: EnvParams, axis: int = 0) -> EnvParams:
     )
 
 
-@struct.dataclass
-class EnvState:
+class EnvState(struct.PyTreeNode):
     """One episode's state: the grid's, the owners' (their last action, meters, links, alarms) and the faults' key."""
 
     device: DeviceState
@@ -459,8 +467,8 @@ def make(
         if isinstance(observation_history, bool) or not isinstance(observation_history, int) or observation_history < 1:
             raise ValueError(f"observation_history must be a positive integer, got {observation_history!r}")
         config = dataclasses.replace(config, observation_history=observation_history)
-    extra = {} if solve_tol is None else {"solve_tol": solve_tol}
-    model = build_model(case, dt=config.integration_step_s, dtype=dtype, **extra)
+    tolerance = DEFAULT_SOLVE_TOL if solve_tol is None else solve_tol
+    model = build_model(case, dt=config.integration_step_s, solve_tol=tolerance, dtype=dtype)
     microgrids = sorted({inv.microgrid for inv in case.inverters})
     agent_inverters, agent_gfm_index = [], []
     gfm_numbers = [g.number for g in case.gfms]

@@ -23,8 +23,7 @@ FAULT_GROUPS = {name: "meters" for name in MeterFaults.__dataclass_fields__} | {
 FAULT_NAMES = tuple(sorted(FAULT_GROUPS))
 
 
-@struct.dataclass
-class Faults:
+class Faults(struct.PyTreeNode):
     """Meter and link faults, per agent (every leaf ``(n_agents,)``)."""
 
     meters: MeterFaults

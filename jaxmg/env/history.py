@@ -12,8 +12,7 @@ import jax.numpy as jnp
 from flax import struct
 
 
-@struct.dataclass
-class ReadingHistory:
+class ReadingHistory(struct.PyTreeNode):
     """The readings an owner observes, V / V_ss: the newest, and the ``length - 1`` before it, newest first."""
 
     newest: jax.Array  # (n_agents, buses, 3) the reading delivered last

@@ -18,8 +18,7 @@ from flax import struct
 MAX_CORRECTION_DELAY = 3
 
 
-@struct.dataclass
-class LinkFaults:
+class LinkFaults(struct.PyTreeNode):
     """The links' faults of every owner, each ``(n_agents,)``."""
 
     correction_delay: jax.Array  # int32, control steps (0..MAX_CORRECTION_DELAY): age of the correction applied
@@ -38,8 +37,7 @@ class LinkFaults:
             raise TypeError(f"Faults.correction_drop_prob must be floating point, is {self.correction_drop_prob.dtype}")
 
 
-@struct.dataclass
-class LinkState:
+class LinkState(struct.PyTreeNode):
     """What the links carry: the corrections sent, and the one each GFM holds."""
 
     sent: jax.Array  # (n_agents, MAX_CORRECTION_DELAY + 1) the corrections sent, newest first, action units

@@ -14,13 +14,13 @@ from __future__ import annotations
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 PER_AGENT = (slice(None), None, None)  # an (n_agents,) field against (n_agents, buses, 3) readings
 
 
-@struct.dataclass
-class MeterFaults:
+class MeterFaults(struct.PyTreeNode):
     """The meters' faults of every owner, each ``(n_agents,)``, floating point."""
 
     noise_std: jax.Array  # pu of V / V_ss: Gaussian noise on every observed phase voltage, drawn each step
@@ -96,7 +96,7 @@ def read_meters(
     key: jax.Array,
     time_s: jax.Array,
     integration_step_s: float,
-    real_buses: jax.Array,
+    real_buses: jax.Array | np.ndarray,
     *,
     hold: bool,
     false_data: jax.Array | float = 0.0,

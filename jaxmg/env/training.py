@@ -159,8 +159,12 @@ def _fault_ranges(data: dict[str, Any], path) -> FaultRanges:
 
 def _fraction(table: dict[str, Any], key: str, path, *, below_one: bool) -> float:
     value = table.get(key)
-    number = not isinstance(value, bool) and isinstance(value, int | float)
-    if not number or not value >= 0.0 or value > 1.0 or (below_one and value == 1.0):
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not 0.0 <= value <= 1.0
+        or (below_one and value == 1.0)
+    ):
         bound = "[0, 1)" if below_one else "[0, 1]"
         raise DataError(path, None, f"training_events.{key}", value, f"must be a number in {bound}")
     return float(value)
@@ -201,7 +205,8 @@ def load_training_distribution(case: Case, config: EnvConfig) -> TrainingDistrib
     test_seeds = {f.attacks.seed: f.name for f in config.test_families} | {config.test_attacks.seed: "test_attacks"}
     gfl_numbers = tuple(g.number for g in case.gfls)
     test_seeds |= {f.events.seed: f.name for f in parse_benign_families(data, gfl_numbers, path)}
-    families, seeds = [], {}
+    families: list[TestFamily] = []
+    seeds: dict[int, str] = {}
     for name, table in tables.items():
         section = f"training_families.{name}"
         if not isinstance(table, dict) or "seed" not in table:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
@@ -26,6 +27,9 @@ from jaxmg.processes import ValueFederate
 from jaxmg.rl.aggregators import is_aggregation_step
 from jaxmg.rl.replay import Transition
 from jaxmg.rl.trainer import Trainer
+
+if TYPE_CHECKING:  # cryptography comes with the federated extra
+    from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey
 
 
 class OwnerRun:
@@ -140,7 +144,10 @@ def make_client(run: OwnerRun, aggregator: str, out: Path, checkpoint_every: int
 
     class OwnerClient(flwr.client.NumPyClient):
         def __init__(self) -> None:
-            self.private, self.public = federation_server.public_key() if aggregator == "secagg" else (None, b"")
+            self.private: X25519PrivateKey | None = None
+            self.public = b""
+            if aggregator == "secagg":
+                self.private, self.public = federation_server.public_key()
             self.pair_keys: dict = {}
             self.waiting_s, self.started = 0.0, time.perf_counter()
             self.returned_at: float | None = None  # when fit last returned
@@ -157,7 +164,7 @@ def make_client(run: OwnerRun, aggregator: str, out: Path, checkpoint_every: int
             if int(config["keys"]):
                 self.returned_at = time.perf_counter()
                 return [np.frombuffer(self.public, np.uint8)], 1, metrics
-            if aggregator == "secagg" and not self.pair_keys:
+            if self.private is not None and not self.pair_keys:
                 self.pair_keys = federation_server.pair_keys_from(config, run.owner, self.private)
             if parameters:
                 run.state = run.learner.with_critics(run.state, [np.asarray(p, np.float32) for p in parameters])

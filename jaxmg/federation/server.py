@@ -51,7 +51,7 @@ def aggregate_vectors(name: str, rows: list[np.ndarray], key: jax.Array) -> list
     return [np.asarray(vectors[0]) for vectors in aggregate]
 
 
-def public_key() -> tuple[object, bytes]:
+def public_key() -> tuple[X25519PrivateKey, bytes]:
     """A fresh X25519 key pair: the private key and the raw public key to publish."""
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.x25519 import X25519PrivateKey

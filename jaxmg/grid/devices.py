@@ -19,8 +19,7 @@ from flax import struct
 from jaxmg.grid.case import Case
 
 
-@struct.dataclass
-class GridFormingParams:
+class GridFormingParams(struct.PyTreeNode):
     """One entry per GFM, in the case's inverter order (the paper's inverters 1, 4, 7)."""
 
     rating_pu: jax.Array  # rating / kVA base
@@ -42,8 +41,7 @@ class GridFormingParams:
     p_set_max: jax.Array
 
 
-@struct.dataclass
-class GridFollowingParams:
+class GridFollowingParams(struct.PyTreeNode):
     """One entry per GFL, in the case's inverter order (2, 3, 5, 6, 8, 9)."""
 
     s_set: jax.Array  # (2, n_gfl): P + jQ set-points, three-phase, per unit of the kVA base

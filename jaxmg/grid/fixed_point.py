@@ -18,8 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 
-@struct.dataclass
-class FixedPointResult:
+class FixedPointResult(struct.PyTreeNode):
     value: jax.Array
     iterations: jax.Array  # int32
     residual: jax.Array  # max |f(x) - x| at the last iteration

@@ -93,8 +93,7 @@ class NetworkInfo:
         return hash((self.case_name, self.node_phases))
 
 
-@struct.dataclass
-class Network:
+class Network(struct.PyTreeNode):
     """Dense linear maps of one case, real-split: a complex ``m x n`` map is a real ``2m x 2n`` block.
 
     Vectors are stacked ``[real; imag]`` with shape ``(2, n)``.

@@ -9,7 +9,7 @@ attack from the training pool with the env's seeded NumPy generator, or takes
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium
 import jax
@@ -22,14 +22,18 @@ from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 
 
 class MicrogridGymEnv(gymnasium.Env):
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium.Env declares it per instance)
 
     def __init__(
         self, env: MicrogridEnv | None = None, params: EnvParams | None = None, case: str = DEFAULT_ISLANDED_CASE
     ):
         if (env is None) != (params is None):
             raise ValueError("pass both env and params, or neither")
-        self.env, self.params = make(case) if env is None else (env, params)
+        if env is None:
+            env, params = make(case)
+        elif params is None:
+            raise ValueError("an environment given without its params: pass both, or neither")
+        self.env, self.params = env, params
         low, high = agent_observation_bounds(self.env)
         n = self.env.n_agents
         self.observation_space = gymnasium.spaces.Box(np.tile(low, n), np.tile(high, n), dtype=np.float32)

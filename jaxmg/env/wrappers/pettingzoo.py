@@ -28,7 +28,11 @@ class MicrogridParallelEnv(ParallelEnv):
     ):
         if (env is None) != (params is None):
             raise ValueError("pass both env and params, or neither")
-        self.env, self.params = make(case) if env is None else (env, params)
+        if env is None:
+            env, params = make(case)
+        elif params is None:
+            raise ValueError("an environment given without its params: pass both, or neither")
+        self.env, self.params = env, params
         self.possible_agents = list(self.env.microgrid_names)
         self.agents: list[str] = []
         low, high = agent_observation_bounds(self.env)
@@ -86,5 +90,5 @@ class MicrogridParallelEnv(ParallelEnv):
         return result
 
     def _per_agent(self, obs: jax.Array) -> dict[str, np.ndarray]:
-        obs = np.asarray(obs, np.float32)
-        return {a: obs[k] for k, a in enumerate(self.possible_agents)}
+        rows = np.asarray(obs, np.float32)
+        return {a: rows[k] for k, a in enumerate(self.possible_agents)}

@@ -23,8 +23,7 @@ from jaxmg.grid.network import Network
 DEFAULT_MAX_ITER = 50
 
 
-@struct.dataclass
-class PowerFlowInputs:
+class PowerFlowInputs(struct.PyTreeNode):
     """What may change between solves (and be batched with ``vmap``)."""
 
     source: jax.Array  # (2, n_src): stiff-source phase voltages, or GFM internal EMF phasors, per unit
@@ -32,8 +31,7 @@ class PowerFlowInputs:
     gfl_power: jax.Array  # (2, n_gfl): GFL injected P + jQ, three-phase, per unit of the kVA base
 
 
-@struct.dataclass
-class PowerFlowSolution:
+class PowerFlowSolution(struct.PyTreeNode):
     branch_voltage: jax.Array  # (2, n_b): voltage across each non-linear branch, per unit
     iterations: jax.Array
     residual: jax.Array  # max |change| of branch voltage at the last iteration, per unit
