@@ -83,6 +83,7 @@ def evaluate(args: argparse.Namespace) -> int:
         float(scenarios.first_start_s[median]),
         [f"bus {gfm_numbers[g]}" for g in env.agent_gfm_index],
         out / "bus_voltages.png",
+        title=f"GFM-bus voltages of the median test case ({case.name}), with and without the trained agents",
     )
     c, u = summary["controller"], summary["no_controller"]
     print(

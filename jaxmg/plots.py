@@ -65,6 +65,7 @@ def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path)
     bins = np.linspace(min(controlled.min(), uncontrolled.min()), 0.0, 40).tolist()  # hist declares a Sequence
     ax.hist(uncontrolled, bins=bins, alpha=0.6, label="no controller")
     ax.hist(controlled, bins=bins, alpha=0.6, label="trained agents")
+    ax.set_title("Episode rewards on the test attacks", fontsize=10)
     ax.set_xlabel("episode reward (sum over agents)")
     ax.set_ylabel("test cases")
     ax.legend()
