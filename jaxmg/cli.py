@@ -23,11 +23,26 @@ EXIT_RUN_FAILED = 1
 EXIT_INTERRUPTED = 130
 
 
+def help_summary(docstring: str | None) -> str | None:
+    """What ``--help`` shows of a command's module docstring: its first paragraph, and the indented usage lines
+    right after it if there are any. The rest of the docstring is the module's documentation (pydoc, the API
+    reference), not the command line's help."""
+    if not docstring:
+        return docstring
+    paragraphs = [p for p in docstring.strip("\n").split("\n\n") if p.strip()]
+    kept = paragraphs[:1]
+    if len(paragraphs) > 1 and paragraphs[1].startswith("    "):
+        kept.append(paragraphs[1])
+    return "\n\n".join(kept)
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """An argparse parser whose errors raise :class:`UsageError` (one line) instead of printing usage."""
+    """An argparse parser whose errors raise :class:`UsageError` (one line) instead of printing usage, and whose
+    description is the summary of the docstring it is given (:func:`help_summary`)."""
 
     def __init__(self, *args, **kwargs) -> None:
         kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        kwargs["description"] = help_summary(kwargs.get("description"))
         super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
@@ -219,6 +234,7 @@ __all__ = [
     "check_output_file",
     "check_output_folder",
     "finite_float",
+    "help_summary",
     "integer",
     "non_negative_int",
     "one_line",

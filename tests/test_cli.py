@@ -143,3 +143,11 @@ def test_a_number_list_argument_keeps_its_bounds():
     ):
         with pytest.raises(argparse.ArgumentTypeError, match=f"^{message}$"):
             parse(text)
+
+
+@pytest.mark.unit
+def test_help_shows_the_first_paragraph_and_the_usage_lines_of_a_docstring():
+    doc = "Train the agents.\n\n    python -m x --flag\n\nA long explanation\nof every option.\n"
+    assert cli.help_summary(doc) == "Train the agents.\n\n    python -m x --flag"
+    assert cli.help_summary("One line.\n\nMore.") == "One line."
+    assert cli.help_summary(None) is None
