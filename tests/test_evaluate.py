@@ -43,7 +43,7 @@ def test_evaluate_writes_summary_and_figures(tmp_path, monkeypatch, env_and_para
         return make_trainer(case, config, base=env_and_params)
 
     monkeypatch.setattr("train.fedsac.make_trainer", cached)
-    monkeypatch.setattr(evaluate, "make_trainer", cached)
+    monkeypatch.setattr("jaxmg.runs.trained.make_trainer", cached)
     policy = tmp_path / "policy"
     assert train_main([*train_args, "--out", str(policy)]) == 0
     assert evaluate.main(["--policy", str(policy), "--cases", "24", "--out", str(tmp_path / "report")]) == 0

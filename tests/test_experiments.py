@@ -107,6 +107,7 @@ def test_a_bad_seeds_flag_gets_one_line(flags, start, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_seeds_experiment_trains_evaluates_and_draws(tmp_path, monkeypatch, env_and_params):
     import json
 

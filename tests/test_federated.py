@@ -215,6 +215,7 @@ def _final_agents(run: Path):
 
 @pytest.mark.slow
 @pytest.mark.cosim
+@pytest.mark.long
 def test_a_federated_run_stopped_by_a_dead_owner_resumes_exactly_from_its_snapshots(tmp_path):
     flags = ["--owners", "3", "--total-steps", "480", *TINY, "--checkpoint-every", "10", "--quiet"]
     whole = tmp_path / "whole"

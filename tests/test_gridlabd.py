@@ -503,6 +503,7 @@ def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax
 
 @pytest.mark.slow
 @pytest.mark.cosim
+@pytest.mark.long
 def test_the_replay_subcommand_replays_a_trained_run_on_gridlabd_and_resumes(tmp_path):
     """``python -m validate.gridlabd replay`` end to end on one test case (two GridLAB-D episodes): the report,
     its figures, and a second run that reads both cases back from ``cases/`` and writes the same verdicts."""

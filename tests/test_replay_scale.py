@@ -128,6 +128,7 @@ def _jobs(tmp_path: Path) -> list[Job]:
 
 @pytest.mark.slow
 @pytest.mark.cosim
+@pytest.mark.long
 def test_cases_give_the_same_results_on_one_worker_two_workers_and_a_separate_scheduler(tmp_path):
     one, _ = run_cases(_jobs(tmp_path), tmp_path / "one", workers=1, label="1", timeout_s=CASE_TIMEOUT_S)
     two, _ = run_cases(_jobs(tmp_path), tmp_path / "two", workers=2, label="2", timeout_s=CASE_TIMEOUT_S)
