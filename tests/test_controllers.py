@@ -155,7 +155,9 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
         (row["validation_score"], row["mean_reward"]) <= (chosen["validation_score"], chosen["mean_reward"])
         for row in report["consensus"]["grid"]
     )
-    # A grid point, rolled out with the others in one vmap, scores what evaluate.selection gives it alone.
+    # A grid point, rolled out with the others in one vmap, scores what evaluate.selection gives it alone, to the
+    # float32 rounding of the batched network solves (they sum in another order), which an episode's reward
+    # accumulates over its steps.
     armed_env = env.with_arming_level(0.008)
     for level, point_env in ((0.0, env), (0.008, armed_env)):
         controller = (point_env, params, integral_controller(point_env, params, gain=0.8))
@@ -163,7 +165,7 @@ def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeyp
         point = next(row for row in report["integral"]["grid"] if (row["gain"], row["arming_level"]) == (0.8, level))
         for family in families:
             for key, value in alone[family]["k"].items():
-                assert point["families"][family][key] == pytest.approx(value, rel=1e-5, abs=1e-7), (family, key)
+                assert point["families"][family][key] == pytest.approx(value, rel=1e-4, abs=1e-6), (family, key)
     assert report["adjacency"]["matrix"] == [[0, 1, 1], [1, 0, 1], [1, 1, 0]]
     assert "wrote" in capsys.readouterr().out
 
