@@ -18,6 +18,9 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's jaxmg, installed or not
+from jaxmg.cli import positive_int
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PATHS = ("jaxmg", "train", "evaluate", "validate", "benchmarks", "tools")
 DEFAULT_LIMIT = 80
@@ -67,17 +70,12 @@ def long_functions(paths: list[Path], limit: int) -> list[tuple[Path, int, str, 
     return found
 
 
-def _limit(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("paths", nargs="*", type=Path, help="files or folders (default: the project's packages)")
-    parser.add_argument("--limit", type=_limit, default=DEFAULT_LIMIT, help=f"most lines (default {DEFAULT_LIMIT})")
+    parser.add_argument(
+        "--limit", type=positive_int, default=DEFAULT_LIMIT, help=f"most lines (default {DEFAULT_LIMIT})"
+    )
     parser.add_argument("--check", action="store_true", help=f"exit 1 if a long function's docstring lacks {EXCUSE!r}")
     args = parser.parse_args(argv)
     paths = args.paths or [ROOT / name for name in DEFAULT_PATHS]
