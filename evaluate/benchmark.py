@@ -42,8 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from jaxmg import cli
+from jaxmg.env.attacks import TestFamily
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
-from jaxmg.env.events import load_benign_families
+from jaxmg.env.events import BenignFamily, load_benign_families
 from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
@@ -191,6 +192,11 @@ def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     add_controller_arguments(parser)
     parser.add_argument("--cases", type=cli.positive_int, help="cases per family (default: each family's own)")
+    parser.add_argument(
+        "--families",
+        type=cli.name_list(None, "family"),
+        help="only these test or benign families, comma-separated (default: all of the case's)",
+    )
     parser.add_argument("--out", type=Path, default=Path("suite"), help="report folder (default suite/)")
     parser.add_argument(
         "--oracle-steps",
@@ -234,17 +240,36 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     return case, env, params, controllers
 
 
-def benchmark(args: argparse.Namespace) -> int:
-    case, env, params, controllers = load_controllers(args)
-    out = cli.output_folder(args.out, "--out")
-    families = env.config.test_families
+def chosen_families(
+    case: Case, env: MicrogridEnv, names: Sequence[str] | None
+) -> tuple[tuple[TestFamily, ...], tuple[BenignFamily, ...]]:
+    """The case's test and benign families, or those named by ``--families`` (an unknown name is refused in one
+    line listing the case's families)."""
+    families, benign = env.config.test_families, load_benign_families(case)
     if not families:
         raise UsageError(f"--case {case.name}: its environment.toml has no [test_families.<name>] tables")
+    if names is None:
+        return families, benign
+    known = [f.name for f in families] + [f.name for f in benign]
+    unknown = [name for name in names if name not in known]
+    if unknown:
+        listed = ", ".join(known)
+        raise UsageError(f"--families {','.join(unknown)}: not a family of case {case.name} (it has {listed})")
+    families = tuple(f for f in families if f.name in names)
+    if not families:
+        raise UsageError(f"--families {','.join(names)}: names no test family (only benign ones)")
+    return families, tuple(f for f in benign if f.name in names)
+
+
+def benchmark(args: argparse.Namespace) -> int:
+    case, env, params, controllers = load_controllers(args)
+    families, benign_families = chosen_families(case, env, args.families)
+    out = cli.output_folder(args.out, "--out")
     # Each controller in its own environment; the families' draws are the same for all (their own seeds).
     table: dict[str, dict[str, dict]] = {family.name: {} for family in families}
     for name, (controller_env, controller_params, controller) in controllers.items():
         for family, rows in suite_table(
-            controller_env, controller_params, case, {name: controller}, args.cases
+            controller_env, controller_params, case, {name: controller}, args.cases, families=families
         ).items():
             table[family].update(rows)
     for family, rows in table.items():
@@ -264,7 +289,6 @@ def benchmark(args: argparse.Namespace) -> int:
             f"of the {row['oracle_searched']} cases no controller did)",
             flush=True,
         )
-    benign_families = load_benign_families(case)
     benign = benign_table(controllers, benign_families, args.cases)
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
     if env.config.frequency_band_hz is not None:

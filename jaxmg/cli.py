@@ -114,13 +114,16 @@ def non_negative_float(text: str) -> float:
     return value
 
 
-def name_list(choices: tuple[str, ...], noun: str = "name") -> Callable[[str], tuple[str, ...]]:
-    """An argparse type: comma-separated, distinct names out of ``choices`` (``noun`` names one in errors)."""
+def name_list(choices: tuple[str, ...] | None, noun: str = "name") -> Callable[[str], tuple[str, ...]]:
+    """An argparse type: comma-separated, distinct, non-empty names out of ``choices`` (any names if None, for
+    names only known once the case is read; ``noun`` names one in errors)."""
 
     def parse(text: str) -> tuple[str, ...]:
         chosen = tuple(name.strip() for name in text.split(","))
         for name in chosen:
-            if name not in choices:
+            if not name:
+                raise argparse.ArgumentTypeError(f"an empty {noun} in {text!r}")
+            if choices is not None and name not in choices:
                 raise argparse.ArgumentTypeError(f"{name!r} is not one of {', '.join(choices)}")
         if len(set(chosen)) != len(chosen):
             article = "an" if noun[:1] in "aeiou" else "a"

@@ -2,8 +2,9 @@
 
 The tests share one persistent JAX compilation cache (``.jax_cache`` in the checkout, or
 ``$JAX_COMPILATION_CACHE_DIR``): the commands that tests start as subprocesses, and the test workers, compile
-the same programs, and a program compiled once is read back by the others. It is set before JAX is imported,
-in the environment, so that subprocesses inherit it.
+the same programs, and a program compiled once is read back by the others (every program, however quickly it
+compiled: the subprocesses compile many small ones). It is set before JAX is imported, in the environment, so
+that subprocesses inherit it.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import shutil
 from pathlib import Path
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")  # the many small programs too
 
 import pytest
 

@@ -47,18 +47,35 @@ def test_figures_on_an_attack_without_control_and_with_the_integral_controller(e
 @pytest.mark.slow
 def test_the_suite_writes_its_table_and_heat_map(tmp_path):
     out = tmp_path / "suite"
-    assert benchmark.main(["--cases", "2", "--oracle-steps", "5", "--out", str(out)]) == 0
+    families = "shipped,noise_0p5_delay_1,withdrawn,load_step"
+    assert benchmark.main(["--cases", "2", "--oracle-steps", "5", "--families", families, "--out", str(out)]) == 0
     report = json.loads((out / "suite.json").read_text())
+    assert set(report["benign"]["table"]) == {"load_step"}
     for name, row in report["recoverable"].items():  # the oracle searched exactly the cases nobody recovered
         rows = report["table"][name].values()
         assert row["oracle_searched"] == sum(not any(r["recovered_cases"][k] for r in rows) for k in range(2))
-    assert set(report["table"]) >= {"shipped", "noise_0p5_delay_1", "withdrawn"}
+    assert list(report["table"]) == ["shipped", "withdrawn", "noise_0p5_delay_1"]  # the case's order
     for rows in report["table"].values():
         assert "no control" in rows and len(rows) == 3  # no control, integral, consensus
     assert report["normalised_score"]["no control"] in (0.0, None)
     assert (out / "suite.md").read_text().count("\n| ") >= len(report["table"]) + 1
     assert (out / "suite_recovery.png").stat().st_size > 1000
     assert jax.tree_util.tree_leaves(report["families"])
+
+
+@pytest.mark.parametrize(
+    ("families", "message"),
+    [
+        ("shipped,nope", "error: --families nope: not a family of case ieee123_3mg (it has shipped, "),
+        ("load_step", "error: --families load_step: names no test family (only benign ones)"),
+        ("shipped,,ramp", "error: argument --families: an empty family in 'shipped,,ramp'"),
+    ],
+)
+def test_unknown_families_are_refused_before_any_work(tmp_path, capsys, families, message):
+    assert benchmark.main(["--families", families, "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message)
+    assert not (tmp_path / "s").exists()
 
 
 def test_bad_baselines_and_policy_are_refused_in_one_line(tmp_path, capsys):

@@ -76,9 +76,10 @@ def test_every_registered_aggregator_maps_stacked_critics_to_their_shapes():
     sac = SAC(SACConfig(), obs_size=4, action_size=1)
     agents = jax.vmap(sac.init)(jax.random.split(jax.random.key(0), 5))  # enough learners for every rule (Krum)
     critics = (agents.critic, agents.target_critic)
+    # Traced, not compiled: the shapes are the question here (tests/test_aggregators.py runs the rules).
     for name, rule in AGGREGATORS.items():
-        out, state = jax.jit(lambda c, s, k, rule=rule: aggregation_round(rule, c, s, k))(
-            critics, rule.init(critics), jax.random.key(1)
+        out, state = jax.eval_shape(
+            lambda c, s, k, rule=rule: aggregation_round(rule, c, s, k), critics, rule.init(critics), jax.random.key(1)
         )
         assert jax.tree_util.tree_structure(out) == jax.tree_util.tree_structure(critics), name
         for new, old in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(critics), strict=True):

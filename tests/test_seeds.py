@@ -47,7 +47,8 @@ def test_seed_keys_are_the_single_seed_keys():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["fed", "centralized"])
+# FedSAC covers the aggregation path; the centralised critic runs before a release (long) to keep CI in budget.
+@pytest.mark.parametrize("mode", ["fed", pytest.param("centralized", marks=pytest.mark.long)])
 def test_seed_k_of_the_vmapped_chunked_run_is_the_single_seed_run(env_and_params, mode):
     env, params = env_and_params
     trainer = Trainer(env, tiny(mode))

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from jaxmg.env.attacks import TestFamily
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.env.events import BenignFamily, never_attacked
 from jaxmg.env.oracle import best_corrections
@@ -150,13 +151,19 @@ def benign_table(controllers: dict, families: Sequence[BenignFamily], cases: int
 
 
 def suite_table(
-    env: MicrogridEnv, params: EnvParams, case, controllers: dict, cases: int | None = None, report: bool = False
+    env: MicrogridEnv,
+    params: EnvParams,
+    case,
+    controllers: dict,
+    cases: int | None = None,
+    report: bool = False,
+    families: Sequence[TestFamily] | None = None,
 ) -> dict[str, dict[str, dict]]:
-    """``{family: {controller: family_metrics}}`` for every family of the case and every ``(policy, carry)``
-    in ``controllers``: one policy (a ``jaxmg.runs.trained.policy_fn``) on all families is ``{name: policy}``.
-    With ``report`` one line per family names its best controller."""
+    """``{family: {controller: family_metrics}}`` for every family of the case (or those in ``families``) and
+    every ``(policy, carry)`` in ``controllers``: one policy (a ``jaxmg.runs.trained.policy_fn``) on all
+    families is ``{name: policy}``. With ``report`` one line per family names its best controller."""
     table: dict[str, dict[str, dict]] = {}
-    for family in env.config.test_families:
+    for family in env.config.test_families if families is None else families:
         family_params, scenarios = family_inputs(params, family, cases)
         table[family.name] = {
             name: family_metrics(
