@@ -42,7 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
-from jaxmg import cli, plots
+from jaxmg import cli, outputs, plots
 from jaxmg.env.adversary import (
     AttackBudget,
     SearchResult,
@@ -195,7 +195,7 @@ def attack(args: argparse.Namespace) -> int:
                 if name in sources:
                     folder, iteration = sources[name]
                     attacks |= {"policy": str(folder.resolve()), "checkpoint_iteration": iteration}
-                ckpt.write_json(out / f"worst_{budget_name}_{_slug(name)}.json", attacks)
+                outputs.write_json(out / f"worst_{budget_name}_{_slug(name)}.json", attacks)
                 bar.set_postfix_str(
                     f"{budget_name} / {name}: worst {figures['worst_case_recovery']:.0%}, "
                     f"random {figures['random_recovery']:.0%}"
@@ -203,7 +203,7 @@ def attack(args: argparse.Namespace) -> int:
                 bar.update()
     if args.tolerable_set:
         report["tolerable_set"] = tolerable_set(args, targets, key, options, out)
-    ckpt.write_json(out / "attack.json", report)
+    outputs.write_json(out / "attack.json", report)
     print(markdown(report))
     print(f"wrote {out / 'attack.json'} and the figures in {out}")
     return 0

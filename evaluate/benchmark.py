@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.attacks import TestFamily
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.events import BenignFamily, load_benign_families
@@ -319,7 +319,7 @@ def benchmark(args: argparse.Namespace) -> int:
         },
         "git_revision": ckpt.git_revision(),
     }
-    ckpt.write_json(out / "suite.json", report)
+    outputs.write_json(out / "suite.json", report)
     text = markdown(table, scores, header, out_of_reach) + recoverability_markdown(recoverable, args.oracle_steps)
     text += benign_markdown(benign)
     (out / "suite.md").write_text(text)

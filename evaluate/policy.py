@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxmg import cli, plots
+from jaxmg import cli, outputs, plots
 from jaxmg.env.controllers import no_control
 from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.plots import plot_histogram
@@ -69,7 +69,7 @@ def evaluate(args: argparse.Namespace) -> int:
         "no_controller": summarize(env, params, scenarios, uncontrolled),
         "git_revision": ckpt.git_revision(),
     }
-    ckpt.write_json(out / "summary.json", summary)
+    outputs.write_json(out / "summary.json", summary)
     rewards = np.asarray(controlled.reward).sum(axis=(1, 2))
     plot_histogram(rewards, np.asarray(uncontrolled.reward).sum(axis=(1, 2)), out / "reward_histogram.png")
     median = int(np.argsort(rewards)[len(rewards) // 2])

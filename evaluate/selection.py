@@ -29,7 +29,7 @@ import numpy as np
 from flax import struct
 
 from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes
 from jaxmg.env.events import BenignEvent, never_attacked
@@ -182,7 +182,7 @@ def validate(args: argparse.Namespace) -> int:
         "score": scores,
         "git_revision": ckpt.git_revision(),
     }
-    ckpt.write_json(out / "validation.json", report)
+    outputs.write_json(out / "validation.json", report)
     print(f"wrote {out / 'validation.json'}")
     return 0
 

@@ -43,7 +43,7 @@ from evaluate.selection import (
     validation_parts,
     validation_scores,
 )
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.controllers import consensus_controller, integral_controller, microgrid_adjacency
 from jaxmg.env.environment import load_env_config, make
 from jaxmg.env.recovery import RECOVERY_STEPS
@@ -197,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
         "tuning_seconds": round(seconds, 1),
         "git_revision": ckpt.git_revision(),
     }
-    ckpt.write_json(out / "baselines.json", report)
+    outputs.write_json(out / "baselines.json", report)
     i, c = result["integral"], result["consensus"]
     print(
         f"{len(parts)} validation families x {args.cases}: integral gain {i['gain']:g}, alarm {i['arming_level']:g} "

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
+from jaxmg import outputs
 from jaxmg.errors import InputError, RunError, UsageError
 
 EXIT_BAD_INPUT = 2
@@ -151,7 +152,12 @@ def number_list(*, positive: bool = False, infinite: bool = False) -> Callable[[
 
 
 def output_folder(path: Path, flag: str) -> Path:
-    """Create ``path`` (and its parents) for writing, or raise a one-line :class:`UsageError` naming ``flag``."""
+    """Create ``path`` (and its parents) for writing and claim it for this command (:func:`jaxmg.outputs.claim`:
+    one owner per folder until the command ends), or raise a one-line :class:`UsageError` naming ``flag``."""
+    return outputs.claim(_make_folder(path, flag), flag)
+
+
+def _make_folder(path: Path, flag: str) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except (OSError, ValueError) as error:  # ValueError: an embedded NUL
@@ -164,7 +170,7 @@ def output_folder(path: Path, flag: str) -> Path:
 
 def output_file(path: Path, flag: str) -> Path:
     """Make sure the folder of the file ``path`` exists, or raise a one-line :class:`UsageError`."""
-    output_folder(path.parent, flag)
+    _make_folder(path.parent, flag)
     if _exists(path, flag) and path.is_dir():
         raise UsageError(f"{flag} {path}: is a folder, not a file")
     return path
@@ -217,8 +223,11 @@ def run(body: Callable[[], int]) -> int:
     """Call ``body()`` and turn the project's errors into one line on stderr and an exit status.
 
     Each CLI's ``main(argv)`` is ``cli.run(lambda: work(parse_args(argv)))``, so ``main`` returns the exit
-    status a shell would see, in-process as well.
+    status a shell would see, in-process as well. An ``OSError`` that no command turned into an
+    :class:`jaxmg.outputs.OutputError` of its own still ends in one line naming its path; the output folders
+    the command claimed are released when it ends.
     """
+    claimed = outputs.held()
     try:
         return body()
     except InputError as error:  # one line, whatever the input held (argparse repeats unknown tokens raw)
@@ -227,9 +236,16 @@ def run(body: Callable[[], int]) -> int:
     except RunError as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_RUN_FAILED
+    except OSError as error:
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"error: {where}{outputs.describe_os_error(error)}", file=sys.stderr)
+        return EXIT_RUN_FAILED
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        for folder in outputs.held() - claimed:
+            outputs.release(folder)
 
 
 __all__ = [

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.environment import make
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
@@ -221,7 +221,7 @@ def paper(args: argparse.Namespace) -> int:
     write_csv(args.out / "curves.csv", curves)
     write_csv(args.out / "final.csv", finals)
     plot_curves(curves, names, args.out)
-    ckpt.write_json(
+    outputs.write_json(
         args.out / "run.json", {"args": {k: str(v) for k, v in vars(args).items()}, "git_revision": ckpt.git_revision()}
     )
     print(f"wrote {args.out / 'curves.csv'}, {args.out / 'final.csv'} and the two figures")

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 from tqdm import tqdm
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.errors import RunError, UsageError
 from jaxmg.federation.server import FEDERATED_AGGREGATORS
 from jaxmg.grid.case import load_case
@@ -219,7 +219,7 @@ def orchestrate(args: argparse.Namespace, case, trainer: Trainer, params) -> int
         resumed = ["--resume-aggregation", str(first)]
         print(f"resuming at aggregation {first} (iteration {resume_point(out, trainer, first)})", flush=True)
     else:
-        ckpt.write_json(out / "run.json", record)
+        outputs.write_json(out / "run.json", record)
     interrupt_on_termination()
     port, flower = free_port(), free_port()
     broker, server = f"tcp://127.0.0.1:{port}", f"127.0.0.1:{flower}"

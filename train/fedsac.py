@@ -46,8 +46,10 @@ checkpoint's is ignored, with one line saying so.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import io
 import math
 import sys
 import time
@@ -61,7 +63,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.environment import EnvParams, load_env_config
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
@@ -87,6 +89,7 @@ DESCRIPTION = (
     "flags given; python -m pydoc train.fedsac tells the methods, the outputs and --resume."
 )
 CSV_FIELDS = ["iteration", "env_steps", "updates", "wall_s", "episodes", "nonconverged"]
+INTEGER_FIELDS = frozenset({"iteration", "env_steps", "updates", "episodes"})
 DEFAULT_MODE = "fed"
 DEFAULT_PRESET = "robust"
 # The headings of --help, in order; a TrainConfig option names its own (jaxmg.rl.options.option's group).
@@ -219,7 +222,7 @@ def resumed_config(saved: TrainConfig, args: argparse.Namespace) -> tuple[TrainC
 
 def log_row(metrics: IterationMetrics, names: list[str], n_envs: int) -> dict[str, float]:
     finished = np.asarray(metrics.finished_return).sum(axis=0)
-    episodes = float(np.asarray(metrics.finished_episodes).sum())
+    episodes = int(np.asarray(metrics.finished_episodes).sum())
     row = {"episodes": episodes, "nonconverged": nonconverged_share(metrics, n_envs)}
     for k, name in enumerate(names):
         row[f"return_{name}"] = float(finished[k] / episodes) if episodes else float("nan")
@@ -243,17 +246,23 @@ def train(args: argparse.Namespace) -> int:
     run's record, progress log, TensorBoard events and checkpoints there."""
     out: Path = args.out
     if args.resume:
+        ckpt.check_run_folder(out, "--out")
+        cli.output_folder(out, "--out")  # claimed before the newest checkpoint is chosen
         start_step, case, source, config, seed = _resumed_run(args)
     else:
         start_step, case, source, config, seed = None, *_new_run(args)
     load_env_config(case)  # a bad environment file is reported before a folder is made for the run
     trainer, params = _trainer(case, config)
-    cli.output_folder(out, "--out")
+    if start_step is None:
+        cli.output_folder(out, "--out")
+        _refuse_checkpoints(out)  # again, now that the folder is this run's: another may have filled it meanwhile
     state = trainer.init(jax.random.key(seed), params)
     if start_step is not None:
         state = ckpt.restore(out, start_step, state)
+        for moved in ckpt.set_aside_newer(out, start_step):
+            print(f"note: moved the damaged checkpoint to {moved}", file=sys.stderr)
     record = _run_record(case, source, config, seed, args.dp_delta)
-    ckpt.write_json(out / "run.json", record)
+    outputs.write_json(out / "run.json", record)
     state, wall = _train_chunks(args, trainer, params, config, state, record)
     total = config.iterations
     print(
@@ -267,7 +276,7 @@ def _resumed_run(args: argparse.Namespace) -> tuple[int, Case, str | Path, Train
     """The newest checkpoint's step, case (the one given, checked against the record, or the recorded one),
     the case's source, config and seed; every option given that the checkpoint overrides is noted on stderr."""
     out: Path = args.out
-    start_step, record = ckpt.latest_record(out)
+    start_step, record = ckpt.latest_record(out, note=lambda line: print(f"{line}; resuming from it", file=sys.stderr))
     if "case" in args.given:
         source = args.case
         case = load_case(source)
@@ -285,10 +294,13 @@ def _resumed_run(args: argparse.Namespace) -> tuple[int, Case, str | Path, Train
 
 def _new_run(args: argparse.Namespace) -> tuple[Case, str | Path, TrainConfig, int]:
     """The case, its source, config and seed of a run from scratch (refused where ``--out`` holds checkpoints)."""
-    out: Path = args.out
+    _refuse_checkpoints(args.out)
+    return load_case(args.case), args.case, config_from_args(args), args.seed
+
+
+def _refuse_checkpoints(out: Path) -> None:
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         raise UsageError(f"--out {out}: already holds checkpoints: pass --resume or another --out")
-    return load_case(args.case), args.case, config_from_args(args), args.seed
 
 
 def _trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
@@ -355,15 +367,15 @@ def _train_chunks(
     total = config.iterations
     shown = {n: math.nan for n in names}
     description = f"{config.learners}+{config.aggregator} x{config.n_envs} envs"
+    log = out / "progress.csv"
+    iteration = first
     try:
+        _rewrite_rows(log, fields, rows)  # the resumed run's rows up to its checkpoint, whole, then appended to
         with (
-            (out / "progress.csv").open("w", newline="") as handle,
+            log.open("a", newline="") as handle,
             tqdm(total=total, initial=first, unit="it", disable=args.quiet, desc=description) as bar,
         ):
             table = csv.DictWriter(handle, fieldnames=fields, restval="")
-            table.writeheader()
-            table.writerows([{k: r.get(k, "") for k in fields} for r in rows])
-            iteration = first
             while iteration < total:
                 n = min(args.chunk, total - iteration, args.checkpoint_every - iteration % args.checkpoint_every)
                 tick = time.perf_counter()
@@ -384,10 +396,38 @@ def _train_chunks(
                 bar.set_postfix({f"R {n_}": f"{shown[n_]:.2f}" for n_ in names})
                 if iteration % args.checkpoint_every == 0 or iteration == total:
                     ckpt.save(checkpoints, state, {**record, "iteration": iteration})
+    except (OSError, outputs.OutputError) as error:
+        raise outputs.OutputError(_what_is_left(out, error, iteration)) from None
     finally:
-        writer.close()
+        with contextlib.suppress(OSError, ValueError):  # a full disk: the events already written stay
+            writer.close()
         checkpoints.close()
     return state, wall
+
+
+def _what_is_left(out: Path, error: Exception, iteration: int) -> str:
+    """The one line for a write that failed at ``iteration``: what failed, and what of the run is intact."""
+    why = (
+        f"{error}"
+        if isinstance(error, outputs.OutputError)
+        else f"{error.filename or out}: "
+        + (outputs.describe_os_error(error) if isinstance(error, OSError) else str(error))
+    )
+    try:
+        step = ckpt.intact_step(out, note=lambda _: None)
+        kept = f"checkpoint {step} is intact: --resume continues from it once the cause is fixed"
+    except ckpt.CheckpointError:
+        kept = "no checkpoint was completed: the run has to start again"
+    return f"--out {out}: stopped at iteration {iteration}: {why}; {kept}"
+
+
+def _rewrite_rows(path: Path, fields: list[str], rows: list[dict[str, float]]) -> None:
+    """``progress.csv`` anew, holding its header and ``rows``, written whole (:func:`jaxmg.outputs.write_text`)."""
+    text = io.StringIO()
+    table = csv.DictWriter(text, fieldnames=fields, restval="", lineterminator="\n")
+    table.writeheader()
+    table.writerows([{k: r.get(k, "") for k in fields} for r in rows])
+    outputs.write_text(path, text.getvalue())
 
 
 def _write_row(table: csv.DictWriter, handle: TextIO, writer: Any, row: dict[str, float]) -> None:
@@ -404,12 +444,22 @@ def _write_row(table: csv.DictWriter, handle: TextIO, writer: Any, row: dict[str
 
 
 def _read_rows(path: Path, until: int) -> list[dict[str, float]]:
-    """The log rows of a resumed run up to its checkpoint (rows written after it are dropped)."""
+    """The log rows of a resumed run up to its checkpoint (rows written after it are dropped, and so is a row
+    that a kill or a full disk cut short); the counters stay integers."""
     if until == 0 or not path.is_file():
         return []
-    with path.open() as handle:
-        rows = [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(handle)]
-    return [r for r in rows if r["iteration"] <= until]
+    rows = []
+    with path.open(newline="") as handle:
+        for row in csv.DictReader(handle):
+            if None in row or None in row.values() or not row.get("iteration"):
+                continue  # cut short
+            try:
+                values = {k: int(v) if k in INTEGER_FIELDS else float(v) for k, v in row.items() if v != ""}
+            except ValueError:
+                continue  # cut inside a number
+            if values["iteration"] <= until:
+                rows.append(values)
+    return rows
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.controllers import no_control
 from jaxmg.env.environment import make
 from jaxmg.errors import UsageError
@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
             "recovery_per_seed": recovery,
             "recovery": float(np.median(recovery)),
         }
-    ckpt.write_json(out / "poisoning.json", report)
+    outputs.write_json(out / "poisoning.json", report)
     (out / "poisoning.md").write_text(markdown(report, args.aggregators, args.poisonings))
     plot_scores(report, args.aggregators, args.poisonings, out / "poisoning_scores.png")
     print(markdown(report, args.aggregators, args.poisonings))

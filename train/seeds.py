@@ -48,7 +48,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.env.controllers import no_control
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.errors import UsageError
@@ -333,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
         report["methods"][method] = _method_report(
             args, case, params, method, trainer, seeds, sizes[method], baseline, out_of_reach
         )
-        ckpt.write_json(out / "seeds.json", report)  # a method at a time: a later failure keeps the earlier ones
+        outputs.write_json(out / "seeds.json", report)  # a method at a time: a later failure keeps the earlier ones
     (out / "seeds.md").write_text(markdown(report))
     plot_curves(report, out / "seeds_training_returns.png")
     plot_recovery(report, out / "seeds_recovery.png")

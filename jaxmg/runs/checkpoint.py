@@ -4,22 +4,34 @@ The train state holds every agent's parameters and optimizer states, the replay 
 counters, the observation statistics and the running environments, so a resumed run continues exactly.
 The record holds the training configuration (a dataclass written as JSON and read back by its type hints,
 so a new field needs no code here), the case's name, folder and fingerprint (a hash of its data files) and
-the versions. Reading a run (``latest_record``, ``restore``) never writes into its folder. Orbax writes
-each checkpoint to a temporary folder and renames it when complete, so a killed run leaves no half-written
-checkpoint; one that is damaged or from another case is refused.
+the versions. Reading a run (``latest_record``, ``restore``) never writes into its folder.
+
+Orbax writes each checkpoint to a temporary folder and renames it when complete, so a killed run leaves no
+half-written checkpoint. What orbax does not see is a checkpoint damaged afterwards (a file truncated, cut
+or deleted: a full disk, a copy that stopped, a user's hand): some such damage restores without any error.
+So :func:`save` then writes ``checkpoints/<step>/jaxmg_checksums.json``, the size and SHA-256 of every file of
+the checkpoint; it is also the checkpoint's completeness marker. :func:`latest_record` reads the newest
+checkpoint whose files all match it, saying on stderr which newer ones it passed over and why, and
+:func:`restore` checks again before it reads. A run written before checksums existed has none at all: its
+checkpoints are read as orbax finds them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import sys
 import typing
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import jax
 import orbax.checkpoint as ocp
 
+from jaxmg import outputs
+from jaxmg.cli import one_line
 from jaxmg.errors import DataError, InputError
 from jaxmg.grid.case import Case, load_case
 from jaxmg.provenance import case_fingerprint, git_revision
@@ -29,6 +41,7 @@ if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
 T = TypeVar("T", bound="DataclassInstance")  # a dataclass
+CHECKSUMS = "jaxmg_checksums.json"  # in each checkpoint's folder: {file: [size, sha256]}, written last
 
 
 class CheckpointError(InputError):
@@ -79,10 +92,17 @@ def config_from_json(data: dict[str, Any]) -> TrainConfig:
 
 
 def manager(folder: Path) -> ocp.CheckpointManager:
-    """The checkpoints of a training folder, for saving (creates ``folder/checkpoints``)."""
+    """The checkpoints of a training folder, for saving (creates ``folder/checkpoints``).
+
+    Saving is synchronous, so that a failed write (a full disk) raises here, in the caller's thread, and the
+    checksums are written once the checkpoint is complete; orbax removes the temporary folders that a
+    killed save left behind.
+    """
     return ocp.CheckpointManager(
         folder.resolve() / "checkpoints",
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=2, create=True, enable_async_checkpointing=False, cleanup_tmp_directories=True
+        ),
     )
 
 
@@ -108,27 +128,110 @@ def _reader(folder: Path) -> ocp.CheckpointManager:
 
 
 def save(checkpoints: ocp.CheckpointManager, state: TrainState, record: dict[str, Any]) -> None:
+    """Save ``state`` and ``record`` as the checkpoint of ``state.iteration``, then its checksums."""
     step = int(state.iteration)
     checkpoints.save(
         step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record))
     )
     checkpoints.wait_until_finished()
+    step_folder = Path(checkpoints.directory) / str(step)
+    outputs.write_json(step_folder / CHECKSUMS, _checksums(step_folder))
 
 
-def latest_record(folder: Path) -> tuple[int, dict[str, Any]]:
-    """The newest complete checkpoint's step and record, or a clear error."""
+def _checksums(step_folder: Path) -> dict[str, list]:
+    """``{relative path: [size, sha256]}`` of every file of a checkpoint but its checksum file."""
+    sums = {}
+    for path in sorted(p for p in step_folder.rglob("*") if p.is_file() and p.name != CHECKSUMS):
+        digest = hashlib.sha256()
+        with path.open("rb") as handle:
+            for block in iter(lambda handle=handle: handle.read(1 << 20), b""):
+                digest.update(block)
+        sums[str(path.relative_to(step_folder))] = [path.stat().st_size, digest.hexdigest()]
+    return sums
+
+
+def damage(folder: Path, step: int, checked_run: bool = True) -> str | None:
+    """Why checkpoint ``step`` of the run in ``folder`` cannot be trusted, or None if every file matches its
+    checksum. ``checked_run``: whether the run writes checksums (a checkpoint of such a run without its
+    checksum file was stopped before it was complete)."""
+    step_folder = folder.resolve() / "checkpoints" / str(step)
+    try:
+        expected = json.loads((step_folder / CHECKSUMS).read_text())
+    except FileNotFoundError:
+        return "it has no checksums: it was stopped before it was complete" if checked_run else None
+    except (OSError, ValueError) as error:
+        return f"its checksum file cannot be read ({error})"
+    for name, (size, _) in sorted(expected.items()):
+        path = step_folder / name
+        if not path.is_file():
+            return f"{name} is missing"
+        if path.stat().st_size != size:
+            return f"{name} holds {path.stat().st_size} of its {size} bytes"
+    actual = _checksums(step_folder)
+    for name, (_, digest) in sorted(expected.items()):
+        if actual[name][1] != digest:
+            return f"{name} differs from its checksum"
+    return None
+
+
+def intact_step(folder: Path, note: Callable[[str], None] | None = None) -> int:
+    """The newest checkpoint of ``folder`` whose files all match their checksums. Each newer one passed over
+    is one ``note`` line (default: on stderr) saying why; none intact is a one-line :class:`CheckpointError`."""
+    note = note or (lambda line: print(line, file=sys.stderr))
     checkpoints = _reader(folder)
     try:
-        step = checkpoints.latest_step()
-        if step is None:
-            raise CheckpointError(f"{folder}: no complete checkpoint in {folder / 'checkpoints'}")
+        steps = sorted(checkpoints.all_steps(), reverse=True)
+    finally:
+        checkpoints.close()
+    if not steps:
+        raise CheckpointError(f"{folder}: no complete checkpoint in {folder / 'checkpoints'}")
+    checked_run = any((folder / "checkpoints" / str(step) / CHECKSUMS).is_file() for step in steps)
+    passed = []
+    for step in steps:
+        why = damage(folder, step, checked_run)
+        if why is None:
+            for skipped, reason in passed:
+                note(f"note: {folder}: checkpoint {skipped} is damaged ({reason}): reading checkpoint {step}")
+            return step
+        passed.append((step, why))
+    reasons = "; ".join(f"checkpoint {step}: {why}" for step, why in passed)
+    raise CheckpointError(f"{folder}: no intact checkpoint ({reasons})")
+
+
+def latest_record(folder: Path, note: Callable[[str], None] | None = None) -> tuple[int, dict[str, Any]]:
+    """The newest intact checkpoint's step and record (:func:`intact_step`), or a clear error."""
+    step = intact_step(folder, note)
+    checkpoints = _reader(folder)
+    try:
         try:
             record = checkpoints.restore(step, args=ocp.args.Composite(record=ocp.args.JsonRestore()))["record"]
         except Exception as error:  # orbax raises many kinds for damaged folders
-            raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
+            raise _unreadable(folder, step, error) from None
     finally:
         checkpoints.close()
     return step, record
+
+
+def _unreadable(folder: Path, step: int, error: Exception) -> CheckpointError:
+    """The one line for a checkpoint that orbax cannot read (its message cut short: TensorStore's run long)."""
+    return CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({one_line(str(error))[:300]})")
+
+
+def set_aside_newer(folder: Path, step: int) -> list[Path]:
+    """Move every checkpoint of ``folder`` newer than ``step`` (damaged ones :func:`intact_step` passed over)
+    to ``folder/damaged/``, out of the way of the resumed run's saves but kept; the folders they went to."""
+    moved = []
+    for path in sorted((folder / "checkpoints").iterdir()):
+        if path.name.isdigit() and int(path.name) > step:
+            target = folder / "damaged" / path.name
+            suffix = 1
+            while target.exists():
+                target = folder / "damaged" / f"{path.name}.{suffix}"
+                suffix += 1
+            target.parent.mkdir(exist_ok=True)
+            path.rename(target)
+            moved.append(target)
+    return moved
 
 
 def restore(folder: Path, step: int, template: TrainState) -> TrainState:
@@ -139,6 +242,10 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     aggregation chain that keeps one.
     """
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
+    checked_run = any(p.is_file() for p in (folder / "checkpoints").glob(f"*/{CHECKSUMS}"))
+    why = damage(folder, step, checked_run)
+    if why is not None:
+        raise CheckpointError(f"{folder}: checkpoint {step} is damaged ({why})")
     checkpoints = _reader(folder)
     try:
         stored = _stored_fields(folder, step)
@@ -148,7 +255,7 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
         try:
             restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
         except Exception as error:
-            raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
+            raise _unreadable(folder, step, error) from None
     finally:
         checkpoints.close()
     state = restored["state"]
@@ -224,13 +331,6 @@ def recorded_case(record: dict[str, Any], folder: Path) -> Case:
     return case
 
 
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write through a temporary file and rename, so the file is never half-written."""
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(json.dumps(data, indent=2, sort_keys=True))
-    temporary.replace(path)
-
-
 __all__ = [
     "CheckpointError",
     "case_fingerprint",
@@ -238,12 +338,14 @@ __all__ = [
     "check_record",
     "config_from_json",
     "config_to_json",
+    "damage",
     "from_json",
     "git_revision",
+    "intact_step",
     "latest_record",
     "manager",
     "recorded_case",
     "restore",
     "save",
-    "write_json",
+    "set_aside_newer",
 ]

@@ -181,7 +181,7 @@ def _cases(attacks, chosen, rows, episodes, jax_run, verdicts: dict) -> list[dic
 def run(args: argparse.Namespace) -> int:
     """The chosen worst attacks on GridLAB-D with the owners' policy federates and in JAX; the summary and the
     figure of the deepest one in JAX."""
-    from jaxmg.runs.checkpoint import write_json
+    from jaxmg.outputs import write_json
     from jaxmg.runs.evaluation import recovered
 
     trained = pipeline.load_run(args.policy)

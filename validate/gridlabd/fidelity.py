@@ -147,8 +147,8 @@ def run(args: argparse.Namespace) -> int:
     """The training pool on GridLAB-D and in JAX; ``fidelity.json`` and ``fidelity.png``."""
     from jaxmg.env.environment import make
     from jaxmg.grid.case import load_case
+    from jaxmg.outputs import write_json
     from jaxmg.provenance import git_revision
-    from jaxmg.runs.checkpoint import write_json
 
     case = load_case(args.case)
     env, params = make(case)

@@ -106,7 +106,7 @@ def _plot(run: pipeline.TrainedRun, results: dict, rows: list[dict], rewards: di
 def run(args: argparse.Namespace) -> int:
     """The test cases on GridLAB-D with and without the agents and in JAX; the summary and the figures."""
     from jaxmg.env.controllers import no_control
-    from jaxmg.runs.checkpoint import write_json
+    from jaxmg.outputs import write_json
     from jaxmg.runs.evaluation import rollouts
 
     trained = pipeline.load_run(args.policy)

@@ -179,7 +179,7 @@ def _markdown(table: dict, skipped: dict[str, str], cases_per_family: int) -> li
 def run(args: argparse.Namespace) -> int:
     """Every test family the replay expresses, on GridLAB-D and in JAX, for the trained agents and the integral
     controller: the same cases on both engines; ``suite.json`` and ``suite.md``."""
-    from jaxmg.runs.checkpoint import write_json
+    from jaxmg.outputs import write_json
 
     trained = pipeline.load_run(args.policy)
     integral = _integral(trained, args.baselines)
