@@ -144,7 +144,7 @@ def _checksums(step_folder: Path) -> dict[str, list]:
     for path in sorted(p for p in step_folder.rglob("*") if p.is_file() and p.name != CHECKSUMS):
         digest = hashlib.sha256()
         with path.open("rb") as handle:
-            for block in iter(lambda handle=handle: handle.read(1 << 20), b""):
+            while block := handle.read(1 << 20):
                 digest.update(block)
         sums[str(path.relative_to(step_folder))] = [path.stat().st_size, digest.hexdigest()]
     return sums
@@ -186,7 +186,7 @@ def intact_step(folder: Path, note: Callable[[str], None] | None = None) -> int:
     if not steps:
         raise CheckpointError(f"{folder}: no complete checkpoint in {folder / 'checkpoints'}")
     checked_run = any((folder / "checkpoints" / str(step) / CHECKSUMS).is_file() for step in steps)
-    passed = []
+    passed: list[tuple[int, str]] = []
     for step in steps:
         why = damage(folder, step, checked_run)
         if why is None:
