@@ -11,7 +11,8 @@ while a second still waits on the old one). :func:`jaxmg.cli.run` releases every
 
 **Whole files.** :func:`atomic` gives a temporary name beside the target, in the same folder so that the
 final rename is atomic, and renames it onto the target only once it is written and flushed to disk; a
-failure or a kill leaves the previous file (if any) untouched and removes the temporary where it can. A
+failure or a kill leaves the previous file (if any) untouched. A failure removes its temporary; the
+temporaries of a writer that was killed are removed by the next :func:`claim` of their folder. A
 write that fails for a reason of the system's (a full disk, a read-only file system) is an
 :class:`OutputError`: one line naming the path and what is left as it was.
 """
@@ -113,7 +114,18 @@ def claim(folder: Path, flag: str) -> Path:
     except OSError:
         pass  # a full disk: the lock holds all the same, only the holder's name is missing
     _held[key] = fd
+    _remove_stale_temporaries(key)
     return folder
+
+
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Remove the temporaries of :func:`atomic` that a killed writer left in ``folder`` (the folder is now this
+    process's: no other writer can be using them)."""
+    for path in folder.rglob(f".*{TEMPORARY_SUFFIX}"):
+        parts = path.name[1:].rsplit(".", 2)  # NAME, PID, "tmp"
+        if len(parts) == 3 and parts[1].isdigit() and int(parts[1]) != os.getpid():
+            with contextlib.suppress(OSError):
+                path.unlink()
 
 
 def held() -> frozenset[Path]:

@@ -18,12 +18,18 @@ checkpoints are read as orbax finds them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import io
 import json
+import logging
+import shutil
 import sys
+import threading
+import time
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -128,14 +134,75 @@ def _reader(folder: Path) -> ocp.CheckpointManager:
 
 
 def save(checkpoints: ocp.CheckpointManager, state: TrainState, record: dict[str, Any]) -> None:
-    """Save ``state`` and ``record`` as the checkpoint of ``state.iteration``, then its checksums."""
+    """Save ``state`` and ``record`` as the checkpoint of ``state.iteration``, then its checksums.
+
+    A disk without room for it is an :class:`jaxmg.outputs.OutputError` before anything is written (the
+    newest checkpoint's size against the free space); a write that fails all the same
+    removes the temporary folder and is an ``OutputError`` too. Orbax's writer threads then fail one by one
+    at exit, each with a traceback that says nothing more: they are silenced.
+    """
     step = int(state.iteration)
-    checkpoints.save(
-        step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record))
-    )
-    checkpoints.wait_until_finished()
-    step_folder = Path(checkpoints.directory) / str(step)
+    directory = Path(checkpoints.directory)
+    needed = _checkpoint_bytes(directory)
+    free = shutil.disk_usage(directory).free
+    if free < needed:
+        raise outputs.OutputError(
+            f"cannot write checkpoint {step} in {directory} (the disk is full: it needs about "
+            f"{needed / 1e6:.1f} MB, {free / 1e6:.1f} MB are free)"
+        )
+    try:
+        with _held_back_stderr() as failed:
+            try:
+                checkpoints.save(
+                    step,
+                    args=ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record)),
+                )
+                checkpoints.wait_until_finished()
+            except Exception:
+                failed.set()
+                raise
+    except Exception as error:
+        for temporary in directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(temporary, ignore_errors=True)
+        reason = outputs.describe_os_error(error) if isinstance(error, OSError) else one_line(str(error))[:200]
+        if "os_error_code='28'" in str(error) or "No space left" in str(error):
+            reason = "the disk is full"
+        raise outputs.OutputError(f"cannot write checkpoint {step} in {directory} ({reason})") from None
+    step_folder = directory / str(step)
     outputs.write_json(step_folder / CHECKSUMS, _checksums(step_folder))
+
+
+def _checkpoint_bytes(directory: Path) -> int:
+    """What the next checkpoint will take on disk: as much as the newest one (0 before the first)."""
+    steps = [p for p in directory.iterdir() if p.name.isdigit()] if directory.is_dir() else []
+    if not steps:
+        return 0
+    newest = max(steps, key=lambda p: int(p.name))
+    return sum(p.stat().st_size for p in newest.rglob("*") if p.is_file())
+
+
+@contextlib.contextmanager
+def _held_back_stderr() -> Iterator[threading.Event]:
+    """Hold back what is written to stderr (and orbax's log) during a save. Once the save succeeds it is
+    written out; if the caller sets the yielded event (the save failed), it is dropped: orbax's writer threads
+    then fail one by one, each with a traceback that says nothing the one-line error will not. Their last
+    callbacks (and those at interpreter exit) are silenced too."""
+    held, failed = io.StringIO(), threading.Event()
+    real, absl = sys.stderr, logging.getLogger("absl")
+    level = absl.level
+    sys.stderr = held
+    absl.setLevel(logging.CRITICAL)
+    try:
+        yield failed
+    finally:
+        if failed.is_set():
+            time.sleep(0.5)  # the pending writes' callbacks, still into ``held``
+            sys.unraisablehook = lambda _: None
+            threading.excepthook = lambda _: None
+        sys.stderr = real
+        absl.setLevel(level)
+        if not failed.is_set():
+            sys.stderr.write(held.getvalue())
 
 
 def _checksums(step_folder: Path) -> dict[str, list]:
