@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.processes import ProcessGroup, free_port
 
 
@@ -117,7 +117,12 @@ def build_parser() -> cli.ArgumentParser:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    return build_parser().parse_args(argv)
+    """The flags, checked without writing anything; Flower (the extra ``federated``) must be installed."""
+    args = build_parser().parse_args(argv)
+    cli.require_extra("benchmarks.federation_latency", "federated", ("flwr",))
+    if not (args.serve or args.answer):
+        cli.check_output_file(args.out, "--out")
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,6 +138,7 @@ def work(args: argparse.Namespace) -> int:
     if args.answer:
         answer(args.answer, args.owner, args.size, args.aggregator)
         return 0
+    cli.writable_output_file(args.out, "--out")
     size = critic_size()
     results = {"critic_parameters": size, "rounds": args.rounds, "owners": {}}
     with tempfile.TemporaryDirectory() as folder:
@@ -153,7 +159,7 @@ def work(args: argparse.Namespace) -> int:
                 f" per round (median of {args.rounds - 1}), x{row['secagg_over_mean']:.2f}",
                 flush=True,
             )
-    args.out.write_text(json.dumps(results, indent=1) + "\n")
+    outputs.write_text(args.out, json.dumps(results, indent=1) + "\n")
     print(f"critic + target of {size} parameters each; wrote {args.out}")
     return 0
 

@@ -9,10 +9,11 @@ a failed run; never a Python traceback.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
@@ -176,6 +177,31 @@ def output_file(path: Path, flag: str) -> Path:
     return path
 
 
+def writable_output_file(path: Path, flag: str) -> Path:
+    """Make sure the file ``path`` can be written, or raise a one-line :class:`UsageError` naming ``flag``.
+
+    Its folder is created if need be (:func:`output_file`), then a file is created and removed beside it
+    under the temporary name that :mod:`jaxmg.outputs` writes it through (:func:`jaxmg.outputs.temporary_name`;
+    the final rename needs no more than that). A command calls this before its work, so that a target it
+    could never write (``/proc/x.png``, a read-only file system) ends it at once instead of after the work.
+    """
+    output_file(path, flag)
+    _probe(path, flag)
+    return path
+
+
+def _probe(path: Path, flag: str) -> None:
+    """Create and remove the temporary that :mod:`jaxmg.outputs` writes ``path`` through, in its existing
+    folder: what a permission check cannot foresee (a file system that takes no new files) fails here."""
+    probe = outputs.temporary_name(path)
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644))
+        probe.unlink()
+    except (OSError, ValueError) as error:  # ValueError: an embedded NUL
+        why = outputs.describe_os_error(error) if isinstance(error, OSError) else error
+        raise UsageError(f"{flag} {path}: cannot write a file in {path.parent} ({why})") from None
+
+
 def _exists(path: Path, flag: str) -> bool:
     try:
         return path.exists()
@@ -207,11 +233,37 @@ def check_output_folder(path: Path, flag: str) -> Path:
 
 
 def check_output_file(path: Path, flag: str) -> Path:
-    """The read-only counterpart of :func:`output_file` (see :func:`check_output_folder`)."""
+    """The counterpart of :func:`writable_output_file` that leaves nothing behind (see
+    :func:`check_output_folder`): where the file's folder exists, the probe file is created and removed at
+    once; a folder still to be made is checked as :func:`check_output_folder` checks it."""
     if _exists(path, flag) and path.is_dir():
         raise UsageError(f"{flag} {path}: is a folder, not a file")
     check_output_folder(path.parent, flag)
+    if path.parent.is_dir():
+        _probe(path, flag)
     return path
+
+
+DISTRIBUTION = "jaxmg-microgrids"  # the name pip installs the project by (pyproject.toml)
+
+
+def missing_modules(modules: Sequence[str]) -> list[str]:
+    """Those of the top-level ``modules`` that cannot be imported here (found without importing them)."""
+    return [name for name in modules if importlib.util.find_spec(name) is None]
+
+
+def extra_hint(extra: str) -> str:
+    """How to install the optional dependencies ``extra`` of pyproject.toml."""
+    return f"pip install '{DISTRIBUTION}[{extra}]'"
+
+
+def require_extra(command: str, extra: str, modules: Sequence[str]) -> None:
+    """Raise a one-line :class:`UsageError` if any of ``modules`` (the optional dependencies ``extra``) is not
+    installed, naming ``command``, what is missing and how to install it. A command calls this before any work,
+    so a missing dependency is said at once, not after minutes of work that needed none of it."""
+    missing = missing_modules(modules)
+    if missing:
+        raise UsageError(f"{command}: needs {', '.join(missing)} (the optional extra {extra!r}): {extra_hint(extra)}")
 
 
 def one_line(text: str) -> str:
@@ -252,14 +304,18 @@ __all__ = [
     "ArgumentParser",
     "check_output_file",
     "check_output_folder",
+    "extra_hint",
     "finite_float",
     "help_summary",
     "integer",
+    "missing_modules",
     "non_negative_int",
     "one_line",
     "output_file",
     "output_folder",
     "positive_float",
     "positive_int",
+    "require_extra",
     "run",
+    "writable_output_file",
 ]

@@ -78,6 +78,21 @@ def test_an_output_file_does_not_claim_its_folder(tmp_path):
     assert not (tmp_path / "plots" / outputs.LOCK_NAME).exists()
 
 
+def test_an_output_file_that_cannot_be_written_is_refused_before_the_work_and_a_writable_one_leaves_nothing(
+    tmp_path,
+):
+    with pytest.raises(UsageError) as refused:
+        cli.writable_output_file(Path("/proc/x.png"), "--plot")
+    assert str(refused.value) == "--plot /proc/x.png: cannot write a file in /proc (No such file or directory)"
+    with pytest.raises(UsageError, match=r"^--dss-out /proc/x.dss: cannot write a file in /proc \("):
+        cli.check_output_file(Path("/proc/x.dss"), "--dss-out")
+    assert cli.writable_output_file(tmp_path / "plots" / "x.png", "--plot") == tmp_path / "plots" / "x.png"
+    assert list((tmp_path / "plots").iterdir()) == []  # the probe is gone, nothing was claimed
+    cli.check_output_file(tmp_path / "x.png", "--plot")
+    cli.check_output_file(tmp_path / "new" / "x.png", "--plot")  # a folder still to be made: not created
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plots"]
+
+
 def test_an_atomic_write_that_fails_leaves_the_previous_file_and_no_temporary(tmp_path):
     path = tmp_path / "report.json"
     outputs.write_json(path, {"a": 1})

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.processes import ValueFederate
 from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, PROGRESS, CaseSpec
 
@@ -283,10 +283,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def simulate(args: argparse.Namespace) -> int:
+    cli.writable_output_file(args.out, "out")
     result = run(args.spec, args.out.with_suffix("") / "gridlabd")
-    tmp = args.out.with_name(args.out.name + ".tmp.npz")
-    np.savez(tmp, **result)
-    tmp.replace(args.out)
+    with outputs.atomic(args.out) as temporary, temporary.open("wb") as handle:
+        np.savez(handle, **result)  # a file object: savez would add .npz to a name
     return 0
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case, load_case
 from jaxmg.grid.tables import PHASES
@@ -156,11 +156,8 @@ def crosscheck(args: argparse.Namespace) -> int:
             raise UsageError(
                 f"--dss-out {args.dss_out}: for grid-connected cases (an islanded export needs solved EMFs)"
             )
-        cli.output_file(args.dss_out, "--dss-out")
-        try:
-            args.dss_out.write_text(export_dss(case))
-        except OSError as error:
-            raise UsageError(f"--dss-out {args.dss_out}: cannot write the file ({error.strerror or error})") from None
+        cli.writable_output_file(args.dss_out, "--dss-out")
+        outputs.write_text(args.dss_out, export_dss(case))
     result = compare(case, x64=args.x64)
     s = result.summary()
     print(
