@@ -67,3 +67,39 @@ def test_a_coordinated_attack_is_one_attack_flag_per_gfm_and_a_gfm_attacked_twic
     assert capsys.readouterr().err == "error: --attack: gfm=1 is attacked twice; give each GFM one --attack\n"
     assert simulate.main(["--attack", "gfm=1,dv=-0.03,t=0.8,period=-1"]) == 2
     assert capsys.readouterr().err == "error: --attack: period=-1: must not be negative\n"
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["--attack", "gfm=1,dv=-0.05,t=1e9"],
+            "--attack gfm=1,dv=-0.05,t=1e9: starts at or after the episode's end at 4 s, so it would never act",
+        ),
+        (
+            ["--attack", "gfm=1,dv=-0.05,t=1", "--attack", "gfm=4,dv=0.01,t=4"],
+            "--attack gfm=4,dv=0.01,t=4: starts at or after the episode's end at 4 s, so it would never act",
+        ),
+        (
+            ["--attack", "gfm=1,dv=-0.05,t=1,duration=0"],
+            "--attack: duration=0: must be positive (an attack of no duration never acts)",
+        ),
+        (
+            ["--attack", "gfm=1,dv=-0.05,t=1", "--seed", "3"],
+            "--seed 3: draws a test case, and --attack gives the attack: give one of the two",
+        ),
+        (
+            ["--attack", "gfm=1,dv=-0.05,t=1", "--plot", "/proc/x.png"],
+            "--plot /proc/x.png: cannot write a file in /proc (No such file or directory)",
+        ),
+    ],
+)
+def test_a_flag_the_episode_would_ignore_or_a_plot_it_cannot_write_is_refused_before_the_episode(
+    capsys, monkeypatch, env_and_params, argv, message
+):
+    monkeypatch.setattr(simulate, "make", lambda case: env_and_params)
+    monkeypatch.setattr(simulate, "run_episode", lambda *a: pytest.fail("the episode ran"))
+    assert simulate.main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith(f"error: {message}") and len(captured.err.splitlines()) == 1
+    assert captured.out == ""

@@ -65,9 +65,12 @@ def attack_fields(text: str) -> tuple[int, dict[str, float]]:
     return number, values
 
 
-def parse_attack(texts: str | Sequence[str], gfm_numbers: tuple[int, ...]) -> AttackScenario:
+def parse_attack(
+    texts: str | Sequence[str], gfm_numbers: tuple[int, ...], episode_s: float = math.inf
+) -> AttackScenario:
     """``--attack``'s texts (one per attacked GFM) -> one scenario of the case whose grid-forming inverters are
-    ``gfm_numbers``."""
+    ``gfm_numbers``. An attack that starts at or after the episode's end (``episode_s``, s) is refused: it
+    would never act, and the episode would be reported as attacked all the same."""
     texts = [texts] if isinstance(texts, str) else list(texts)
     n = len(gfm_numbers)
     attacked = np.zeros(n, bool)
@@ -76,6 +79,10 @@ def parse_attack(texts: str | Sequence[str], gfm_numbers: tuple[int, ...]) -> At
         number, values = attack_fields(text)
         if number not in gfm_numbers:
             raise UsageError(f"--attack: gfm={number} is not a grid-forming inverter; those are {list(gfm_numbers)}")
+        if values["t"] >= episode_s:
+            raise UsageError(
+                f"--attack {text}: starts at or after the episode's end at {episode_s:g} s, so it would never act"
+            )
         k = gfm_numbers.index(number)
         if attacked[k]:
             raise UsageError(f"--attack: gfm={number} is attacked twice; give each GFM one --attack")
@@ -96,6 +103,8 @@ def _attack_number(key: str, text: str) -> float:
         raise UsageError(f"--attack: {key}={text}: must be a finite number")
     if key in NON_NEGATIVE_FIELDS and value < 0:
         raise UsageError(f"--attack: {key}={text}: must not be negative")
+    if key == "duration" and value == 0:
+        raise UsageError(f"--attack: {key}={text}: must be positive (an attack of no duration never acts)")
     return value
 
 
@@ -171,7 +180,9 @@ def build_parser() -> cli.ArgumentParser:
         help="gfm=N,dv=PU,t=S[,dp=PU,duration=S,ramp=S,period=S], once per attacked GFM; "
         "default: a test-distribution case",
     )
-    parser.add_argument("--seed", type=int, default=0, help="which test case to draw when --attack is not given")
+    parser.add_argument(
+        "--seed", type=cli.non_negative_int, help="which test case to draw when --attack is not given (default 0)"
+    )
     parser.add_argument("--controller", choices=["none", "integral"], default="none")
     parser.add_argument("--plot", type=Path, help="write the GFM-bus voltages to this PNG")
     return parser
@@ -183,6 +194,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     for text in args.attack or ():
         attack_fields(text)
+    if args.attack and args.seed is not None:
+        raise UsageError(f"--seed {args.seed}: draws a test case, and --attack gives the attack: give one of the two")
     if args.plot is not None:
         cli.check_output_file(args.plot, "--plot")
     return args
@@ -197,11 +210,11 @@ def simulate(args: argparse.Namespace) -> int:
     env, params = make(case)
     gfm_numbers = tuple(g.number for g in case.gfms)
     if args.attack:
-        scenario = parse_attack(args.attack, gfm_numbers)
+        scenario = parse_attack(args.attack, gfm_numbers, env.config.episode_steps * env.config.control_interval_s)
     else:
-        scenario = env.config.test_attacks.sample(1, seed=args.seed).take(0)
+        scenario = env.config.test_attacks.sample(1, seed=args.seed or 0).take(0)
     if args.plot:
-        cli.output_file(args.plot, "--plot")  # before the episode: a folder that cannot be made ends it now
+        cli.writable_output_file(args.plot, "--plot")  # before the episode: a PNG it cannot write ends it now
     policy: controllers.Policy[Any]  # each controller keeps its own carry
     carry: Any
     if args.controller == "integral":
