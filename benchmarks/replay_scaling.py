@@ -110,7 +110,7 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--cases", type=cli.positive_int, default=2, help="cases per worker (default 2)")
     parser.add_argument("--workers", type=cli.positive_int, default=2, help="workers of the comparison (default 2)")
     parser.add_argument("--policy", type=Path, help="a training folder: replay its owners' policies (default: none)")
-    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="case without --policy")
+    parser.add_argument("--case", help=f"case without --policy (default {DEFAULT_ISLANDED_CASE})")
     return parser
 
 
@@ -118,8 +118,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     if args.policy is not None:
         from jaxmg.runs.checkpoint import check_run_folder
+        from jaxmg.runs.trained import check_case_of_runs
 
         check_run_folder(args.policy, "--policy")
+        check_case_of_runs(args.case, [args.policy])
     return args
 
 
@@ -136,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
             case, env, _, trainer, state, _ = load_trained(args.policy)
             owners = tuple(export_owner_policies(env, trainer, state, Path(owners_folder)))
         else:
-            case = load_case(args.case)
+            case = load_case(args.case or DEFAULT_ISLANDED_CASE)
             env, _ = make(case)
             owners = None
         baseline = measure(_jobs(env, case, args.cases, owners, 0), 1, "1 worker")

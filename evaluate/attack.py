@@ -56,7 +56,7 @@ from jaxmg.env.adversary import (
 from jaxmg.env.attacks import scenario_row
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import Case, load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.runs import checkpoint as ckpt
 
 BASELINES = ("integral", "consensus")
@@ -144,7 +144,7 @@ def attacked_case(args: argparse.Namespace) -> Case:
     if args.policy:
         _, record = ckpt.latest_record(args.policy[0])
         return ckpt.recorded_case(record, args.policy[0])
-    return load_case(args.case)
+    return load_case(args.case or DEFAULT_ISLANDED_CASE)
 
 
 def chosen_budgets(case: Case, names: Sequence[str]) -> dict[str, AttackBudget]:

@@ -59,7 +59,7 @@ from jaxmg.runs.suite import (
     recoverability,
     suite_table,
 )
-from jaxmg.runs.trained import load_trained, policy_fn
+from jaxmg.runs.trained import check_case_of_runs, load_trained, policy_fn
 
 # --- physical recoverability: the clairvoyant oracle on the cases no controller recovered ------------------
 
@@ -177,7 +177,9 @@ def plot_heatmap(table: dict[str, dict[str, dict]], path: Path, title: str) -> N
 def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags that name the controllers to compare: ``--policy`` runs, ``--case``, ``--baselines``."""
     parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
-    parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="the case, when no --policy gives one")
+    parser.add_argument(
+        "--case", help=f"the case, when no --policy gives one (default {DEFAULT_ISLANDED_CASE}; with --policy: its own)"
+    )
     parser.add_argument("--baselines", type=Path, help="tuned baseline gains (evaluate.tune_baselines's JSON)")
 
 
@@ -185,6 +187,7 @@ def check_controller_arguments(args: argparse.Namespace) -> None:
     """Checks the flags of :func:`add_controller_arguments` (writing nothing); the gains go to ``args.gains``."""
     for policy in args.policy:
         ckpt.check_run_folder(policy, "--policy")
+    check_case_of_runs(args.case, args.policy)
     args.gains = load_gains(args.baselines)
 
 
@@ -229,7 +232,7 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
         if any(run[1].folder.resolve() != case.folder.resolve() for run in trained):
             raise UsageError("--policy: the runs were trained on different cases; a comparison needs one case")
     else:
-        case = load_case(args.case)
+        case = load_case(args.case or DEFAULT_ISLANDED_CASE)
     # The baselines send absolute corrections: they run in the case's own environment; a trained policy runs
     # in the environment it was trained in (its action mode).
     env, params = make(case, action_mode="absolute")

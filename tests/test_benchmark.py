@@ -124,3 +124,27 @@ def test_a_pset_attack_is_recovered_by_the_voltage_band_but_not_the_frequency_ba
     rows = {"shipped": {"no control": by_voltage, "a": by_voltage}, "pset": {"no control": by_both, "a": by_both}}
     text = benchmark.markdown(rows, {"no control": None, "a": None}, "case", ["pset"])
     assert "Out of every Vset-only controller's reach" in text and text.rstrip().endswith("pset.")
+
+
+def test_a_case_given_beside_a_policy_is_refused_unless_it_is_the_runs_own(tmp_path, capsys, monkeypatch):
+    from evaluate import attack, selection
+    from jaxmg.grid.case import load_case, network_data_root
+    from jaxmg.runs import checkpoint as ckpt
+
+    # A run folder as its record says (no training): trained on the default case, found by name.
+    run = tmp_path / "run"
+    monkeypatch.setattr(ckpt, "check_run_folder", lambda folder, flag=None: folder)
+    monkeypatch.setattr(ckpt, "latest_record", lambda folder, note=None: (100, {"case": "ieee123_3mg"}))
+    monkeypatch.setattr(ckpt, "recorded_case", lambda record, folder: load_case(record["case"]))
+    for command in (benchmark, attack, selection):
+        for case in ("-1", "ieee123"):
+            assert command.main(["--policy", str(run), "--case", case, "--out", str(tmp_path / "o")]) == 2
+            assert capsys.readouterr().err == (
+                f"error: --case {case}: not the case of --policy {run}, which was trained on ieee123_3mg; "
+                "a run is evaluated on its own case: leave --case out\n"
+            )
+        for own in ("ieee123_3mg", str(network_data_root() / "ieee123_3mg")):
+            args = command.parse_args(["--policy", str(run), "--case", own, "--out", str(tmp_path / "o")])
+            assert args.case == own
+    assert benchmark.parse_args(["--out", str(tmp_path / "o")]).case is None  # the default case, resolved later
+    assert not (tmp_path / "o").exists()

@@ -151,3 +151,17 @@ def test_help_shows_the_first_paragraph_and_the_usage_lines_of_a_docstring():
     assert cli.help_summary(doc) == "Train the agents.\n\n    python -m x --flag"
     assert cli.help_summary("One line.\n\nMore.") == "One line."
     assert cli.help_summary(None) is None
+
+
+def test_the_replay_benchmark_refuses_a_case_that_is_not_its_policys(tmp_path, capsys, monkeypatch):
+    from benchmarks import replay_scaling
+    from jaxmg.grid.case import load_case
+    from jaxmg.runs import checkpoint as ckpt
+
+    run = tmp_path / "run"
+    monkeypatch.setattr(ckpt, "check_run_folder", lambda folder, flag=None: folder)
+    monkeypatch.setattr(ckpt, "latest_record", lambda folder, note=None: (100, {"case": "ieee123_3mg"}))
+    monkeypatch.setattr(ckpt, "recorded_case", lambda record, folder: load_case(record["case"]))
+    assert replay_scaling.main(["--policy", str(run), "--case", "ieee123"]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --case ieee123: not the case of --policy {run}, which was ")
+    assert replay_scaling.parse_args(["--policy", str(run), "--case", "ieee123_3mg"]).case == "ieee123_3mg"

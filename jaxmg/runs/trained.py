@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 from jaxmg.env.environment import EnvParams, MicrogridEnv
-from jaxmg.grid.case import Case
+from jaxmg.errors import DataError, UsageError
+from jaxmg.grid.case import Case, load_case
 from jaxmg.rl.trainer import Trainer, TrainState, make_trainer
 from jaxmg.runs import checkpoint as ckpt
 
@@ -22,6 +24,26 @@ def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, 
     env = trainer.deployed_env  # the trained agents as deployed: behind the owners' alarm, if any
     state = ckpt.restore(policy, step, trainer.init(jax.random.key(0), params))
     return case, env, params, trainer, state, step
+
+
+def check_case_of_runs(given: str | None, policies: Sequence[Path], flag: str = "--case") -> None:
+    """Refuse a case given explicitly (``flag``) beside ``policies`` runs unless it is the case each run was
+    trained on (the same folder, read from the run's record): a run is always evaluated on its own case, so
+    another one would be silently ignored. Raises a one-line :class:`UsageError`; reads, writes nothing."""
+    if given is None or not policies:
+        return
+    try:
+        case: Case | None = load_case(given)
+    except DataError:
+        case = None  # no case at all: certainly not a run's
+    for policy in policies:
+        own = ckpt.recorded_case(ckpt.latest_record(policy)[1], policy)
+        if case is None or case.folder.resolve() != own.folder.resolve():
+            where = f"{own.name} in {own.folder}" if case is not None and case.name == own.name else own.name
+            raise UsageError(
+                f"{flag} {given}: not the case of --policy {policy}, which was trained on {where}; "
+                f"a run is evaluated on its own case: leave {flag} out"
+            )
 
 
 def policy_fn(trainer: Trainer, state: TrainState):
