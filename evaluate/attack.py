@@ -350,7 +350,7 @@ def _finish(fig, title: str, path: Path) -> None:
 
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 

@@ -170,7 +170,7 @@ def plot_heatmap(table: dict[str, dict[str, dict]], path: Path, title: str) -> N
     ax.set_title(title, fontsize=10)
     fig.colorbar(image, ax=ax, label="recovered test attacks [%]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -325,7 +325,7 @@ def benchmark(args: argparse.Namespace) -> int:
     outputs.write_json(out / "suite.json", report)
     text = markdown(table, scores, header, out_of_reach) + recoverability_markdown(recoverable, args.oracle_steps)
     text += benign_markdown(benign)
-    (out / "suite.md").write_text(text)
+    outputs.write_text(out / "suite.md", text)
     plot_heatmap(table, out / "suite_recovery.png", f"{case.name}: recovery per family and controller")
     print(text)
     print(f"wrote {out / 'suite.json'}, {out / 'suite.md'}, {out / 'suite_recovery.png'}")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxmg import outputs
 from jaxmg.env.environment import GFM_SLOT, EnvParams, MicrogridEnv
 from jaxmg.env.rollout import Trajectory
 
@@ -48,7 +49,7 @@ def gfm_bus_voltages(
         axes[0].set_title(title, fontsize=9)
     axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -70,5 +71,5 @@ def plot_histogram(controlled: np.ndarray, uncontrolled: np.ndarray, path: Path)
     ax.set_ylabel("test cases")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)

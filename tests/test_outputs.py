@@ -134,3 +134,25 @@ def test_a_figure_is_written_whole_in_its_suffix_format(tmp_path):
     plt.close(fig)
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["a.png"]
+
+
+def test_the_commands_write_their_files_whole_through_jaxmg_outputs():
+    """No figure, report, table or array of a command is written in place: each goes through
+    :func:`jaxmg.outputs.atomic` (its ``temporary``), so a stopped command leaves no half of one. Append-only logs
+    (opened with "a") are left out; train/fedsac.py writes through the checkpoint module's own helpers."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    folders = ["evaluate", "train", "validate", "benchmarks", "jaxmg/federation"]
+    files = [p for folder in folders for p in sorted((root / folder).rglob("*.py"))] + [root / "jaxmg/plots.py"]
+    in_place = re.compile(
+        r"(?<!temporary)(?<!outputs)\.(write_text|write_bytes)\(|\.savefig\(|np\.savez(_compressed)?\((?!\s*handle)"
+        r"|json\.dump\(|\bos\.replace\(|\.replace\(path\)|(?<!temporary)\.open\(\"w"
+    )
+    found = []
+    for path in files:
+        text = path.read_text()
+        if path.name != "fedsac.py":
+            lines = [text.count("\n", 0, match.start()) + 1 for match in in_place.finditer(text)]
+            found += [f"{path.relative_to(root)}:{line}" for line in lines]
+    assert found == []

@@ -91,7 +91,7 @@ def plot_curves(rows: list[dict], names: tuple[str, ...], out: Path) -> None:
         ax.legend()
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(path, dpi=120)
+        outputs.save_figure(fig, path)
         plt.close(fig)
 
     steps, fed = stack("fed")
@@ -114,12 +114,11 @@ def plot_curves(rows: list[dict], names: tuple[str, ...], out: Path) -> None:
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    temporary = path.with_suffix(".csv.tmp")
-    with temporary.open("w", newline="") as handle:
+    """``rows`` as a CSV table with a header, whole or not at all (:func:`jaxmg.outputs.atomic`)."""
+    with outputs.atomic(path) as temporary, temporary.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    temporary.replace(path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

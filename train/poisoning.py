@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
             "recovery": float(np.median(recovery)),
         }
     outputs.write_json(out / "poisoning.json", report)
-    (out / "poisoning.md").write_text(markdown(report, args.aggregators, args.poisonings))
+    outputs.write_text(out / "poisoning.md", markdown(report, args.aggregators, args.poisonings))
     plot_scores(report, args.aggregators, args.poisonings, out / "poisoning_scores.png")
     print(markdown(report, args.aggregators, args.poisonings))
     print(f"wrote {out / 'poisoning.json'}, {out / 'poisoning.md'}, {out / 'poisoning_scores.png'}")
@@ -217,7 +217,7 @@ def plot_scores(report: dict, aggregators: tuple[str, ...], poisonings: tuple[st
     ax.set_title("Normalised score on the suite (median over seeds)")
     fig.colorbar(image, ax=ax, label="normalised score [-]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 

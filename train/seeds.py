@@ -268,7 +268,7 @@ def plot_curves(report: dict, path: Path) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -295,7 +295,7 @@ def plot_recovery(report: dict, path: Path) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -334,7 +334,7 @@ def run(args: argparse.Namespace) -> int:
             args, case, params, method, trainer, seeds, sizes[method], baseline, out_of_reach
         )
         outputs.write_json(out / "seeds.json", report)  # a method at a time: a later failure keeps the earlier ones
-    (out / "seeds.md").write_text(markdown(report))
+    outputs.write_text(out / "seeds.md", markdown(report))
     plot_curves(report, out / "seeds_training_returns.png")
     plot_recovery(report, out / "seeds_recovery.png")
     print(markdown(report))

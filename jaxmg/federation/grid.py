@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg import outputs
 from jaxmg.env.environment import EnvParams, EnvState, Faults
 from jaxmg.federation import snapshots
 from jaxmg.federation.links import Packet, action_topic, await_vector, grid_topic
@@ -182,7 +183,7 @@ def _keep_rows(path: Path, until: int) -> None:
     with path.open() as handle:
         rows = list(csv.reader(handle))
     kept = [rows[0], *(row for row in rows[1:] if int(row[0]) <= until)] if rows else []
-    with path.open("w", newline="") as handle:
+    with outputs.atomic(path) as temporary, temporary.open("w", newline="") as handle:
         csv.writer(handle).writerows(kept)
 
 

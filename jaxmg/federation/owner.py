@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from jaxmg import outputs
 from jaxmg.federation import server as federation_server
 from jaxmg.federation import snapshots
 from jaxmg.federation.learner import OwnerLearner
@@ -224,7 +225,7 @@ def run_owner(
         "waiting_on_aggregation_s": client.waiting_s,
         "updates": int(state.updates),
     }
-    (folder / f"{name}.json").write_text(json.dumps(timing, indent=1) + "\n")
+    outputs.write_text(folder / f"{name}.json", json.dumps(timing, indent=1) + "\n")
 
 
 __all__ = ["OwnerRun", "make_client", "run_owner"]

@@ -3,13 +3,14 @@ their key data (msgpack, ``flax.serialization``)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import serialization
+
+from jaxmg import outputs
 
 
 def _is_key(leaf: Any) -> bool:
@@ -23,9 +24,8 @@ def _plain(tree: Any) -> Any:
 def write(path: Path, tree: Any) -> None:
     """``tree`` to ``path``, atomically (a crash leaves the old file or none, never half of one)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_bytes(serialization.to_bytes(_plain(tree)))
-    os.replace(temporary, path)
+    with outputs.atomic(path) as temporary:
+        temporary.write_bytes(serialization.to_bytes(_plain(tree)))
 
 
 def read(path: Path, template: Any) -> Any:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxmg import outputs
 from jaxmg.errors import InputError
 
 HANDSHAKE_S = 1e-3
@@ -95,7 +96,7 @@ class CaseSpec:
     def write(self, path: Path) -> None:
         data = dict(self.__dict__)
         data["snapshot_times_s"] = list(self.snapshot_times_s)
-        Path(path).write_text(json.dumps(data, indent=1))
+        outputs.write_text(Path(path), json.dumps(data, indent=1))
 
     def sequence(self, name: str, width: int) -> np.ndarray:
         """The searched attack's field ``name`` as an (episode_steps, width) array; zeros where it is empty."""

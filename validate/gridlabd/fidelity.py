@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case
 from validate.cosim.scheduling import Job
 from validate.gridlabd import pipeline
@@ -217,5 +217,5 @@ def _plot(ref: _Reference, pool: list[dict], results: dict, traces: list, path: 
     axes[1].legend(ncol=3, fontsize=6, loc="lower right")
     axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    outputs.save_figure(fig, path, dpi=110)
     plt.close(fig)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxmg import outputs
 from jaxmg.grid.case import Case
 from jaxmg.grid.network import topology
 from jaxmg.grid.tables import PHASES
@@ -116,15 +117,16 @@ class GridLabDGrid:
         self.workdir.mkdir(parents=True, exist_ok=True)
         glm = self.workdir / f"{case.name}.glm"
         trigger = self.workdir / "deltamode_trigger.player"
-        trigger.write_text(trigger_player())
-        glm.write_text(
+        outputs.write_text(trigger, trigger_player())
+        outputs.write_text(
+            glm,
             export_glm(
                 case,
                 gfm_terminal_voltage,
                 stop_s=duration_s + 1.0,
                 trigger_file=str(trigger),
                 time_accurate=time_accurate,
-            )
+            ),
         )
         self._v_base = case.base.kv_ll * 1000.0 / math.sqrt(3.0)
         self._v_base_of = {x.node_low: x.kv_low * 1000.0 / math.sqrt(3.0) for x in topology(case).transformers}

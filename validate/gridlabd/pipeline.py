@@ -189,14 +189,6 @@ def provenance(args: argparse.Namespace, wall_s: float) -> dict:
     return {"wall_s": wall_s, "workers": args.scheduler or args.workers, "git_revision": git_revision()}
 
 
-def write_text(path: Path, text: str) -> None:
-    """``text`` through a temporary file and a rename, so a report is never half-written (as
-    :func:`jaxmg.runs.checkpoint.write_json` writes the JSON)."""
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    temporary.write_text(text)
-    temporary.replace(path)
-
-
 # --- plot ----------------------------------------------------------------------------------------------------
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxmg import cli
+from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from validate.cosim.scheduling import Job
 from validate.gridlabd import pipeline
@@ -212,7 +212,7 @@ def run(args: argparse.Namespace) -> int:
     }
     write_json(out / "suite.json", summary)
     lines = _markdown(table, skipped, args.cases_per_family)
-    pipeline.write_text(out / "suite.md", "\n".join(lines) + "\n")
+    outputs.write_text(out / "suite.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"{len(jobs)} GridLAB-D cases in {wall / 60:.1f} min; wrote {out / 'suite.json'}, {out / 'suite.md'}")
     return 0
