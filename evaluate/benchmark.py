@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -64,9 +65,34 @@ from jaxmg.runs.trained import check_case_of_runs, load_trained, policy_fn
 # --- physical recoverability: the clairvoyant oracle on the cases no controller recovered ------------------
 
 
+def recoverability_line(family: str, row: dict) -> str:
+    """The line the suite prints of one family's :func:`jaxmg.runs.suite.recoverability` (``row``)."""
+    by_controllers = row["recovered_by_a_controller_rate"]
+    if row["oracle"] == "skipped":
+        return (
+            f"{family}: recoverable: not known, the oracle was skipped (--oracle-steps 0); "
+            f"a controller recovered {by_controllers:.1%}"
+        )
+    if row["oracle"] == "not needed":
+        return f"{family}: recoverable 100.0% (a controller recovered every case; no oracle search needed)"
+    return (
+        f"{family}: recoverable {row['recoverable_rate']:.1%} (oracle recovered {row['oracle_recovered']} "
+        f"of the {row['oracle_searched']} cases no controller did)"
+    )
+
+
+def _recoverable_cell(row: dict) -> str:
+    by_controllers = f"{row['recovered_by_a_controller_rate']:.1%}"
+    if row["oracle"] == "skipped":
+        return f"not searched ({by_controllers} by a controller, the oracle skipped)"
+    searched = f"{row['oracle_recovered']} of {row['oracle_searched']} searched"
+    return f"{row['recoverable_rate']:.1%} ({by_controllers} + {searched})"
+
+
 def recoverability_markdown(recoverable: dict[str, dict], steps: int) -> str:
     """The recoverability table of ``suite.md``: per family the recoverable share and each controller's recovery
-    of the recoverable cases."""
+    of the recoverable cases; with the oracle skipped (``steps`` 0), the share some controller recovered and no
+    recoverable share."""
     if not recoverable:
         return ""
     controllers = list(next(iter(recoverable.values()))["recovery_of_recoverable"])
@@ -76,17 +102,21 @@ def recoverability_markdown(recoverable: dict[str, dict], steps: int) -> str:
     for family, row in recoverable.items():
         rates = row["recovery_of_recoverable"]
         cells = ["-" if rates[c] is None else f"{rates[c]:.1%}" for c in controllers]
-        found = f"{row['recoverable_rate']:.1%} ({row['recovered_by_a_controller_rate']:.1%} + "
-        found += f"{row['oracle_recovered']} of {row['oracle_searched']} searched)"
-        lines.append(f"| {family} | {found} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        f"A case is recoverable when some controller recovers it or the clairvoyant oracle does ({steps} gradient "
-        "steps through the grid, 2 restarts, on the cases no controller recovered: the best open-loop corrections "
-        "of all owners within their authority, knowing the attack in advance; jaxmg.env.oracle). A case the oracle "
-        "misses is beyond every controller as far as a local search can tell, not proven so.",
-    ]
-    return "\n".join(lines) + "\n"
+        lines.append(f"| {family} | {_recoverable_cell(row)} | " + " | ".join(cells) + " |")
+    if steps == 0:
+        note = (
+            "The clairvoyant oracle was skipped (--oracle-steps 0): whether the cases no controller recovered are "
+            "recoverable is not known, so no recoverable share is given for a family that has any, only the share "
+            "some controller recovered."
+        )
+    else:
+        note = (
+            f"A case is recoverable when some controller recovers it or the clairvoyant oracle does ({steps} "
+            "gradient steps through the grid, 2 restarts, on the cases no controller recovered: the best open-loop "
+            "corrections of all owners within their authority, knowing the attack in advance; jaxmg.env.oracle). A "
+            "case the oracle misses is beyond every controller as far as a local search can tell, not proven so."
+        )
+    return "\n".join([*lines, "", note]) + "\n"
 
 
 # --- benign families: the unnecessary-action rate ---------------------------------------------------------
@@ -264,34 +294,58 @@ def chosen_families(
     return families, tuple(f for f in benign if f.name in names)
 
 
-def benchmark(args: argparse.Namespace) -> int:
-    case, env, params, controllers = load_controllers(args)
-    families, benign_families = chosen_families(case, env, args.families)
-    out = cli.output_folder(args.out, "--out")
-    # Each controller in its own environment; the families' draws are the same for all (their own seeds).
+def run_families(case: Case, controllers: dict, families: Sequence[TestFamily], cases: int | None) -> dict:
+    """``{family: {controller: figures}}`` (:func:`jaxmg.runs.suite.suite_table`), each controller in its own
+    environment on the same draws (each family's own seed). A long compile is not silence: one line up front,
+    then one line per controller and family done, flushed."""
+    print(
+        f"compiling and running the suite: {len(families)} families x {len(controllers)} controllers "
+        "(the first family of each controller compiles its programs)",
+        flush=True,
+    )
     table: dict[str, dict[str, dict]] = {family.name: {} for family in families}
+    done, total = 0, len(families) * len(controllers)
     for name, (controller_env, controller_params, controller) in controllers.items():
-        for family, rows in suite_table(
-            controller_env, controller_params, case, {name: controller}, args.cases, families=families
-        ).items():
-            table[family].update(rows)
+        for family in families:
+            started = time.perf_counter()
+            rows = suite_table(controller_env, controller_params, case, {name: controller}, cases, families=[family])
+            table[family.name].update(rows[family.name])
+            done += 1
+            print(
+                f"[{done}/{total}] {name} on {family.name}: recovered {rows[family.name][name]['recovery_rate']:.1%}"
+                f" ({time.perf_counter() - started:.0f} s)",
+                flush=True,
+            )
     for family, rows in table.items():
         best = max(rows.items(), key=lambda item: item[1]["recovery_rate"])
         print(f"{family}: best {best[0]} {best[1]['recovery_rate']:.1%}", flush=True)
-    out_of_reach = [f.name for f in families if out_of_vset_reach(f)]
-    scores = normalised_scores(table, skip=out_of_reach)
+    return table
+
+
+def recoverability_table(env, params, case: Case, families, table: dict, args: argparse.Namespace) -> dict:
+    """Per family, :func:`jaxmg.runs.suite.recoverability` of the cases in ``table``, one line printed each."""
+    if args.oracle_steps > 0:
+        print(f"searching with the oracle the cases no controller recovered ({len(families)} families)", flush=True)
     recoverable = {}
     for family in families:
         _, scenarios = family_inputs(params, family, args.cases)
         recoverable[family.name] = recoverability(
             env, params, family, scenarios, table[family.name], case.base.frequency_hz, args.oracle_steps
         )
-        row = recoverable[family.name]
-        print(
-            f"{family.name}: recoverable {row['recoverable_rate']:.1%} (oracle recovered {row['oracle_recovered']} "
-            f"of the {row['oracle_searched']} cases no controller did)",
-            flush=True,
-        )
+        print(recoverability_line(family.name, recoverable[family.name]), flush=True)
+    return recoverable
+
+
+def benchmark(args: argparse.Namespace) -> int:
+    case, env, params, controllers = load_controllers(args)
+    families, benign_families = chosen_families(case, env, args.families)
+    out = cli.output_folder(args.out, "--out")
+    table = run_families(case, controllers, families, args.cases)
+    out_of_reach = [f.name for f in families if out_of_vset_reach(f)]
+    scores = normalised_scores(table, skip=out_of_reach)
+    recoverable = recoverability_table(env, params, case, families, table, args)
+    if benign_families:
+        print(f"running the benign families: {len(benign_families)} x {len(controllers)} controllers", flush=True)
     benign = benign_table(controllers, benign_families, args.cases)
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
     if env.config.frequency_band_hz is not None:
@@ -315,6 +369,7 @@ def benchmark(args: argparse.Namespace) -> int:
         "normalised_score": scores,
         "recoverable": recoverable,
         "oracle_steps": args.oracle_steps,
+        "oracle": "skipped" if args.oracle_steps == 0 else "searched",
         "benign": {
             "threshold_pu": UNNECESSARY_CORRECTION_PU,
             "families": {f.name: {"seed": f.events.seed, "cases": args.cases or f.cases} for f in benign_families},

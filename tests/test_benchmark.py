@@ -148,3 +148,44 @@ def test_a_case_given_beside_a_policy_is_refused_unless_it_is_the_runs_own(tmp_p
             assert args.case == own
     assert benchmark.parse_args(["--out", str(tmp_path / "o")]).case is None  # the default case, resolved later
     assert not (tmp_path / "o").exists()
+
+
+def test_a_skipped_oracle_is_reported_as_skipped_and_every_controller_and_family_done_is_a_line(
+    tmp_path, capsys, monkeypatch
+):
+    """The suite's rollouts replaced by known figures (nothing compiled): two controllers recover the first of
+    two cases, none the second, and the oracle is skipped."""
+
+    def figures(env, params, case, controllers, cases, families):
+        row = {"recovery_rate": 0.5, "time_outside_band_s": 1.0, "steps_to_reenter_band": 2.0, "mean_reward": -1.0}
+        return {families[0].name: {name: row | {"recovered_cases": [True, False]} for name in controllers}}
+
+    monkeypatch.setattr(benchmark, "suite_table", figures)
+    monkeypatch.setattr(benchmark, "plot_heatmap", lambda table, path, title: None)
+    out = tmp_path / "suite"
+    argv = ["--cases", "2", "--oracle-steps", "0", "--families", "shipped,withdrawn", "--out", str(out)]
+    assert benchmark.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == (
+        "compiling and running the suite: 2 families x 3 controllers (the first family of each controller compiles "
+        "its programs)"
+    )
+    progress = lines[1:7]  # one per controller and family, in that order
+    assert all(line.startswith(f"[{k}/6] ") and ": recovered 50.0% (" in line for k, line in enumerate(progress, 1))
+    assert [line.split(" on ")[1].split(":")[0] for line in progress] == ["shipped", "withdrawn"] * 3
+    skipped = "recoverable: not known, the oracle was skipped (--oracle-steps 0); a controller recovered 50.0%"
+    assert f"shipped: {skipped}" in lines and f"withdrawn: {skipped}" in lines
+    assert not any("oracle recovered" in line for line in lines)
+    report = json.loads((out / "suite.json").read_text())
+    assert report["oracle"] == "skipped"
+    assert report["recoverable"]["shipped"] == {
+        "oracle": "skipped",
+        "recoverable_rate": None,
+        "recovered_by_a_controller_rate": 0.5,
+        "oracle_searched": 0,
+        "oracle_recovered": None,
+        "recovery_of_recoverable": dict.fromkeys(report["table"]["shipped"]),
+    }
+    text = (out / "suite.md").read_text()
+    assert "| shipped | not searched (50.0% by a controller, the oracle skipped) |" in text
+    assert "The clairvoyant oracle was skipped (--oracle-steps 0)" in text

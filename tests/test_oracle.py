@@ -98,12 +98,21 @@ def test_the_oracle_refuses_an_environment_whose_actions_are_not_the_corrections
             best_corrections(wrong, params, attack, jax.random.key(0))
 
 
-def test_recoverable_cases_are_those_some_controller_recovers_when_the_oracle_is_off(absolute_env):
+def test_with_the_oracle_off_no_recoverable_share_is_claimed_unless_a_controller_recovered_every_case(absolute_env):
     env, params = absolute_env
     family = env.config.test_families[0]
     attack = scenarios(gfm_index=[0, 0, 0], dv=[0.05] * 3, dp=[0.0] * 3, start_s=[1.0] * 3, duration_s=[10.0] * 3)
     rows = {"a": {"recovered_cases": [1, 0, 0]}, "b": {"recovered_cases": [1, 1, 0]}}
     report = suite.recoverability(env, params, family, attack, rows, 60.0, steps=0)
-    assert report["recoverable_rate"] == pytest.approx(2 / 3) and report["oracle_searched"] == 0
-    assert report["recovery_of_recoverable"] == {"a": 0.5, "b": 1.0}
-    assert "| " + family.name in benchmark.recoverability_markdown({family.name: report}, 0)
+    assert report["oracle"] == "skipped" and report["oracle_searched"] == 0
+    assert report["recoverable_rate"] is None and report["oracle_recovered"] is None
+    assert report["recovered_by_a_controller_rate"] == pytest.approx(2 / 3)
+    assert report["recovery_of_recoverable"] == {"a": None, "b": None}
+    assert f"| {family.name} | not searched (66.7% by a controller" in benchmark.recoverability_markdown(
+        {family.name: report}, 0
+    )
+    everyone = {"a": {"recovered_cases": [1, 0, 1]}, "b": {"recovered_cases": [1, 1, 0]}}
+    report = suite.recoverability(env, params, family, attack, everyone, 60.0, steps=0)
+    assert report["oracle"] == "not needed" and report["recoverable_rate"] == 1.0
+    assert report["recovery_of_recoverable"] == {"a": pytest.approx(2 / 3), "b": pytest.approx(2 / 3)}
+    assert benchmark.recoverability_line("f", report).startswith("f: recoverable 100.0% (a controller recovered every")

@@ -74,11 +74,25 @@ def recoverability(
     :func:`family_metrics` per controller) recovered, and those the clairvoyant oracle (:mod:`jaxmg.env.oracle`,
     ``steps`` Adam steps, 2 restarts) recovers among the rest. ``env`` takes absolute actions without the alarm
     and ``params`` carries no faults: the oracle meets the grid, not the family's meters and links. With the
-    controllers' recovery over the recoverable cases (None where none is)."""
+    controllers' recovery over the recoverable cases (None where none is).
+
+    ``oracle`` says whether the oracle ``"searched"`` the cases no controller recovered, was ``"not needed"``
+    (every case was recovered) or was ``"skipped"`` (``steps`` 0). Skipped, whether the cases nobody recovered
+    are recoverable is unknown: the recoverable rate, the oracle's count and the recovery of the recoverable
+    cases are None, and only the share some controller recovered is given."""
     union = np.any([row["recovered_cases"] for row in rows.values()], axis=0)
     missed = np.flatnonzero(~union)
+    if missed.size and steps == 0:
+        return {
+            "oracle": "skipped",
+            "recoverable_rate": None,
+            "recovered_by_a_controller_rate": float(union.mean()),
+            "oracle_searched": 0,
+            "oracle_recovered": None,
+            "recovery_of_recoverable": dict.fromkeys(rows),
+        }
     by_oracle = np.zeros_like(union)
-    if missed.size and steps > 0:
+    if missed.size:
         subset = scenarios.take(missed)
         band = None
         if family.criterion != "voltage":
@@ -96,9 +110,10 @@ def recoverability(
         by_oracle[missed] = recovered(env, params, result.trajectory, subset, family.criterion, base_hz)
     recoverable = union | by_oracle
     return {
+        "oracle": "searched" if missed.size else "not needed",
         "recoverable_rate": float(recoverable.mean()),
         "recovered_by_a_controller_rate": float(union.mean()),
-        "oracle_searched": int(missed.size) if steps > 0 else 0,
+        "oracle_searched": int(missed.size),
         "oracle_recovered": int(by_oracle.sum()),
         "recovery_of_recoverable": {
             name: (float(np.asarray(row["recovered_cases"])[recoverable].mean()) if recoverable.any() else None)
