@@ -175,6 +175,11 @@ def attack(args: argparse.Namespace) -> int:
         "git_revision": ckpt.git_revision(),
     }
     gfm_numbers = tuple(g.number for g in case.gfms)
+    print(
+        f"compiling and running {len(budgets) * len(targets)} attack searches: {_count(len(budgets), 'budget')} x "
+        f"{_count(len(targets), 'controller')} (each search compiles its program before it runs)",
+        flush=True,
+    )
     with tqdm(total=len(budgets) * len(targets), desc="attack searches", unit="search") as bar:
         for budget_name, budget in budgets.items():
             report["results"][budget_name] = {}
@@ -207,6 +212,10 @@ def attack(args: argparse.Namespace) -> int:
     print(markdown(report))
     print(f"wrote {out / 'attack.json'} and the figures in {out}")
     return 0
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _slug(name: str) -> str:
@@ -265,6 +274,12 @@ def tolerable_set(args, targets, key, options, out: Path) -> dict:
     if args.tolerable_set != "both":
         grids = {args.tolerable_set: grids[args.tolerable_set]}
     found: dict = {}
+    sizes = ", ".join(f"{label} {_count(len(grid), 'budget')}" for label, grid in grids.items())
+    print(
+        f"compiling and running the tolerable sets: {_count(len(grids), 'grid')} x "
+        f"{_count(len(targets), 'controller')} ({sizes}; each grid compiles its program before it runs)",
+        flush=True,
+    )
     with tqdm(total=len(grids) * len(targets), desc="tolerable sets", unit="grid") as bar:
         for name, (env, params, (policy, carry)) in targets.items():
             cases = env.config.test_attacks.sample(args.set_cases, seed=args.seed)

@@ -103,12 +103,19 @@ def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_g
     and every point's scores."""
     integral = np.array([[g] for g in integral_gains])
     pairs = np.array([[e, c] for e in error_gains for c in consensus_gains])
+    print(
+        f"compiling and running the grids: {len(arming_levels)} alarm levels x ({len(integral)} integral gains, "
+        f"{len(pairs)} consensus gain pairs) on {len(parts)} validation parts (each grid compiles its program first)",
+        flush=True,
+    )
     integral_points, consensus_points = [], []
+    progress = _progress(2 * len(arming_levels))
     for level in arming_levels:
         armed_env = env.with_arming_level(level)
         rows = score_grid(
             armed_env, params, lambda row, e=armed_env: integral_controller(e, params, gain=row[0]), integral, parts
         )
+        progress(f"integral at alarm {level:g}", rows)
         integral_points += [
             {"gain": float(g[0]), "arming_level": float(level), **r} for g, r in zip(integral, rows, strict=True)
         ]
@@ -121,11 +128,27 @@ def tune(env, params, adjacency, parts, integral_gains, error_gains, consensus_g
             pairs,
             parts,
         )
+        progress(f"consensus at alarm {level:g}", rows)
         consensus_points += [
             {"error_gain": float(p[0]), "consensus_gain": float(p[1]), "arming_level": float(level), **r}
             for p, r in zip(pairs, rows, strict=True)
         ]
     return {"integral": _chosen(integral_points), "consensus": _chosen(consensus_points)}
+
+
+def _progress(total: int):
+    """A function that prints one flushed line per grid searched: which, its best score, its seconds."""
+    done, last = 0, time.perf_counter()
+
+    def report(grid: str, rows: list[dict]) -> None:
+        nonlocal done, last
+        done += 1
+        now = time.perf_counter()
+        score = max(row["validation_score"] for row in rows)
+        print(f"[{done}/{total}] {grid}: best validation score {score:.3f} ({now - last:.0f} s)", flush=True)
+        last = now
+
+    return report
 
 
 def _chosen(points: list[dict]) -> dict:

@@ -156,6 +156,21 @@ def test_the_attack_cli_refuses_bad_input_in_one_line_before_writing(tmp_path, c
     assert not out.exists()
 
 
+def test_the_attack_cli_says_what_it_compiles_before_its_first_search(tmp_path, capsys, monkeypatch):
+    from evaluate import attack
+
+    def stop(*args, **kwargs):  # the progress bar of the searches: stop where the first search would start
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(attack, "tqdm", stop)
+    argv = ["--controller", "integral", "--controller", "consensus", "--budget", "meter", "--out", str(tmp_path)]
+    assert attack.main(argv) == 130
+    assert capsys.readouterr().out == (
+        "compiling and running 2 attack searches: 1 budget x 2 controllers (each search compiles its program "
+        "before it runs)\n"
+    )
+
+
 @pytest.mark.slow
 def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
     import json

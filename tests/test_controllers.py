@@ -131,6 +131,28 @@ def test_batch_rollouts_matches_single_rollouts(env_and_params, adjacency):
     np.testing.assert_allclose(np.asarray(batch.action[1, 1]), np.asarray(single.action), atol=1e-5)
 
 
+def test_tune_baselines_says_what_it_compiles_and_prints_a_line_per_grid_searched(monkeypatch, capsys, env_and_params):
+    from evaluate import tune_baselines
+
+    def scores(env, params, make_policy, gains, parts):  # known scores, nothing compiled
+        return [{"validation_score": 0.1 * k, "mean_reward": -1.0, "families": {}} for k in range(len(gains))]
+
+    monkeypatch.setattr(tune_baselines, "score_grid", scores)
+    env, params = env_and_params
+    tune_baselines.tune(env, params, None, ["a", "b"], (0.4, 0.8), (0.4,), (0.0, 0.1, 0.2), (0.0, 0.008))
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == (
+        "compiling and running the grids: 2 alarm levels x (2 integral gains, 3 consensus gain pairs) on 2 "
+        "validation parts (each grid compiles its program first)"
+    )
+    assert [line.split(" (")[0] for line in lines[1:]] == [
+        "[1/4] integral at alarm 0: best validation score 0.100",
+        "[2/4] consensus at alarm 0: best validation score 0.200",
+        "[3/4] integral at alarm 0.008: best validation score 0.100",
+        "[4/4] consensus at alarm 0.008: best validation score 0.200",
+    ]
+
+
 @pytest.mark.slow  # 150 s on 2 cores: one compiled grid per part, controller and alarm level
 def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeypatch, env_and_params, capsys, case):
     from evaluate import tune_baselines
