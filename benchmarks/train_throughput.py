@@ -5,7 +5,9 @@ SAC trained on the Gymnasium wrapper of the same environment, for the same numbe
 
 The JAX figure is measured after compilation (its compile time is printed apart); stable-baselines3 runs
 its own loop (one gradient step per env-step, batch 256, 2x64 networks, the paper's learning rate) on the
-centralized Gymnasium view. stable-baselines3 and torch are optional: ``pip install stable-baselines3``.
+centralized Gymnasium view. stable-baselines3 and torch are optional (the extra ``bench``:
+``pip install 'jaxmg-microgrids[bench]'``); without them the benchmark says so before it starts and measures
+the rest.
 
 Seeds in one program (``jaxmg.rl.seeds``): the same per-seed FedSAC configuration with 1, 4 and 16 seeds
 vmapped (``--seed-counts``), aggregate env-steps/s and gradient steps/s over all seeds, each printed as a
@@ -88,12 +90,12 @@ def seed_counts(text: str) -> tuple[int, ...]:
     return tuple(sorted(set(counts) | {1}))
 
 
-def sb3_throughput(env, params, steps: int, seed: int) -> dict[str, float] | None:
-    try:
-        from stable_baselines3 import SAC
-    except ImportError:
-        return None
+SB3_MODULES = ("stable_baselines3", "torch")
+
+
+def sb3_throughput(env, params, steps: int, seed: int) -> dict[str, float]:
     import torch
+    from stable_baselines3 import SAC
 
     from jaxmg.env.wrappers.gymnasium import MicrogridGymEnv
 
@@ -140,14 +142,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     return cli.run(lambda: benchmark(parse_args(argv)))
 
 
+def _step(text: str) -> None:
+    print(text, flush=True)
+
+
 def benchmark(args: argparse.Namespace) -> int:
+    missing = cli.missing_modules(SB3_MODULES)
+    if missing:
+        _step(
+            f"note: {', '.join(missing)} not installed: the stable-baselines3 comparison is skipped "
+            f"({cli.extra_hint('bench')})"
+        )
     env, params = make(args.case)
+    iterations = max(1, args.steps // args.n_envs)
+    _step(f"measuring jaxmg FedSAC: {args.n_envs} envs x {iterations} iterations, twice (the first call compiles)")
     ours = jax_throughput(env, params, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
-    vmapped = {
-        n: seeds_throughput(env, params, n, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
-        for n in args.seed_counts
-    }
-    theirs = sb3_throughput(env, params, args.steps, args.seed)
+    vmapped = {}
+    for n in args.seed_counts:
+        _step(f"measuring {n} seed(s) vmapped in one program (compiled first, then called twice)")
+        vmapped[n] = seeds_throughput(env, params, n, args.n_envs, args.steps, args.updates_per_iteration, args.seed)
+    theirs = None
+    if not missing:
+        _step(f"measuring stable-baselines3 SAC: {args.steps} env-steps after a warm-up")
+        theirs = sb3_throughput(env, params, args.steps, args.seed)
     print(f"{'trainer':<44} {'env-steps/s':>12} {'grad steps/s':>13}")
     print(
         f"{'jaxmg FedSAC, ' + str(args.n_envs) + ' envs, 3 agents (per agent)':<44} "
@@ -167,7 +184,7 @@ def benchmark(args: argparse.Namespace) -> int:
         )
     print("  (aggregate over all seeds, gradient steps per agent; ratios to 1 seed measured in this run)\n")
     if theirs is None:
-        print("stable-baselines3 not installed: pip install stable-baselines3")
+        print(f"stable-baselines3 comparison skipped: {', '.join(missing)} not installed ({cli.extra_hint('bench')})")
         return 0
     print(
         f"{'stable-baselines3 SAC, gymnasium wrapper, 1 env':<44} "

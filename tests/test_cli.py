@@ -165,3 +165,28 @@ def test_the_replay_benchmark_refuses_a_case_that_is_not_its_policys(tmp_path, c
     assert replay_scaling.main(["--policy", str(run), "--case", "ieee123"]) == 2
     assert capsys.readouterr().err.startswith(f"error: --case ieee123: not the case of --policy {run}, which was ")
     assert replay_scaling.parse_args(["--policy", str(run), "--case", "ieee123_3mg"]).case == "ieee123_3mg"
+
+
+def test_a_benchmark_without_its_optional_extra_says_so_before_any_work(tmp_path, capsys, monkeypatch):
+    from benchmarks import federation_latency, train_throughput
+
+    for module in ("stable_baselines3", "torch"):
+        monkeypatch.setitem(sys.modules, module, None)  # as if not installed: importlib finds no module
+
+    def stop(*args):  # the first measurement: stop before it
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_throughput, "make", lambda case: (None, None))
+    monkeypatch.setattr(train_throughput, "jax_throughput", stop)
+    assert train_throughput.main([]) == 130
+    assert capsys.readouterr().out.splitlines() == [
+        "note: stable_baselines3, torch not installed: the stable-baselines3 comparison is skipped "
+        "(pip install 'jaxmg-microgrids[bench]')",
+        "measuring jaxmg FedSAC: 256 envs x 32 iterations, twice (the first call compiles)",
+    ]
+    monkeypatch.setitem(sys.modules, "flwr", None)
+    assert federation_latency.main(["--out", str(tmp_path / "latency.json")]) == 2
+    assert capsys.readouterr().err == (
+        "error: benchmarks.federation_latency: needs flwr (the optional extra 'federated'): "
+        "pip install 'jaxmg-microgrids[federated]'\n"
+    )

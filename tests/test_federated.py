@@ -112,6 +112,18 @@ def test_the_command_refuses_what_cannot_run_in_one_line(argv, message, tmp_path
     assert not (tmp_path / "run").exists()
 
 
+def test_without_flower_the_command_names_the_extra_to_install_before_any_work(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "flwr", None)  # as if not installed: importlib finds no module
+    assert federated.main(["--owners", "3", "--out", str(tmp_path / "run")]) == 2
+    assert capsys.readouterr().err == (
+        "error: train.federated: needs flwr (the optional extra 'federated'): "
+        "pip install 'jaxmg-microgrids[federated]'\n"
+    )
+    assert not (tmp_path / "run").exists()
+    # The grid process needs HELICS alone.
+    federated.parse_args(["--owners", "3", "--role", "grid", "--broker", "tcp://127.0.0.1:1", "--out", str(tmp_path)])
+
+
 def _alive(pids_file: Path) -> list[int]:
     alive = []
     for line in pids_file.read_text().splitlines():

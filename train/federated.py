@@ -106,6 +106,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv
+    if args.role != "grid":  # the grid process speaks HELICS alone; the server and the owners speak Flower
+        cli.require_extra("train.federated", "federated", ("flwr",))
     run_config(args)
     if args.role == "owner" and args.owner is None:
         raise UsageError("--role owner needs --owner K")
