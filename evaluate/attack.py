@@ -56,7 +56,7 @@ from jaxmg.env.adversary import (
 from jaxmg.env.attacks import scenario_row
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
-from jaxmg.grid.case import Case, load_case
+from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.runs import checkpoint as ckpt
 
 BASELINES = ("integral", "consensus")
@@ -144,7 +144,7 @@ def attacked_case(args: argparse.Namespace) -> Case:
     if args.policy:
         _, record = ckpt.latest_record(args.policy[0])
         return ckpt.recorded_case(record, args.policy[0])
-    return load_case(args.case)
+    return load_case(args.case or DEFAULT_ISLANDED_CASE)
 
 
 def chosen_budgets(case: Case, names: Sequence[str]) -> dict[str, AttackBudget]:
@@ -175,6 +175,11 @@ def attack(args: argparse.Namespace) -> int:
         "git_revision": ckpt.git_revision(),
     }
     gfm_numbers = tuple(g.number for g in case.gfms)
+    print(
+        f"compiling and running {len(budgets) * len(targets)} attack searches: {_count(len(budgets), 'budget')} x "
+        f"{_count(len(targets), 'controller')} (each search compiles its program before it runs)",
+        flush=True,
+    )
     with tqdm(total=len(budgets) * len(targets), desc="attack searches", unit="search") as bar:
         for budget_name, budget in budgets.items():
             report["results"][budget_name] = {}
@@ -207,6 +212,10 @@ def attack(args: argparse.Namespace) -> int:
     print(markdown(report))
     print(f"wrote {out / 'attack.json'} and the figures in {out}")
     return 0
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _slug(name: str) -> str:
@@ -265,6 +274,12 @@ def tolerable_set(args, targets, key, options, out: Path) -> dict:
     if args.tolerable_set != "both":
         grids = {args.tolerable_set: grids[args.tolerable_set]}
     found: dict = {}
+    sizes = ", ".join(f"{label} {_count(len(grid), 'budget')}" for label, grid in grids.items())
+    print(
+        f"compiling and running the tolerable sets: {_count(len(grids), 'grid')} x "
+        f"{_count(len(targets), 'controller')} ({sizes}; each grid compiles its program before it runs)",
+        flush=True,
+    )
     with tqdm(total=len(grids) * len(targets), desc="tolerable sets", unit="grid") as bar:
         for name, (env, params, (policy, carry)) in targets.items():
             cases = env.config.test_attacks.sample(args.set_cases, seed=args.seed)
@@ -350,7 +365,7 @@ def _finish(fig, title: str, path: Path) -> None:
 
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.save_figure(fig, path)
     plt.close(fig)
 
 

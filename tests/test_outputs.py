@@ -78,6 +78,21 @@ def test_an_output_file_does_not_claim_its_folder(tmp_path):
     assert not (tmp_path / "plots" / outputs.LOCK_NAME).exists()
 
 
+def test_an_output_file_that_cannot_be_written_is_refused_before_the_work_and_a_writable_one_leaves_nothing(
+    tmp_path,
+):
+    with pytest.raises(UsageError) as refused:
+        cli.writable_output_file(Path("/proc/x.png"), "--plot")
+    assert str(refused.value) == "--plot /proc/x.png: cannot write a file in /proc (No such file or directory)"
+    with pytest.raises(UsageError, match=r"^--dss-out /proc/x.dss: cannot write a file in /proc \("):
+        cli.check_output_file(Path("/proc/x.dss"), "--dss-out")
+    assert cli.writable_output_file(tmp_path / "plots" / "x.png", "--plot") == tmp_path / "plots" / "x.png"
+    assert list((tmp_path / "plots").iterdir()) == []  # the probe is gone, nothing was claimed
+    cli.check_output_file(tmp_path / "x.png", "--plot")
+    cli.check_output_file(tmp_path / "new" / "x.png", "--plot")  # a folder still to be made: not created
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plots"]
+
+
 def test_an_atomic_write_that_fails_leaves_the_previous_file_and_no_temporary(tmp_path):
     path = tmp_path / "report.json"
     outputs.write_json(path, {"a": 1})
@@ -119,3 +134,25 @@ def test_a_figure_is_written_whole_in_its_suffix_format(tmp_path):
     plt.close(fig)
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["a.png"]
+
+
+def test_the_commands_write_their_files_whole_through_jaxmg_outputs():
+    """No figure, report, table or array of a command is written in place: each goes through
+    :func:`jaxmg.outputs.atomic` (its ``temporary``), so a stopped command leaves no half of one. Append-only logs
+    (opened with "a") are left out; train/fedsac.py writes through the checkpoint module's own helpers."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    folders = ["evaluate", "train", "validate", "benchmarks", "jaxmg/federation"]
+    files = [p for folder in folders for p in sorted((root / folder).rglob("*.py"))] + [root / "jaxmg/plots.py"]
+    in_place = re.compile(
+        r"(?<!temporary)(?<!outputs)\.(write_text|write_bytes)\(|\.savefig\(|np\.savez(_compressed)?\((?!\s*handle)"
+        r"|json\.dump\(|\bos\.replace\(|\.replace\(path\)|(?<!temporary)\.open\(\"w"
+    )
+    found = []
+    for path in files:
+        text = path.read_text()
+        if path.name != "fedsac.py":
+            lines = [text.count("\n", 0, match.start()) + 1 for match in in_place.finditer(text)]
+            found += [f"{path.relative_to(root)}:{line}" for line in lines]
+    assert found == []
