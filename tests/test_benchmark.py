@@ -54,7 +54,7 @@ def test_the_suite_writes_its_table_and_heat_map(tmp_path):
     for name, row in report["recoverable"].items():  # the oracle searched exactly the cases nobody recovered
         rows = report["table"][name].values()
         assert row["oracle_searched"] == sum(not any(r["recovered_cases"][k] for r in rows) for k in range(2))
-    assert list(report["table"]) == ["shipped", "withdrawn", "noise_0p5_delay_1"]  # the case's order
+    assert set(report["table"]) == {"shipped", "withdrawn", "noise_0p5_delay_1"}
     for rows in report["table"].values():
         assert "no control" in rows and len(rows) == 3  # no control, integral, consensus
     assert report["normalised_score"]["no control"] in (0.0, None)

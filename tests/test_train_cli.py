@@ -61,6 +61,7 @@ def _state(folder: Path, step: int, env_and_params):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # tests/test_fault_injection.py kills at random moments in the slow tier
 def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupted, env_and_params, train_args):
     out = tmp_path / "killed"
     process = subprocess.Popen(
