@@ -248,6 +248,7 @@ def train(args: argparse.Namespace) -> int:
     if args.resume:
         ckpt.check_run_folder(out, "--out")
         cli.output_folder(out, "--out")  # claimed before the newest checkpoint is chosen
+        ckpt.remove_unfinished(out)  # a killed save's temporary folder, even when nothing can be resumed
         start_step, case, source, config, seed = _resumed_run(args)
     else:
         start_step, case, source, config, seed = None, *_new_run(args)

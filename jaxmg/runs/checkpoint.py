@@ -251,7 +251,9 @@ def intact_step(folder: Path, note: Callable[[str], None] | None = None) -> int:
     finally:
         checkpoints.close()
     if not steps:
-        raise CheckpointError(f"{folder}: no complete checkpoint in {folder / 'checkpoints'}")
+        raise CheckpointError(
+            f"{folder}: no complete checkpoint in {folder / 'checkpoints'} (the run stopped before its first)"
+        )
     checked_run = any((folder / "checkpoints" / str(step) / CHECKSUMS).is_file() for step in steps)
     passed: list[tuple[int, str]] = []
     for step in steps:
@@ -282,6 +284,15 @@ def latest_record(folder: Path, note: Callable[[str], None] | None = None) -> tu
 def _unreadable(folder: Path, step: int, error: Exception) -> CheckpointError:
     """The one line for a checkpoint that orbax cannot read (its message cut short: TensorStore's run long)."""
     return CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({one_line(str(error))[:300]})")
+
+
+def remove_unfinished(folder: Path) -> list[Path]:
+    """Remove the temporary folders of checkpoints whose save never finished (a killed run's) from the run in
+    ``folder``; only its owner (:func:`jaxmg.outputs.claim`) may call this. The folders removed."""
+    unfinished = sorted((folder / "checkpoints").glob("*.orbax-checkpoint-tmp*")) if folder.is_dir() else []
+    for path in unfinished:
+        shutil.rmtree(path, ignore_errors=True)
+    return unfinished
 
 
 def set_aside_newer(folder: Path, step: int) -> list[Path]:
@@ -412,6 +423,7 @@ __all__ = [
     "latest_record",
     "manager",
     "recorded_case",
+    "remove_unfinished",
     "restore",
     "save",
     "set_aside_newer",
