@@ -4,6 +4,7 @@
     python -m validate.gridlabd suite --policy RUN [--cases-per-family 5] [--families a,b] [--baselines FILE] ...
     python -m validate.gridlabd attacks --policy RUN --attacks attack/worst_test_magnitude_RUN.json [--cases 4] ...
     python -m validate.gridlabd fidelity [--case CASE] [--workers 2 | --scheduler ADDR] [--out DIR]
+    python -m validate.gridlabd calibrate [--case CASE] [--excitations 8] [--steps 12] ... [--out DIR]
 
 Each subcommand runs its cases on GridLAB-D (1 ms steps, one core per case, minutes per case) as tasks of Dask
 distributed, on a local cluster of ``--workers`` processes or on the cluster of the scheduler at
@@ -23,7 +24,7 @@ from pathlib import Path
 from jaxmg import cli
 from jaxmg.errors import UsageError
 from jaxmg.processes import Terminated, interrupt_on_termination
-from validate.gridlabd import attacks, fidelity, replay, suite
+from validate.gridlabd import attacks, calibrate, fidelity, replay, suite
 
 # Subcommand name -> its module (``HELP``, ``REPORT_FOLDER``, ``add_arguments``, ``run``) and the shared flags it
 # takes besides the scheduling ones: ``policy`` (it replays a trained run, and its report folder defaults under
@@ -33,6 +34,7 @@ SUBCOMMANDS = {
     "suite": (suite, ("policy",)),
     "attacks": (attacks, ("policy", "cases")),
     "fidelity": (fidelity, ()),
+    "calibrate": (calibrate, ()),
 }
 DEFAULT_WORKERS = 2
 

@@ -1,0 +1,49 @@
+"""Calibration by gradient (``jaxmg.dynamics.calibration``): the gradient through the integration and every
+network solve agrees with finite differences, and factors hidden in synthetic traces are found again."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmg.dynamics import calibration as cal
+from jaxmg.dynamics.model import SetPoints
+from validate.gridlabd.calibrate import SEEDS, excitation_rows, pre_rolled_schedule
+
+STEPS = 50  # 1 s of 20 ms steps after the pre-roll
+
+
+def _synthetic(model, rows, truth):
+    """Excitations whose reference is the model itself with the factors ``truth``."""
+    schedules = [pre_rolled_schedule(model, row, STEPS) for row in rows]
+    set_points = SetPoints(v_set=jnp.stack([s[0] for s in schedules]), p_set=jnp.stack([s[1] for s in schedules]))
+    truth_model = cal.with_factors(model, truth)
+    reference = jax.vmap(lambda sp: cal.simulate(truth_model, sp))(set_points)
+    compared = jnp.asarray(np.stack([s[2] for s in schedules]))
+    return cal.Excitations(set_points, reference, compared, jnp.asarray([s[3] for s in schedules], jnp.int32))
+
+
+@pytest.mark.slow
+def test_the_gradient_matches_finite_differences_and_the_fit_finds_hidden_factors(env_and_params):
+    _, params = env_and_params
+    model = params.model
+    truth = jnp.zeros((len(cal.FIELDS), model.n_gfm)).at[0].set(np.log(0.8)).at[2, 1].set(np.log(1.25))
+    train = _synthetic(model, excitation_rows(model.n_gfm, SEEDS["train"], 4), truth)
+    validation = _synthetic(model, excitation_rows(model.n_gfm, SEEDS["validation"], 2), truth)
+    loss = jax.jit(lambda t: cal.loss(model, t, train))
+    zero = jnp.zeros_like(truth)
+    gradient = np.asarray(jax.jit(jax.grad(lambda t: cal.loss(model, t, train)))(zero))
+    for k, g in ((0, 0), (2, 1), (1, 2)):  # Q-V droop, voltage-loop gain, P-f droop
+        step = zero.at[k, g].set(1e-2)
+        central = (float(loss(step)) - float(loss(-step))) / 2e-2
+        # Central differences err by O(h^2): judged against the gradient's largest component.
+        np.testing.assert_allclose(gradient[k, g], central, rtol=0.0, atol=0.02 * np.abs(gradient).max())
+    fitted = cal.fit(model, train, validation, steps=4)
+    factors = np.exp(fitted.log_factors)
+    np.testing.assert_allclose(factors[0], 0.8, rtol=0.03)  # every GFM's Q-V droop
+    np.testing.assert_allclose(factors[2, 1], 1.25, rtol=0.05)  # the second GFM's voltage-loop gain
+    assert fitted.validation_loss[fitted.best_step] < 0.05 * fitted.validation_loss[0]
+    std, correlation = cal.uncertainty(model, fitted.log_factors, train)
+    assert std.shape == truth.shape and np.all(np.isfinite(std)) and np.allclose(np.diag(correlation), 1.0)
