@@ -160,6 +160,8 @@ def save(checkpoints: ocp.CheckpointManager, state: TrainState, record: dict[str
                 checkpoints.wait_until_finished()
             except Exception:
                 failed.set()
+                with contextlib.suppress(Exception):
+                    checkpoints.close()  # waits for orbax's pending writes, whose failures are still held back
                 raise
     except Exception as error:
         for temporary in directory.glob(f"{step}.orbax-checkpoint-tmp*"):
@@ -186,7 +188,8 @@ def _held_back_stderr() -> Iterator[threading.Event]:
     """Hold back what is written to stderr (and orbax's log) during a save. Once the save succeeds it is
     written out; if the caller sets the yielded event (the save failed), it is dropped: orbax's writer threads
     then fail one by one, each with a traceback that says nothing the one-line error will not. Their last
-    callbacks (and those at interpreter exit) are silenced too."""
+    callbacks, orbax's log and the exceptions at interpreter exit stay silenced: the process has failed, and
+    says so in one line."""
     held, failed = io.StringIO(), threading.Event()
     real, absl = sys.stderr, logging.getLogger("absl")
     level = absl.level
@@ -200,8 +203,8 @@ def _held_back_stderr() -> Iterator[threading.Event]:
             sys.unraisablehook = lambda _: None
             threading.excepthook = lambda _: None
         sys.stderr = real
-        absl.setLevel(level)
         if not failed.is_set():
+            absl.setLevel(level)
             sys.stderr.write(held.getvalue())
 
 
