@@ -12,7 +12,7 @@ from jaxmg.dynamics import calibration as cal
 from jaxmg.dynamics.model import SetPoints
 from validate.gridlabd.calibrate import SEEDS, excitation_rows, pre_rolled_schedule
 
-STEPS = 50  # 1 s of 20 ms steps after the pre-roll
+STEPS = 100  # 2 s of 20 ms steps after the pre-roll (the excitations start after 1 s)
 
 
 def _synthetic(model, rows, truth):

@@ -8,9 +8,11 @@ of :class:`jaxmg.grid.devices.GridFormingParams`, :data:`FIELDS` (the Q-V and P-
 integral gain, the voltage filter), each as its logarithm, bounded to ``[-LOG_BOUND, LOG_BOUND]`` and drawn
 towards 0 (the data's value) by a Gaussian prior of ``PRIOR_LOG_STD``.
 
-The loss is the mean squared residual of every observed terminal phase voltage, and of the GFMs' P (weighted
-by ``(VOLTAGE_SCALE / POWER_SCALE)^2``: a 0.1 pu P error weighs like a 1e-2 pu voltage one), over the samples
-from the excitation's start on, plus the prior, weighed as if the residuals had a noise of ``NOISE_PU``. Its
+The loss is the mean squared residual of every observed terminal phase voltage (in units of ``VOLTAGE_SCALE``)
+over the compared samples, plus the prior, weighed as if the residuals had a noise of ``NOISE_PU``. The GFMs'
+P is not fitted: between its whole-second steps GridLAB-D's P drifts in a mode the phasor model lacks (and
+its Pset reaches the droop only at those steps), which no constant of the model's can follow; fitting it would
+bend the voltages' constants to an artefact. Its
 gradient runs through the integration (``lax.scan``), every network solve included. The W-method's matrix
 stays the base model's during the fit (it sets how the stiff modes are integrated, not the equilibria); the
 calibrated case is rebuilt from scratch afterwards.
@@ -38,8 +40,7 @@ from jaxmg.dynamics.model import Model, SetPoints, integration_step
 FIELDS = ("m_q", "m_p", "k_iv", "t_v")
 LOG_BOUND = float(np.log(4.0))  # a factor stays within [1/4, 4]
 PRIOR_LOG_STD = 0.5  # the prior's standard deviation of a log factor (a factor of e^0.5 = 1.65)
-VOLTAGE_SCALE = 1e-2  # pu: the residual scales of the loss
-POWER_SCALE = 1e-1  # pu of rating
+VOLTAGE_SCALE = 1e-2  # pu: the unit of the residuals
 # The residuals' noise floor the prior is weighed against (the network solves' tolerance, a tenth of a reading's
 # resolution): far above it, the traces decide; a factor the traces leave free stays at the data's value.
 NOISE_PU = 1e-4
@@ -102,19 +103,17 @@ def model_changes(model: Model, log_factors: jax.Array, excitations: Excitations
 
 
 def residuals(model: Model, log_factors: jax.Array, excitations: Excitations) -> jax.Array:
-    """The scaled residuals (model minus reference) of every compared sample, flattened: voltages in units of
-    :data:`VOLTAGE_SCALE`, GFM powers in units of :data:`POWER_SCALE` (masked samples are 0)."""
+    """The scaled residuals (model minus reference) of every compared sample's terminal phase voltages, in
+    units of :data:`VOLTAGE_SCALE`, flattened (masked samples are 0). The voltages are what the owners observe
+    and act on; the GFMs' P and frequency are compared in the report, not fitted (module docstring)."""
     got, want = model_changes(model, log_factors, excitations), changes(excitations.reference, excitations.pre)
-    mask = excitations.compared
-    voltage = jnp.where(mask[..., None, None], got.voltage - want.voltage, 0.0) / VOLTAGE_SCALE
-    power = jnp.where(mask[..., None], got.p - want.p, 0.0) / POWER_SCALE
-    return jnp.concatenate([voltage.reshape(-1), power.reshape(-1)])
+    voltage = jnp.where(excitations.compared[..., None, None], got.voltage - want.voltage, 0.0) / VOLTAGE_SCALE
+    return voltage.reshape(-1)
 
 
 def residual_count(excitations: Excitations) -> jax.Array:
     """How many residuals :func:`residuals` compares (the masked ones aside), at least 1."""
-    reference = excitations.reference
-    per_sample = reference.voltage.shape[2] * reference.voltage.shape[3] + reference.p.shape[2]
+    per_sample = excitations.reference.voltage.shape[2] * excitations.reference.voltage.shape[3]
     return jnp.maximum(jnp.sum(excitations.compared), 1) * per_sample
 
 

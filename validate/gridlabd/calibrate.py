@@ -31,7 +31,10 @@ HELP = "fit the JAX model's GFM constants to GridLAB-D on excitations of their o
 REPORT_FOLDER = "calibration"
 # The excitations' seeds: never a training, tuning or test seed of any case.
 SEEDS = {"train": 31_000_001, "validation": 31_000_002, "held_out": 31_000_003}
-KINDS = ("vset_step", "pset_step", "vset_ramp", "two_vset_steps")
+KINDS = ("vset_step", "vset_ramp", "two_vset_steps")
+# An excitation starts just after one of GridLAB-D's whole seconds (its quasi-steady step re-initialises the
+# inverters: a jump in P and a smaller one in V) and is compared until the next one.
+START_S = (1.02, 1.12)
 PRE_ROLL_S = 1.5  # JAX settles on the fitted constants' own equilibrium before the excitation's clock starts
 # What the model file calls each fitted field (gfm.csv's column, and the factor from the column to the field).
 CSV_COLUMNS = {"m_q": "volt_droop_pct", "m_p": "freq_droop_pct", "k_iv": "kiv", "t_v": "tv_s"}
@@ -51,8 +54,9 @@ def add_arguments(parser: cli.ArgumentParser) -> None:
 
 def excitation_rows(n_gfm: int, seed: int, n: int) -> list[dict[str, list]]:
     """``n`` uncontrolled excitations as attack rows (``jaxmg.env.attacks.ATTACK_FIELDS``), the kinds in turn
-    (:data:`KINDS`) and each GFM in turn: a Vset step of 0.5-2.5 % either way, a Pset step of 0.05-0.15 pu of
-    rating, a Vset ramp of 1-3 % over 0.2-0.8 s, two GFMs' Vset steps; each from 0.3-0.7 s to the end."""
+    (:data:`KINDS`) and each GFM in turn: a Vset step of 0.5-2.5 % either way, a Vset ramp of 1-3 % over
+    0.2-0.5 s, two GFMs' Vset steps; each from a time in :data:`START_S` to the end. Pset steps are left out:
+    GridLAB-D's Pset reaches its droop only at its next whole-second step."""
     rng = np.random.default_rng(seed)
     rows = []
     for k in range(n):
@@ -66,7 +70,7 @@ def excitation_rows(n_gfm: int, seed: int, n: int) -> list[dict[str, list]]:
             "ramp_s": [0.0] * n_gfm,
             "period_s": [0.0] * n_gfm,
         }
-        start = float(rng.uniform(0.3, 0.7))
+        start = float(rng.uniform(*START_S))
         chosen = [gfm, (gfm + 1) % n_gfm] if kind == "two_vset_steps" else [gfm]
         for g in chosen:
             sign = float(rng.choice([-1.0, 1.0]))
@@ -83,9 +87,10 @@ def excitation_rows(n_gfm: int, seed: int, n: int) -> list[dict[str, list]]:
     return rows
 
 
-def pre_rolled_schedule(model, row: dict, steps: int) -> tuple[Any, Any, np.ndarray, int]:
+def pre_rolled_schedule(model, row: dict, steps: int, until_s: float = np.inf) -> tuple[Any, Any, np.ndarray, int]:
     """One excitation's JAX set-points (``steps`` integration steps after a pre-roll of :data:`PRE_ROLL_S` at
-    the nominal set-points), which samples are compared (from its start on) and the sample before its start."""
+    the nominal set-points), which samples are compared (from its start to ``until_s``, episode time) and the
+    sample before its start."""
     import jax.numpy as jnp
 
     from validate.gridlabd.jax_reference import set_point_schedule
@@ -94,8 +99,19 @@ def pre_rolled_schedule(model, row: dict, steps: int) -> tuple[Any, Any, np.ndar
     schedule, nominal = set_point_schedule(model, steps, pipeline.scenario(row)), model.nominal_set_points()
     v_set = jnp.concatenate([jnp.broadcast_to(nominal.v_set, (pre_roll, model.n_gfm)), schedule.v_set])
     p_set = jnp.concatenate([jnp.broadcast_to(nominal.p_set, (pre_roll, model.n_gfm)), schedule.p_set])
-    before = np.arange(steps) * model.info.dt < pipeline.first_start(row) - 0.5 * model.info.dt
-    return v_set, p_set, np.concatenate([np.zeros(pre_roll, bool), ~before]), pre_roll + int(before.sum()) - 1
+    times = (np.arange(steps) + 1) * model.info.dt  # each sample's end
+    before = times <= pipeline.first_start(row) + 0.5 * model.info.dt
+    compared = ~before & (times < until_s)
+    return v_set, p_set, np.concatenate([np.zeros(pre_roll, bool), compared]), pre_roll + int(before.sum()) - 1
+
+
+def next_whole_second(gld: dict, after_s: float) -> float:
+    """The episode time of GridLAB-D's first whole second after ``after_s`` (its clock at the episode's end,
+    ``gld_time``, less the episode's last trace time, is the offset between the two clocks)."""
+    clock = str(gld["gld_time"]).split()[1]  # HH:MM:SS.fraction
+    hours, minutes, seconds = (float(x) for x in clock.split(":"))
+    offset = hours * 3600 + minutes * 60 + seconds - float(gld["trace_time"][-1])
+    return float(np.floor(after_s + offset) + 1 - offset)
 
 
 def _excitations(model, rows: list[dict], results: list[dict], steps: int):
@@ -108,7 +124,11 @@ def _excitations(model, rows: list[dict], results: list[dict], steps: int):
 
     pre_roll = round(PRE_ROLL_S / model.info.dt)
     stride = round(model.info.dt / (pipeline.TRACE_EVERY_STEPS * 1e-3))
-    schedules = [pre_rolled_schedule(model, row, steps) for row in rows]
+    # Compared until a sample before GridLAB-D's next whole second (its quasi-steady step).
+    schedules = [
+        pre_rolled_schedule(model, row, steps, next_whole_second(gld, pipeline.first_start(row)) - model.info.dt)
+        for row, gld in zip(rows, results, strict=True)
+    ]
 
     def at_steps(key: str) -> np.ndarray:
         traces = [gld[key][stride - 1 :: stride][:steps] for gld in results]
@@ -129,9 +149,10 @@ def _excitations(model, rows: list[dict], results: list[dict], steps: int):
     )
 
 
-def figures(model, log_factors: np.ndarray, excitations, rows: list[dict], case: Case) -> dict[str, Any]:
-    """The held-out comparison: GFM-bus voltage RMS and settled differences, P sharing after Pset steps, the
-    voltage change per 1 % Vset step (JAX over GridLAB-D) and the frequency RMS."""
+def figures(model, log_factors: np.ndarray, excitations, rows: list[dict], interval_s: float) -> dict[str, Any]:
+    """The held-out comparison over the compared samples: GFM-bus voltage RMS, the settled differences of the
+    voltages and of the GFMs' P (the last compared sample), the voltage change per Vset step (JAX over
+    GridLAB-D) settled and one control interval after the step, and the frequency RMS."""
     from jaxmg.dynamics.calibration import changes, model_changes
 
     got = model_changes(model, log_factors, excitations)
@@ -140,22 +161,26 @@ def figures(model, log_factors: np.ndarray, excitations, rows: list[dict], case:
     gfm = list(model.info.gfm_positions)
     v_got, v_want = np.asarray(got.voltage)[:, :, gfm], np.asarray(want.voltage)[:, :, gfm]
     rms = [float(np.sqrt(np.mean((v_got[e][mask[e]] - v_want[e][mask[e]]) ** 2))) for e in range(len(rows))]
-    settled = [float(np.abs(v_got[e, -1] - v_want[e, -1]).max()) for e in range(len(rows))]
+    last = [int(np.flatnonzero(mask[e])[-1]) for e in range(len(rows))]  # the last compared: settled
+    settled = [float(np.abs(v_got[e, last[e]] - v_want[e, last[e]]).max()) for e in range(len(rows))]
     p_got, p_want = np.asarray(got.p), np.asarray(want.p)
     f_got, f_want = np.asarray(got.frequency), np.asarray(want.frequency)
-    sharing, gain_ratio = [], []
+    sharing, gain_ratio, interval_ratio = [], [], []
+    steps_per_interval = round(interval_s / model.info.dt)
     for e, row in enumerate(rows):
-        if any(row["dp"]):
-            sharing.append(float(np.abs(p_got[e, -1] - p_want[e, -1]).max()))
-        if any(row["dv"]) and not any(row["ramp_s"]) and sum(row["attacked"]) == 1:
+        sharing.append(float(np.abs(p_got[e, last[e]] - p_want[e, last[e]]).max()))
+        if not any(row["ramp_s"]) and sum(row["attacked"]) == 1:
             g = int(np.argmax(row["attacked"]))
-            gain_ratio.append(float(v_got[e, -1, g].mean() / v_want[e, -1, g].mean()))
+            gain_ratio.append(float(v_got[e, last[e], g].mean() / v_want[e, last[e], g].mean()))
+            first = int(np.flatnonzero(mask[e])[0]) + steps_per_interval - 1  # one control interval in
+            interval_ratio.append(float(v_got[e, first, g].mean() / v_want[e, first, g].mean()))
     f_rms = [float(np.sqrt(np.mean((f_got[e][mask[e]] - f_want[e][mask[e]]) ** 2))) for e in range(len(rows))]
     return {
         "gfm_voltage_rms_pu": max(rms),
         "settled_max_dv_pu": max(settled),
-        "p_sharing_max_dp_pu": max(sharing) if sharing else None,
+        "settled_gfm_p_max_dp_pu": max(sharing),
         "vset_step_gain_jax_over_gridlabd": gain_ratio,
+        "vset_step_first_interval_jax_over_gridlabd": interval_ratio,
         "frequency_rms_pu": max(f_rms),
         "per_excitation_rms_pu": rms,
     }
@@ -212,8 +237,10 @@ def run(args: argparse.Namespace) -> int:
         "validation_loss": fitted.validation_loss,
         "best_step": fitted.best_step,
         "held_out": {
-            "before": figures(model, zero, sets["held_out"], rows["held_out"], case),
-            "after": figures(model, fitted.log_factors, sets["held_out"], rows["held_out"], case),
+            "before": figures(model, zero, sets["held_out"], rows["held_out"], env.config.control_interval_s),
+            "after": figures(
+                model, fitted.log_factors, sets["held_out"], rows["held_out"], env.config.control_interval_s
+            ),
         },
         "gridlabd_runs": len(jobs),
         "gridlabd_wall_s": wall,
