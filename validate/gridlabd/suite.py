@@ -45,6 +45,12 @@ def add_arguments(parser: cli.ArgumentParser) -> None:
     parser.add_argument(
         "--baselines", type=Path, help="the integral controller's gain (evaluate.tune_baselines's file)"
     )
+    parser.add_argument(
+        "--controllers",
+        type=cli.name_list(CONTROLLERS, "controller"),
+        default=CONTROLLERS,
+        help=f"the controllers replayed, comma-separated (default {','.join(CONTROLLERS)})",
+    )
 
 
 def _fault_fields(family, case_index: int) -> dict:
@@ -124,24 +130,28 @@ def _jax_family(run: pipeline.TrainedRun, integral: _Integral, family, count: in
     return pipeline.scenario_rows(scenarios), verdicts
 
 
-def _jobs(run: pipeline.TrainedRun, family, rows: list[dict], owners: dict[str, pipeline.Owners]) -> list[Job]:
+def _jobs(
+    run: pipeline.TrainedRun, family, rows: list[dict], owners: dict[str, pipeline.Owners], controllers: tuple
+) -> list[Job]:
     """Each case of ``family`` once per controller, with the family's faults."""
     steps = run.env.config.episode_steps
     jobs = []
     for k, row in enumerate(rows):
-        for name in CONTROLLERS:
+        for name in controllers:
             fields = {"policy_digest": owners[name].digest, **_fault_fields(family, k)}
             spec = pipeline.case_spec(run.case, run.env, row, steps, **fields)
             jobs.append(Job(f"{family.name}_{k:03d}_{name}", spec, owners[name].paths))
     return jobs
 
 
-def _family_verdicts(run: pipeline.TrainedRun, family, results: dict, rows: list[dict], in_jax: dict) -> dict:
+def _family_verdicts(
+    run: pipeline.TrainedRun, family, results: dict, rows: list[dict], in_jax: dict, controllers: tuple
+) -> dict:
     """Per controller, ``family``'s recovery on both engines and whether the verdicts agree, case by case."""
     from jaxmg.env.recovery import frequency_inside_band
 
     entry: dict = {"criterion": family.criterion, "faults": dict(family.faults)}
-    for name in CONTROLLERS:
+    for name in controllers:
         episodes = [results[f"{family.name}_{k:03d}_{name}"] for k in range(len(rows))]
         also = None
         if family.criterion == "voltage_and_frequency":
@@ -159,20 +169,22 @@ def _family_verdicts(run: pipeline.TrainedRun, family, results: dict, rows: list
     return entry
 
 
-def _markdown(table: dict, skipped: dict[str, str], cases_per_family: int) -> list[str]:
+def _markdown(table: dict, skipped: dict[str, str], cases_per_family: int, controllers: tuple) -> list[str]:
     """``suite.md``'s lines: one row per family, then the families not replayed."""
+    titles = {"fedsac": "FedSAC", "integral": "integral"}
+    header = "".join(f" {titles[c]} GridLAB-D | {titles[c]} JAX | agree |" for c in controllers)
     lines = [
         f"GridLAB-D vs JAX, {cases_per_family} cases per family (recovery rate; verdicts agree)",
         "",
-        "| family | FedSAC GridLAB-D | FedSAC JAX | agree | integral GridLAB-D | integral JAX | agree |",
-        "|---|---|---|---|---|---|---|",
+        "| family |" + header,
+        "|---" * (1 + 3 * len(controllers)) + "|",
     ]
     for name, rows in table.items():
-        f, i = rows["fedsac"], rows["integral"]
-        lines.append(
-            f"| {name} | {f['gridlabd_recovery_rate']:.0%} | {f['jax_recovery_rate']:.0%} | {f['verdicts_agree']:.0%} "
-            f"| {i['gridlabd_recovery_rate']:.0%} | {i['jax_recovery_rate']:.0%} | {i['verdicts_agree']:.0%} |"
+        cells = "".join(
+            f" {r['gridlabd_recovery_rate']:.0%} | {r['jax_recovery_rate']:.0%} | {r['verdicts_agree']:.0%} |"
+            for r in (rows[c] for c in controllers)
         )
+        lines.append(f"| {name} |" + cells)
     return lines + [f"\nnot replayed: {name} ({why})" for name, why in skipped.items()]
 
 
@@ -192,9 +204,12 @@ def run(args: argparse.Namespace) -> int:
     jobs, rows_of, in_jax = [], {}, {}
     for family in families:
         rows_of[family.name], in_jax[family.name] = _jax_family(trained, integral, family, args.cases_per_family)
-        jobs += _jobs(trained, family, rows_of[family.name], owners)
+        jobs += _jobs(trained, family, rows_of[family.name], owners, args.controllers)
     results, wall = pipeline.schedule(jobs, out / "cases", args, "GridLAB-D suite")
-    table = {f.name: _family_verdicts(trained, f, results, rows_of[f.name], in_jax[f.name]) for f in families}
+    table = {
+        f.name: _family_verdicts(trained, f, results, rows_of[f.name], in_jax[f.name], args.controllers)
+        for f in families
+    }
     cost = np.stack([results[job.name]["cost_s"] for job in jobs])
     summary = {
         "policy": str(args.policy),
@@ -211,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
         **pipeline.provenance(args, wall),  # wall_s: of this command; cases read back from an earlier one take none
     }
     write_json(out / "suite.json", summary)
-    lines = _markdown(table, skipped, args.cases_per_family)
+    lines = _markdown(table, skipped, args.cases_per_family, args.controllers)
     outputs.write_text(out / "suite.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"{len(jobs)} GridLAB-D cases in {wall / 60:.1f} min; wrote {out / 'suite.json'}, {out / 'suite.md'}")
