@@ -178,6 +178,7 @@ def test_a_federated_run_trains_and_leaves_a_run_folder_that_evaluation_reads(tm
 
 @pytest.mark.slow
 @pytest.mark.cosim
+@pytest.mark.long  # to keep CI in budget; the replays' process tests check the same cleanup in the slow tier
 def test_killing_an_owner_mid_run_stops_the_run_and_leaves_no_process(tmp_path):
     out = tmp_path / "run"
     process = subprocess.Popen(

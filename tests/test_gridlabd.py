@@ -441,6 +441,7 @@ def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_p
 
 @pytest.mark.cosim
 @pytest.mark.slow
+@pytest.mark.long  # to keep CI in budget; the Pset attack's replay covers the attack path in the slow tier
 def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax(tmp_path, env_and_params):
     from jaxmg.env.attacks import per_gfm
     from validate.gridlabd.jax_reference import set_point_schedule, trace

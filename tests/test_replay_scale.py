@@ -235,3 +235,18 @@ def test_killing_the_replay_outright_mid_case_leaves_no_process(tmp_path):
     while _left_behind(pids) and time.monotonic() < deadline:
         time.sleep(0.5)
     assert not _left_behind(pids)
+
+
+def test_the_gridlabd_suite_tabulates_only_the_controllers_replayed():
+    from validate.gridlabd import suite
+
+    row = {"gridlabd_recovery_rate": 0.0, "jax_recovery_rate": 1.0, "verdicts_agree": 0.0}
+    lines = suite._markdown({"noise_0p5_delay_1": {"integral": row}}, {}, 5, ("integral",))
+    assert lines[2] == "| family | integral GridLAB-D | integral JAX | agree |"
+    assert lines[3] == "|---|---|---|---|" and lines[4] == "| noise_0p5_delay_1 | 0% | 100% | 0% |"
+    from jaxmg.errors import UsageError
+    from validate.gridlabd.__main__ import parse_args
+
+    with pytest.raises(UsageError) as refused:  # a controller it does not know: one line
+        parse_args(["suite", "--policy", "x", "--controllers", "integral,pid"])
+    assert str(refused.value) == "argument --controllers: 'pid' is not one of fedsac, integral"

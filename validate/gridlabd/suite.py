@@ -46,6 +46,11 @@ def add_arguments(parser: cli.ArgumentParser) -> None:
         "--baselines", type=Path, help="the integral controller's gain (evaluate.tune_baselines's file)"
     )
     parser.add_argument(
+        "--jax-case",
+        help="judge the integral controller in JAX on this case instead (a calibrated model of the policy's "
+        "case, validate.gridlabd calibrate); GridLAB-D always runs the policy's case",
+    )
+    parser.add_argument(
         "--controllers",
         type=cli.name_list(CONTROLLERS, "controller"),
         default=CONTROLLERS,
@@ -84,13 +89,15 @@ class _Integral:
     gains: dict  # integral_controller's keyword arguments; the alarm is the environment's arming level
 
 
-def _integral(run: pipeline.TrainedRun, baselines: Path | None) -> _Integral:
-    """The integral controller of ``--baselines`` (``evaluate.tune_baselines``'s file; absent: its defaults)."""
+def _integral(run: pipeline.TrainedRun, baselines: Path | None, jax_case: str | None = None) -> _Integral:
+    """The integral controller of ``--baselines`` (``evaluate.tune_baselines``'s file; absent: its defaults), in
+    the run's case or in ``jax_case`` (a calibrated model of it)."""
     from jaxmg.env.environment import make
+    from jaxmg.grid.case import load_case
     from jaxmg.runs.baselines import load_gains
 
     gains = dict(load_gains(baselines)["integral"])
-    absolute_env, absolute_params = make(run.case, action_mode="absolute")
+    absolute_env, absolute_params = make(run.case if jax_case is None else load_case(jax_case), action_mode="absolute")
     return _Integral(absolute_env.with_arming_level(gains.pop("arming_level")), absolute_params, gains)
 
 
@@ -194,7 +201,9 @@ def run(args: argparse.Namespace) -> int:
     from jaxmg.outputs import write_json
 
     trained = pipeline.load_run(args.policy)
-    integral = _integral(trained, args.baselines)
+    if args.jax_case is not None and "fedsac" in args.controllers:
+        raise UsageError("--jax-case: judges the integral controller only; pass --controllers integral")
+    integral = _integral(trained, args.baselines, args.jax_case)
     unknown = sorted(set(args.families or ()) - {f.name for f in trained.env.config.test_families})
     if unknown:
         raise UsageError(f"--families: no test family {unknown[0]!r} in the case {trained.case.name}")
@@ -216,6 +225,7 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint_iteration": trained.step,
         "integral_gain": integral.gains["gain"],
         "integral_arming_level": integral.env.config.arming_level,
+        "jax_case": args.jax_case or trained.case.name,
         "cases_per_family": args.cases_per_family,
         "families": table,
         "skipped_families": skipped,
