@@ -86,7 +86,9 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path, uninterrupte
 
 
 @pytest.mark.slow
-def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, capsys, env_and_params, train_args):
+def test_a_damaged_newest_checkpoint_is_passed_over_and_the_run_resumes_exactly(
+    tmp_path, uninterrupted, monkeypatch, capsys, env_and_params, train_args
+):
     out = tmp_path / "damaged"
     shutil.copytree(uninterrupted, out)
     state = out / "checkpoints" / str(FINAL) / "state"
@@ -95,9 +97,22 @@ def test_a_damaged_checkpoint_is_refused(tmp_path, uninterrupted, monkeypatch, c
     monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
     from train.fedsac import main
 
-    assert main([*train_args, "--out", str(out), "--resume"]) == 2
+    assert main([*train_args, "--out", str(out), "--resume"]) == 0
     err = capsys.readouterr().err
-    assert "damaged or incomplete" in err and str(out) in err
+    assert f"note: {out}: checkpoint {FINAL} is damaged (state/" in err and "resuming from it" in err
+    assert (out / "damaged" / str(FINAL)).is_dir()  # kept, out of the resumed run's way
+    for a, b in zip(
+        jax.tree_util.tree_leaves(_state(out, FINAL, env_and_params)),
+        jax.tree_util.tree_leaves(_state(uninterrupted, FINAL, env_and_params)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # With every checkpoint damaged nothing can be resumed: one line naming each.
+    for step in (p.name for p in (out / "checkpoints").iterdir() if p.name.isdigit()):
+        (out / "checkpoints" / step / "record" / "commit_success.txt").unlink()
+    assert main([*train_args, "--out", str(out), "--resume"]) == 2
+    line = _one_line_error(capsys)
+    assert line.startswith(f"error: {out}: no intact checkpoint (checkpoint {FINAL}: ")
 
 
 @pytest.mark.slow

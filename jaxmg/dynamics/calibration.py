@@ -155,6 +155,7 @@ def fit(
     validation: Excitations,
     *,
     steps: int = 12,
+    free: np.ndarray | None = None,
     progress: Callable[[int, float, float], None] | None = None,
 ) -> Fit:
     """Levenberg-Marquardt on :func:`loss` over the training excitations, from the data's values (all factors
@@ -169,6 +170,7 @@ def fit(
         train: the excitations the fit sees.
         validation: excitations that choose the iterate.
         steps: iterations.
+        free: (len(FIELDS), n_gfm) bool, the factors the fit may move (default all); the others stay 1.
         progress: called as ``progress(iteration, train_loss, validation_loss)`` after every iteration.
 
     Returns:
@@ -177,6 +179,7 @@ def fit(
     train.check()
     validation.check()
     theta = jnp.zeros((len(FIELDS), model.n_gfm), model.gfm.m_q.dtype)
+    moving = np.ones(theta.size, bool) if free is None else np.asarray(free, bool).reshape(-1)
     value_and_grad = jax.jit(jax.value_and_grad(lambda t: loss(model, t, train)))
     validate = jax.jit(lambda t: loss(model, t, validation))
     n = float(residual_count(train))
@@ -186,13 +189,16 @@ def fit(
     train_losses, validation_losses = [float(value)], [float(validate(theta))]
     best = (validation_losses[0], 0, np.asarray(theta))
     for step in range(1, steps + 1):
-        j = jacobian(model, theta, train)
+        j = jacobian(model, theta, train)[:, moving]
         curvature = 2.0 / n * (j.T @ j) + prior * np.eye(j.shape[1])
         while True:
             # Levenberg's damping, on the mean curvature: a factor the traces barely see takes small steps.
             scale = damping * np.trace(curvature) / len(curvature)
-            delta = -np.linalg.solve(curvature + scale * np.eye(len(curvature)), np.asarray(grad).reshape(-1))
-            delta = np.clip(delta, -MAX_STEP, MAX_STEP)  # a trust region
+            delta = np.zeros(theta.size)
+            step_free = np.linalg.solve(
+                curvature + scale * np.eye(len(curvature)), np.asarray(grad).reshape(-1)[moving]
+            )
+            delta[moving] = np.clip(-step_free, -MAX_STEP, MAX_STEP)  # a trust region
             trial = jnp.clip(theta + jnp.asarray(delta.reshape(theta.shape), theta.dtype), -LOG_BOUND, LOG_BOUND)
             trial_value, trial_grad = value_and_grad(trial)
             # A step into parameters whose solves fail (a non-finite loss) is refused like one that does not help.

@@ -1,14 +1,15 @@
 """Calibrate the JAX model's GFM constants to GridLAB-D by gradient, on excitations of their own.
 
-Excitations (steps and ramps of Vset and Pset at each GFM, alone and two together; :func:`excitation_rows`)
-are drawn from three seeds of their own: training (the gradient sees them), validation (chooses the step)
-and held-out (the report's before/after figures). Each runs on GridLAB-D without control and in JAX; the fit
+Excitations (steps and ramps of Vset at each GFM, alone and two together; :func:`excitation_rows`) are drawn
+from three seeds of their own: training (the fit sees them), validation (chooses the iterate) and held-out
+(the report's before/after figures). Each runs on GridLAB-D without control and in JAX; the fit
 (:mod:`jaxmg.dynamics.calibration`) moves per-GFM factors on the Q-V and P-f droops, the voltage loop's
-integral gain and the voltage filter. Writes ``calibration.json`` (the factors with their standard
-deviations and correlations, the losses, the held-out figures before and after), ``calibration.png`` (held-out
-trajectories on both engines, before and after) and the calibrated case, ``<case>_calibrated/`` beside a copy
-of its feeder: its ``gfm.csv`` holds the fitted values and ``calibration.json`` in it names every changed
-number with its old value and the fit's provenance.
+integral gain and the voltage filter; a factor the traces do not identify (its Gauss-Newton standard
+deviation above half the prior's) is then held at 1 and the others fitted again. Writes ``calibration.json``
+(the factors with their standard deviations and correlations, the losses, the held-out figures before and
+after), ``calibration.png`` (held-out trajectories on both engines, before and after) and the calibrated
+case, ``<case>_calibrated/`` beside a copy of its feeder: its ``gfm.csv`` holds the fitted values and
+``calibration.json`` in it names every changed number with its old value and the fit's provenance.
 """
 
 from __future__ import annotations
@@ -222,6 +223,11 @@ def run(args: argparse.Namespace) -> int:
         progress=lambda k, t, v: print(f"step {k}: train loss {t:.4g}, validation loss {v:.4g}", flush=True),
     )
     std, correlation = calibration.uncertainty(model, fitted.log_factors, sets["train"])
+    identified = std < 0.5 * calibration.PRIOR_LOG_STD
+    first = fitted
+    if not identified.all():  # fit again with the factors the traces leave undetermined at the data's values
+        print(f"fitting again with {int((~identified).sum())} unidentified factors kept at 1", flush=True)
+        fitted = calibration.fit(model, sets["train"], sets["validation"], steps=args.steps, free=identified)
     zero = np.zeros_like(fitted.log_factors)
     report = {
         "case": case.name,
@@ -230,8 +236,9 @@ def run(args: argparse.Namespace) -> int:
         "excitations": rows,
         "fields": list(calibration.FIELDS),
         "factors": np.exp(fitted.log_factors).tolist(),
+        "factors_with_every_factor_free": np.exp(first.log_factors).tolist(),
         "log_factor_std": std.tolist(),
-        "identified": (std < 0.5 * calibration.PRIOR_LOG_STD).tolist(),
+        "identified": identified.tolist(),
         "correlation": correlation.tolist(),
         "train_loss": fitted.train_loss,
         "validation_loss": fitted.validation_loss,
