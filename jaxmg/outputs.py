@@ -190,6 +190,14 @@ def write_json(path: Path, data: Any) -> None:
     write_text(path, json.dumps(data, indent=2, sort_keys=True))
 
 
+def write_npz(path: Path, **arrays: Any) -> None:
+    """Write ``arrays`` as an uncompressed NumPy ``.npz`` archive to ``path``, whole or not at all."""
+    import numpy as np
+
+    with atomic(path) as temporary, temporary.open("wb") as handle:
+        np.savez(handle, **arrays)  # a file object: savez would add .npz to a name
+
+
 def save_figure(fig: Any, path: Path, dpi: int = 120) -> None:
     """Save the matplotlib figure ``fig`` to ``path`` (format from its suffix), whole or not at all."""
     with atomic(path) as temporary:
@@ -207,5 +215,6 @@ __all__ = [
     "save_figure",
     "temporary_name",
     "write_json",
+    "write_npz",
     "write_text",
 ]

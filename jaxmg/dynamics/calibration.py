@@ -136,11 +136,16 @@ class Fit:
     best_step: int
 
 
-def jacobian(model: Model, log_factors: jax.Array, excitations: Excitations) -> np.ndarray:
-    """d(residuals)/d(log factors), (n_residuals, n_factors), by central differences of :data:`JACOBIAN_STEP`
-    (the network solve's implicit gradient is reverse-mode only, and a column per factor costs a dozen solves of
-    the whole set where reverse mode would need one pass per residual)."""
-    evaluate = jax.jit(lambda t: residuals(model, t, excitations))
+def residual_function(model: Model, excitations: Excitations) -> Callable[[jax.Array], jax.Array]:
+    """:func:`residuals` of ``model`` on ``excitations`` as a function of the log factors, compiled once."""
+    return jax.jit(lambda t: residuals(model, t, excitations))
+
+
+def jacobian(evaluate: Callable[[jax.Array], jax.Array], log_factors: jax.Array) -> np.ndarray:
+    """d(residuals)/d(log factors), (n_residuals, n_factors), of ``evaluate`` (:func:`residual_function`) by
+    central differences of :data:`JACOBIAN_STEP` (the network solve's implicit gradient is reverse-mode only, and
+    a column per factor costs a dozen solves of the whole set where reverse mode would need one pass per
+    residual)."""
     columns = []
     for k in range(log_factors.size):
         step = jnp.zeros(log_factors.size, log_factors.dtype).at[k].set(JACOBIAN_STEP).reshape(log_factors.shape)
@@ -182,6 +187,7 @@ def fit(
     moving = np.ones(theta.size, bool) if free is None else np.asarray(free, bool).reshape(-1)
     value_and_grad = jax.jit(jax.value_and_grad(lambda t: loss(model, t, train)))
     validate = jax.jit(lambda t: loss(model, t, validation))
+    train_residuals = residual_function(model, train)
     n = float(residual_count(train))
     prior = 2.0 * (NOISE_PU / VOLTAGE_SCALE) ** 2 / PRIOR_LOG_STD**2 / n
     damping = 1e-3
@@ -189,7 +195,7 @@ def fit(
     train_losses, validation_losses = [float(value)], [float(validate(theta))]
     best = (validation_losses[0], 0, np.asarray(theta))
     for step in range(1, steps + 1):
-        j = jacobian(model, theta, train)[:, moving]
+        j = jacobian(train_residuals, theta)[:, moving]
         curvature = 2.0 / n * (j.T @ j) + prior * np.eye(j.shape[1])
         while True:
             # Levenberg's damping, on the mean curvature: a factor the traces barely see takes small steps.
@@ -222,8 +228,9 @@ def uncertainty(model: Model, log_factors: np.ndarray, excitations: Excitations)
     """The Gauss-Newton standard deviations (len(FIELDS), n_gfm) of the log factors at ``log_factors`` and their
     correlation matrix (flattened in the same order), with the prior included (module docstring)."""
     theta = jnp.asarray(log_factors)
-    r = np.asarray(residuals(model, theta, excitations), np.float64)
-    j = jacobian(model, theta, excitations)
+    evaluate = residual_function(model, excitations)
+    r = np.asarray(evaluate(theta), np.float64)
+    j = jacobian(evaluate, theta)
     s2 = float(np.sum(r**2) / max(float(residual_count(excitations)) - j.shape[1], 1.0))
     precision = j.T @ j + s2 / PRIOR_LOG_STD**2 * np.eye(j.shape[1])
     covariance = s2 * np.linalg.inv(precision)
@@ -243,6 +250,7 @@ __all__ = [
     "loss",
     "model_changes",
     "residual_count",
+    "residual_function",
     "residuals",
     "simulate",
     "uncertainty",

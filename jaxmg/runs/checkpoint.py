@@ -244,6 +244,12 @@ def damage(folder: Path, step: int, checked_run: bool = True) -> str | None:
     return None
 
 
+def _writes_checksums(folder: Path) -> bool:
+    """Whether the run in ``folder`` writes checksums (some checkpoint of it has its checksum file): else it was
+    written before checksums existed, and its checkpoints are read as orbax finds them."""
+    return any(p.is_file() for p in (folder / "checkpoints").glob(f"*/{CHECKSUMS}"))
+
+
 def intact_step(folder: Path, note: Callable[[str], None] | None = None) -> int:
     """The newest checkpoint of ``folder`` whose files all match their checksums. Each newer one passed over
     is one ``note`` line (default: on stderr) saying why; none intact is a one-line :class:`CheckpointError`."""
@@ -257,7 +263,7 @@ def intact_step(folder: Path, note: Callable[[str], None] | None = None) -> int:
         raise CheckpointError(
             f"{folder}: no complete checkpoint in {folder / 'checkpoints'} (the run stopped before its first)"
         )
-    checked_run = any((folder / "checkpoints" / str(step) / CHECKSUMS).is_file() for step in steps)
+    checked_run = _writes_checksums(folder)
     passed: list[tuple[int, str]] = []
     for step in steps:
         why = damage(folder, step, checked_run)
@@ -323,8 +329,7 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     aggregation chain that keeps one.
     """
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
-    checked_run = any(p.is_file() for p in (folder / "checkpoints").glob(f"*/{CHECKSUMS}"))
-    why = damage(folder, step, checked_run)
+    why = damage(folder, step, _writes_checksums(folder))
     if why is not None:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged ({why})")
     checkpoints = _reader(folder)

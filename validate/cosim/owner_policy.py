@@ -84,23 +84,22 @@ class OwnerPolicy:
     def save(self, path: Path) -> None:
         arrays = {f"kernel_{k}": w for k, w in enumerate(self.kernels)}
         arrays |= {f"bias_{k}": b for k, b in enumerate(self.biases)}
-        with outputs.atomic(path) as temporary, temporary.open("wb") as handle:
-            np.savez(
-                handle,
-                format=FORMAT,
-                microgrid=self.microgrid,
-                agent=self.agent,
-                inverters=np.array(self.inverters, np.int64),
-                obs_mean=self.obs_mean,
-                obs_std=self.obs_std,
-                v_correction_scale_pu=self.v_correction_scale_pu,
-                observe_previous_action=self.observe_previous_action,
-                action_increment=self.action_increment,
-                observation_history=self.observation_history,
-                arming_level=self.arming_level,
-                arming_filter_s=self.arming_filter_s,
-                **arrays,
-            )
+        outputs.write_npz(
+            path,
+            format=FORMAT,
+            microgrid=self.microgrid,
+            agent=self.agent,
+            inverters=np.array(self.inverters, np.int64),
+            obs_mean=self.obs_mean,
+            obs_std=self.obs_std,
+            v_correction_scale_pu=self.v_correction_scale_pu,
+            observe_previous_action=self.observe_previous_action,
+            action_increment=self.action_increment,
+            observation_history=self.observation_history,
+            arming_level=self.arming_level,
+            arming_filter_s=self.arming_filter_s,
+            **arrays,
+        )
 
     @classmethod
     def load(cls, path: Path) -> OwnerPolicy:
@@ -172,18 +171,17 @@ class IntegralOwner:
         return float(np.clip(previous + self.gain * error / self.v_correction_scale_pu, -1.0, 1.0))
 
     def save(self, path: Path) -> None:
-        with outputs.atomic(path) as temporary, temporary.open("wb") as handle:
-            np.savez(
-                handle,
-                format=INTEGRAL_FORMAT,
-                microgrid=self.microgrid,
-                agent=self.agent,
-                inverters=np.array(self.inverters, np.int64),
-                gain=self.gain,
-                v_correction_scale_pu=self.v_correction_scale_pu,
-                arming_level=self.arming_level,
-                arming_filter_s=self.arming_filter_s,
-            )
+        outputs.write_npz(
+            path,
+            format=INTEGRAL_FORMAT,
+            microgrid=self.microgrid,
+            agent=self.agent,
+            inverters=np.array(self.inverters, np.int64),
+            gain=self.gain,
+            v_correction_scale_pu=self.v_correction_scale_pu,
+            arming_level=self.arming_level,
+            arming_filter_s=self.arming_filter_s,
+        )
 
 
 def load_owner(path: Path) -> OwnerPolicy | IntegralOwner:

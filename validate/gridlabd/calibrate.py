@@ -37,7 +37,7 @@ KINDS = ("vset_step", "vset_ramp", "two_vset_steps")
 # inverters: a jump in P and a smaller one in V) and is compared until the next one.
 START_S = (1.02, 1.12)
 PRE_ROLL_S = 1.5  # JAX settles on the fitted constants' own equilibrium before the excitation's clock starts
-# What the model file calls each fitted field (gfm.csv's column, and the factor from the column to the field).
+# The gfm.csv column of each fitted field (a factor on the field is the same factor on its column).
 CSV_COLUMNS = {"m_q": "volt_droop_pct", "m_p": "freq_droop_pct", "k_iv": "kiv", "t_v": "tv_s"}
 
 

@@ -285,8 +285,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def simulate(args: argparse.Namespace) -> int:
     cli.writable_output_file(args.out, "out")
     result = run(args.spec, args.out.with_suffix("") / "gridlabd")
-    with outputs.atomic(args.out) as temporary, temporary.open("wb") as handle:
-        np.savez(handle, **result)  # a file object: savez would add .npz to a name
+    outputs.write_npz(args.out, **result)
     return 0
 
 
