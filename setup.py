@@ -11,7 +11,8 @@ from pathlib import Path
 from setuptools import setup
 from setuptools.command.build_py import build_py
 
-DATA_SUFFIXES = {".csv", ".toml", ".md"}
+# The OpenDSS files of the IEEE feeders (and their license) travel with the imported feeders.
+DATA_SUFFIXES = {".csv", ".toml", ".md", ".dss", ".txt"}
 
 
 class BuildPyWithNetworkData(build_py):
@@ -22,7 +23,7 @@ class BuildPyWithNetworkData(build_py):
         source = Path(__file__).resolve().parent / "network_data"
         target = Path(self.build_lib) / "jaxmg" / "network_data"
         for path in sorted(source.rglob("*")):
-            if path.is_file() and path.suffix in DATA_SUFFIXES:
+            if path.is_file() and path.suffix.lower() in DATA_SUFFIXES:
                 destination = target / path.relative_to(source)
                 destination.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(path, destination)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxmg.grid import powerflow as pf
-from jaxmg.grid.network import unsplit
+from jaxmg.grid.network_model import unsplit
 from validate.opendss.crosscheck import compare
 
 

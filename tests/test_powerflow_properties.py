@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import load_case, network_data_root
-from jaxmg.grid.network import build_network, unsplit
+from jaxmg.grid.network import build_network
+from jaxmg.grid.network_model import unsplit
 
 pytestmark = pytest.mark.unit
 

@@ -48,7 +48,8 @@ from jax.flatten_util import ravel_pytree
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
 from jaxmg.grid.devices import GridFollowingParams, GridFormingParams, grid_following_params, grid_forming_params
-from jaxmg.grid.network import Network, build_network
+from jaxmg.grid.network import build_network
+from jaxmg.grid.network_model import Network
 from jaxmg.grid.steady_state import IslandedSteadyState, emf_phasors, solve_islanded, terminal_power
 
 # A solve stops when an iteration moves no branch voltage by more than this. The Z-bus map's Jacobian has

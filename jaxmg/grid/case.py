@@ -13,8 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from jaxmg.errors import DataError
 from jaxmg.grid.feeder import Feeder, load_feeder
+from jaxmg.grid.imported import ImportedFeeder, is_imported_feeder, load_imported_feeder
 from jaxmg.grid.tables import (
     PHASES,
     parse_number,
@@ -128,7 +131,7 @@ class Case:
     name: str
     description: str
     folder: Path
-    feeder: Feeder
+    feeder: Feeder | ImportedFeeder
     base: Base
     load_scale: float
     source: StiffSource | None
@@ -141,6 +144,19 @@ class Case:
     @property
     def islanded(self) -> bool:
         return self.source is None
+
+    @property
+    def imported(self) -> bool:
+        """Whether the feeder is an imported OpenDSS feeder (:mod:`jaxmg.grid.imported`)."""
+        return isinstance(self.feeder, ImportedFeeder)
+
+    def hand_built_feeder(self, what: str) -> Feeder:
+        """The hand-built feeder, for ``what`` that needs its tables; an imported one is refused in one line."""
+        if not isinstance(self.feeder, Feeder):
+            raise DataError(
+                self.folder / "case.toml", None, "case.feeder", self.feeder.name, f"{what} needs a hand-built feeder"
+            )
+        return self.feeder
 
     @property
     def gfms(self) -> tuple[Inverter, ...]:
@@ -182,16 +198,11 @@ def load_case(name_or_path: str | Path) -> Case:
 
     meta = _get(data, "case", path, "")
     feeder_name = _get(meta, "feeder", path, "case")
-    feeder = load_feeder(folder.parent / feeder_name)
-    base_table = _get(data, "base", path, "")
-    base = Base(
-        kv_ll=_toml_number(base_table, "kv_ll", path, "base", positive=True),
-        kva=_toml_number(base_table, "kva", path, "base", positive=True),
-        frequency_hz=_toml_number(base_table, "frequency_hz", path, "base", positive=True),
-    )
-    load_scale = _toml_number(_get(data, "loads", path, ""), "scale", path, "loads")
-    if load_scale < 0:
-        raise DataError(path, None, "loads.scale", load_scale, "must not be negative")
+    feeder_folder = folder.parent / feeder_name
+    if is_imported_feeder(feeder_folder):
+        return _imported_case(folder, path, data, load_imported_feeder(feeder_folder))
+    feeder = load_feeder(feeder_folder)
+    base, load_scale = _base(data, path)
 
     source = None
     if "source" in data:
@@ -237,6 +248,70 @@ def load_case(name_or_path: str | Path) -> Case:
         load_scale=load_scale,
         source=source,
         regulator_taps=taps,
+        switch_states=switch_states,
+        tie_switches=ties,
+        microgrid_names=names,
+        inverters=inverters,
+    )
+
+
+def _base(data: dict[str, Any], path: Path) -> tuple[Base, float]:
+    base_table = _get(data, "base", path, "")
+    base = Base(
+        kv_ll=_toml_number(base_table, "kv_ll", path, "base", positive=True),
+        kva=_toml_number(base_table, "kva", path, "base", positive=True),
+        frequency_hz=_toml_number(base_table, "frequency_hz", path, "base", positive=True),
+    )
+    load_scale = _toml_number(_get(data, "loads", path, ""), "scale", path, "loads")
+    if load_scale < 0:
+        raise DataError(path, None, "loads.scale", load_scale, "must not be negative")
+    return base, load_scale
+
+
+def _imported_case(folder: Path, path: Path, data: dict[str, Any], feeder: ImportedFeeder) -> Case:
+    """A case on an imported feeder: its switches are OpenDSS element names (``"Line.671692" = "open"``), any
+    element in service may be opened, and ``[source] opendss = true`` keeps the feeder's own source."""
+    base, load_scale = _base(data, path)
+    meta = data["case"]
+    if data.get("regulator_taps"):
+        raise DataError(path, None, "regulator_taps", None, "an imported feeder's taps are the ones OpenDSS solved")
+    switch_states = {e.name: ("closed" if e.enabled else "open") for e in feeder.elements if e.is_switch}
+    for key, state in data.get("switches", {}).items():
+        element = feeder.element(key)
+        if element is None:
+            raise DataError(path, None, f"switches.{key}", state, "no such element in elements.csv")
+        if state not in ("open", "closed"):
+            raise DataError(path, None, f"switches.{key}", state, "must be 'open' or 'closed'")
+        if state == "closed" and not element.enabled:
+            raise DataError(path, None, f"switches.{key}", state, "disabled in the OpenDSS file: it has no admittance")
+        switch_states[element.name] = state
+    source = None
+    table = data.get("source", {})
+    source_open = any(switch_states.get(e.name) == "open" for e in feeder.elements if e.cls == "vsource")
+    if table.get("opendss") is True and not source_open:
+        emf = next(iter(feeder.source_emf.values()))
+        v_base = feeder.node_kv_base_ln[next(iter(feeder.source_emf))] * 1000.0
+        source = StiffSource(node=feeder.source_bus, v_pu=abs(emf) / v_base, angle_deg=float(np.degrees(np.angle(emf))))
+    elif table:
+        raise DataError(path, None, "source", table, "a case on an imported feeder has [source] opendss = true or none")
+    micro = data.get("microgrids", {})
+    ties = tuple(str(t) for t in micro.get("tie_switches", ()))
+    for tie in ties:
+        if feeder.element(tie) is None:
+            raise DataError(path, None, "microgrids.tie_switches", tie, "no such element in elements.csv")
+    names = {int(k): str(v) for k, v in micro.get("names", {}).items()}
+    inverters = _read_inverters(folder, names) if (folder / "inverters.csv").exists() else ()
+    if source is None and not any(inv.kind == "gfm" for inv in inverters):
+        raise DataError(path, None, "source", None, "an islanded case (no [source]) needs grid-forming inverters")
+    return Case(
+        name=str(meta.get("name", folder.name)),
+        description=str(meta.get("description", "")),
+        folder=folder,
+        feeder=feeder,
+        base=base,
+        load_scale=load_scale,
+        source=source,
+        regulator_taps={},
         switch_states=switch_states,
         tie_switches=ties,
         microgrid_names=names,

@@ -35,122 +35,27 @@ from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from typing import TypeVar
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from jaxmg.errors import DataError
 from jaxmg.grid.case import TAP_STEP_PU, Case
 from jaxmg.grid.feeder import LineSegment, Transformer
+from jaxmg.grid.imported_network import build_imported_network
+from jaxmg.grid.network_model import (
+    Network,
+    NetworkInfo,
+    NodePhase,
+    NonlinearInjection,
+    SourceTerminal,
+    balanced,
+    complex_block,
+    split,
+)
 from jaxmg.grid.tables import PHASES
 
 FEET_PER_MILE = 5280.0
 FLOATING_DELTA_SHUNT_PU = 1e-6
-
-NodePhase = tuple[str, str]
-
-
-@dataclass(frozen=True)
-class NonlinearInjection:
-    """A load or GFL whose current depends on its voltage: ``kind`` 'PQ' or 'I'; ``phases`` one phase (wye) or
-    two (delta, from-to)."""
-
-    node: str
-    phases: str
-    kind: str
-    s_nominal: complex  # consumed power at nominal voltage, per-phase per unit (zero for inverters)
-    v_nominal: float  # 1 (wye) or sqrt(3) (delta), per unit
-
-
-@dataclass(frozen=True)
-class SourceTerminal:
-    """One phase of a source: a stiff source phase, or the EMF of a grid-forming inverter (in case order)."""
-
-    node: str
-    phase: str
-
-
-@dataclass(frozen=True)
-class NetworkInfo:
-    """Names and index maps of a built network (static: not traced by JAX)."""
-
-    case_name: str
-    islanded: bool
-    node_phases: tuple[NodePhase, ...]
-    node_phase_index: dict[NodePhase, int]
-    base_kv: dict[str, float]  # node -> line-to-line voltage base, kV
-    injections: tuple[NonlinearInjection, ...]  # in branch-voltage order
-    sources: tuple[SourceTerminal, ...]
-    gfl_numbers: tuple[int, ...]
-    deenergized_nodes: tuple[str, ...]
-    microgrid_of_node: dict[str, int]
-
-    def index(self, node: str, phase: str) -> int:
-        return self.node_phase_index[(node, phase)]
-
-    def __hash__(self) -> int:
-        return hash((self.case_name, self.node_phases))
-
-
-class Network(struct.PyTreeNode):
-    """Dense linear maps of one case, real-split: a complex ``m x n`` map is a real ``2m x 2n`` block.
-
-    Vectors are stacked ``[real; imag]`` with shape ``(2, n)``.
-    """
-
-    branch_from_source: jax.Array  # (2 n_b, 2 n_src)
-    branch_from_branch: jax.Array  # (2 n_b, 2 n_b)
-    node_from_source: jax.Array  # (2 N, 2 n_src)
-    node_from_branch: jax.Array  # (2 N, 2 n_b)
-    source_current_from_source: jax.Array  # (2 n_src, 2 n_src)
-    source_current_from_branch: jax.Array  # (2 n_src, 2 n_b)
-    load_s_nominal: jax.Array  # (2, n_load_injections) consumed power at nominal voltage
-    branch_is_current: jax.Array  # (n_b,) 1 for constant-current, 0 for constant-power
-    branch_v_nominal: jax.Array  # (n_b,)
-    nominal_source: jax.Array  # (2, n_src) stiff-source phasors, or balanced 1 pu EMFs
-    nominal_gfl_power: jax.Array  # (2, n_gfl) GFL set-points, three-phase, per unit of the kVA base
-    info: NetworkInfo = struct.field(pytree_node=False)
-
-    @property
-    def n_branches(self) -> int:
-        return self.branch_v_nominal.shape[0]
-
-    @property
-    def n_sources(self) -> int:
-        return self.nominal_source.shape[1]
-
-    @property
-    def n_gfl(self) -> int:
-        return len(self.info.gfl_numbers)
-
-    def astype(self, dtype: jnp.dtype) -> Network:
-        """The same network with every float array cast to ``dtype`` (float64 needs ``jax_enable_x64``)."""
-        return jax.tree_util.tree_map(lambda x: x.astype(dtype), self)
-
-
-def complex_block(matrix: np.ndarray) -> np.ndarray:
-    """Real ``[[Re, -Im], [Im, Re]]`` block of a complex matrix, acting on stacked ``[re; im]`` vectors."""
-    return np.block([[matrix.real, -matrix.imag], [matrix.imag, matrix.real]])
-
-
-def split(vector: np.ndarray) -> np.ndarray:
-    """Complex ``(n,)`` to real ``(2, n)``."""
-    return np.stack([vector.real, vector.imag])
-
-
-def unsplit(vector: np.ndarray | jax.Array) -> np.ndarray:
-    """Real ``(2, ...)`` (JAX or NumPy) to complex128 NumPy ``(...)``."""
-    return np.asarray(vector[0], np.float64) + 1j * np.asarray(vector[1], np.float64)
-
-
-def balanced(magnitude: float, angle_rad: float = 0.0) -> np.ndarray:
-    """Balanced positive-sequence phasors A, B, C."""
-    shifts = np.array([0.0, -2.0 * np.pi / 3.0, 2.0 * np.pi / 3.0])
-    return magnitude * np.exp(1j * (angle_rad + shifts))
-
-
-# --- topology ----------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -207,7 +112,7 @@ def _segment_key(a: str, b: str) -> frozenset[str]:
 
 def _elements(case: Case) -> tuple[list[Line], list[Link], list[Transformer]]:
     """Lines, zero-impedance links and transformers in service, with regulator and switch rules applied."""
-    feeder = case.feeder
+    feeder = case.hand_built_feeder("the hand-built network model")
     z_base = case.base.kv_ll**2 * 1000.0 / case.base.kva  # ohm, line-to-line kV^2 / three-phase MVA
     switches = {_segment_key(s.node_a, s.node_b): s for s in feeder.switches}
     lines_by_segment = {_segment_key(seg.node_a, seg.node_b): seg for seg in feeder.lines}
@@ -320,7 +225,8 @@ def _node_pairs(
 
 def _energized(case: Case, lines, links, transformers, source_nodes: set[str], node_phases) -> set[str]:
     """Nodes connected to a source; an island that has loads but no source is an error."""
-    loaded = {ld.node for ld in case.feeder.loads} | {c.node for c in case.feeder.capacitors}
+    feeder = case.hand_built_feeder("the hand-built network model")
+    loaded = {ld.node for ld in feeder.loads} | {c.node for c in feeder.capacitors}
     graph = _graph(_node_pairs(lines, links, transformers))
     seen: set[str] = set()
     energized: set[str] = set()
@@ -419,7 +325,7 @@ def _energized_elements(case: Case):
         if node_phases.get(inv.node) != "ABC":
             raise DataError(inverter_path, None, "node", inv.node, "inverters need a three-phase node")
     source_nodes = {case.source.node} if case.source else {inv.node for inv in case.gfms}
-    feeder = case.feeder
+    feeder = case.hand_built_feeder("the hand-built network model")
     feeder_nodes = set(node_phases) | {n for s in feeder.switches for n in (s.node_a, s.node_b)}
     feeder_nodes |= {n for r in feeder.regulators for n in (r.node_a, r.node_b)}
     if case.source and case.source.node not in feeder_nodes:
@@ -433,6 +339,8 @@ def _energized_elements(case: Case):
 
 def build_network(case: Case) -> Network:
     """Assemble the network model of ``case`` (float32 arrays; see :meth:`Network.astype`)."""
+    if case.imported:
+        return build_imported_network(case)
     lines, links, transformers, node_phases, energized = _energized_elements(case)
     source_nodes = {case.source.node} if case.source else {inv.node for inv in case.gfms}
     full = tuple((node, p) for node in _sorted_nodes(energized) for p in node_phases[node])
@@ -481,7 +389,7 @@ def _admittance_matrix(
         y_full[np.ix_(ib, ia)] -= y_series
     for xfm in transformers:
         _stamp_delta_delta(y_full, index, xfm, case.base.kva)
-    for cap in case.feeder.capacitors:
+    for cap in case.hand_built_feeder("the hand-built network model").capacitors:
         if cap.node not in energized:
             continue
         for p, kvar in zip(PHASES, cap.kvar, strict=True):
@@ -503,7 +411,7 @@ def _load_terms(case: Case, energized: set[str]) -> list[tuple[str, str, str, co
     """Every non-zero per-phase term of the energized loads: node, phases (one for wye, a pair for delta),
     kind, scaled per-unit power and nominal terminal voltage."""
     terms = []
-    for load in case.feeder.loads:
+    for load in case.hand_built_feeder("the hand-built network model").loads:
         if load.node not in energized:
             continue
         for k in range(3):

@@ -23,7 +23,7 @@ import numpy as np
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
 from jaxmg.grid.devices import grid_forming_params
-from jaxmg.grid.network import Network
+from jaxmg.grid.network_model import Network
 
 
 def gfm_terminal_rows(case: Case, network: Network) -> np.ndarray:

@@ -18,7 +18,8 @@ from jaxmg.dynamics.model import Model, SetPoints, integration_step
 from jaxmg.env.attacks import Scenario, set_point_offsets
 from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
-from jaxmg.grid.network import Network, build_network
+from jaxmg.grid.network import build_network
+from jaxmg.grid.network_model import Network
 from jaxmg.grid.steady_state import IslandedSteadyState, gfm_terminal_rows, solve_islanded
 
 

@@ -95,7 +95,8 @@ def _compare(case: Case, *, x64: bool) -> Comparison:
     import jax.numpy as jnp
 
     from jaxmg.grid import powerflow as pf
-    from jaxmg.grid.network import build_network, unsplit
+    from jaxmg.grid.network import build_network
+    from jaxmg.grid.network_model import unsplit
     from jaxmg.grid.steady_state import operating_inputs
 
     network = build_network(case).astype(jnp.float64 if x64 else jnp.float32)

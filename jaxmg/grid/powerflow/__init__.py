@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxmg.grid.fixed_point import solve_fixed_point
-from jaxmg.grid.network import Network
+from jaxmg.grid.network_model import LoadBands, Network
 
 DEFAULT_MAX_ITER = 50
 
@@ -68,6 +68,8 @@ def branch_consumption(network: Network, inputs: PowerFlowInputs) -> jax.Array:
 def branch_injection(network: Network, inputs: PowerFlowInputs, branch_voltage: jax.Array) -> jax.Array:
     """Current injected into the network by each branch at the given branch voltages (2, n_b)."""
     s = branch_consumption(network, inputs)
+    if network.load_bands is not None:
+        return _banded_injection(network, network.load_bands, s, branch_voltage)
     u_re, u_im = branch_voltage
     magnitude_sq = u_re**2 + u_im**2
     magnitude = jnp.sqrt(magnitude_sq)
@@ -76,6 +78,31 @@ def branch_injection(network: Network, inputs: PowerFlowInputs, branch_voltage: 
     conj_s_times_u_re = s[0] * u_re + s[1] * u_im
     conj_s_times_u_im = s[0] * u_im - s[1] * u_re
     return -jnp.stack([conj_s_times_u_re, conj_s_times_u_im]) * scale
+
+
+def _banded_injection(network: Network, bands: LoadBands, s: jax.Array, branch_voltage: jax.Array) -> jax.Array:
+    """:func:`branch_injection` with OpenDSS's voltage bands: the consumed current is
+    ``(P f_p - j Q f_q) u / v_nominal`` with ``u`` the unit phasor of the branch voltage and real factors
+    ``f`` of ``x = |U| / v_nominal`` that depend on the band ``x`` is in (see :class:`LoadBands`)."""
+    u_re, u_im = branch_voltage
+    magnitude = jnp.sqrt(u_re**2 + u_im**2)
+    v_nominal = network.branch_v_nominal
+    x = magnitude / v_nominal
+    is_current = network.branch_is_current > 0
+    # High band exponent: constant impedance matched at v_max, from a power (x^2) or a current (x) law.
+    high = x / jnp.where(is_current, bands.v_max, bands.v_max**2)
+    low = bands.v_low + bands.low_slope * (x - bands.v_low)
+
+    def factor(exponent: jax.Array) -> jax.Array:
+        nominal = jnp.where(is_current, 1.0, x ** (exponent - 1.0))
+        in_band = jnp.where(x > bands.v_max, high, nominal)
+        return jnp.where(x <= bands.v_low, x, jnp.where(x <= bands.v_min, low, in_band))
+
+    f_p, f_q = factor(bands.p_exponent), factor(bands.q_exponent)
+    g_re = s[0] * f_p / v_nominal
+    g_im = -s[1] * f_q / v_nominal
+    unit_re, unit_im = u_re / magnitude, u_im / magnitude
+    return -jnp.stack([g_re * unit_re - g_im * unit_im, g_re * unit_im + g_im * unit_re])
 
 
 def no_load_branch_voltage(network: Network, inputs: PowerFlowInputs) -> jax.Array:

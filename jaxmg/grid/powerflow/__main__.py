@@ -20,7 +20,7 @@ if TYPE_CHECKING:  # the modules that import JAX load after --x64 is applied
     import jax.numpy as jnp
 
     from jaxmg.grid.case import Case
-    from jaxmg.grid.network import Network
+    from jaxmg.grid.network_model import Network
     from jaxmg.grid.powerflow import PowerFlowInputs, PowerFlowSolution
     from jaxmg.grid.steady_state import IslandedSteadyState
 
@@ -101,7 +101,7 @@ def _print_voltages(
 ) -> np.ndarray:
     """Print one row per node-phase (|V| and angle) to stdout as ``output_format``; the complex node voltages."""
     from jaxmg.grid import powerflow as pf
-    from jaxmg.grid.network import unsplit
+    from jaxmg.grid.network_model import unsplit
 
     v = unsplit(pf.node_voltages(network, inputs, solution))
     info = network.info
@@ -129,7 +129,7 @@ def _print_summary(
 ) -> None:
     """Print the solve (size, iterations, time), the voltage range and the power balance to ``report``."""
     from jaxmg.grid import powerflow as pf
-    from jaxmg.grid.network import unsplit
+    from jaxmg.grid.network_model import unsplit
     from jaxmg.grid.powerflow.summary import summarize
 
     info = network.info

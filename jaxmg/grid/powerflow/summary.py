@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxmg.grid.case import Case
-from jaxmg.grid.network import NetworkInfo
+from jaxmg.grid.network_model import NetworkInfo
 from jaxmg.grid.tables import PHASES
 
 
@@ -28,7 +28,7 @@ def load_kva(case: Case, info: NetworkInfo, v: np.ndarray) -> complex:
     """Total power drawn by the spot loads at node voltages ``v`` (complex per unit, network order)."""
     total = 0j
     energized = {node for node, _ in info.node_phases}
-    for load in case.feeder.loads:
+    for load in case.hand_built_feeder("the power summary").loads:
         if load.node not in energized:
             continue
         for k in range(3):
@@ -48,7 +48,7 @@ def load_kva(case: Case, info: NetworkInfo, v: np.ndarray) -> complex:
 def capacitor_kvar(case: Case, info: NetworkInfo, v: np.ndarray) -> float:
     total = 0.0
     energized = {node for node, _ in info.node_phases}
-    for cap in case.feeder.capacitors:
+    for cap in case.hand_built_feeder("the power summary").capacitors:
         if cap.node in energized:
             total += sum(
                 q * abs(_voltage(v, info, cap.node, p)) ** 2 for p, q in zip(PHASES, cap.kvar, strict=True) if q
