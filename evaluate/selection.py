@@ -81,7 +81,7 @@ def validation_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) 
     seeds = validation_seeds(case, env, training)
     parts = [(family.name, family.attacks.sample(cases, seeds[family.name])) for family in training.families]
     if training.events is not None:
-        parts.append((BENIGN, never_attacked(cases)))
+        parts.append((BENIGN, never_attacked(cases, len(case.gfms))))
     drawn = []
     for name, scenarios in parts:
         key = jax.random.key(seeds[name])

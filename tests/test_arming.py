@@ -70,7 +70,7 @@ def test_the_filter_delays_a_step_by_one_interval_and_keeps_meter_noise_below_th
 def test_an_unarmed_owner_sends_nothing_and_an_attack_arms_only_where_it_is_seen(armed_env):
     env, params = armed_env
     policy, carry = _constant(env, 0.5)
-    benign = _episode(env, params, never_attacked(1).take(0), policy, carry, event=LOAD_STEP)
+    benign = _episode(env, params, never_attacked(1, 3).take(0), policy, carry, event=LOAD_STEP)
     ratio = np.abs(np.asarray(benign.voltage / params.v_steady) - 1.0)
     assert 0.002 < ratio.max() < LEVEL  # the load step moves the voltages, but not past the level
     assert np.all(np.asarray(benign.action) == 0.0) and np.all(np.asarray(benign.reward) == 0.0)
@@ -88,7 +88,7 @@ def test_an_unarmed_owner_sends_nothing_and_an_attack_arms_only_where_it_is_seen
 def test_level_zero_is_always_armed(islanded_case):
     env, params = make(islanded_case, arming_level=0.0)
     policy, carry = _constant(env, 0.3)
-    trajectory = _episode(env, params, never_attacked(1).take(0), policy, carry, event=LOAD_STEP)
+    trajectory = _episode(env, params, never_attacked(1, 3).take(0), policy, carry, event=LOAD_STEP)
     assert np.all(np.asarray(trajectory.action) == np.float32(0.3))
 
 
@@ -104,8 +104,8 @@ def test_the_reference_controllers_do_not_wind_up_while_silent(islanded_case, ar
         ),
     }[controller]
     unarmed_env = env.with_arming_level(0.0)
-    silent = _episode(env, params, never_attacked(1).take(0), *build(env), event=LOAD_STEP)
-    chasing = _episode(unarmed_env, params, never_attacked(1).take(0), *build(unarmed_env), event=LOAD_STEP)
+    silent = _episode(env, params, never_attacked(1, 3).take(0), *build(env), event=LOAD_STEP)
+    chasing = _episode(unarmed_env, params, never_attacked(1, 3).take(0), *build(unarmed_env), event=LOAD_STEP)
     assert np.all(np.asarray(silent.action) == 0.0)
     assert np.abs(np.asarray(chasing.action)).max() * float(params.v_correction_scale) > 1e-3
     attack = scenarios(gfm_index=[2], dv=[0.05], dp=[0.0], start_s=[1.0], duration_s=[9.0]).take(0)

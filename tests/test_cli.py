@@ -34,6 +34,9 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "validate.cosim.policy_federate",
         "benchmarks.gridlabd_vs_jax",
         "benchmarks.replay_scaling",
+        "jaxmg.grid.opendss",
+        "validate.opendss.imported",
+        "benchmarks.feeder_scaling",
     ],
 )
 def test_help(module):

@@ -43,6 +43,9 @@ MODULES = (
     "benchmarks.gridlabd_vs_jax",
     "benchmarks.federation_latency",
     "benchmarks.replay_scaling",
+    "jaxmg.grid.opendss.__main__",
+    "validate.opendss.imported",
+    "benchmarks.feeder_scaling",
 )
 EXAMPLES_PER_MODULE = 400
 FIXED_VALUES = (

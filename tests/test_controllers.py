@@ -56,7 +56,7 @@ def test_default_case_graph_is_the_triangle_of_its_three_tie_switches(case, env_
 
 def test_tie_adjacency_is_symmetric_and_skips_ties_inside_one_microgrid():
     membership = {"a": 1, "b": 2, "c": 2, "d": 3}
-    got = tie_adjacency(("a-b", "b-c", "c-d", "x-a"), membership, (1, 2, 3))
+    got = tie_adjacency((("a", "b"), ("b", "c"), ("c", "d"), ("x", "a")), membership, (1, 2, 3))
     np.testing.assert_array_equal(got, [[0, 1, 0], [1, 0, 1], [0, 1, 0]])  # a path: MG1 - MG2 - MG3
 
 

@@ -85,7 +85,7 @@ def test_load_and_gfl_steps_settle_at_the_droop_steady_state_of_the_scaled_case(
     )
     policy, carry = no_control(env)
     trajectory = jax.jit(jax.vmap(lambda a, e: run_episode(env, params, a, policy, carry, event=e)))(
-        never_attacked(3), table
+        never_attacked(3, 3), table
     )
     assert bool(jnp.all(trajectory.converged))
     nominal, _ = _droop_voltages(_scaled_case(islanded_case), env)
@@ -210,7 +210,7 @@ def test_a_benign_episode_charges_every_correction(env_and_params):
     env, params = env_and_params
     event = events(load_step=[0.12], load_start_s=[0.5], gfl_index=[0], gfl_step=[0.0], gfl_start_s=[0.0]).take(0)
     policy, carry = integral_controller(env, params, gain=1.5)
-    trajectory = jax.jit(lambda: run_episode(env, params, never_attacked(1).take(0), policy, carry, event=event))()
+    trajectory = jax.jit(lambda: run_episode(env, params, never_attacked(1, 3).take(0), policy, carry, event=event))()
     assert not np.any(np.asarray(trajectory.attacked))
     correction = np.asarray(trajectory.action) * float(params.v_correction_scale)
     assert np.abs(correction).max() > 1e-3  # it does react

@@ -163,3 +163,44 @@ def test_every_shipped_ieee_feeder_solves_as_opendss_does_at_every_node(entry):
     check, _ = check_file(OPENDSS / entry)
     assert check.n_covered == check.n_opendss_nodes
     assert check.max_magnitude_error_pu <= GOAL_PU
+
+
+@pytest.mark.slow
+def test_an_8500_node_bus_voltage_gradient_with_respect_to_a_load_matches_central_differences():
+    case = load_case("ieee8500_dss")
+    with jax.enable_x64(True):
+        network = build_imported_network(case, np.float64)
+        inputs = pf.nominal_inputs(network)
+        load = next(k for k, b in enumerate(network.info.injections) if b.element.lower() == "load.138236b0")
+        row = network.info.node_phase_index[(network.info.injections[load].node, "A")]
+
+        def voltage(p_load):
+            net = dataclasses.replace(network, load_s_nominal=network.load_s_nominal.at[0, load].set(p_load))
+            solution = pf.solve(net, inputs, tol=1e-13, max_iter=300)
+            v = pf.node_voltages(net, inputs, solution)
+            return jnp.hypot(v[0, row], v[1, row])
+
+        p0 = network.load_s_nominal[0, load]
+        grad = float(jax.jit(jax.grad(voltage))(p0))
+        h = 1e-3
+        central = float((voltage(p0 + h) - voltage(p0 - h)) / (2 * h))
+    assert grad < 0
+    assert abs(grad - central) <= 1e-5 * abs(central)
+
+
+@pytest.mark.slow
+def test_the_device_scaling_script_runs_at_small_sizes_on_a_cpu(tmp_path):
+    import os
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "DEVICE_SMALL": "1", "PYTHONPATH": str(root)}
+    done = subprocess.run(
+        ["bash", str(root / "benchmarks" / "device_scaling.sh"), str(tmp_path)],
+        capture_output=True, text=True, timeout=600, env=env,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = (tmp_path / "feeder_scaling.txt").read_text()
+    assert "env-steps/s, ieee13_2mg, 16 envs" in report
+    assert any(line.split()[:2] == ["13", "41"] for line in report.splitlines())  # the feeder's row, 41 nodes
+    assert (tmp_path / "feeder_scaling.png").stat().st_size > 0

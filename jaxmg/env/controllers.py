@@ -94,13 +94,14 @@ def microgrid_of_node(case: Case) -> dict[str, int]:
     return dict(build_network(case).info.microgrid_of_node)
 
 
-def tie_adjacency(tie_switches: tuple[str, ...], membership: dict[str, int], microgrids: tuple[int, ...]) -> np.ndarray:
+def tie_adjacency(
+    tie_ends: tuple[tuple[str, str], ...], membership: dict[str, int], microgrids: tuple[int, ...]
+) -> np.ndarray:
     """(n, n) symmetric 0/1 adjacency between ``microgrids`` (in that order): ``i ~ j`` when a tie switch
-    ``"a-b"`` has node ``a`` in one and node ``b`` in the other. Pure; no self-loops."""
+    with ends ``(a, b)`` has node ``a`` in one and node ``b`` in the other. Pure; no self-loops."""
     position = {mg: k for k, mg in enumerate(microgrids)}
     adjacency = np.zeros((len(microgrids), len(microgrids)))
-    for tie in tie_switches:
-        a, b = tie.split("-")
+    for a, b in tie_ends:
         i, j = membership.get(a), membership.get(b)
         if i is None or j is None or i == j or i not in position or j not in position:
             continue  # a tie inside one microgrid, or to a part without an agent, carries no message
@@ -115,7 +116,7 @@ def microgrid_adjacency(case: Case, env: MicrogridEnv) -> np.ndarray:
     if not case.tie_switches:
         raise DataError(case.folder / "case.toml", None, "microgrids.tie_switches", None, "none: no graph")
     microgrids = tuple(case.gfms[g].microgrid for g in env.agent_gfm_index)
-    return tie_adjacency(case.tie_switches, microgrid_of_node(case), microgrids)
+    return tie_adjacency(case.tie_ends, microgrid_of_node(case), microgrids)
 
 
 def consensus_controller(

@@ -113,11 +113,13 @@ def event_inputs_numpy(event: Any, time_s: np.ndarray, dt: float, n_gfl: int) ->
     return one + load[:, 0], one + gfl
 
 
-def never_attacked(n: int, dtype: jnp.dtype = jnp.float32) -> AttackScenario:
-    """``n`` attacks that never start (offsets 0, start at infinity): a benign episode's, every step of which is
-    "before the attack", so the reward charges every correction as invalid."""
+def never_attacked(n: int, n_gfm: int, dtype: jnp.dtype = jnp.float32) -> AttackScenario:
+    """``n`` attacks on a case of ``n_gfm`` GFMs that never start (offsets 0, start at infinity): a benign
+    episode's, every step of which is "before the attack", so the reward charges every correction as invalid."""
     zero = np.zeros(n)
-    table = scenarios(gfm_index=np.zeros(n, int), dv=zero, dp=zero, start_s=np.full(n, np.inf), duration_s=zero)
+    table = scenarios(
+        gfm_index=np.zeros(n, int), dv=zero, dp=zero, start_s=np.full(n, np.inf), duration_s=zero, n_gfm=n_gfm
+    )
     return jax.tree_util.tree_map(
         lambda leaf: leaf.astype(dtype) if jnp.issubdtype(leaf.dtype, jnp.floating) else leaf, table
     )

@@ -119,7 +119,7 @@ class TrainingDistribution:
         if self.events is None or self.events.no_attack_fraction == 0.0:
             return table
         dtype = table.dv.dtype
-        return _concatenate([table, never_attacked(self.events.unattacked_rows(len(table)), dtype)])
+        return _concatenate([table, never_attacked(self.events.unattacked_rows(len(table)), table.dv.shape[-1], dtype)])
 
     def params(self, params: EnvParams) -> EnvParams:
         """``params`` with the training attacks in place of the pool alone, and the training events."""

@@ -150,6 +150,20 @@ class Case:
         """Whether the feeder is an imported OpenDSS feeder (:mod:`jaxmg.grid.imported`)."""
         return isinstance(self.feeder, ImportedFeeder)
 
+    @property
+    def tie_ends(self) -> tuple[tuple[str, str], ...]:
+        """The two nodes (buses) each tie switch joins: ``"a-b"`` on a hand-built feeder, the buses of the
+        element's two terminals on an imported one."""
+        if isinstance(self.feeder, ImportedFeeder):
+            ends = []
+            for tie in self.tie_switches:
+                element = self.feeder.element(tie)
+                assert element is not None  # load_case checked every tie
+                half = len(element.nodes) // 2
+                ends.append((element.nodes[0].split(".")[0], element.nodes[half].split(".")[0]))
+            return tuple(ends)
+        return tuple((a, b) for a, b in (tie.split("-") for tie in self.tie_switches))
+
     def hand_built_feeder(self, what: str) -> Feeder:
         """The hand-built feeder, for ``what`` that needs its tables; an imported one is refused in one line."""
         if not isinstance(self.feeder, Feeder):

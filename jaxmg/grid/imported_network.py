@@ -41,6 +41,7 @@ from jaxmg.grid.network_model import (
     NodePhase,
     NonlinearInjection,
     SourceTerminal,
+    assign_microgrids,
     balanced,
     complex_block,
     split,
@@ -80,6 +81,13 @@ def _energized(case: Case, elements: list, roots: set[str]) -> set[str]:
                 seen.add(other)
                 queue.append(other)
     return seen
+
+
+def _reached_from_sources(case: Case, feeder: ImportedFeeder, elements: list) -> set[str]:
+    """The energized nodes: those the source's EMF nodes or the GFMs' buses reach."""
+    roots = {n for e in elements if e.cls == "vsource" for n in e.nodes if n in feeder.source_emf}
+    roots |= {f"{inv.node}.{k}" for inv in case.gfms for k in (1, 2, 3)}
+    return _energized(case, elements, roots)
 
 
 def _load_branches(load: Load) -> list[tuple[str, str]]:
@@ -132,38 +140,17 @@ def build_imported_network(case: Case, dtype: np.dtype | type = np.float32) -> N
         raise DataError(
             case.folder / "case.toml", None, "switches", "Vsource", "an islanded case opens the feeder's source"
         )
-    roots = {n for e in elements if e.cls == "vsource" for n in e.nodes if n in feeder.source_emf}
-    roots |= {f"{inv.node}.{k}" for inv in case.gfms for k in (1, 2, 3)}
-    energized = _energized(case, elements, roots)
+    energized = _reached_from_sources(case, feeder, elements)
     for inv in case.inverters:
         for k in (1, 2, 3):
             if f"{inv.node}.{k}" not in energized:
                 raise DataError(case.folder / "inverters.csv", None, "node", inv.node, "needs an energized 3-phase bus")
-    nodes = sorted(energized, key=lambda n: (n in feeder.source_emf, n))
-    index = {n: k for k, n in enumerate(nodes)}
-    v_base = np.array([feeder.node_kv_base_ln[n] * 1000.0 for n in nodes])
-    s_base = case.base.kva * 1000.0 / 3.0
-    rows: list[int] = []
-    cols: list[int] = []
-    values: list[complex] = []
-    for element in elements:
-        kept = [(k, index[n]) for k, n in enumerate(element.nodes) if n in index]
-        for ka, ia in kept:
-            for kb, ib in kept:
-                y = element.admittance[ka, kb]
-                if y != 0:
-                    rows.append(ia)
-                    cols.append(ib)
-                    values.append(y * v_base[ia] * v_base[ib] / s_base)
-    injections, bands, shunts = _load_injections(case, feeder, index, v_base, s_base)
-    for a, b, y in shunts:
-        _stamp(rows, cols, values, a, b, y)
+    nodes, index, v_base, y_full, injections, bands = _assemble(case, feeder, elements, energized)
     n_load_injections = len(injections)
     for inv in case.gfls:
         for p in PHASES:
             injections.append(NonlinearInjection(inv.node, p, "PQ", 0j, 1.0))
             bands.append((0.0, 0.0, 0.0, 0.0, NO_LIMIT, 0.0))
-    y_full = sp.csc_matrix((values, (rows, cols)), shape=(len(nodes), len(nodes)), dtype=complex)
     node_phases = tuple(node_phase(n) for n in nodes)
     terminals = _terminal_pairs(injections, {np_: k for k, np_ in enumerate(node_phases)})
     incidence = sp.csr_matrix(_incidence(terminals, len(nodes)))
@@ -190,6 +177,41 @@ def build_imported_network(case: Case, dtype: np.dtype | type = np.float32) -> N
         microgrid_of_node=_microgrids(case, elements, energized),
     )
     return _as_network(case, maps, incidence, injections, n_load_injections, bands, nominal_source, info, dtype)
+
+
+def _assemble(case: Case, feeder: ImportedFeeder, elements: list, energized: set[str]):
+    """The energized nodes in order (the source's EMF nodes last), their index and bases (volts), the sparse
+    per-unit admittance matrix with the loads' constant-impedance parts, and the loads' non-linear branches."""
+    nodes = sorted(energized, key=lambda n: (n in feeder.source_emf, n))
+    index = {n: k for k, n in enumerate(nodes)}
+    v_base = np.array([feeder.node_kv_base_ln[n] * 1000.0 for n in nodes])
+    s_base = case.base.kva * 1000.0 / 3.0
+    rows: list[int] = []
+    cols: list[int] = []
+    values: list[complex] = []
+    for element in elements:
+        kept = [(k, index[n]) for k, n in enumerate(element.nodes) if n in index]
+        for ka, ia in kept:
+            for kb, ib in kept:
+                y = element.admittance[ka, kb]
+                if y != 0:
+                    rows.append(ia)
+                    cols.append(ib)
+                    values.append(y * v_base[ia] * v_base[ib] / s_base)
+    injections, bands, shunts = _load_injections(case, feeder, index, v_base, s_base)
+    for a, b, y in shunts:
+        _stamp(rows, cols, values, a, b, y)
+    y_full = sp.csc_matrix((values, (rows, cols)), shape=(len(nodes), len(nodes)), dtype=complex)
+    return nodes, index, v_base, y_full, injections, bands
+
+
+def admittance_matrix(case: Case) -> tuple[sp.csc_matrix, np.ndarray]:
+    """The per-unit admittance matrix of ``case``'s energized nodes and the indices of its free (non-slack)
+    nodes: what the reduction factorises, for comparisons with other solution methods."""
+    feeder = _feeder(case)
+    elements = _in_service(case)
+    nodes, _, _, y_full, _, _ = _assemble(case, feeder, elements, _reached_from_sources(case, feeder, elements))
+    return y_full, np.array([k for k, n in enumerate(nodes) if n not in feeder.source_emf])
 
 
 def _load_injections(case: Case, feeder: ImportedFeeder, index: dict[str, int], v_base: np.ndarray, s_base: float):
@@ -308,17 +330,16 @@ def _grid_forming_maps(case: Case, y_full: sp.csc_matrix, incidence: sp.csr_matr
 
 
 def _microgrids(case: Case, elements: list, energized: set[str]) -> dict[str, int]:
-    """Each energized bus's microgrid: the number of the GFM it is connected to with the tie switches open
-    (0 where no GFM reaches, or for a case with a stiff source)."""
-    if not case.islanded:
-        return {n.split(".")[0]: 0 for n in energized}
+    """Each energized bus's microgrid (:func:`assign_microgrids`), the tie switches open."""
+    if not case.tie_switches:
+        return {}
     ties = {t.lower() for t in case.tie_switches}
     inside = [e for e in elements if e.name.lower() not in ties]
-    membership: dict[str, int] = {}
-    for inv in case.gfms:
-        for node in _energized(case, inside, {f"{inv.node}.{k}" for k in (1, 2, 3)}):
-            membership.setdefault(node.split(".")[0], inv.number)
-    return {n.split(".")[0]: membership.get(n.split(".")[0], 0) for n in energized}
+
+    def reach(bus: str) -> set[str]:
+        return {n.split(".")[0] for n in _energized(case, inside, {f"{bus}.{k}" for k in (1, 2, 3)})}
+
+    return assign_microgrids(case, reach, {n.split(".")[0] for n in energized})
 
 
 def _as_network(case, maps, incidence, injections, n_load_injections, bands, nominal_source, info, dtype) -> Network:

@@ -48,6 +48,7 @@ from jaxmg.grid.network_model import (
     NodePhase,
     NonlinearInjection,
     SourceTerminal,
+    assign_microgrids,
     balanced,
     complex_block,
     split,
@@ -281,31 +282,7 @@ def _microgrids(case: Case, lines, links, transformers, energized: set[str]) -> 
         return {}
     ties = {_segment_key(*t.split("-")) for t in case.tie_switches}
     graph = _graph(_node_pairs(lines, links, transformers, skip=ties))
-    membership: dict[str, int] = {}
-    path = case.folder / "case.toml"
-    for gfm in case.gfms:
-        if gfm.node in membership:
-            raise DataError(
-                path,
-                None,
-                "microgrids.tie_switches",
-                list(case.tie_switches),
-                f"GFM {gfm.number} shares a microgrid",
-            )
-        membership.update(dict.fromkeys(_flood(graph, gfm.node), gfm.microgrid))
-    orphans = sorted(energized - set(membership))
-    if orphans:
-        raise DataError(path, None, "microgrids.tie_switches", list(case.tie_switches), f"nodes {orphans[:5]} in no MG")
-    for inv in case.inverters:
-        if membership[inv.node] != inv.microgrid:
-            raise DataError(
-                case.folder / "inverters.csv",
-                None,
-                "microgrid",
-                inv.microgrid,
-                f"inverter {inv.number} at node {inv.node} lies in microgrid {membership[inv.node]}",
-            )
-    return membership
+    return assign_microgrids(case, lambda node: _flood(graph, node), energized)
 
 
 # --- assembly ----------------------------------------------------------------------------------

@@ -8,12 +8,16 @@ the loads of an imported feeder. Two builders produce them: the hand-built feede
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from jaxmg.errors import DataError
+from jaxmg.grid.case import Case
 
 NodePhase = tuple[str, str]
 
@@ -135,3 +139,28 @@ def balanced(magnitude: float, angle_rad: float = 0.0) -> np.ndarray:
 
 
 # --- topology ----------------------------------------------------------------------------------
+
+
+def assign_microgrids(case: Case, reach: Callable[[str], Iterable[str]], energized: set[str]) -> dict[str, int]:
+    """Each energized node's microgrid: the microgrid of the GFM whose node ``reach``es it with the tie switches
+    open. Two GFMs in one microgrid, a node no GFM reaches, and an inverter outside its microgrid are refused."""
+    membership: dict[str, int] = {}
+    path = case.folder / "case.toml"
+    ties = list(case.tie_switches)
+    for gfm in case.gfms:
+        if gfm.node in membership:
+            raise DataError(path, None, "microgrids.tie_switches", ties, f"GFM {gfm.number} shares a microgrid")
+        membership.update(dict.fromkeys(reach(gfm.node), gfm.microgrid))
+    orphans = sorted(energized - set(membership))
+    if orphans:
+        raise DataError(path, None, "microgrids.tie_switches", ties, f"nodes {orphans[:5]} in no MG")
+    for inv in case.inverters:
+        if membership[inv.node] != inv.microgrid:
+            raise DataError(
+                case.folder / "inverters.csv",
+                None,
+                "microgrid",
+                inv.microgrid,
+                f"inverter {inv.number} at node {inv.node} lies in microgrid {membership[inv.node]}",
+            )
+    return membership

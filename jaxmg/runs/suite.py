@@ -131,7 +131,7 @@ UNNECESSARY_CORRECTION_PU = 1e-3
 
 def benign_rollouts(env: MicrogridEnv, params: EnvParams, events, policy, carry) -> Trajectory:
     """Episodes with the benign ``events`` (a table) and no attack at all, one per event, one ``jit``."""
-    attacks = never_attacked(len(events), params.v_steady.dtype)
+    attacks = never_attacked(len(events), params.scenarios.dv.shape[-1], params.v_steady.dtype)
     run = jax.vmap(lambda attack, event: run_episode(env, params, attack, policy, carry, event=event))
     return jax.jit(run)(attacks, events)
 

@@ -91,7 +91,9 @@ def load_run(policy: Path) -> TrainedRun:
     """The run of ``--policy`` (its folder already checked by the command line)."""
     from jaxmg.runs.trained import load_trained
 
-    return TrainedRun(*load_trained(policy))
+    run = TrainedRun(*load_trained(policy))
+    gridlabd_case(run.case)  # refuses, before anything is written, a case GridLAB-D cannot run
+    return run
 
 
 def export_policy_owners(run: TrainedRun, folder: Path) -> Owners:
@@ -119,6 +121,7 @@ def gridlabd_case(case: Case) -> Case:
     from jaxmg.errors import DataError
     from jaxmg.grid.case import load_case
 
+    case.hand_built_feeder("the GridLAB-D export")  # an imported OpenDSS feeder has no GLM export yet
     record = case.folder / CALIBRATION_RECORD
     if not record.is_file():
         return case

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxmg import cli
+from jaxmg.errors import UsageError
 
 
 @dataclass(frozen=True)
@@ -143,8 +144,17 @@ def build_parser() -> cli.ArgumentParser:
     return parser
 
 
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without reading a feeder."""
+    args = build_parser().parse_args(argv)
+    for path in args.files:
+        if not path.is_file():
+            raise UsageError(f"{path}: no such OpenDSS file")
+    return args
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(lambda: _main(build_parser().parse_args(argv)))
+    return cli.run(lambda: _main(parse_args(argv)))
 
 
 def _main(args: argparse.Namespace) -> int:

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from jaxmg import cli
+from jaxmg.errors import UsageError
 from jaxmg.grid.opendss import import_feeder
 
 
@@ -26,8 +27,18 @@ def build_parser() -> cli.ArgumentParser:
     return parser
 
 
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The flags, checked without writing anything."""
+    args = build_parser().parse_args(argv)
+    if args.out.exists() and not args.overwrite:
+        raise UsageError(f"--out {args.out}: exists (pass --overwrite to replace it)")
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out}: not a folder")
+    return args
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    return cli.run(lambda: _main(build_parser().parse_args(argv)))
+    return cli.run(lambda: _main(parse_args(argv)))
 
 
 def _main(args: argparse.Namespace) -> int:

@@ -90,7 +90,13 @@ def solve(args: argparse.Namespace) -> int:
         return 1
     report = sys.stderr if args.format == "csv" else sys.stdout
     v = _print_voltages(args.format, network, inputs, solution)
-    _print_summary(report, case, network, inputs, solution, v, f"{jnp.dtype(dtype)}", elapsed)
+    if case.imported:  # the summary adds up the hand-built feeder's load and capacitor tables
+        print(
+            f"{len(v)} node-phases solved in {int(solution.iterations)} iterations ({elapsed * 1e3:.2f} ms)",
+            file=report,
+        )
+    else:
+        _print_summary(report, case, network, inputs, solution, v, f"{jnp.dtype(dtype)}", elapsed)
     if steady is not None:
         _print_inverters(report, case, network, inputs, solution, v, steady, dtype)
     return 0
