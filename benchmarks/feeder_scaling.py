@@ -6,11 +6,12 @@
 For each feeder shipped in ``network_data/opendss/``, in one run: the import (OpenDSS compile and solve,
 tables written), the network assembly (sparse LU reduction to the injections), the ``jit`` compile of the
 power flow, the time per solve at batch 1 and at batch ``--batch`` (``vmap``, float32, cold start from
-the no-load voltages, each member at its own load level 0.9-1.1), the network's memory, one gradient
+the no-load voltages, each member at its own load level 0.9-1.1) and warm (from the solution at the
+nominal load, as OpenDSS's re-solve starts from its last), the network's memory, one gradient
 (``grad`` of a bus voltage with respect to every load, through the implicit fixed point), and the baseline:
 OpenDSS's warm solve of the same compiled file (its controls off, so the taps and capacitors are the
 ones the JAX model holds, its load multiplier changed before each solve, default tolerance). The ratio
-column is jaxmg's time per solve at the large batch over OpenDSS's. The alternative the reduction is
+columns are jaxmg's time per solve at the large batch, cold and warm, over OpenDSS's. The alternative the reduction is
 measured against is the dense Z-bus of all nodes (``numpy.linalg.inv`` of the whole admittance matrix,
 what the hand-built 123-node feeder uses): its time and memory.
 
@@ -55,6 +56,8 @@ class FeederCost:
     solve_ms_batch1: float
     solve_ms_batch: float
     iterations: float
+    warm_ms_batch: float
+    warm_iterations: float
     memory_mb: float
     gradient_ms: float
     opendss_ms: float
@@ -140,6 +143,15 @@ def feeder_cost(name: str, path: Path, batch: int, seconds: float, dense: bool) 
         iterations = float(jnp.mean(solutions.iterations))
         per_call = _time_per_call(lambda inputs=inputs: jax.block_until_ready(solve_batch(network, inputs)), seconds)
         timings[size] = per_call / size
+    # Warm: every member starts from the solution at the nominal load, as OpenDSS's re-solve starts from its last.
+    nominal = jax.jit(lambda net, i: pf.solve(net, i, max_iter=200))(network, base).branch_voltage
+    warm_batch = jax.jit(jax.vmap(lambda net, i, u0: pf.solve(net, i, u0, max_iter=200), in_axes=(None, 0, None)))
+    scales = jnp.asarray(np.random.default_rng(batch).uniform(0.9, 1.1, batch), jnp.float32)
+    inputs = jax.vmap(lambda s: base.replace(load_scale=s))(scales)
+    warm = jax.block_until_ready(warm_batch(network, inputs, nominal))
+    if not bool(jnp.all(warm.converged)):
+        raise RuntimeError(f"feeder {name}: a warm benchmark solve did not converge")
+    warm_s = _time_per_call(lambda: jax.block_until_ready(warm_batch(network, inputs, nominal)), seconds) / batch
 
     def voltage(load_s):
         net = network.replace(load_s_nominal=load_s)
@@ -161,6 +173,8 @@ def feeder_cost(name: str, path: Path, batch: int, seconds: float, dense: bool) 
         solve_ms_batch1=timings[1] * 1e3,
         solve_ms_batch=timings[batch] * 1e3,
         iterations=iterations,
+        warm_ms_batch=warm_s * 1e3,
+        warm_iterations=float(jnp.mean(warm.iterations)),
         memory_mb=memory,
         gradient_ms=gradient_s * 1e3,
         opendss_ms=opendss_warm_solve_s(path, seconds) * 1e3,
@@ -186,6 +200,7 @@ def plot(costs: list[FeederCost], batch: int, path: Path) -> None:
     curves = {
         "jaxmg solve, batch 1": [c.solve_ms_batch1 for c in costs],
         f"jaxmg solve, batch {batch} (per solve)": [c.solve_ms_batch for c in costs],
+        f"jaxmg warm solve, batch {batch} (per solve)": [c.warm_ms_batch for c in costs],
         "jaxmg gradient (all loads)": [c.gradient_ms for c in costs],
         "OpenDSS warm solve": [c.opendss_ms for c in costs],
         "network assembly (sparse LU)": [c.assembly_s * 1e3 for c in costs],
@@ -203,13 +218,13 @@ def plot(costs: list[FeederCost], batch: int, path: Path) -> None:
     plt.close(fig)
 
 
-def env_throughput(case_name: str, n_envs: int, steps: int = 10) -> float:
-    """Env-steps per second of ``n_envs`` vectorised environments of ``case_name`` (random actions)."""
+def env_throughput(case_name: str, sizes: Sequence[int], steps: int = 10) -> dict[int, float]:
+    """Env-steps per second of ``n`` vectorised environments of ``case_name`` (random actions), per ``n``."""
     from benchmarks.env_throughput import measure
     from jaxmg.env.environment import make
 
     env, params = make(case_name)
-    return measure(env, params, n_envs, steps, seed=0)["steps_per_s"]
+    return {n: measure(env, params, n, steps, seed=0)["steps_per_s"] for n in sizes}
 
 
 def _sizes(text: str) -> tuple[int, ...]:
@@ -256,14 +271,16 @@ def benchmark(args: argparse.Namespace) -> int:
     ]
     print(
         f"{'feeder':<7}{'nodes':>6}{'inj':>6}{'import s':>9}{'build s':>8}{'jit s':>7}{'ms b1':>8}"
-        f"{f'ms b{args.batch}':>9}{'iter':>6}{'MB':>7}{'grad ms':>9}{'OpenDSS ms':>11}{'ratio':>7}"
+        f"{f'ms b{args.batch}':>9}{'iter':>6}{'warm ms':>9}{'iter':>6}{'MB':>7}{'grad ms':>9}{'OpenDSS ms':>11}"
+        f"{'ratio':>7}{'warm ratio':>11}"
         f"{'dense s':>9}{'dense MB':>9}"
     )
     for c in costs:
         print(
             f"{c.feeder:<7}{c.nodes:>6}{c.branches:>6}{c.import_s:>9.2f}{c.assembly_s:>8.2f}{c.compile_s:>7.2f}"
-            f"{c.solve_ms_batch1:>8.3f}{c.solve_ms_batch:>9.3f}{c.iterations:>6.1f}{c.memory_mb:>7.1f}"
-            f"{c.gradient_ms:>9.2f}{c.opendss_ms:>11.3f}{c.solve_ms_batch / c.opendss_ms:>7.2f}"
+            f"{c.solve_ms_batch1:>8.3f}{c.solve_ms_batch:>9.3f}{c.iterations:>6.1f}{c.warm_ms_batch:>9.3f}"
+            f"{c.warm_iterations:>6.1f}{c.memory_mb:>7.1f}{c.gradient_ms:>9.2f}{c.opendss_ms:>11.3f}"
+            f"{c.solve_ms_batch / c.opendss_ms:>7.2f}{c.warm_ms_batch / c.opendss_ms:>11.2f}"
             f"{c.dense_s:>9.2f}{c.dense_mb:>9.1f}"
         )
     if len(costs) > 1:
@@ -271,6 +288,7 @@ def benchmark(args: argparse.Namespace) -> int:
         for label, values in (
             ("solve, batch 1", [c.solve_ms_batch1 for c in costs]),
             (f"solve, batch {args.batch}", [c.solve_ms_batch for c in costs]),
+            (f"warm solve, batch {args.batch}", [c.warm_ms_batch for c in costs]),
             ("gradient", [c.gradient_ms for c in costs]),
             ("OpenDSS warm solve", [c.opendss_ms for c in costs]),
             ("assembly", [c.assembly_s for c in costs]),
@@ -280,8 +298,8 @@ def benchmark(args: argparse.Namespace) -> int:
         plot(costs, args.batch, args.figure)
         print(f"figure: {args.figure}")
     for case in args.cases:
-        for size in args.n_envs:
-            print(f"env-steps/s, {case}, {size} envs: {env_throughput(case, size):.1f}")
+        for size, rate in env_throughput(case, args.n_envs).items():
+            print(f"env-steps/s, {case}, {size} envs: {rate:.1f}")
     return 0
 
 
