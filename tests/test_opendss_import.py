@@ -204,3 +204,30 @@ def test_the_device_scaling_script_runs_at_small_sizes_on_a_cpu(tmp_path):
     assert "env-steps/s, ieee13_2mg, 16 envs" in report
     assert any(line.split()[:2] == ["13", "41"] for line in report.splitlines())  # the feeder's row, 41 nodes
     assert (tmp_path / "feeder_scaling.png").stat().st_size > 0
+
+
+def test_anderson_acceleration_reaches_the_same_fixed_point_in_fewer_iterations_with_the_same_gradient():
+    """A slowly contracting affine map (spectral radius 0.97): the accelerated forward pass lands on the plain
+    one's fixed point in a fraction of its iterations, and the implicit gradient does not depend on it."""
+    from jaxmg.grid.fixed_point import solve_fixed_point
+
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(0)
+        q, _ = np.linalg.qr(rng.normal(size=(40, 40)))
+        a = jnp.asarray(q @ np.diag(np.linspace(0.2, 0.97, 40)) @ q.T)
+
+        def f(x, theta):
+            return a @ x + theta
+
+        theta = jnp.asarray(rng.normal(size=40))
+        plain = solve_fixed_point(f, theta, jnp.zeros(40), 1e-12, 5000)
+        fast = solve_fixed_point(f, theta, jnp.zeros(40), 1e-12, 5000, 5)
+        exact = np.linalg.solve(np.eye(40) - np.asarray(a), np.asarray(theta))
+        assert np.max(np.abs(np.asarray(fast.value) - exact)) <= 1e-9
+        assert int(fast.iterations) * 5 < int(plain.iterations)
+
+        def loss(theta, acceleration):
+            return jnp.sum(solve_fixed_point(f, theta, jnp.zeros(40), 1e-12, 5000, acceleration).value ** 2)
+
+        grads = [np.asarray(jax.grad(loss)(theta, m)) for m in (0, 5)]
+    np.testing.assert_allclose(grads[1], grads[0], rtol=1e-9, atol=1e-12)

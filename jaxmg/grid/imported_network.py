@@ -51,6 +51,11 @@ from jaxmg.grid.tables import PHASES
 # Above this, a band limit is "none": its square stays finite in float32.
 NO_LIMIT = 1e6
 SOLIDLY_GROUNDED_NEUTRAL_SIEMENS = 1e6
+# A large feeder's loads contract the plain fixed point slowly; Anderson acceleration over this many iterates
+# (jaxmg.grid.fixed_point) cuts the iterations. On a small network its own m x m solve per iteration costs
+# more than the iterations it saves, so it starts at this many injections.
+ANDERSON_DEPTH = 5
+ANDERSON_MIN_BRANCHES = 500
 
 
 def _feeder(case: Case) -> ImportedFeeder:
@@ -175,6 +180,7 @@ def build_imported_network(case: Case, dtype: np.dtype | type = np.float32) -> N
             sorted({n.split(".")[0] for n in feeder.node_kv_base_ln} - {b for b, _ in node_phases})
         ),
         microgrid_of_node=_microgrids(case, elements, energized),
+        fixed_point_acceleration=ANDERSON_DEPTH if len(injections) >= ANDERSON_MIN_BRANCHES else 0,
     )
     return _as_network(case, maps, incidence, injections, n_load_injections, bands, nominal_source, info, dtype)
 

@@ -57,6 +57,8 @@ class NetworkInfo:
     gfl_numbers: tuple[int, ...]
     deenergized_nodes: tuple[str, ...]
     microgrid_of_node: dict[str, int]
+    # Anderson depth of the power flow's fixed point (jaxmg.grid.fixed_point); 0: plain iteration.
+    fixed_point_acceleration: int = 0
 
     def index(self, node: str, phase: str) -> int:
         return self.node_phase_index[(node, phase)]

@@ -141,7 +141,8 @@ def solve(
     no_load = no_load_branch_voltage(network, inputs)
     x0 = no_load if init is None else init
     chex.assert_shape(x0, (2, network.n_branches))
-    result = solve_fixed_point(_map_with_no_load, (network, inputs, no_load), x0, tol, max_iter)
+    acceleration = network.info.fixed_point_acceleration
+    result = solve_fixed_point(_map_with_no_load, (network, inputs, no_load), x0, tol, max_iter, acceleration)
     converged = (result.residual <= tol) & jnp.all(jnp.isfinite(result.value))
     return PowerFlowSolution(result.value, result.iterations, result.residual, converged)
 
