@@ -1,6 +1,6 @@
 """The network model of a case on an imported OpenDSS feeder, assembled sparse and reduced to its injections.
 
-The same :class:`~jaxmg.grid.network.Network` as a hand-built case, built another way so that it scales to
+The same :class:`~jaxmg.grid.network_model.Network` as a hand-built case, built another way so that it scales to
 feeders of thousands of nodes:
 
 * **Admittances.** Each element's primitive matrix (siemens, from OpenDSS) is stamped into a sparse

@@ -1,4 +1,4 @@
-"""Three-phase unbalanced power flow on a :class:`~jaxmg.grid.network.Network`: pure, ``jit``/``vmap``/``grad``-able.
+"""Three-phase unbalanced power flow on a :class:`~jaxmg.grid.network_model.Network`, ``jit``/``vmap``/``grad``-able.
 
 The unknowns are the voltages across the non-linear branches (constant-power and constant-current loads,
 grid-following inverters); everything linear is already folded into the network's maps. The solve is the
