@@ -87,9 +87,10 @@ def test_a_bus_voltage_gradient_with_respect_to_a_load_matches_central_differenc
             return jnp.hypot(v[0, row], v[1, row])
 
         p0 = network.load_s_nominal[0, load]
-        grad = float(jax.grad(v675)(p0))
+        grad = float(jax.jit(jax.grad(v675))(p0))
+        voltage = jax.jit(v675)
         h = 1e-4
-        central = float((v675(p0 + h) - v675(p0 - h)) / (2 * h))
+        central = float((voltage(p0 + h) - voltage(p0 - h)) / (2 * h))
     assert grad < 0
     assert abs(grad - central) <= 1e-6 * abs(central)
 
@@ -156,7 +157,11 @@ def test_a_damaged_feeder_table_is_refused_naming_file_row_and_field(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "entry",
-    ["34Bus/ieee34Mod1.dss", "123Bus/IEEE123Master.dss", "8500-Node/Master.dss"],
+    [
+        "34Bus/ieee34Mod1.dss",
+        "123Bus/IEEE123Master.dss",
+        pytest.param("8500-Node/Master.dss", marks=pytest.mark.long),  # a minute on 2 cores: before a release
+    ],
     ids=["ieee34mod1", "ieee123", "ieee8500"],
 )
 def test_every_shipped_ieee_feeder_solves_as_opendss_does_at_every_node(entry):
@@ -166,6 +171,7 @@ def test_every_shipped_ieee_feeder_solves_as_opendss_does_at_every_node(entry):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_an_8500_node_bus_voltage_gradient_with_respect_to_a_load_matches_central_differences():
     case = load_case("ieee8500_dss")
     with jax.enable_x64(True):
@@ -183,7 +189,8 @@ def test_an_8500_node_bus_voltage_gradient_with_respect_to_a_load_matches_centra
         p0 = network.load_s_nominal[0, load]
         grad = float(jax.jit(jax.grad(voltage))(p0))
         h = 1e-3
-        central = float((voltage(p0 + h) - voltage(p0 - h)) / (2 * h))
+        at = jax.jit(voltage)
+        central = float((at(p0 + h) - at(p0 - h)) / (2 * h))
     assert grad < 0
     assert abs(grad - central) <= 1e-5 * abs(central)
 
