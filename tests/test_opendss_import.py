@@ -238,3 +238,20 @@ def test_anderson_acceleration_reaches_the_same_fixed_point_in_fewer_iterations_
 
         grads = [np.asarray(jax.grad(loss)(theta, m)) for m in (0, 5)]
     np.testing.assert_allclose(grads[1], grads[0], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_a_case_on_an_imported_feeder_builds_its_microgrids_and_environment():
+    """ieee13_2mg: two microgrids joined by the feeder's switch, an environment of two agents whose first
+    unattacked step holds the steady state."""
+    from jaxmg.env.controllers import microgrid_adjacency, microgrid_of_node
+    from jaxmg.env.environment import make
+
+    case = load_case("ieee13_2mg")
+    membership = microgrid_of_node(case)
+    assert (membership["632"], membership["671"], membership["692"], membership["675"]) == (1, 1, 2, 2)
+    env, params = make(case)
+    np.testing.assert_array_equal(microgrid_adjacency(case, env), [[0.0, 1.0], [1.0, 0.0]])
+    _, state = env.reset(jax.random.key(0), params)
+    *_, info = env.step(jax.random.key(1), state, jnp.zeros(env.n_agents), params)
+    assert env.n_agents == 2 and bool(info["converged"])

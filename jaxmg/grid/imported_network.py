@@ -70,7 +70,7 @@ def _in_service(case: Case) -> list:
     return [e for e in feeder.elements if e.enabled and e.name.lower() not in opened]
 
 
-def _energized(case: Case, elements: list, roots: set[str]) -> set[str]:
+def _connected(elements: list, roots: set[str]) -> set[str]:
     """Nodes connected to a root node through the elements in service (an element joins all its nodes)."""
     neighbours: dict[str, set[str]] = {}
     for element in elements:
@@ -92,7 +92,7 @@ def _reached_from_sources(case: Case, feeder: ImportedFeeder, elements: list) ->
     """The energized nodes: those the source's EMF nodes or the GFMs' buses reach."""
     roots = {n for e in elements if e.cls == "vsource" for n in e.nodes if n in feeder.source_emf}
     roots |= {f"{inv.node}.{k}" for inv in case.gfms for k in (1, 2, 3)}
-    return _energized(case, elements, roots)
+    return _connected(elements, roots)
 
 
 def _load_branches(load: Load) -> list[tuple[str, str]]:
@@ -105,9 +105,9 @@ def _load_branches(load: Load) -> list[tuple[str, str]]:
     return [(nodes[k], nodes[(k + 1) % n_cond]) for k in range(load.phases)]
 
 
-# (p share, q share, p exponent, q exponent, is current, band exponent) of each non-linear part of a model.
 def _parts(load: Load) -> tuple[tuple[float, float], list[tuple[float, float, float, float, bool]]]:
-    """A load model split into its constant-impedance share (P, Q) and its non-linear parts."""
+    """A load model split into its constant-impedance share of (P, Q) and its non-linear parts, each
+    ``(P share, Q share, P exponent, Q exponent, is a current branch)``."""
     if load.model == 2:
         return (1.0, 1.0), []
     if load.model == 1:
@@ -343,7 +343,7 @@ def _microgrids(case: Case, elements: list, energized: set[str]) -> dict[str, in
     inside = [e for e in elements if e.name.lower() not in ties]
 
     def reach(bus: str) -> set[str]:
-        return {n.split(".")[0] for n in _energized(case, inside, {f"{bus}.{k}" for k in (1, 2, 3)})}
+        return {n.split(".")[0] for n in _connected(inside, {f"{bus}.{k}" for k in (1, 2, 3)})}
 
     return assign_microgrids(case, reach, {n.split(".")[0] for n in energized})
 
