@@ -49,7 +49,7 @@ from jaxmg.grid import powerflow as pf
 from jaxmg.grid.case import Case
 from jaxmg.grid.devices import GridFollowingParams, GridFormingParams, grid_following_params, grid_forming_params
 from jaxmg.grid.network import build_network
-from jaxmg.grid.network_model import Network
+from jaxmg.grid.network_model import Network, filter_impedance_pu
 from jaxmg.grid.steady_state import IslandedSteadyState, emf_phasors, solve_islanded, terminal_power
 
 # A solve stops when an iteration moves no branch voltage by more than this. The Z-bus map's Jacobian has
@@ -399,9 +399,7 @@ def _steady_model(case: Case, network: Network, steady: IslandedSteadyState, inf
     """The float64 model at the PQ steady state, GFLs as current sources at their steady currents; its
     sensitivity, W-method inverse and steady outputs are left for :func:`_linearized`."""
     gfm_rows = _real_rows(network, tuple(g.node for g in case.gfms))
-    z_filter = np.array(
-        [complex(g.forming.r_filter_pu, g.forming.x_filter_pu) * case.base.kva / g.rating_kva for g in case.gfms]
-    )
+    z_filter = np.array([filter_impedance_pu(case, g) for g in case.gfms])
     f64 = jnp.float64
     net64 = _with_current_source_gfls(network.astype(f64))
     gfm = grid_forming_params(case, f64)

@@ -245,13 +245,7 @@ def load_case(name_or_path: str | Path) -> Case:
     for tie in ties:
         if tie not in switch_states:
             raise DataError(path, None, "microgrids.tie_switches", tie, "no such switch in switches.csv")
-    names = {int(k): str(v) for k, v in micro.get("names", {}).items()}
-
-    inverters: tuple[Inverter, ...] = ()
-    if (folder / "inverters.csv").exists():
-        inverters = _read_inverters(folder, names)
-    if source is None and not any(inv.kind == "gfm" for inv in inverters):
-        raise DataError(path, None, "source", None, "an islanded case (no [source]) needs grid-forming inverters")
+    names, inverters = _names_and_inverters(folder, path, micro, source)
 
     return Case(
         name=str(meta.get("name", folder.name)),
@@ -267,6 +261,18 @@ def load_case(name_or_path: str | Path) -> Case:
         microgrid_names=names,
         inverters=inverters,
     )
+
+
+def _names_and_inverters(
+    folder: Path, path: Path, micro: dict[str, Any], source: StiffSource | None
+) -> tuple[dict[int, str], tuple[Inverter, ...]]:
+    """The microgrids' names and the case's inverters (``inverters.csv`` if the case has one); an islanded case
+    without a grid-forming inverter is refused."""
+    names = {int(k): str(v) for k, v in micro.get("names", {}).items()}
+    inverters = _read_inverters(folder, names) if (folder / "inverters.csv").exists() else ()
+    if source is None and not any(inv.kind == "gfm" for inv in inverters):
+        raise DataError(path, None, "source", None, "an islanded case (no [source]) needs grid-forming inverters")
+    return names, inverters
 
 
 def _base(data: dict[str, Any], path: Path) -> tuple[Base, float]:
@@ -313,10 +319,7 @@ def _imported_case(folder: Path, path: Path, data: dict[str, Any], feeder: Impor
     for tie in ties:
         if feeder.element(tie) is None:
             raise DataError(path, None, "microgrids.tie_switches", tie, "no such element in elements.csv")
-    names = {int(k): str(v) for k, v in micro.get("names", {}).items()}
-    inverters = _read_inverters(folder, names) if (folder / "inverters.csv").exists() else ()
-    if source is None and not any(inv.kind == "gfm" for inv in inverters):
-        raise DataError(path, None, "source", None, "an islanded case (no [source]) needs grid-forming inverters")
+    names, inverters = _names_and_inverters(folder, path, micro, source)
     return Case(
         name=str(meta.get("name", folder.name)),
         description=str(meta.get("description", "")),

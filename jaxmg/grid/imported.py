@@ -18,6 +18,9 @@ from jaxmg.grid.tables import parse_number, parse_one_of, parse_positive, parse_
 
 FEEDER_FILE = "feeder.toml"
 FORMAT = "opendss-primitive/1"
+# OpenDSS load models the power flow represents: constant PQ, constant Z, motor (P, Z for Q), CVR, constant
+# |I|, ZIPV.
+LOAD_MODELS = frozenset({1, 2, 3, 4, 5, 8})
 CONDUCTOR_PHASE = {"1": "A", "2": "B", "3": "C"}
 GROUND = "0"
 
@@ -214,8 +217,8 @@ def _read_loads(folder: Path, kv_base: dict[str, float]) -> tuple[Load, ...]:
     )  # fmt: skip
     loads = []
     for line, row in rows:
-        if row["model"] not in (1, 2, 3, 4, 5, 8):
-            raise DataError(path, line, "model", row["model"], "OpenDSS load models 1, 2, 3, 4, 5 and 8 only")
+        if row["model"] not in LOAD_MODELS:
+            raise DataError(path, line, "model", row["model"], f"OpenDSS load models {sorted(LOAD_MODELS)} only")
         for node in row["nodes"]:
             if node != GROUND and node not in kv_base:
                 raise DataError(path, line, "nodes", node, "not in nodes.csv")

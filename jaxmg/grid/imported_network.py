@@ -41,10 +41,10 @@ from jaxmg.grid.network_model import (
     NodePhase,
     NonlinearInjection,
     SourceTerminal,
+    as_network,
     assign_microgrids,
     balanced,
-    complex_block,
-    split,
+    filter_impedance_pu,
 )
 from jaxmg.grid.tables import PHASES
 
@@ -182,7 +182,16 @@ def build_imported_network(case: Case, dtype: np.dtype | type = np.float32) -> N
         microgrid_of_node=_microgrids(case, elements, energized),
         fixed_point_acceleration=ANDERSON_DEPTH if len(injections) >= ANDERSON_MIN_BRANCHES else 0,
     )
-    return _as_network(case, maps, incidence, injections, n_load_injections, bands, nominal_source, info, dtype)
+    return as_network(
+        case,
+        maps,
+        incidence.toarray(),
+        n_load_injections,
+        nominal_source,
+        info,
+        dtype=dtype,
+        load_bands=_load_bands(bands, dtype),
+    )
 
 
 def _assemble(case: Case, feeder: ImportedFeeder, elements: list, energized: set[str]):
@@ -318,7 +327,7 @@ def _grid_forming_maps(case: Case, y_full: sp.csc_matrix, incidence: sp.csr_matr
     terminal = np.zeros((n, n_src))
     y_filter = np.zeros(n_src, dtype=complex)
     for g, inv in enumerate(case.gfms):
-        z_filter = complex(inv.forming.r_filter_pu, inv.forming.x_filter_pu) * case.base.kva / inv.rating_kva
+        z_filter = filter_impedance_pu(case, inv)
         for k in range(3):
             terminal[index[f"{inv.node}.{k + 1}"], 3 * g + k] = 1.0
             y_filter[3 * g + k] = 1.0 / z_filter
@@ -348,10 +357,9 @@ def _microgrids(case: Case, elements: list, energized: set[str]) -> dict[str, in
     return assign_microgrids(case, reach, {n.split(".")[0] for n in energized})
 
 
-def _as_network(case, maps, incidence, injections, n_load_injections, bands, nominal_source, info, dtype) -> Network:
-    """The float32 :class:`Network` of the maps, the injections and their voltage bands."""
-    node_from_source, node_from_branch, current_from_source, current_from_branch = maps
-    m = incidence.toarray()
+def _load_bands(bands: list[tuple[float, float, float, float, float, float]], dtype) -> LoadBands:
+    """The branches' OpenDSS voltage bands from their ``(p exponent, q exponent, v_low, v_min, v_max, is a current
+    branch)`` rows."""
     band = np.array(bands, dtype=float).reshape(-1, 6)
     p_exp, q_exp, v_low, v_min, v_max, is_current = band.T
     # The current interpolation below vminpu ends at the nominal current of a current branch and at
@@ -359,28 +367,11 @@ def _as_network(case, maps, incidence, injections, n_load_injections, bands, nom
     end = np.where(is_current > 0, 1.0, 1.0 / np.where(v_min > 0, v_min, 1.0))
     width = v_min - v_low
     slope = np.where(width > 0, (end - v_low) / np.where(width > 0, width, 1.0), 0.0)
-    return Network(
-        branch_from_source=jnp.asarray(complex_block(m @ node_from_source), dtype),
-        branch_from_branch=jnp.asarray(complex_block(m @ node_from_branch), dtype),
-        node_from_source=jnp.asarray(complex_block(node_from_source), dtype),
-        node_from_branch=jnp.asarray(complex_block(node_from_branch), dtype),
-        source_current_from_source=jnp.asarray(complex_block(current_from_source), dtype),
-        source_current_from_branch=jnp.asarray(complex_block(current_from_branch), dtype),
-        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in injections[:n_load_injections]])), dtype),
-        branch_is_current=jnp.asarray([b.kind == "I" for b in injections], dtype),
-        branch_v_nominal=jnp.asarray([b.v_nominal for b in injections], dtype),
-        nominal_source=jnp.asarray(split(nominal_source), dtype),
-        nominal_gfl_power=jnp.asarray(
-            split(np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)),
-            dtype,
-        ),
-        info=info,
-        load_bands=LoadBands(
-            p_exponent=jnp.asarray(p_exp, dtype),
-            q_exponent=jnp.asarray(q_exp, dtype),
-            v_low=jnp.asarray(v_low, dtype),
-            v_min=jnp.asarray(v_min, dtype),
-            v_max=jnp.asarray(v_max, dtype),
-            low_slope=jnp.asarray(slope, dtype),
-        ),
+    return LoadBands(
+        p_exponent=jnp.asarray(p_exp, dtype),
+        q_exponent=jnp.asarray(q_exp, dtype),
+        v_low=jnp.asarray(v_low, dtype),
+        v_min=jnp.asarray(v_min, dtype),
+        v_max=jnp.asarray(v_max, dtype),
+        low_slope=jnp.asarray(slope, dtype),
     )

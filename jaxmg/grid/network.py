@@ -35,7 +35,6 @@ from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from typing import TypeVar
 
-import jax.numpy as jnp
 import numpy as np
 
 from jaxmg.errors import DataError
@@ -43,15 +42,16 @@ from jaxmg.grid.case import TAP_STEP_PU, Case
 from jaxmg.grid.feeder import LineSegment, Transformer
 from jaxmg.grid.imported_network import build_imported_network
 from jaxmg.grid.network_model import (
+    LinearMaps,
     Network,
     NetworkInfo,
     NodePhase,
     NonlinearInjection,
     SourceTerminal,
+    as_network,
     assign_microgrids,
     balanced,
-    complex_block,
-    split,
+    filter_impedance_pu,
 )
 from jaxmg.grid.tables import PHASES
 
@@ -346,7 +346,7 @@ def build_network(case: Case) -> Network:
         deenergized_nodes=tuple(sorted(set(node_phases) - energized)),
         microgrid_of_node=_microgrids(case, lines, links, transformers, energized),
     )
-    return _as_network(case, maps, incidence, injections[:n_load_injections], nominal_source, info)
+    return as_network(case, maps, incidence, n_load_injections, nominal_source, info)
 
 
 def _admittance_matrix(
@@ -450,10 +450,6 @@ def _incidence(injections: list[NonlinearInjection], index: dict[NodePhase, int]
     return incidence
 
 
-LinearMaps = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-"""node_from_source, node_from_branch, current_from_source, current_from_branch (complex, float64)."""
-
-
 def _stiff_source_maps(
     y_full: np.ndarray, t_other: np.ndarray, t_slack: np.ndarray, incidence: np.ndarray
 ) -> LinearMaps:
@@ -480,7 +476,7 @@ def _grid_forming_maps(
     terminal = np.zeros((len(index), 3 * len(case.gfms)))
     y_filter = np.zeros(3 * len(case.gfms), dtype=complex)
     for g, inv in enumerate(case.gfms):
-        z_filter = complex(inv.forming.r_filter_pu, inv.forming.x_filter_pu) * case.base.kva / inv.rating_kva
+        z_filter = filter_impedance_pu(case, inv)
         for k, p in enumerate(PHASES):
             terminal[index[(inv.node, p)], 3 * g + k] = 1.0
             y_filter[3 * g + k] = 1.0 / z_filter
@@ -493,37 +489,6 @@ def _grid_forming_maps(
     current_from_source = y_f @ (np.eye(len(sources)) - node_from_source[rows])
     current_from_branch = -y_f @ node_from_branch[rows]
     return node_from_source, node_from_branch, current_from_source, current_from_branch
-
-
-def _as_network(
-    case: Case,
-    maps: LinearMaps,
-    incidence: np.ndarray,
-    load_injections: list[NonlinearInjection],
-    nominal_source: np.ndarray,
-    info: NetworkInfo,
-) -> Network:
-    """The float32 :class:`Network` of the linear maps, the injections' parameters and the nominal sources."""
-    node_from_source, node_from_branch, current_from_source, current_from_branch = maps
-    injections = info.injections
-    f32 = np.float32
-    return Network(
-        branch_from_source=jnp.asarray(complex_block(incidence @ node_from_source), f32),
-        branch_from_branch=jnp.asarray(complex_block(incidence @ node_from_branch), f32),
-        node_from_source=jnp.asarray(complex_block(node_from_source), f32),
-        node_from_branch=jnp.asarray(complex_block(node_from_branch), f32),
-        source_current_from_source=jnp.asarray(complex_block(current_from_source), f32),
-        source_current_from_branch=jnp.asarray(complex_block(current_from_branch), f32),
-        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in load_injections])), f32),
-        branch_is_current=jnp.asarray([b.kind == "I" for b in injections], f32),
-        branch_v_nominal=jnp.asarray([b.v_nominal for b in injections], f32),
-        nominal_source=jnp.asarray(split(nominal_source), f32),
-        nominal_gfl_power=jnp.asarray(
-            split(np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)),
-            f32,
-        ),
-        info=info,
-    )
 
 
 def _sorted_nodes(nodes: set[str]) -> list[str]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -166,3 +167,47 @@ def assign_microgrids(case: Case, reach: Callable[[str], Iterable[str]], energiz
                 f"inverter {inv.number} at node {inv.node} lies in microgrid {membership[inv.node]}",
             )
     return membership
+
+
+LinearMaps = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""node_from_source, node_from_branch, current_from_source, current_from_branch (complex, float64)."""
+
+
+def filter_impedance_pu(case: Case, inverter) -> complex:
+    """A grid-forming inverter's filter impedance on the case's power base (its data is on its own rating)."""
+    return complex(inverter.forming.r_filter_pu, inverter.forming.x_filter_pu) * case.base.kva / inverter.rating_kva
+
+
+def as_network(
+    case: Case,
+    maps: LinearMaps,
+    incidence: np.ndarray,
+    n_load_injections: int,
+    nominal_source: np.ndarray,
+    info: NetworkInfo,
+    *,
+    dtype: Any = np.float32,
+    load_bands: LoadBands | None = None,
+) -> Network:
+    """The :class:`Network` of the linear maps (computed in float64, cast once to ``dtype``), the branch-by-node
+    ``incidence``, the injections' parameters (``info.injections``, loads first) and the nominal sources."""
+    node_from_source, node_from_branch, current_from_source, current_from_branch = maps
+    injections = info.injections
+    return Network(
+        branch_from_source=jnp.asarray(complex_block(incidence @ node_from_source), dtype),
+        branch_from_branch=jnp.asarray(complex_block(incidence @ node_from_branch), dtype),
+        node_from_source=jnp.asarray(complex_block(node_from_source), dtype),
+        node_from_branch=jnp.asarray(complex_block(node_from_branch), dtype),
+        source_current_from_source=jnp.asarray(complex_block(current_from_source), dtype),
+        source_current_from_branch=jnp.asarray(complex_block(current_from_branch), dtype),
+        load_s_nominal=jnp.asarray(split(np.array([b.s_nominal for b in injections[:n_load_injections]])), dtype),
+        branch_is_current=jnp.asarray([b.kind == "I" for b in injections], dtype),
+        branch_v_nominal=jnp.asarray([b.v_nominal for b in injections], dtype),
+        nominal_source=jnp.asarray(split(nominal_source), dtype),
+        nominal_gfl_power=jnp.asarray(
+            split(np.array([complex(g.p_set_kw, g.q_set_kvar) / case.base.kva for g in case.gfls]).reshape(-1)),
+            dtype,
+        ),
+        info=info,
+        load_bands=load_bands,
+    )

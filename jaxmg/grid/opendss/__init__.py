@@ -48,22 +48,17 @@ from typing import Any
 import numpy as np
 
 from jaxmg.errors import DataError, InputError
+from jaxmg.grid.imported import FORMAT, LOAD_MODELS
 
-FORMAT = "opendss-primitive/1"
 TIGHT_TOLERANCE = 1e-10
 MAX_ITERATIONS = 500
-# Power conversion elements the power flow represents (everything else is refused).
-SUPPORTED_PC = {"load", "vsource"}
 # Elements that only act between solves (controls, protection, meters): recorded, not modelled.
 NOT_ACTING = {"regcontrol", "capcontrol", "fuse", "recloser", "relay", "energymeter", "monitor", "swtcontrol"}
 # Power delivery elements: linear, taken whole as the engine's primitive admittance matrix.
 POWER_DELIVERY = {"line", "transformer", "capacitor", "reactor", "autotrans"}
-# OpenDSS load models the power flow represents: constant PQ, constant Z, motor (P, Z for Q), CVR, constant
-# |I|, ZIPV.
-LOAD_MODELS = {1, 2, 3, 4, 5, 8}
 
 
-class ImportWarning(UserWarning):
+class OpenDSSImportWarning(UserWarning):
     """An element imported as the nearest supported model, or recorded but not modelled."""
 
 
@@ -237,7 +232,7 @@ def _load_rows(dss: Any, circuit: Any, path: Path) -> list[dict[str, Any]]:
             if model == 8 and zipv[6] > 0:
                 warnings.warn(
                     f"Load.{name}: ZIPV cut-off voltage {zipv[6]} pu not modelled (the load never drops out)",
-                    ImportWarning,
+                    OpenDSSImportWarning,
                     stacklevel=2,
                 )
             nodes = _node_names(list(element.BusNames), list(element.NodeOrder), element.NumConductors)
@@ -464,7 +459,7 @@ def import_feeder(
         raise InputError(f"--out: {out} exists (pass --overwrite to replace it)")
     dss = _engine()
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ImportWarning)
+        warnings.simplefilter("always", OpenDSSImportWarning)
         circuit = compile_feeder(source)
         iterations = int(circuit.Solution.Iterations)
         elements, entries, notes = _element_rows(circuit, source)
@@ -489,10 +484,10 @@ def import_feeder(
             by_class[name.split(".")[0]] = by_class.get(name.split(".")[0], 0) + 1
         for cls, count in sorted(by_class.items()):
             warnings.warn(
-                f"{count} {cls} element(s): protection or metering, not modelled", ImportWarning, stacklevel=2
+                f"{count} {cls} element(s): protection or metering, not modelled", OpenDSSImportWarning, stacklevel=2
             )
         for note in notes:
-            warnings.warn(note, ImportWarning, stacklevel=2)
+            warnings.warn(note, OpenDSSImportWarning, stacklevel=2)
         first_source = sources[0]["node"].split(".")[0].removesuffix("_emf")
         circuit.SetActiveBus(first_source)
         kv_ll = round(float(circuit.ActiveBus.kVBase) * math.sqrt(3.0), 6)
@@ -513,7 +508,7 @@ def import_feeder(
             raise InputError(f"--out: cannot write {out} ({error.strerror}); nothing of it was written") from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
-    messages = tuple(str(w.message) for w in caught if issubclass(w.category, ImportWarning))
+    messages = tuple(str(w.message) for w in caught if issubclass(w.category, OpenDSSImportWarning))
     return ImportSummary(
         folder=out,
         n_nodes=len(tables["nodes.csv"]),
