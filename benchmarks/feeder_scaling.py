@@ -22,8 +22,6 @@ throughput (env-steps per second) for ``--cases`` at ``--n-envs``. Run it alone 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -33,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.timing import calls_per_second, machine_line, opendss_solves_per_second
 from jaxmg import cli
 
 FEEDERS = {
@@ -66,32 +65,15 @@ class FeederCost:
 
 
 def _time_per_call(fn, seconds: float) -> float:
-    """Seconds per call of ``fn`` over at least ``seconds`` (after one warm-up call)."""
-    fn()
-    calls, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds or calls < 3:
-        fn()
-        calls += 1
-    return elapsed / calls
+    """Seconds per call of ``fn`` (:func:`benchmarks.timing.calls_per_second`)."""
+    return 1.0 / calls_per_second(fn, seconds)[0]
 
 
 def opendss_warm_solve_s(path: Path, seconds: float) -> float:
     """Seconds per warm re-solve of the compiled file: controls off, load multiplier 0.9-1.1 each solve."""
     from jaxmg.grid.opendss import compile_feeder
 
-    circuit = compile_feeder(path)
-    circuit.Solution.Tolerance = 1e-4
-    rng = np.random.default_rng(0)
-
-    def solve_once():
-        circuit.Solution.LoadMult = rng.uniform(0.9, 1.1)
-        circuit.Solution.Solve()
-        if not circuit.Solution.Converged:
-            raise RuntimeError(f"{path}: OpenDSS did not converge")
-
-    cost = _time_per_call(solve_once, seconds)
-    circuit.Solution.LoadMult = 1.0
-    return cost
+    return 1.0 / opendss_solves_per_second(compile_feeder(path), 1e-4, seconds, str(path))
 
 
 def _dense_alternative(case) -> tuple[float, float]:
@@ -257,14 +239,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def benchmark(args: argparse.Namespace) -> int:
-    import jax
-
     from jaxmg.grid.case import network_data_root
 
-    print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
-        f"on {jax.devices()[0].platform}"
-    )
+    print(machine_line())
     root = network_data_root() / "opendss"
     costs = [
         feeder_cost(name, root / FEEDERS[name], args.batch, args.seconds, not args.no_dense) for name in args.feeders

@@ -11,26 +11,14 @@ tolerance (1e-4) and at 1e-6 (closer to the JAX float32 tolerance of 2e-6). Run 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
-import time
 from collections.abc import Sequence
 
 import numpy as np
 
+from benchmarks.timing import calls_per_second, machine_line, opendss_solves_per_second
 from jaxmg import cli
 from jaxmg.errors import UsageError
-
-
-def _rate(fn, seconds: float) -> tuple[float, int]:
-    """Calls per second of ``fn`` over at least ``seconds`` (after one warm-up call)."""
-    fn()
-    calls, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds or calls < 3:
-        fn()
-        calls += 1
-    return calls / elapsed, calls
 
 
 def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, tuple[float, float]]:
@@ -52,7 +40,9 @@ def jax_rates(case_name: str, batches: list[int], seconds: float) -> dict[int, t
         inputs = jax.vmap(lambda s: base.replace(load_scale=s))(scales)
         solutions = jax.block_until_ready(solve_batch(network, inputs))
         assert bool(jnp.all(solutions.converged)), "benchmark batch did not converge"
-        calls_per_s, _ = _rate(lambda inputs=inputs: jax.block_until_ready(solve_batch(network, inputs)), seconds)
+        calls_per_s, _ = calls_per_second(
+            lambda inputs=inputs: jax.block_until_ready(solve_batch(network, inputs)), seconds
+        )
         rates[batch] = (calls_per_s * batch, float(jnp.mean(solutions.iterations)))
     return rates
 
@@ -67,18 +57,7 @@ def opendss_rate(case_name: str, tolerance: float, seconds: float) -> float:
         raise UsageError(
             f"--case {case_name}: the OpenDSS benchmark runs on a grid-connected case (islanded EMFs come from JAX)"
         )
-    circuit = compile_opendss(export_dss(case))
-    circuit.Solution.Tolerance = tolerance
-    rng = np.random.default_rng(0)
-
-    def solve_once():
-        circuit.Solution.LoadMult = rng.uniform(0.9, 1.1)
-        circuit.Solution.Solve()
-        if not circuit.Solution.Converged:
-            raise RuntimeError("OpenDSS did not converge")
-
-    rate, _ = _rate(solve_once, seconds)
-    return rate
+    return opendss_solves_per_second(compile_opendss(export_dss(case)), tolerance, seconds, f"case {case_name}")
 
 
 def build_parser() -> cli.ArgumentParser:
@@ -102,12 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def benchmark(args: argparse.Namespace) -> int:
 
-    import jax
-
-    print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__} "
-        f"on {jax.devices()[0].platform}"
-    )
+    print(machine_line())
     dss_default = opendss_rate(args.case, 1e-4, args.seconds)
     dss_tight = opendss_rate(args.case, 1e-6, args.seconds)
     rates = jax_rates(args.case, [1, args.batch], args.seconds)
