@@ -182,6 +182,22 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
         OwnerPolicy.load(tmp_path / "short.npz")
 
 
+def test_a_smaller_microgrids_owner_pads_its_readings_as_the_environment_does(tmp_path):
+    from validate.cosim.owner_policy import observation
+    from validate.gridlabd.federate import agent_voltages
+
+    policy = dataclasses.replace(OwnerPolicy.load(_owner_policies(tmp_path)[1]), inverters=(3, 4), padded_inverters=3)
+    policy.save(tmp_path / "small.npz")
+    assert OwnerPolicy.load(tmp_path / "small.npz").reading_width == 9
+    reading = np.array([[0.99, 0.98, 0.97], [1.01, 1.02, 1.03]])
+    obs = observation(reading, 0.25, policy)
+    np.testing.assert_array_equal(obs, [*reading.reshape(-1), 1.0, 1.0, 1.0, 0.25])
+    terminal = np.arange(15.0).reshape(5, 3)
+    laid_out = agent_voltages(terminal, [[0, 1, 2], [3, 4]])
+    np.testing.assert_array_equal(laid_out[1], [terminal[3], terminal[4], [1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(laid_out[0], terminal[:3])
+
+
 @pytest.mark.slow
 def test_owner_policy_files_act_exactly_as_the_trained_agents(tmp_path, env_and_params):
     from jaxmg.rl.trainer import TrainConfig, Trainer
@@ -258,7 +274,7 @@ def test_gridlabds_gfm_regulates_a_reading_that_moves_less_than_its_bus(tmp_path
 import math
 import numpy as np
 from jaxmg.grid.case import load_case
-from validate.gridlabd.glm_export import inverter_name, node_name
+from validate.gridlabd.glm_format import inverter_name, node_name
 from validate.gridlabd.grid import GridLabDGrid, parse_complex, parse_real
 from validate.gridlabd.jax_reference import gfm_terminal_phasors
 case = load_case("ieee123_3mg")

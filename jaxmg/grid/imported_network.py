@@ -63,7 +63,7 @@ def _feeder(case: Case) -> ImportedFeeder:
     return case.feeder
 
 
-def _in_service(case: Case) -> list:
+def in_service_elements(case: Case) -> list:
     """The enabled elements the case does not open (the source too, unless the case islands it)."""
     feeder = _feeder(case)
     opened = {name.lower() for name, state in case.switch_states.items() if state == "open"}
@@ -88,14 +88,16 @@ def _connected(elements: list, roots: set[str]) -> set[str]:
     return seen
 
 
-def _reached_from_sources(case: Case, feeder: ImportedFeeder, elements: list) -> set[str]:
-    """The energized nodes: those the source's EMF nodes or the GFMs' buses reach."""
+def energized_nodes(case: Case, elements: list) -> set[str]:
+    """The energized nodes: those the source's EMF nodes or the GFMs' buses reach through ``elements``
+    (:func:`in_service_elements`)."""
+    feeder = _feeder(case)
     roots = {n for e in elements if e.cls == "vsource" for n in e.nodes if n in feeder.source_emf}
     roots |= {f"{inv.node}.{k}" for inv in case.gfms for k in (1, 2, 3)}
     return _connected(elements, roots)
 
 
-def _load_branches(load: Load) -> list[tuple[str, str]]:
+def load_branches(load: Load) -> list[tuple[str, str]]:
     """The (from, to) node pair of each phase of a load: wye to its neutral (ground if none), delta around."""
     nodes = load.nodes
     n_cond = len(nodes)
@@ -105,7 +107,7 @@ def _load_branches(load: Load) -> list[tuple[str, str]]:
     return [(nodes[k], nodes[(k + 1) % n_cond]) for k in range(load.phases)]
 
 
-def _parts(load: Load) -> tuple[tuple[float, float], list[tuple[float, float, float, float, bool]]]:
+def load_parts(load: Load) -> tuple[tuple[float, float], list[tuple[float, float, float, float, bool]]]:
     """A load model split into its constant-impedance share of (P, Q) and its non-linear parts, each
     ``(P share, Q share, P exponent, Q exponent, is a current branch)``."""
     if load.model == 2:
@@ -139,13 +141,13 @@ def build_imported_network(case: Case, dtype: np.dtype | type = np.float32) -> N
         dtype: of the arrays; the maps are computed in float64 and cast once (float64 needs ``jax_enable_x64``).
     """
     feeder = _feeder(case)
-    elements = _in_service(case)
+    elements = in_service_elements(case)
     source_open = not any(e.cls == "vsource" for e in elements)
     if source_open != case.islanded:
         raise DataError(
             case.folder / "case.toml", None, "switches", "Vsource", "an islanded case opens the feeder's source"
         )
-    energized = _reached_from_sources(case, feeder, elements)
+    energized = energized_nodes(case, elements)
     for inv in case.inverters:
         for k in (1, 2, 3):
             if f"{inv.node}.{k}" not in energized:
@@ -224,8 +226,8 @@ def admittance_matrix(case: Case) -> tuple[sp.csc_matrix, np.ndarray]:
     """The per-unit admittance matrix of ``case``'s energized nodes and the indices of its free (non-slack)
     nodes: what the reduction factorises, for comparisons with other solution methods."""
     feeder = _feeder(case)
-    elements = _in_service(case)
-    nodes, _, _, y_full, _, _ = _assemble(case, feeder, elements, _reached_from_sources(case, feeder, elements))
+    elements = in_service_elements(case)
+    nodes, _, _, y_full, _, _ = _assemble(case, feeder, elements, energized_nodes(case, elements))
     return y_full, np.array([k for k, n in enumerate(nodes) if n not in feeder.source_emf])
 
 
@@ -239,8 +241,8 @@ def _load_injections(case: Case, feeder: ImportedFeeder, index: dict[str, int], 
         if load.nodes[0] not in index:
             continue
         per_phase = complex(load.kw, load.kvar) * 1000.0 * scale / load.phases / s_base
-        (z_p, z_q), parts = _parts(load)
-        for a, b in _load_branches(load):
+        (z_p, z_q), parts = load_parts(load)
+        for a, b in load_branches(load):
             v_nominal = load.v_base_volts / v_base[index[a]]
             ia, ib = index[a], (index[b] if b != GROUND else None)
             if z_p or z_q:

@@ -50,6 +50,9 @@ class OwnerPolicy:
     observation_history: int = 1  # readings of its voltages in an observation, the newest first
     arming_level: float = 0.0  # pu: the owner's voltage alarm (jaxmg.env.arming); 0: always armed
     arming_filter_s: float = 0.0  # s: the alarm filter's time constant
+    # Inverters per reading in its observation: the largest microgrid's (the environment pads a smaller
+    # microgrid's readings with steady-state ratios of 1); 0: its own.
+    padded_inverters: int = 0
 
     def correction(self, observation: np.ndarray, previous: float) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
@@ -67,6 +70,11 @@ class OwnerPolicy:
     def voltage_width(self) -> int:
         """The phase voltages it observes: its topic's width."""
         return PHASES_PER_INVERTER * len(self.inverters)
+
+    @property
+    def reading_width(self) -> int:
+        """The width of one reading in its observation, padding included."""
+        return PHASES_PER_INVERTER * max(self.padded_inverters, len(self.inverters))
 
     def action(self, observation: np.ndarray) -> float:
         """The deterministic action in [-1, 1] for one observation (its V/V_ss values [, previous action])."""
@@ -98,6 +106,7 @@ class OwnerPolicy:
             observation_history=self.observation_history,
             arming_level=self.arming_level,
             arming_filter_s=self.arming_filter_s,
+            padded_inverters=self.padded_inverters,
             **arrays,
         )
 
@@ -134,10 +143,11 @@ class OwnerPolicy:
                 observation_history=int(data["observation_history"]) if "observation_history" in data else 1,
                 arming_level=float(data["arming_level"]) if "arming_level" in data else 0.0,
                 arming_filter_s=float(data["arming_filter_s"]) if "arming_filter_s" in data else 0.0,
+                padded_inverters=int(data["padded_inverters"]) if "padded_inverters" in data else 0,
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
-        expected = policy.voltage_width * policy.observation_history + int(policy.observe_previous_action)
+        expected = policy.reading_width * policy.observation_history + int(policy.observe_previous_action)
         if expected != policy.observation_size:
             raise PolicyFileError(
                 f"{path}: field 'inverters' = {list(policy.inverters)} gives {expected} observations, "
@@ -165,6 +175,11 @@ class IntegralOwner:
     @property
     def voltage_width(self) -> int:
         return PHASES_PER_INVERTER * len(self.inverters)
+
+    @property
+    def reading_width(self) -> int:
+        """The width of one reading in its observation: its own phases (it reads only its GFM bus's)."""
+        return self.voltage_width
 
     def correction(self, observation: np.ndarray, previous: float) -> float:
         error = 1.0 - float(np.mean(observation[:PHASES_PER_INVERTER]))  # its GFM bus: the reading's first three
@@ -260,6 +275,7 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             observation_history=int(env.config.observation_history),
             arming_level=float(env.config.arming_level),
             arming_filter_s=float(env.config.arming_filter_s),
+            padded_inverters=int(env.max_inverters_per_agent),
         )
         path = out_dir / f"{name}.npz"
         policy.save(path)
@@ -300,13 +316,20 @@ def observation(
     policy: OwnerPolicy | IntegralOwner,
     past: Sequence[np.ndarray] = (),
 ) -> np.ndarray:
-    """The owner's observation: its V/V_ss values (GFM bus first, three phases each), then its ``past`` readings
+    """The owner's observation: its V/V_ss values (GFM bus first, three phases each; padded with ratios of 1 to
+    the policy's reading width, as the environment pads a smaller microgrid), then its ``past`` readings
     (newest first; the policy's ``observation_history - 1`` of them, the first reading standing in for those
     before the episode) [and its previous action]."""
-    flat = np.asarray(voltage_ratio, np.float64).reshape(-1)
-    earlier = list(past)[: policy.observation_history - 1]
+    width = policy.reading_width
+
+    def padded(reading) -> np.ndarray:
+        flat = np.asarray(reading, np.float64).reshape(-1)
+        return np.concatenate([flat, np.ones(width - flat.shape[0])])
+
+    flat = padded(voltage_ratio)
+    earlier = [padded(r) for r in list(past)[: policy.observation_history - 1]]
     earlier += [earlier[-1] if earlier else flat] * (policy.observation_history - 1 - len(earlier))
-    readings = np.concatenate([flat, *(np.asarray(r, np.float64).reshape(-1) for r in earlier)])
+    readings = np.concatenate([flat, *earlier])
     return np.concatenate([readings, [previous_action]]) if policy.observe_previous_action else readings
 
 

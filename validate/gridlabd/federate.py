@@ -33,6 +33,15 @@ from jaxmg.processes import ValueFederate
 from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, PROGRESS, CaseSpec
 
 
+def agent_voltages(terminal_voltage: np.ndarray, agents: list[list[int]]) -> np.ndarray:
+    """(n_inverters, 3) terminal magnitudes -> (n_agents, largest microgrid's inverters, 3), as the environment
+    lays them out: a smaller microgrid's padding reads 1 (its own steady state, so a ratio of 1)."""
+    out = np.ones((len(agents), max(len(a) for a in agents), terminal_voltage.shape[-1]))
+    for k, members in enumerate(agents):
+        out[k, : len(members)] = terminal_voltage[members]
+    return out
+
+
 class OwnerExchange:
     """The GridLAB-D side of the HELICS exchange with the owners' policy federates (:mod:`validate.cosim.protocol`):
     their voltages out, their corrections in, over a link that delays the corrections by whole intervals and
@@ -195,7 +204,8 @@ class _Episode:
                 self.snapshot_times.pop(0)
         obs = grid.observe()
         self.voltage_now = obs.terminal_voltage
-        fields = _gfm_fields(obs) | {"voltage": self.voltage_now[self.agents], "correction": correction[self.owner_gfm]}
+        voltage = agent_voltages(self.voltage_now, self.agents)
+        fields = _gfm_fields(obs) | {"voltage": voltage, "correction": correction[self.owner_gfm]}
         for key, value in fields.items():
             self.record[key].append(value)
 
@@ -204,7 +214,7 @@ class _Episode:
         spec, agents = self.spec, self.agents
         result = {f"interval_{k}": np.array(v) for k, v in self.record.items()}
         result |= {f"trace_{k}": np.array(v) for k, v in self.trace.items()}
-        result["v_pre"] = self.first.terminal_voltage[agents]
+        result["v_pre"] = agent_voltages(self.first.terminal_voltage, agents)
         result["interval_correction_sent_for"] = np.array(self.sent_at, np.int64).reshape(-1, len(agents))
         result["attack_window_s"] = np.array(spec.attack_window())
         result["interval_time_s"] = (np.arange(spec.episode_steps) + 1) * spec.control_interval_s
@@ -224,12 +234,13 @@ def run(spec: CaseSpec, workdir: Path) -> dict[str, np.ndarray]:
     """
     from jaxmg.grid.case import load_case
     from jaxmg.grid.network import build_network
+    from validate.gridlabd.glm_export import exported_node_phases
     from validate.gridlabd.grid import GridLabDGrid
     from validate.gridlabd.jax_reference import gfm_terminal_phasors
 
     wall = time.perf_counter()
     case = load_case(spec.case)
-    node_phases = [] if not spec.snapshot_times_s else list(build_network(case).info.node_phases)
+    node_phases = [] if not spec.snapshot_times_s else exported_node_phases(case, build_network(case).info.node_phases)
     total_s = spec.episode_steps * spec.control_interval_s
     grid = GridLabDGrid(
         case,

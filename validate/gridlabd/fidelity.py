@@ -51,7 +51,8 @@ def _magnitudes(case: Case, node_phases: list[tuple[str, str]]) -> Callable[[np.
     whose line-to-neutral voltages depend on where each engine puts its floating neutral."""
     from jaxmg.grid.network import topology
 
-    delta = {x.node_low for x in topology(case).transformers if x.conn_low == "delta"}
+    # An imported feeder's transformers are exported wye-wye (validate.gridlabd.glm_imported): no delta side.
+    delta = set() if case.imported else {x.node_low for x in topology(case).transformers if x.conn_low == "delta"}
     rows = {key: k for k, key in enumerate(node_phases)}
     pairs = [
         (rows[(node, p)], rows[(node, q)])
@@ -102,10 +103,13 @@ class _Reference:
 def _reference(case: Case, params) -> _Reference:
     """The JAX side of the comparison that does not depend on the attack."""
     from jaxmg.grid.network import build_network
+    from validate.gridlabd.glm_export import exported_node_phases
     from validate.gridlabd.jax_reference import steady_node_voltages
 
-    node_phases = list(build_network(case).info.node_phases)
-    v_pre, steady = steady_node_voltages(case)
+    network = build_network(case)
+    node_phases = exported_node_phases(case, network.info.node_phases)
+    v_all, steady = steady_node_voltages(case, network)
+    v_pre = v_all[[network.info.node_phase_index[key] for key in node_phases]]
     observed = [node_phases.index((inv.node, p)) for inv in case.inverters for p in "ABC"]
     return _Reference(case, params.model, node_phases, _magnitudes(case, node_phases), v_pre, steady, observed)
 

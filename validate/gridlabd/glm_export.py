@@ -1,6 +1,9 @@
 """Write an islanded case from ``network_data/`` as a GridLAB-D model: the same grid the JAX model solves.
 
-Element by element (GridLAB-D 6 powerflow/generators semantics):
+A case on an imported OpenDSS feeder gets its feeder's objects from :mod:`validate.gridlabd.glm_imported`
+(each element's primitive matrix mapped onto a GridLAB-D object); the header, the inverters and the deltamode
+trigger below are the same for both. A hand-built feeder, element by element (GridLAB-D 6 powerflow/generators
+semantics):
 
 * lines: ``overhead_line`` / ``underground_line`` on a ``line_configuration`` that gives the phase impedance
   matrix directly (``z11..z33`` in Ohm/mile, ``c11..c33`` in nF/mile, ``line_capacitance true``), so no
@@ -39,12 +42,15 @@ filters carry no lag, and the GFM angles only take up the P-f droop's drift at e
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from jaxmg.grid.case import Case, Inverter
 from jaxmg.grid.network import topology
 from jaxmg.grid.tables import PHASES
+from validate.gridlabd.glm_format import glm_complex, glm_module, glm_object, inverter_name, node_name
+from validate.gridlabd.glm_imported import imported_grid_objects
 
 START_TIME = "2026-01-01 00:00:00"
 TIMEZONE = "UTC0"
@@ -59,30 +65,27 @@ TIME_ACCURATE_CRITERIA = {
 }
 
 
-def node_name(node: str) -> str:
-    return f"n{node}"
-
-
-def inverter_name(number: int) -> str:
-    return f"inv{number}"
-
-
-def _complex(value: complex) -> str:
-    return f"{value.real:+.12g}{value.imag:+.12g}j"
-
-
-def _object(kind: str, properties: dict[str, object]) -> str:
-    body = "".join(f"    {key} {value};\n" for key, value in properties.items())
-    return f"object {kind} {{\n{body}}}\n"
-
-
 def _clock(stop_s: float) -> str:
     whole = math.ceil(stop_s) + 1
     stop = f"2026-01-01 00:{whole // 60:02d}:{whole % 60:02d}"
     return f"clock {{\n    timezone {TIMEZONE};\n    starttime '{START_TIME}';\n    stoptime '{stop}';\n}}\n"
 
 
-def export_glm(
+@dataclass(frozen=True)
+class ExportedModel:
+    """A GLM and what a reader of its run needs: each exported bus's phases and line-to-neutral base (V)."""
+
+    text: str
+    bus_phases: dict[str, str]
+    bus_base_volts: dict[str, float]
+
+
+def export_glm(case: Case, gfm_terminal_voltage: np.ndarray, **options) -> str:
+    """The GLM text of :func:`export_model` (same arguments)."""
+    return export_model(case, gfm_terminal_voltage, **options).text
+
+
+def export_model(
     case: Case,
     gfm_terminal_voltage: np.ndarray,
     *,
@@ -90,8 +93,8 @@ def export_glm(
     dt_s: float = 1e-3,
     trigger_file: str = "deltamode_trigger.player",
     time_accurate: bool = True,
-) -> str:
-    """GLM text for the islanded ``case``.
+) -> ExportedModel:
+    """The GLM of the islanded ``case``, on a hand-built or an imported feeder (:mod:`validate.gridlabd.glm_imported`).
 
     Args:
         case: an islanded case (no stiff source).
@@ -104,8 +107,8 @@ def export_glm(
             docstring); ``False`` keeps GridLAB-D's defaults, whose API steps compress transients.
 
     Returns:
-        The model: header and clock, line configurations, nodes, lines, switches and regulators, transformers,
-        capacitors, loads, inverters and the deltamode trigger, in that order.
+        The model (header and clock, the feeder's objects, inverters and the deltamode trigger, in that order)
+        with its buses' phases and bases.
 
     Raises:
         ValueError: for a case with a stiff source, terminal voltages of another shape, or a regulator off
@@ -116,23 +119,49 @@ def export_glm(
     gfm_terminal_voltage = np.asarray(gfm_terminal_voltage, complex)
     if gfm_terminal_voltage.shape != (len(case.gfms), 3):
         raise ValueError(f"gfm_terminal_voltage must be ({len(case.gfms)}, 3), got {gfm_terminal_voltage.shape}")
+    if case.imported:
+        grid = imported_grid_objects(case, gfm_terminal_voltage)
+        feeder_objects, bus_phases, bases = grid.objects, grid.bus_phases, grid.bus_base_volts
+    else:
+        feeder_objects, bus_phases, bases = _hand_built_objects(case, gfm_terminal_voltage)
+    probe = min(bus_phases, key=_node_key)
+    text = "".join(
+        [
+            _header(case, stop_s, round(dt_s * 1e9)),
+            *feeder_objects,
+            *_inverters(case, TIME_ACCURATE_CRITERIA if time_accurate else {}),
+            *_deltamode_trigger(probe, bus_phases[probe], bases[probe], trigger_file),
+        ]
+    )
+    return ExportedModel(text, bus_phases, bases)
+
+
+def exported_node_phases(case: Case, node_phases) -> list[tuple[str, str]]:
+    """Those of ``node_phases`` (e.g. the JAX network's) that the export of ``case`` holds: all but a left-out
+    dead end's (:mod:`validate.gridlabd.glm_imported`)."""
+    buses = export_model(case, np.ones((len(case.gfms), 3), complex), stop_s=1.0).bus_phases
+    return [(bus, phase) for bus, phase in node_phases if phase in buses.get(bus, "")]
+
+
+def _hand_built_objects(case: Case, gfm_terminal_voltage: np.ndarray) -> tuple[list[str], dict[str, str], dict]:
+    """The objects of a hand-built feeder's energized island in the module docstring's order, each energized
+    node's phases and its line-to-neutral base voltage."""
     v_ln = case.base.kv_ll * 1000.0 / math.sqrt(3.0)
     topo = topology(case)
     phases = _node_phases(topo)
-    return "".join(
-        [
-            _header(case, stop_s, round(dt_s * 1e9)),
-            *_line_configurations(case, topo),
-            *_nodes(case, topo, phases, gfm_terminal_voltage, v_ln),
-            *_lines(case, topo),
-            *_links(topo, phases, v_ln),
-            *_transformers(topo),
-            *_capacitors(case, topo, phases, v_ln),
-            *_loads(case, topo, v_ln),
-            *_inverters(case, TIME_ACCURATE_CRITERIA if time_accurate else {}),
-            *_deltamode_trigger(topo, phases, v_ln, trigger_file),
-        ]
-    )
+    objects = [
+        *_line_configurations(case, topo),
+        *_nodes(case, topo, phases, gfm_terminal_voltage, v_ln),
+        *_lines(case, topo),
+        *_links(topo, phases, v_ln),
+        *_transformers(topo),
+        *_capacitors(case, topo, phases, v_ln),
+        *_loads(case, topo, v_ln),
+    ]
+    bases = dict.fromkeys(topo.energized, v_ln)
+    for x in topo.transformers:
+        bases[x.node_low] = x.kv_low * 1000.0 / math.sqrt(3.0)
+    return objects, {node: phases[node] for node in topo.energized}, bases
 
 
 def _header(case: Case, stop_s: float, dt_ns: int) -> str:
@@ -147,7 +176,7 @@ def _header(case: Case, stop_s: float, dt_ns: int) -> str:
             f"#set deltamode_timestep={dt_ns}\n",
             "#set deltamode_iteration_limit=10\n",
             "module tape;\n",
-            _object_module(
+            glm_module(
                 "powerflow",
                 {
                     "solver_method": "NR",
@@ -158,7 +187,7 @@ def _header(case: Case, stop_s: float, dt_ns: int) -> str:
                     "NR_iteration_limit": 100,
                 },
             ),
-            _object_module("generators", {"enable_subsecond_models": "true", "deltamode_timestep": f"{dt_ns}"}),
+            glm_module("generators", {"enable_subsecond_models": "true", "deltamode_timestep": f"{dt_ns}"}),
         ]
     )
 
@@ -173,10 +202,10 @@ def _line_configurations(case: Case, topo) -> list[str]:
         for i, pi in enumerate(PHASES):
             for j, pj in enumerate(PHASES):
                 if pi in cfg.phases and pj in cfg.phases:
-                    props[f"z{i + 1}{j + 1}"] = _complex(complex(cfg.z_ohm_per_mile[i][j]))
+                    props[f"z{i + 1}{j + 1}"] = glm_complex(complex(cfg.z_ohm_per_mile[i][j]))
                     c_nf = cfg.b_us_per_mile[i][j] * 1e3 / (2.0 * math.pi * case.base.frequency_hz)
                     props[f"c{i + 1}{j + 1}"] = f"{c_nf:.12g}"
-        out.append(_object("line_configuration", props))
+        out.append(glm_object("line_configuration", props))
     return out
 
 
@@ -196,8 +225,8 @@ def _nodes(case: Case, topo, phases: dict[str, str], gfm_terminal_voltage: np.nd
             kind = "meter"
             props["bustype"] = "SWING" if k == 0 else "SWING_PQ"
             for p, v in zip(PHASES, gfm_terminal_voltage[k], strict=True):
-                props[f"voltage_{p}"] = _complex(v * v_ln)
-        out.append(_object(kind, props))
+                props[f"voltage_{p}"] = glm_complex(v * v_ln)
+        out.append(glm_object(kind, props))
     return out
 
 
@@ -207,7 +236,7 @@ def _lines(case: Case, topo) -> list[str]:
     for ln in topo.lines:
         underground = case.feeder.configurations[ln.segment.config].construction.startswith("u")
         out.append(
-            _object(
+            glm_object(
                 "underground_line" if underground else "overhead_line",
                 {
                     "name": f"line_{ln.node_a}_{ln.node_b}",
@@ -231,7 +260,7 @@ def _links(topo, phases: dict[str, str], v_ln: float) -> list[str]:
         if link.name.startswith("switch"):
             link_phases = "".join(p for p in PHASES if p in phases[link.parent] and p in phases[link.child])
             out.append(
-                _object(
+                glm_object(
                     "switch",
                     {
                         "name": name,
@@ -270,7 +299,7 @@ def _regulator(link, name: str, v_ln: float) -> list[str]:
         "to": node_name(link.child),
         "configuration": f"{name}_config",
     }
-    return [_object("regulator_configuration", config), _object("regulator", regulator)]
+    return [glm_object("regulator_configuration", config), glm_object("regulator", regulator)]
 
 
 def _transformers(topo) -> list[str]:
@@ -294,7 +323,7 @@ def _transformers(topo) -> list[str]:
             "to": node_name(x.node_low),
             "configuration": f"{x.name}_config",
         }
-        out += [_object("transformer_configuration", config), _object("transformer", transformer)]
+        out += [glm_object("transformer_configuration", config), glm_object("transformer", transformer)]
     return out
 
 
@@ -318,7 +347,7 @@ def _capacitors(case: Case, topo, phases: dict[str, str], v_ln: float) -> list[s
             if kvar:
                 props[f"capacitor_{p}"] = f"{kvar * 1000:.12g}"
                 props[f"switch{p}"] = "CLOSED"
-        out.append(_object("capacitor", props))
+        out.append(glm_object("capacitor", props))
     return out
 
 
@@ -348,7 +377,7 @@ def _loads(case: Case, topo, v_ln: float) -> list[str]:
                 props[f"{fraction}_{p}"] = "1" if fraction == ZIP_FRACTION[load.kind] else "0"
             for pf_name in ("power_pf", "current_pf", "impedance_pf"):
                 props[f"{pf_name}_{p}"] = f"{pf if s.imag >= 0 else -pf:.12g}"
-        out.append(_object("load", props))
+        out.append(glm_object("load", props))
     return out
 
 
@@ -377,29 +406,28 @@ def _inverters(case: Case, criteria: dict[str, str]) -> list[str]:
             "E_min": f"{g.e_min_pu:.12g}",
             **criteria,
         }
-        out.append(_object("inverter_dyn", gfm))
+        out.append(glm_object("inverter_dyn", gfm))
     for inv in case.gfls:
         gfl = {**_inverter(inv), "control_mode": GFL_MODE, "Tif": f"{inv.gfl.t_current_s:.12g}", **criteria}
-        out.append(_object("inverter_dyn", gfl))
+        out.append(glm_object("inverter_dyn", gfl))
     return out
 
 
-def _deltamode_trigger(topo, phases: dict[str, str], v_ln: float, trigger_file: str) -> list[str]:
-    """An unloaded probe load on the first energized node and the player that writes it from ``trigger_file``
+def _deltamode_trigger(probe: str, phases: str, v_ln: float, trigger_file: str) -> list[str]:
+    """An unloaded probe load on the node ``probe`` and the player that writes it from ``trigger_file``
     (:func:`trigger_player`), which puts GridLAB-D into deltamode."""
-    probe = sorted(topo.energized, key=_node_key)[0]
     load = {
         "name": TRIGGER_OBJECT,
         "parent": node_name(probe),
-        "phases": phases[probe] + "N",
+        "phases": phases + "N",
         "nominal_voltage": f"{v_ln:.12g}",
     }
     player = (
         "object player {\n"
-        f"    parent {TRIGGER_OBJECT};\n    property constant_power_{phases[probe][0]};\n    flags DELTAMODE;\n"
+        f"    parent {TRIGGER_OBJECT};\n    property constant_power_{phases[0]};\n    flags DELTAMODE;\n"
         f"    file {trigger_file};\n}}\n"
     )
-    return [_object("load", load), player]
+    return [glm_object("load", load), player]
 
 
 def _inverter(inv: Inverter) -> dict[str, object]:
@@ -418,11 +446,6 @@ def _inverter(inv: Inverter) -> dict[str, object]:
 def trigger_player() -> str:
     """The player file that puts GridLAB-D into deltamode 1 ms after the start (a zero load, written twice)."""
     return f"{START_TIME} UTC,0+0j\n+0.001s,0+0j\n"
-
-
-def _object_module(name: str, properties: dict[str, object]) -> str:
-    body = "".join(f"    {key} {value};\n" for key, value in properties.items())
-    return f"module {name} {{\n{body}}}\n"
 
 
 def _node_key(node: str) -> tuple[int, str]:
@@ -450,4 +473,4 @@ def _node_phases(topo) -> dict[str, str]:
     return {node: "".join(p for p in PHASES if p in found[node]) for node in found}
 
 
-__all__ = ["export_glm", "inverter_name", "node_name", "trigger_player"]
+__all__ = ["ExportedModel", "export_glm", "export_model", "exported_node_phases", "trigger_player"]

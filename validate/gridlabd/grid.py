@@ -32,9 +32,9 @@ import numpy as np
 
 from jaxmg import outputs
 from jaxmg.grid.case import Case
-from jaxmg.grid.network import topology
 from jaxmg.grid.tables import PHASES
-from validate.gridlabd.glm_export import TIME_ACCURATE_CRITERIA, export_glm, inverter_name, node_name, trigger_player
+from validate.gridlabd.glm_export import TIME_ACCURATE_CRITERIA, export_model, trigger_player
+from validate.gridlabd.glm_format import inverter_name, node_name
 
 STEP_S = 1e-3
 # inverter_dyn's own exit criteria (its defaults), used on the steps around each whole second.
@@ -118,18 +118,12 @@ class GridLabDGrid:
         glm = self.workdir / f"{case.name}.glm"
         trigger = self.workdir / "deltamode_trigger.player"
         outputs.write_text(trigger, trigger_player())
-        outputs.write_text(
-            glm,
-            export_glm(
-                case,
-                gfm_terminal_voltage,
-                stop_s=duration_s + 1.0,
-                trigger_file=str(trigger),
-                time_accurate=time_accurate,
-            ),
+        model = export_model(
+            case, gfm_terminal_voltage, stop_s=duration_s + 1.0, trigger_file=str(trigger), time_accurate=time_accurate
         )
-        self._v_base = case.base.kv_ll * 1000.0 / math.sqrt(3.0)
-        self._v_base_of = {x.node_low: x.kv_low * 1000.0 / math.sqrt(3.0) for x in topology(case).transformers}
+        outputs.write_text(glm, model.text)
+        self.bus_phases = model.bus_phases  # every exported bus's phases
+        self._v_base_of = model.bus_base_volts
         self._gld = gridlabd.DirectGridLabD()
         code = self._gld.load_glm([str(glm)] + (["--verbose"] if verbose else []))
         if not _ok(code):
@@ -215,7 +209,7 @@ class GridLabDGrid:
     def node_voltage(self, node: str, phase: str) -> complex:
         """Per unit of the node's own base (the feeder's, or a transformer's secondary)."""
         where = f"{node_name(node)}.voltage_{phase}"
-        base = self._v_base_of.get(node, self._v_base)
+        base = self._v_base_of[node]
         return parse_complex(self.get(node_name(node), f"voltage_{phase}"), where) / base
 
     def observe(self) -> Observation:

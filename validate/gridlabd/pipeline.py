@@ -121,7 +121,6 @@ def gridlabd_case(case: Case) -> Case:
     from jaxmg.errors import DataError
     from jaxmg.grid.case import load_case
 
-    case.hand_built_feeder("the GridLAB-D export")  # an imported OpenDSS feeder has no GLM export yet
     record = case.folder / CALIBRATION_RECORD
     if not record.is_file():
         return case
