@@ -1,12 +1,14 @@
 """The evaluation suite: every held-out family of a case, for every controller, in one table.
 
-    python -m evaluate.benchmark [--policy ckpt/ ...] [--baselines baselines.json] [--cases N] [--out suite/]
+    python -m evaluate.benchmark [--policy ckpt/ ...] [--external MODULE:FACTORY ...] [--baselines baselines.json]
+                                 [--cases N] [--out suite/]
 
 The families are the case's ``[test_families.<name>]`` tables (``environment.toml``): each draws its
 attacks from a seed of its own, never a training or tuning seed. The controllers are the grid without
 control, the local integral controller (its gain from ``--baselines``, the file ``evaluate.tune_baselines``
 writes from training draws, else the defaults), the distributed consensus controller (likewise) and
-each trained policy given with ``--policy``. Per family
+each trained policy given with ``--policy``, and each third-party policy given with ``--external`` (a plain
+function of the observations, :mod:`jaxmg.runs.external`). Per family
 and controller the suite reports the recovery rate (the paper's rule: inside the band from 10 control steps
 after the attack, a coordinated attack's first, to the episode's end, which also judges an attack withdrawn
 inside the episode after its withdrawal; a family with ``criterion = "voltage_and_frequency"`` must also bring
@@ -44,6 +46,7 @@ import numpy as np
 
 from jaxmg import cli, outputs
 from jaxmg.env.attacks import TestFamily
+from jaxmg.env.controllers import plain_policy
 from jaxmg.env.environment import EnvParams, MicrogridEnv, make
 from jaxmg.env.events import BenignFamily, load_benign_families
 from jaxmg.env.recovery import RECOVERY_STEPS
@@ -52,6 +55,7 @@ from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.baselines import baseline_controllers, load_gains
 from jaxmg.runs.evaluation import family_inputs
+from jaxmg.runs.external import check_spec, load_external_policy
 from jaxmg.runs.suite import (
     UNNECESSARY_CORRECTION_PU,
     benign_table,
@@ -211,12 +215,22 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         "--case", help=f"the case, when no --policy gives one (default {DEFAULT_ISLANDED_CASE}; with --policy: its own)"
     )
     parser.add_argument("--baselines", type=Path, help="tuned baseline gains (evaluate.tune_baselines's JSON)")
+    parser.add_argument(
+        "--external",
+        metavar="MODULE:FACTORY",
+        action="append",
+        default=[],
+        help="a third-party policy (repeatable): FACTORY(env, params) in MODULE or PATH.py returns a plain "
+        "function from the observations (n_agents, size) to the corrections (n_agents,) (jaxmg.runs.external)",
+    )
 
 
 def check_controller_arguments(args: argparse.Namespace) -> None:
     """Checks the flags of :func:`add_controller_arguments` (writing nothing); the gains go to ``args.gains``."""
     for policy in args.policy:
         ckpt.check_run_folder(policy, "--policy")
+    for spec in args.external:
+        check_spec(spec, "--external")
     check_case_of_runs(args.case, args.policy)
     args.gains = load_gains(args.baselines)
 
@@ -270,6 +284,12 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))
+    for spec in args.external:
+        controllers[f"external {spec.rpartition(':')[2]}"] = (
+            env,
+            params,
+            plain_policy(load_external_policy(spec, env, params)),
+        )
     return case, env, params, controllers
 
 

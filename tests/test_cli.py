@@ -37,6 +37,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "jaxmg.grid.opendss",
         "validate.opendss.imported",
         "benchmarks.feeder_scaling",
+        "benchmarks.ecosystem",
     ],
 )
 def test_help(module):

@@ -48,6 +48,22 @@ def no_control(env: MicrogridEnv) -> tuple[Policy[jax.Array], jax.Array]:
     return policy, jnp.zeros(())
 
 
+def plain_policy(act: Callable[[jax.Array], jax.Array]) -> tuple[Policy[jax.Array], jax.Array]:
+    """A memoryless controller from a plain function of the observations, e.g. a third-party learner's policy.
+
+    Args:
+        act: ``(n_agents, observation_size) -> (n_agents,)`` corrections in [-1, 1], traceable by ``jit``.
+
+    Returns:
+        ``(policy, carry)`` for :func:`jaxmg.env.run_episode`.
+    """
+
+    def policy(obs: jax.Array, carry: jax.Array):
+        return jnp.reshape(act(obs), (obs.shape[0],)).astype(obs.dtype), carry
+
+    return policy, jnp.zeros(())
+
+
 def integral_controller(
     env: MicrogridEnv, params: EnvParams, *, gain: float = 0.8, agents: tuple[int, ...] | None = None
 ) -> tuple[Policy[Carry], Carry]:
@@ -203,5 +219,6 @@ __all__ = [
     "microgrid_adjacency",
     "microgrid_of_node",
     "no_control",
+    "plain_policy",
     "tie_adjacency",
 ]
