@@ -285,11 +285,10 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))
     for spec in args.external:
-        controllers[f"external {spec.rpartition(':')[2]}"] = (
-            env,
-            params,
-            plain_policy(load_external_policy(spec, env, params)),
-        )
+        where, name = check_spec(spec, "--external")
+        act = load_external_policy(spec, env, params)
+        label = Path(where).stem if where.endswith(".py") else where.rsplit(".", 1)[-1]
+        controllers[f"external {label}:{name}"] = (env, params, plain_policy(act))
     return case, env, params, controllers
 
 

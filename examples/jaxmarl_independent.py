@@ -18,19 +18,18 @@ parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.R
 parser.add_argument("--generations", type=int, default=40, help="generations (default 40)")
 parser.add_argument("--population", type=int, default=64, help="episodes per generation, even (default 64)")
 args = parser.parse_args()
-env, params = make("ieee123_3mg")
-marl = MicrogridMultiAgentEnv(env, params)
+marl = MicrogridMultiAgentEnv(*make("ieee123_3mg"))
+env, params = marl.env, marl.params
 logged, agents, half, sigma, rate = LogWrapper(marl), marl.agents, args.population // 2, 0.5, 0.6
 
 
 def act(weights, obs):  # one owner's correction from its readings' deviations (in %) and its last correction
-    width = env.observed_voltage_width
-    return jnp.tanh(jnp.dot(weights, jnp.concatenate([100.0 * (obs[:width] - 1.0), obs[width:]])))
+    v = env.observed_voltage_width
+    return jnp.tanh(jnp.dot(weights, jnp.concatenate([100.0 * (obs[:v] - 1.0), obs[v:]])))
 
 
 def returns(weights, key):  # each owner's return, per member of the population (pairs share an episode)
-    keys = jnp.concatenate([jax.random.split(key, half)] * 2)
-    obs, state = jax.vmap(logged.reset)(keys)
+    obs, state = jax.vmap(logged.reset)(jnp.concatenate([jax.random.split(key, half)] * 2))
 
     def step(carry, k):
         obs, state, total = carry

@@ -24,16 +24,9 @@ def test_the_gymnax_views_reset_step_and_batch_over_faults_through_the_params(en
     single, multi = MicrogridGymnax(env, params), MicrogridGymnax(env, params, view="multi")
     p = single.default_params
     assert p.max_steps_in_episode == env.config.episode_steps
-    obs, state = single.reset(jax.random.key(0), p)
-    assert obs.shape == (env.n_agents * env.observation_size,)
-    assert bool(single.observation_space(p).contains(obs))
-    obs, state, reward, terminated, truncated, info = single.step(jax.random.key(1), state, jnp.zeros(3), p)
-    assert reward.shape == () and not bool(terminated) and not bool(truncated)
-    np.testing.assert_allclose(reward, info["agent_rewards"].sum(), rtol=1e-6)
-    m_obs, m_state = multi.reset(jax.random.key(0), p)
+    m_obs, _ = multi.reset(jax.random.key(0), p)
     assert m_obs.shape == (env.n_agents, env.observation_size)
-    _, _, m_reward, *_ = multi.step(jax.random.key(1), m_state, jnp.zeros(3), p)
-    assert m_reward.shape == (env.n_agents,)
+    assert multi.observation_space(p).shape == m_obs.shape and single.action_space(p).shape == (env.n_agents,)
     # Meter noise batched through the params (the faults only, jaxmg.env.environment.faults_in_axes): two
     # copies, one noiseless, one with 1 % noise.
     faults = jax.tree_util.tree_map(
@@ -41,10 +34,13 @@ def test_the_gymnax_views_reset_step_and_batch_over_faults_through_the_params(en
     )  # fmt: skip
     batched = p.replace(env=params.replace(faults=faults))
     axes = p.replace(env=faults_in_axes(params), max_steps_in_episode=None)
-    _, state_b = jax.vmap(single.reset, in_axes=(None, axes))(jax.random.key(2), batched)
+    obs_b, state_b = jax.vmap(single.reset, in_axes=(None, axes))(jax.random.key(2), batched)
+    assert bool(single.observation_space(p).contains(obs_b[0]))
     step = jax.vmap(five_value_step(single).step, in_axes=(None, 0, None, axes))
-    obs_b, state_b, _, done, _ = step(jax.random.key(3), state_b, jnp.zeros(3), batched)
-    assert obs_b.shape == (2, env.n_agents * env.observation_size) and done.shape == (2,)
+    obs_b, state_b, reward, done, info = step(jax.random.key(3), state_b, jnp.zeros(3), batched)
+    assert obs_b.shape == (2, env.n_agents * env.observation_size) and not np.asarray(done).any()
+    np.testing.assert_allclose(reward, info["agent_rewards"].sum(axis=1), rtol=1e-6)  # the global reward
+    assert np.asarray(state_b.time).tolist() == [1, 1]
     deviation = np.abs(np.asarray(obs_b)[:, : env.observed_voltage_width] - 1.0)
     assert deviation[0].max() < deviation[1].max()
 

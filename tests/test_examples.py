@@ -34,6 +34,7 @@ def test_an_external_policy_spec_is_checked_in_one_line(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # CI's rejax training is test_ecosystem's; this one runs the example as a user does
 def test_the_rejax_example_trains_scores_and_saves(tmp_path):
     out = _run([str(EXAMPLES / "rejax_sac.py"), "--total-steps", "4096", "--cases", "8"], tmp_path)
     assert "rejax SAC:" in out and "none:" in out and (tmp_path / "rejax_sac.msgpack").is_file()
@@ -56,4 +57,4 @@ def test_the_suite_scores_an_external_policy_beside_the_baselines(tmp_path):
     args += ["--families", "noise_0p2", "--oracle-steps", "0", "--out", str(tmp_path / "suite")]
     _run(args, Path(__file__).resolve().parents[1])
     table = (tmp_path / "suite" / "suite.md").read_text()
-    assert "external policy" in table and "no control" in table
+    assert "external zero_policy:policy" in table and "no control" in table

@@ -149,7 +149,11 @@ def _tiny(**method) -> TrainConfig:
     )
 
 
-@pytest.mark.parametrize("mode", ["fed", "decentralized", pytest.param("centralized", marks=pytest.mark.slow)])
+# fed in the default tier; decentralized and centralized in the slow one (the ecosystem tests' cost, paid here).
+@pytest.mark.parametrize(
+    "mode",
+    ["fed", pytest.param("decentralized", marks=pytest.mark.slow), pytest.param("centralized", marks=pytest.mark.slow)],
+)
 def test_training_loop_runs_in_every_mode(env_and_params, mode):
     env, params = env_and_params
     config = _tiny(**MODES[mode])

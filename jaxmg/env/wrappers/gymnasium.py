@@ -141,7 +141,7 @@ class MicrogridVectorEnv(gymnasium.vector.VectorEnv):
             self._next[k] = int(self._rngs[k].integers(len(self.params.scenarios)))
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=seed if isinstance(seed, int) else None)
         if seed is not None:
             seeds = seed if isinstance(seed, list) else [seed + k for k in range(self.num_envs)]
             self._rngs = [seeding.np_random(s)[0] for s in seeds]

@@ -21,7 +21,7 @@ Learners written for gymnax 0.0.9's five-value ``step`` (rejax 0.1.3 among them)
 from __future__ import annotations
 
 from functools import partial
-from typing import Any
+from typing import Any, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,7 @@ from jaxmg.env.wrappers import agent_observation_bounds
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 
 VIEWS = ("single", "multi")
+T = TypeVar("T")
 
 
 @struct.dataclass
@@ -88,15 +89,16 @@ class MicrogridGymnax(environment.Environment[GymnaxState, GymnaxParams]):
         return self.env.n_agents
 
     def reset_env(self, key: jax.Array, params: GymnaxParams) -> tuple[jax.Array, GymnaxState]:
-        obs, state = self.env.reset(key, params.env)
+        obs, state = self.env.reset(key, _inner(params.env))
         return self._observation(obs), GymnaxState(time=state.time_step, env=state)
 
     def step_env(
         self, key: jax.Array, state: GymnaxState, action: jax.Array, params: GymnaxParams
     ) -> tuple[jax.Array, GymnaxState, jax.Array, jax.Array, dict[str, Any]]:
         del key  # the environment's own key stream (in its state) drives its faults
-        action = jnp.reshape(action, (self.env.n_agents,)).astype(params.env.v_steady.dtype)
-        obs, env_state, reward, terminated, _, info = self.env.step_env(state.env, action, params.env)
+        env_params = _inner(params.env)
+        action = jnp.reshape(action, (self.env.n_agents,)).astype(env_params.v_steady.dtype)
+        obs, env_state, reward, terminated, _, info = self.env.step_env(_inner(state.env), action, env_params)
         info = {**info, "agent_rewards": reward}
         reward = jnp.sum(reward) if self.view == "single" else reward
         return self._observation(obs), GymnaxState(time=env_state.time_step, env=env_state), reward, terminated, info
@@ -116,6 +118,13 @@ class MicrogridGymnax(environment.Environment[GymnaxState, GymnaxParams]):
 
     def action_space(self, params: GymnaxParams) -> spaces.Box:
         return spaces.Box(-1.0, 1.0, (self.env.n_agents * self.env.action_size,), jnp.float32)
+
+
+def _inner(value: T | None) -> T:
+    """The environment's params or state inside gymnax's (the wrappers' fields default to None)."""
+    if value is None:
+        raise ValueError("GymnaxParams.env and GymnaxState.env hold the environment's params and state")
+    return value
 
 
 class FiveValueStep:

@@ -14,6 +14,7 @@ automatic reset) uses the state's own. So batching over faults, events or attack
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Any
 
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 from jaxmarl.environments import spaces
-from jaxmarl.environments.multi_agent_env import MultiAgentEnv
+from jaxmarl.environments.multi_agent_env import MultiAgentEnv, State
 
 from jaxmg.env.environment import EnvParams, EnvState, MicrogridEnv, make
 from jaxmg.env.wrappers import agent_observation_bounds
@@ -31,8 +32,9 @@ ALL = "__all__"
 
 
 @struct.dataclass
-class MultiAgentState:
-    """The environment's state and the params it runs under."""
+class MultiAgentState(State):
+    """JaxMARL's state (``done``, ``step``: control steps taken) with the environment's and the params it runs
+    under."""
 
     env: EnvState
     params: EnvParams
@@ -78,7 +80,8 @@ class MicrogridMultiAgentEnv(MultiAgentEnv):
     def reset_with_params(self, key: jax.Array, params: EnvParams) -> tuple[dict[str, jax.Array], MultiAgentState]:
         """An episode under ``params`` (which ``step`` then keeps using)."""
         obs, state = self.env.reset(key, params)
-        return self._by_agent(obs), MultiAgentState(env=state, params=params)
+        done = jnp.zeros((), bool)
+        return self._by_agent(obs), MultiAgentState(done=done, step=state.time_step, env=state, params=params)
 
     @partial(jax.jit, static_argnums=(0,))
     def step(
@@ -97,7 +100,7 @@ class MicrogridMultiAgentEnv(MultiAgentEnv):
         obs = jax.tree_util.tree_map(lambda r, s: jax.lax.select(done, r, s), reset_obs, obs)
         return obs, next_state, rewards, dones, infos
 
-    def step_env(
+    def step_env(  # type: ignore[override]  # JaxMARL's base types the state as its bare State
         self, key: jax.Array, state: MultiAgentState, actions: dict[str, jax.Array]
     ) -> tuple[dict[str, jax.Array], MultiAgentState, dict[str, jax.Array], dict[str, jax.Array], dict[str, Any]]:
         del key  # the environment's own key stream (in its state) drives its faults
@@ -107,9 +110,10 @@ class MicrogridMultiAgentEnv(MultiAgentEnv):
         done = terminated | truncated
         dones = {a: done for a in self.agents} | {ALL: done}
         rewards = {a: reward[k] for k, a in enumerate(self.agents)}
-        return self._by_agent(obs), state.replace(env=env_state), rewards, dones, info
+        next_state = dataclasses.replace(state, done=done, step=env_state.time_step, env=env_state)
+        return self._by_agent(obs), next_state, rewards, dones, info
 
-    def get_obs(self, state: MultiAgentState) -> dict[str, jax.Array]:
+    def get_obs(self, state: MultiAgentState) -> dict[str, jax.Array]:  # type: ignore[override]
         return self._by_agent(self.env.observe(state.env, state.params))
 
     def _by_agent(self, obs: jax.Array) -> dict[str, jax.Array]:
