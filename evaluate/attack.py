@@ -1,6 +1,7 @@
 """Worst-case attacks by gradient through the grid, against trained policies and the reference controllers.
 
-    python -m evaluate.attack [--policy ckpt/ ...] [--controller integral|consensus ...] [--baselines B.json]
+    python -m evaluate.attack [--policy ckpt/ ...] [--controller integral|plain-integral|consensus ...]
+                           [--external MODULE:FACTORY ...] [--baselines B.json]
                            [--budget NAME ...] [--coordinated] [--cases 32] [--steps 60] [--restarts 4]
                            [--out attack/]
                            [--tolerable-set [--magnitudes 0.01,0.02,0.03,0.05] [--rates 0.02,0.05,0.1,0.2,inf]
@@ -9,7 +10,8 @@
 
 For every named budget of the case (``[attack_budgets.<name>]`` in its ``environment.toml``; ``--budget``
 picks some; ``--coordinated`` opens each to every GFM) and every controller (each ``--policy`` run as deployed,
-and each ``--controller`` at the gains and alarm of ``--baselines``, the file ``evaluate.tune_baselines`` writes),
+each ``--external`` third-party policy, and each ``--controller`` at the gains and alarm of ``--baselines``, the
+file ``evaluate.tune_baselines`` writes),
 the search of :mod:`jaxmg.env.adversary` looks for the worst attack on each of ``--cases`` held-out test cases
 (drawn from ``[test_attacks]`` with its own seed, or ``--seed``) and reports the recovery under the worst
 attacks found beside the recovery under random attacks of the same budget (the search's unoptimised starts),
@@ -31,6 +33,7 @@ counted apart (``worst_case_failed_solves``), never as a broken case.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -41,7 +44,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
+from evaluate.benchmark import EXTERNAL_PREFIX, add_controller_arguments, check_controller_arguments, load_controllers
 from jaxmg import cli, outputs, plots
 from jaxmg.env.adversary import (
     AttackBudget,
@@ -54,12 +57,19 @@ from jaxmg.env.adversary import (
     summary,
 )
 from jaxmg.env.attacks import scenario_row
+from jaxmg.env.oracle import best_corrections
 from jaxmg.env.rollout import run_episode
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.baselines import PLAIN_INTEGRAL
+from jaxmg.runs.evaluation import recovered
+from jaxmg.runs.suite import ORACLE_SEED
 
-BASELINES = ("integral", "consensus")
+# --controller choices and the baseline each names (jaxmg.runs.baselines.baseline_controllers): the integral and
+# consensus controllers at --baselines' gains, and the plain integral controller (the default gain, always
+# armed; the same as "integral" without --baselines).
+BASELINES = {"integral": "integral (", "plain-integral": f"{PLAIN_INTEGRAL} (", "consensus": "consensus ("}
 DEFAULT_MAGNITUDES = (0.01, 0.02, 0.03, 0.05)
 DEFAULT_RATES = (0.02, 0.05, 0.1, 0.2, math.inf)
 DEFAULT_SENSOR_MAGNITUDES = (0.001, 0.002, 0.003, 0.005, 0.008)
@@ -70,7 +80,12 @@ def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     add_controller_arguments(parser)  # --policy (repeatable), --case, --baselines
     parser.add_argument(
-        "--controller", action="append", default=[], choices=BASELINES, help="a reference controller (repeatable)"
+        "--controller",
+        action="append",
+        default=[],
+        choices=tuple(BASELINES),
+        help="a reference controller (repeatable): integral and consensus at --baselines' gains and alarm "
+        "(integral brings plain-integral beside it), plain-integral at the default gain, always armed",
     )
     parser.add_argument("--budget", action="append", default=[], help="a named budget of the case (repeatable)")
     parser.add_argument(
@@ -85,6 +100,13 @@ def build_parser() -> cli.ArgumentParser:
     )
     parser.add_argument("--steps", type=cli.positive_int, default=60, help="PGD steps per restart (default 60)")
     parser.add_argument("--restarts", type=cli.positive_int, default=4, help="starts per case (default 4)")
+    parser.add_argument(
+        "--oracle-steps",
+        type=cli.non_negative_int,
+        default=0,
+        help="gradient steps of the clairvoyant oracle on each worst attack a controller did not recover: is it "
+        "recoverable within the owners' authority at all? (default 0: not asked)",
+    )
     parser.add_argument(
         "--tolerable-set",
         nargs="?",
@@ -108,8 +130,8 @@ def build_parser() -> cli.ArgumentParser:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The flags, checked without writing anything."""
     args = build_parser().parse_args(argv)
-    if not args.policy and not args.controller:
-        raise UsageError("--policy/--controller: name at least one controller to attack")
+    if not args.policy and not args.controller and not args.external:
+        raise UsageError("--policy/--controller/--external: name at least one controller to attack")
     check_controller_arguments(args)  # the runs and the gains (args.gains)
     args.budgets = chosen_budgets(attacked_case(args), args.budget)  # before any environment is built
     if args.coordinated:
@@ -128,15 +150,30 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def load_targets(args: argparse.Namespace):
-    """The case, the controllers to attack, ``name: (env, params, (policy, carry))``, each as deployed (the
-    ``--policy`` runs, then the ``--controller`` baselines: :func:`evaluate.benchmark.load_controllers`), and which
-    run each trained controller is, ``name: (folder, checkpoint iteration)``."""
-    case, _, _, controllers = load_controllers(args)
+    """The case, its absolute-action environment and params (the oracle's), the controllers to attack, ``name:
+    (env, params, (policy, carry))``, each as deployed (the ``--policy`` runs, the ``--external`` policies, then
+    the ``--controller`` baselines: :func:`evaluate.benchmark.load_controllers`), and which run each trained
+    controller is, ``name: (folder, checkpoint iteration)``."""
+    case, env, params, controllers = load_controllers(args)
     names = list(controllers)
-    runs = names[len(names) - len(args.policy) :]
-    chosen = [next(n for n in names if n.startswith(baseline)) for baseline in args.controller]
+    external = [n for n in names if n.startswith(EXTERNAL_PREFIX)]  # load_controllers puts them last
+    trained = names[: len(names) - len(external)]
+    runs = trained[len(trained) - len(args.policy) :]
+    chosen = chosen_baselines(names, args.controller)
     sources = {name: (policy, ckpt.latest_record(policy)[0]) for name, policy in zip(runs, args.policy, strict=True)}
-    return case, {name: controllers[name] for name in runs + chosen}, sources
+    return case, (env, params), {name: controllers[name] for name in runs + external + chosen}, sources
+
+
+def chosen_baselines(names: Sequence[str], flags: Sequence[str]) -> list[str]:
+    """The controllers among ``names`` that the ``--controller`` ``flags`` name (:data:`BASELINES`), in order,
+    each once. The tuned integral controller brings the plain one beside it (each is stronger somewhere);
+    without --baselines the two are one controller."""
+    chosen = []
+    for flag in flags:
+        for choice in ["integral", "plain-integral"] if flag == "integral" else [flag]:
+            prefixes = [BASELINES[choice]] + ([BASELINES["integral"]] if choice == "plain-integral" else [])
+            chosen.append(next(n for prefix in prefixes for n in names if n.startswith(prefix)))
+    return list(dict.fromkeys(chosen))
 
 
 def attacked_case(args: argparse.Namespace) -> Case:
@@ -158,7 +195,7 @@ def chosen_budgets(case: Case, names: Sequence[str]) -> dict[str, AttackBudget]:
 
 
 def attack(args: argparse.Namespace) -> int:
-    case, targets, sources = load_targets(args)
+    case, grid, targets, sources = load_targets(args)
     budgets = args.budgets
     out = cli.output_folder(args.out, "--out")
     key = jax.random.key(SEARCH_SEED)
@@ -193,6 +230,8 @@ def attack(args: argparse.Namespace) -> int:
                 result = jax.jit(jax.vmap(one))(cases, jax.random.split(key, args.cases))
                 jax.block_until_ready(result.objective)
                 figures = summary(result) | {"search_seconds": time.perf_counter() - started}
+                if args.oracle_steps:
+                    figures |= oracle_verdict(*grid, cases, result, budget, args.oracle_steps)
                 report["results"][budget_name][name] = figures
                 plot_worst(env, params, cases, result, (policy, carry), budget, gfm_numbers, out, budget_name, name)
                 attacks = {"budget": budget_name, "budget_description": budget.describe(), **options}
@@ -212,6 +251,29 @@ def attack(args: argparse.Namespace) -> int:
     print(markdown(report))
     print(f"wrote {out / 'attack.json'} and the figures in {out}")
     return 0
+
+
+def oracle_verdict(env, params, cases, result: SearchResult, budget: AttackBudget, steps: int) -> dict[str, int]:
+    """Whether the worst attacks a controller did not recover are recoverable at all: the clairvoyant oracle
+    (:mod:`jaxmg.env.oracle`, ``steps`` Adam steps, 2 restarts) on each, in the absolute-action ``env`` without
+    the alarm, the attack's set-point sequences fixed as found (they do not adapt to its corrections; false
+    data on the meters does not reach the open-loop oracle)."""
+    missed = np.flatnonzero(~np.asarray(result.recovered))
+    if not missed.size:
+        return {"oracle_searched": 0, "oracle_recovered": 0}
+    base = searched_scenario(cases, budget).take(missed)
+    sequences = jax.tree_util.tree_map(lambda leaf: leaf[missed], result.sequences)
+
+    def search(scenario, attack, key):
+        attacked = dataclasses.replace(params, attack_sequences=attack)
+        return best_corrections(env, attacked, scenario, key, steps=steps).trajectory
+
+    keys = jax.random.split(jax.random.key(ORACLE_SEED), missed.size)
+    trajectory = jax.jit(jax.vmap(search))(base, sequences, keys)
+    return {
+        "oracle_searched": int(missed.size),
+        "oracle_recovered": int(recovered(env, params, trajectory, base).sum()),
+    }
 
 
 def _count(n: int, noun: str) -> str:
@@ -431,6 +493,7 @@ def markdown(report: dict) -> str:
     for budget, rows in report["results"].items():
         cells = [
             f"worst {r['worst_case_recovery']:.0%} / random {r['random_recovery']:.0%} ({r['search_seconds']:.0f} s)"
+            + (f"; oracle {r['oracle_recovered']} of {r['oracle_searched']}" if "oracle_searched" in r else "")
             for r in (rows[c] for c in controllers)
         ]
         lines.append(f"| {budget}: {report['budgets'][budget]} | " + " | ".join(cells) + " |")

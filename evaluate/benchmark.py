@@ -208,6 +208,9 @@ def plot_heatmap(table: dict[str, dict[str, dict]], path: Path, title: str) -> N
     plt.close(fig)
 
 
+EXTERNAL_PREFIX = "external "  # the name of an --external controller starts with it
+
+
 def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags that name the controllers to compare: ``--policy`` runs, ``--case``, ``--baselines``."""
     parser.add_argument("--policy", type=Path, action="append", default=[], help="a training run (repeatable)")
@@ -288,7 +291,7 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
         where, name = check_spec(spec, "--external")
         act = load_external_policy(spec, env, params)
         label = Path(where).stem if where.endswith(".py") else where.rsplit(".", 1)[-1]
-        controllers[f"external {label}:{name}"] = (env, params, plain_policy(act))
+        controllers[f"{EXTERNAL_PREFIX}{label}:{name}"] = (env, params, plain_policy(act))
     return case, env, params, controllers
 
 

@@ -180,11 +180,14 @@ def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
     out = tmp_path / "attack"
     argv = ["--controller", "integral", "--budget", "meter", "--cases", "2", "--steps", "2", "--restarts", "2"]
     argv += ["--tolerable-set", "--magnitudes", "0.01,0.02", "--rates", "0.1,inf", "--sensor-magnitudes", "0.001"]
-    assert main([*argv, "--out", str(out)]) == 0
+    assert main([*argv, "--oracle-steps", "2", "--out", str(out)]) == 0
     report = json.loads((out / "attack.json").read_text())
     (name,) = report["results"]["meter"]
     figures = report["results"]["meter"][name]
     assert figures["cases"] == 2 and 0.0 <= figures["worst_case_recovery"] <= figures["random_recovery"] + 1e-9
+    # The oracle asked about every worst attack the controller did not recover.
+    assert figures["oracle_searched"] == round(2 * (1 - figures["worst_case_recovery"]))
+    assert 0 <= figures["oracle_recovered"] <= figures["oracle_searched"]
     row = report["tolerable_set"][name]
     assert len(row["v_set_worst_case_recovery"]) == 2 and len(row["v_set_frontier_pu"]) == 2
     for png in ("tolerable_frontier.png", "tolerable_integral.png", "worst_meter_integral.png"):

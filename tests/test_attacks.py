@@ -59,7 +59,8 @@ def _random_scenarios(n: int, seed: int):
     )
 
 
-@pytest.mark.parametrize("grid_s", [DT, 1e-3], ids=["20ms", "1ms"])
+# 1 ms in the slow tier, to keep the README's test command in budget
+@pytest.mark.parametrize("grid_s", [DT, pytest.param(1e-3, marks=pytest.mark.slow)], ids=["20ms", "1ms"])
 def test_the_numpy_twin_gives_exactly_the_jax_offsets(grid_s):
     table = _random_scenarios(N_SCENARIOS, seed=round(1 / grid_s))
     time_s = jnp.arange(round(4.5 / grid_s)) * grid_s

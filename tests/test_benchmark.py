@@ -189,3 +189,21 @@ def test_a_skipped_oracle_is_reported_as_skipped_and_every_controller_and_family
     text = (out / "suite.md").read_text()
     assert "| shipped | not searched (50.0% by a controller, the oracle skipped) |" in text
     assert "The clairvoyant oracle was skipped (--oracle-steps 0)" in text
+
+
+def test_tuned_integral_gains_bring_the_plain_integral_controller_beside_them(islanded_case, env_and_params):
+    from evaluate.attack import chosen_baselines
+    from jaxmg.runs.baselines import DEFAULT_GAINS, baseline_controllers
+
+    env, params = env_and_params
+    default = list(baseline_controllers(islanded_case, env, params, DEFAULT_GAINS))
+    assert default == ["no control", "integral (k 0.8)", "consensus (k 0.8, c 0.1)"]
+    tuned_gains = {**DEFAULT_GAINS, "integral": {"gain": 0.4, "arming_level": 0.006}}
+    tuned = baseline_controllers(islanded_case, env, params, tuned_gains)
+    names = list(tuned)
+    assert names[1:3] == ["integral (k 0.4, alarm 0.60%)", "plain integral (k 0.8)"]
+    assert tuned["plain integral (k 0.8)"][0].config.arming_level == 0.0  # always armed
+    # evaluate.attack: --controller integral attacks both; without tuned gains they are one controller.
+    assert chosen_baselines(names, ["integral"]) == names[1:3]
+    assert chosen_baselines(names, ["plain-integral", "consensus"]) == [names[2], names[3]]
+    assert chosen_baselines(default, ["integral", "plain-integral"]) == ["integral (k 0.8)"]

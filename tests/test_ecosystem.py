@@ -19,6 +19,7 @@ from jaxmg.env.wrappers.gymnasium import CASE_IDS, MicrogridGymEnv, MicrogridVec
 from jaxmg.env.wrappers.gymnax import MicrogridGymnax, five_value_step
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in budget
 def test_the_gymnax_views_reset_step_and_batch_over_faults_through_the_params(env_and_params):
     env, params = env_and_params
     single, multi = MicrogridGymnax(env, params), MicrogridGymnax(env, params, view="multi")

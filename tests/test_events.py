@@ -68,6 +68,7 @@ def _droop_voltages(case, env):
     return np.array(voltages), steady.frequency_pu
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in budget
 def test_load_and_gfl_steps_settle_at_the_droop_steady_state_of_the_scaled_case(env_and_params, islanded_case):
     """+10 % and -15 % of the load, and GFL 5 at 60 % of its set-points, from 0.5 s, no control: after 3.5 s
     (22 time constants of the slowest mode) the observed voltages sit where Newton's method on the droop

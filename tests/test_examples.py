@@ -41,6 +41,7 @@ def test_the_rejax_example_trains_scores_and_saves(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # out of CI's slow tier to keep the CI script in budget; `pytest -m long` runs it
 def test_the_jaxmarl_and_gymnasium_examples_run(tmp_path):
     out = _run([str(EXAMPLES / "jaxmarl_independent.py"), "--generations", "2", "--population", "8"], tmp_path)
     assert "generation 2:" in out and "independent ES:" in out

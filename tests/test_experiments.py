@@ -8,6 +8,7 @@ import pytest
 
 
 @pytest.mark.slow
+@pytest.mark.long  # out of CI's slow tier to keep the CI script in budget; `pytest -m long` runs it
 def test_paper_experiment_writes_curves_finals_and_figures(tmp_path, monkeypatch, env_and_params):
     import train.experiments as experiments
 

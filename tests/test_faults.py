@@ -83,6 +83,7 @@ def test_faults_off_observe_the_true_ratio_and_apply_the_sent_action_bitwise(sho
         np.testing.assert_array_equal(again[name], out[name], err_msg=name)
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in budget
 def test_run_episode_and_step_keep_working_with_raw_and_typed_keys(short):
     env, params = short
     policy, carry = integral_controller(env, params)
@@ -210,6 +211,7 @@ def test_vmap_over_a_batch_of_faults_under_jit(short, roll):
     assert not np.allclose(together["applied"][2], together["applied"][0])
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in budget
 def test_episode_return_gradient_wrt_actions_is_finite_with_noise_on(short):
     env, params = short
     noisy = with_faults(params, noise_std=0.005, dropout_prob=0.2, correction_delay=1)

@@ -101,6 +101,7 @@ def _bandit_batch(key, sac, n=256):
     return obs
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in budget
 def test_sac_learns_a_one_step_bandit():
     """Reward -(a - 0.5)^2 and every step terminal: the deterministic action must approach 0.5."""
     sac = SAC(SACConfig(initial_alpha=0.05), obs_size=2, action_size=1)

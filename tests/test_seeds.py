@@ -91,6 +91,7 @@ def test_seed_k_of_the_vmapped_chunked_run_is_the_single_seed_run(env_and_params
 
 
 @pytest.mark.slow
+@pytest.mark.long  # out of CI's slow tier to keep the CI script in budget; `pytest -m long` runs it
 def test_train_seeds_logs_every_chunk_and_equals_the_pure_train_function(env_and_params):
     env, params = env_and_params
     trainer = Trainer(env, tiny("decentralized"))

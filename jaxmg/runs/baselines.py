@@ -18,6 +18,10 @@ DEFAULT_GAINS = {
     "integral": {"gain": 0.8, "arming_level": 0.0},
     "consensus": {"error_gain": 0.8, "consensus_gain": 0.1, "arming_level": 0.0},
 }
+# The plain integral controller (the default gain, always armed) is reported beside tuned gains: the tuning
+# scores training draws of the test distribution, where the alarm pays, while under optimised drift the plain
+# one is the stronger; each baseline is compared at its strongest.
+PLAIN_INTEGRAL = "plain integral"
 
 
 def load_gains(path: Path | None) -> dict[str, dict[str, float]]:
@@ -40,7 +44,9 @@ def baseline_controllers(
     case, env: MicrogridEnv, params: EnvParams, gains: dict[str, dict[str, float]]
 ) -> dict[str, tuple[MicrogridEnv, EnvParams, tuple]]:
     """No control, the integral and the consensus controller at ``gains`` (:func:`load_gains`), each as
-    ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env`` with its own alarm level."""
+    ``name: (env, params, (policy, carry))`` in the case's absolute-action ``env`` with its own alarm level; and,
+    when the integral gains are not the default ones, the plain integral controller too (:data:`PLAIN_INTEGRAL`:
+    the default gain, always armed)."""
     integral, consensus = dict(gains["integral"]), dict(gains["consensus"])
     for name, values in (("integral", integral), ("consensus", consensus)):
         if values["arming_level"] >= env.config.band:
@@ -48,6 +54,15 @@ def baseline_controllers(
                 f"--baselines: {name}.arming_level {values['arming_level']!r} must be below the band {env.config.band}"
             )
     integral_env, consensus_env = (env.with_arming_level(g.pop("arming_level")) for g in (integral, consensus))
+    plain = DEFAULT_GAINS["integral"]
+    plain_env = env.with_arming_level(plain["arming_level"])
+    extra: dict[str, tuple[MicrogridEnv, EnvParams, tuple]] = {}
+    if dict(gains["integral"]) != plain:
+        extra[f"{PLAIN_INTEGRAL} (k {plain['gain']:g})"] = (
+            plain_env,
+            params,
+            integral_controller(plain_env, params, gain=plain["gain"]),
+        )
     return {
         "no control": (env, params, no_control(env)),
         f"integral (k {integral['gain']:g}{_alarm(integral_env)})": (
@@ -55,6 +70,7 @@ def baseline_controllers(
             params,
             integral_controller(integral_env, params, gain=integral["gain"]),
         ),
+        **extra,
         f"consensus (k {consensus['error_gain']:g}, c {consensus['consensus_gain']:g}{_alarm(consensus_env)})": (
             consensus_env,
             params,

@@ -141,6 +141,10 @@ class MicrogridVectorEnv(gymnasium.vector.VectorEnv):
             self._next[k] = int(self._rngs[k].integers(len(self.params.scenarios)))
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        """Every copy at the start of an episode; ``seed`` (one for all, ``seed + i`` each, or one per copy)
+        reseeds the copies' attack draws. Options are refused: every copy draws from the training pool."""
+        if options:
+            raise ValueError(f"MicrogridVectorEnv.reset takes no options, got {sorted(options)}")
         super().reset(seed=seed if isinstance(seed, int) else None)
         if seed is not None:
             seeds = seed if isinstance(seed, list) else [seed + k for k in range(self.num_envs)]
