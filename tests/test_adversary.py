@@ -143,7 +143,9 @@ def test_the_attack_cli_refuses_bad_input_in_one_line_before_writing(tmp_path, c
 
     out = tmp_path / "attack"
     assert main(["--out", str(out)]) == 2
-    assert capsys.readouterr().err.strip() == "error: --policy/--controller: name at least one controller to attack"
+    assert capsys.readouterr().err.strip() == (
+        "error: --policy/--controller/--external: name at least one controller to attack"
+    )
     assert main(["--controller", "integral", "--budget", "nope", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --budget nope: not one of the case's budgets")

@@ -496,6 +496,7 @@ run_case(CaseSpec.read(Path({str(tmp_path / "spec.json")!r})), Path({str(tmp_pat
 
 @pytest.mark.cosim
 @pytest.mark.slow
+@pytest.mark.long  # out of CI's slow tier for its budget; the searched Vset sequence's replay covers the attack path
 def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_path, env_and_params):
     from validate.gridlabd.jax_reference import set_point_schedule, trace
 
@@ -519,7 +520,7 @@ def test_a_pset_attack_replayed_on_gridlabd_moves_the_gfm_powers_as_in_jax(tmp_p
 
 @pytest.mark.cosim
 @pytest.mark.slow
-@pytest.mark.long  # to keep CI in budget; the Pset attack's replay covers the attack path in the slow tier
+@pytest.mark.long  # to keep CI in budget; the searched Vset sequence's replay covers the attack path in the slow tier
 def test_a_coordinated_attack_with_a_ramp_replayed_on_gridlabd_settles_as_in_jax(tmp_path, env_and_params):
     from jaxmg.env.attacks import per_gfm
     from validate.gridlabd.jax_reference import set_point_schedule, trace

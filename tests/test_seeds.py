@@ -47,8 +47,11 @@ def test_seed_keys_are_the_single_seed_keys():
 
 
 @pytest.mark.slow
-# FedSAC covers the aggregation path; the centralised critic runs before a release (long) to keep CI in budget.
-@pytest.mark.parametrize("mode", ["fed", pytest.param("centralized", marks=pytest.mark.long)])
+# Both modes before a release (long), to keep the CI script in budget; the seeds' path stays in CI through the
+# failing-seed test.
+@pytest.mark.parametrize(
+    "mode", [pytest.param("fed", marks=pytest.mark.long), pytest.param("centralized", marks=pytest.mark.long)]
+)
 def test_seed_k_of_the_vmapped_chunked_run_is_the_single_seed_run(env_and_params, mode):
     env, params = env_and_params
     trainer = Trainer(env, tiny(mode))
