@@ -49,7 +49,7 @@ import numpy as np
 from jaxmg.grid.case import Case, Inverter
 from jaxmg.grid.network import topology
 from jaxmg.grid.tables import PHASES
-from validate.gridlabd.glm_format import glm_complex, glm_module, glm_object, inverter_name, node_name
+from validate.gridlabd.glm_format import bus_objects, glm_complex, glm_module, glm_object, inverter_name, node_name
 from validate.gridlabd.glm_imported import imported_grid_objects
 
 START_TIME = "2026-01-01 00:00:00"
@@ -149,19 +149,20 @@ def _hand_built_objects(case: Case, gfm_terminal_voltage: np.ndarray) -> tuple[l
     v_ln = case.base.kv_ll * 1000.0 / math.sqrt(3.0)
     topo = topology(case)
     phases = _node_phases(topo)
+    bus_phases = {node: phases[node] for node in sorted(topo.energized, key=_node_key)}
+    bases = dict.fromkeys(topo.energized, v_ln)  # every energized node at the feeder's base, ...
+    for x in topo.transformers:
+        bases[x.node_low] = x.kv_low * 1000.0 / math.sqrt(3.0)  # ... a transformer's secondary at its own
     objects = [
         *_line_configurations(case, topo),
-        *_nodes(case, topo, phases, gfm_terminal_voltage, v_ln),
+        *bus_objects(case, bus_phases, bases, gfm_terminal_voltage),
         *_lines(case, topo),
         *_links(topo, phases, v_ln),
         *_transformers(topo),
         *_capacitors(case, topo, phases, v_ln),
         *_loads(case, topo, v_ln),
     ]
-    bases = dict.fromkeys(topo.energized, v_ln)
-    for x in topo.transformers:
-        bases[x.node_low] = x.kv_low * 1000.0 / math.sqrt(3.0)
-    return objects, {node: phases[node] for node in topo.energized}, bases
+    return objects, bus_phases, bases
 
 
 def _header(case: Case, stop_s: float, dt_ns: int) -> str:
@@ -206,27 +207,6 @@ def _line_configurations(case: Case, topo) -> list[str]:
                     c_nf = cfg.b_us_per_mile[i][j] * 1e3 / (2.0 * math.pi * case.base.frequency_hz)
                     props[f"c{i + 1}{j + 1}"] = f"{c_nf:.12g}"
         out.append(glm_object("line_configuration", props))
-    return out
-
-
-def _nodes(case: Case, topo, phases: dict[str, str], gfm_terminal_voltage: np.ndarray, v_ln: float) -> list[str]:
-    """Every energized node at its nominal voltage (a transformer's secondary at its own); the GFMs' as swing
-    meters started at ``gfm_terminal_voltage`` (GFM 1 ``SWING``, the others ``SWING_PQ``)."""
-    nominal = {node: v_ln for node in topo.energized}
-    for x in topo.transformers:
-        nominal[x.node_low] = x.kv_low * 1000.0 / math.sqrt(3.0)
-    gfm_nodes = {g.node: k for k, g in enumerate(case.gfms)}
-    out = []
-    for node in sorted(topo.energized, key=_node_key):
-        props = {"name": node_name(node), "phases": phases[node] + "N", "nominal_voltage": f"{nominal[node]:.12g}"}
-        kind = "node"
-        if node in gfm_nodes:
-            k = gfm_nodes[node]
-            kind = "meter"
-            props["bustype"] = "SWING" if k == 0 else "SWING_PQ"
-            for p, v in zip(PHASES, gfm_terminal_voltage[k], strict=True):
-                props[f"voltage_{p}"] = glm_complex(v * v_ln)
-        out.append(glm_object(kind, props))
     return out
 
 

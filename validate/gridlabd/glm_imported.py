@@ -38,7 +38,7 @@ from jaxmg.grid.case import Case
 from jaxmg.grid.imported import GROUND, Element, ImportedFeeder, Load, node_phase
 from jaxmg.grid.imported_network import energized_nodes, in_service_elements, load_branches, load_parts
 from jaxmg.grid.tables import PHASES
-from validate.gridlabd.glm_format import glm_complex, glm_object, node_name
+from validate.gridlabd.glm_format import bus_objects, glm_complex, glm_object, node_name
 
 # Relative: how closely a matrix must have the structure of the object it becomes. The engine's transformer
 # matrices hold their ratios to about 1e-8 (single-precision arithmetic inside OpenDSS).
@@ -84,7 +84,7 @@ def imported_grid_objects(case: Case, gfm_terminal_voltage: np.ndarray) -> GridO
     bases = {
         bus: feeder.node_kv_base_ln[f"{bus}.{_conductor(phases[0])}"] * 1000.0 for bus, phases in bus_phases.items()
     }
-    objects = _buses(case, bus_phases, bases, gfm_terminal_voltage)
+    objects = bus_objects(case, bus_phases, bases, gfm_terminal_voltage)
     for element in elements:
         objects += _element(feeder, element, bases, case.base.kva)
     objects += [_load(feeder, load, bases, case.load_scale) for load in loads]
@@ -145,28 +145,6 @@ def _bus_phases(feeder: ImportedFeeder, elements: list[Element], loads: list[Loa
                 )
             found.setdefault(bus, set()).add(phase)
     return {bus: "".join(p for p in PHASES if p in phases) for bus, phases in sorted(found.items())}
-
-
-def _buses(case: Case, bus_phases: dict[str, str], bases: dict[str, float], gfm_voltage: np.ndarray) -> list[str]:
-    """Every bus as a ``node``; the GFMs' as swing meters (GFM 1's ``SWING``, the others ``SWING_PQ``) started at
-    ``gfm_voltage``."""
-    gfm_of = {inv.node: k for k, inv in enumerate(case.gfms)}
-    out = []
-    for bus, phases in bus_phases.items():
-        props: dict[str, object] = {
-            "name": node_name(bus),
-            "phases": phases + "N",
-            "nominal_voltage": f"{bases[bus]:.12g}",
-        }
-        kind = "node"
-        if bus in gfm_of:
-            k = gfm_of[bus]
-            kind = "meter"
-            props["bustype"] = "SWING" if k == 0 else "SWING_PQ"
-            for p, v in zip(PHASES, gfm_voltage[k], strict=True):
-                props[f"voltage_{p}"] = glm_complex(v * bases[bus])
-        out.append(glm_object(kind, props))
-    return out
 
 
 def _terminals(element: Element) -> tuple[list[int], list[int], str, str]:
