@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 import typing
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -188,8 +189,8 @@ def _held_back_stderr() -> Iterator[threading.Event]:
     """Hold back what is written to stderr (and orbax's log) during a save. Once the save succeeds it is
     written out; if the caller sets the yielded event (the save failed), it is dropped: orbax's writer threads
     then fail one by one, each with a traceback that says nothing the one-line error will not. Their last
-    callbacks, orbax's log and the exceptions at interpreter exit stay silenced: the process has failed, and
-    says so in one line."""
+    callbacks, orbax's log, asyncio's reports of the abandoned write tasks and the exceptions at
+    interpreter exit stay silenced: the process has failed, and says so in one line."""
     held, failed = io.StringIO(), threading.Event()
     real, absl = sys.stderr, logging.getLogger("absl")
     level = absl.level
@@ -202,6 +203,8 @@ def _held_back_stderr() -> Iterator[threading.Event]:
             time.sleep(0.5)  # the pending writes' callbacks, still into ``held``
             sys.unraisablehook = lambda _: None
             threading.excepthook = lambda _: None
+            logging.disable(logging.CRITICAL)  # asyncio's "Task exception was never retrieved", at collection
+            warnings.simplefilter("ignore")  # and its "coroutine ... was never awaited", at exit
         sys.stderr = real
         if not failed.is_set():
             absl.setLevel(level)
