@@ -52,6 +52,7 @@ from jaxmg.env.events import BenignFamily, load_benign_families
 from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
+from jaxmg.rl.messages import MessageChannel
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.baselines import baseline_controllers, load_gains
 from jaxmg.runs.evaluation import family_inputs
@@ -226,6 +227,19 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         help="a third-party policy (repeatable): FACTORY(env, params) in MODULE or PATH.py returns a plain "
         "function from the observations (n_agents, size) to the corrections (n_agents,) (jaxmg.runs.external)",
     )
+    parser.add_argument(
+        "--message-loss",
+        type=cli.probability,
+        default=0.0,
+        help="runs whose owners send messages: probability that a message is lost (default 0)",
+    )
+    parser.add_argument(
+        "--message-late",
+        type=cli.probability,
+        default=0.0,
+        help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
+        "(1: always; default 0)",
+    )
 
 
 def check_controller_arguments(args: argparse.Namespace) -> None:
@@ -284,9 +298,14 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     # in the environment it was trained in (its action mode).
     env, params = make(case, action_mode="absolute")
     controllers = baseline_controllers(case, env, params, args.gains)
+    channel = None
+    if args.message_loss > 0 or args.message_late > 0:
+        channel = MessageChannel.of(args.message_loss, args.message_late)
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
-        controllers[name] = (policy_env, policy_params, policy_fn(trainer, state))
+        if trainer.messaging:
+            name = f"{name[:-1]}+messages)"
+        controllers[name] = (policy_env, policy_params, policy_fn(trainer, state, channel))
     for spec in args.external:
         where, name = check_spec(spec, "--external")
         act = load_external_policy(spec, env, params)

@@ -116,6 +116,14 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def probability(text: str) -> float:
+    """An argparse type: a number in [0, 1]."""
+    value = finite_float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
+
+
 def name_list(choices: tuple[str, ...] | None, noun: str = "name") -> Callable[[str], tuple[str, ...]]:
     """An argparse type: comma-separated, distinct, non-empty names out of ``choices`` (any names if None, for
     names only known once the case is read; ``noun`` names one in errors)."""
@@ -315,6 +323,7 @@ __all__ = [
     "output_folder",
     "positive_float",
     "positive_int",
+    "probability",
     "require_extra",
     "run",
     "writable_output_file",

@@ -152,6 +152,11 @@ def trainer_of(args: argparse.Namespace) -> tuple[object, Trainer, object]:
             f"--aggregator krum needs at least 5 owners against one poisoned, case {case.name} has {owners}"
         )
     trainer, params = make_trainer(case, run_config(args))
+    if trainer.messaging:
+        raise UsageError(
+            f"--message-size {trainer.config.message_size}: the owners' processes do not exchange messages; "
+            "train a communicating policy in one process (python -m train.fedsac --message-size N)"
+        )
     if args.owner is not None and args.owner >= owners:
         raise UsageError(f"--owner {args.owner}: case {case.name} has {owners} owners")
     return case, trainer, params

@@ -17,6 +17,7 @@ from flax import struct
 from flax.typing import VariableDict
 
 from jaxmg.rl import options
+from jaxmg.rl.messages import MessageEncoder
 from jaxmg.rl.networks import Actor, TwinCritic, sample_action
 from jaxmg.rl.options import option
 from jaxmg.rl.replay import Transition
@@ -48,6 +49,9 @@ class AgentState(struct.PyTreeNode):
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     alpha_opt: optax.OptState
+    # The owner's message encoder (jaxmg.rl.messages) and its optimizer's state; empty without messages.
+    encoder: VariableDict = struct.field(default_factory=dict)
+    encoder_opt: optax.OptState = struct.field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,10 @@ class SAC:
     smoothness_radius: tuple[float, ...] | None = None
     smoothness_weight: float = 0.0
     smoothness_steps: int = 3
+    # Learned messages (jaxmg.rl.messages): the entries of the message this agent sends (0: none) and of the
+    # reading it encodes. ``obs_size`` counts what the agent hears, which the trainer appends.
+    message_size: int = 0
+    message_reading_width: int = 0
 
     def actor_obs(self, obs: jax.Array) -> jax.Array:
         return obs if self.actor_mask is None else obs * jnp.asarray(self.actor_mask, obs.dtype)
@@ -82,8 +90,19 @@ class SAC:
     def optimizer(self) -> optax.GradientTransformation:
         return optax.adam(self.config.learning_rate)
 
+    @property
+    def encoder_net(self) -> MessageEncoder:
+        return MessageEncoder(self.message_size)
+
+    def encode(self, encoder: VariableDict, reading: jax.Array) -> jax.Array:
+        """The message this agent sends about ``reading`` (..., message_reading_width)."""
+        return cast(jax.Array, self.encoder_net.apply(encoder, reading))
+
     def init(self, key: jax.Array) -> AgentState:
         actor_key, critic_key = jax.random.split(key)
+        encoder: VariableDict = {}
+        if self.message_size > 0:
+            encoder = self.encoder_net.init(jax.random.fold_in(key, 3), jnp.zeros((1, self.message_reading_width)))
         obs = jnp.zeros((1, self.obs_size))
         action = jnp.zeros((1, self.action_size))
         actor = self.actor_net.init(actor_key, obs)
@@ -97,6 +116,8 @@ class SAC:
             actor_opt=self.optimizer.init(actor),
             critic_opt=self.optimizer.init(critic),
             alpha_opt=self.optimizer.init(log_alpha),
+            encoder=encoder,
+            encoder_opt=self.optimizer.init(encoder) if encoder else {},
         )
 
     def actor_output(self, actor: VariableDict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -148,6 +169,15 @@ class SAC:
         self, agent: AgentState, batch: Transition, key: jax.Array, twin: jax.Array
     ) -> tuple[AgentState, dict[str, jax.Array]]:
         """One gradient step of the critics, the actor and the temperature on ``batch``."""
+        new_agent, metrics, _ = self.update_with_input_gradient(agent, batch, key, twin, False)
+        return new_agent, metrics
+
+    def update_with_input_gradient(
+        self, agent: AgentState, batch: Transition, key: jax.Array, twin: jax.Array, input_gradient: bool = True
+    ) -> tuple[AgentState, dict[str, jax.Array], jax.Array | None]:
+        """:meth:`update`, and with ``input_gradient`` the gradient of the critics' and the actor's losses with
+        respect to ``batch.obs`` (what carries the messages' gradients to their senders), else None. The encoder
+        is left as it is: the trainer updates it from the gradients of every receiver."""
         config = self.config
         target_key, actor_key = jax.random.split(key)
         smooth_key = jax.random.fold_in(key, 2)  # a stream of its own: the other keys stay as they were
@@ -158,24 +188,28 @@ class SAC:
         target = batch.reward + config.gamma * (1.0 - batch.done) * (next_q - alpha * next_log_prob)
         target = jax.lax.stop_gradient(target)
 
-        def critic_loss(critic):
-            q = self.critic_output(critic, batch.obs, batch.action)
+        argnums = (0, 1) if input_gradient else 0
+
+        def critic_loss(critic, obs):
+            q = self.critic_output(critic, obs, batch.action)
             errors = jnp.mean((q - target) ** 2, axis=-1)
             return jnp.where(twin, errors[0] + errors[1], errors[0]), jnp.mean(q[0])
 
-        (c_loss, q_mean), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(agent.critic)
+        (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss, argnums, has_aux=True)(agent.critic, batch.obs)
+        c_grad, c_obs_grad = c_grads if input_gradient else (c_grads, None)
         c_updates, critic_opt = self.optimizer.update(c_grad, agent.critic_opt, agent.critic)
         critic = optax.apply_updates(agent.critic, c_updates)
 
-        def actor_loss(actor):
-            action, log_prob = self._policy(actor, batch.obs, actor_key)
-            q = self._value(self.critic_output(critic, batch.obs, action), twin)
+        def actor_loss(actor, obs):
+            action, log_prob = self._policy(actor, obs, actor_key)
+            q = self._value(self.critic_output(critic, obs, action), twin)
             loss = jnp.mean(alpha * log_prob - q)
             if self.smoothness_radius is not None:
-                loss = loss + self.smoothness_weight * self.sensitivity(actor, batch.obs, smooth_key)
+                loss = loss + self.smoothness_weight * self.sensitivity(actor, obs, smooth_key)
             return loss, log_prob
 
-        (a_loss, log_prob), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, argnums, has_aux=True)(agent.actor, batch.obs)
+        a_grad, a_obs_grad = a_grads if input_gradient else (a_grads, None)
         a_updates, actor_opt = self.optimizer.update(a_grad, agent.actor_opt, agent.actor)
         actor = optax.apply_updates(agent.actor, a_updates)
 
@@ -189,7 +223,7 @@ class SAC:
         log_alpha = optax.apply_updates(agent.log_alpha, al_updates)
 
         target_critic = optax.incremental_update(critic, agent.target_critic, config.tau)
-        new_agent = AgentState(
+        new_agent = agent.replace(
             actor=actor,
             critic=critic,
             target_critic=target_critic,
@@ -206,7 +240,8 @@ class SAC:
             "q_mean": q_mean,
             "entropy": -jnp.mean(log_prob),
         }
-        return new_agent, metrics
+        obs_grad = None if c_obs_grad is None or a_obs_grad is None else c_obs_grad + a_obs_grad
+        return new_agent, metrics, obs_grad
 
 
 __all__ = ["SAC", "AgentState", "SACConfig"]

@@ -26,8 +26,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from flax import struct
 
+from jaxmg.env.controllers import microgrid_adjacency
 from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, MicrogridEnv, faults_in_axes, make
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import RunError
@@ -36,6 +38,7 @@ from jaxmg.rl import options, privacy
 from jaxmg.rl import poisoning as poisonings
 from jaxmg.rl.aggregation import CriticTransform, aggregation_round
 from jaxmg.rl.aggregators import AGGREGATORS, aggregation_chain, check_learners, is_aggregation_step, round_key
+from jaxmg.rl.messages import MessageChannel, draw_delivery, graph_array, heard, message_readings
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.options import ConfigError, option
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
@@ -166,10 +169,37 @@ class TrainConfig:
     dp_noise_multiplier: float = option(
         0.0, help="Gaussian noise on the sum of the clipped updates, in units of the clip norm", group="privacy", low=0
     )
+    # Learned messages between neighbouring owners (jaxmg.rl.messages), trained through the receivers' losses.
+    message_size: int = option(
+        0,
+        help="entries of the message each owner sends its neighbours every interval (0: no messages)",
+        group="messages",
+        low=0,
+    )
+    message_loss: float = option(
+        0.25, help="in training: probability that a message is lost", group="messages", low=0, below=1
+    )
+    message_late: float = option(
+        0.25,
+        help="in training: probability that a sender's messages arrive one interval late",
+        group="messages",
+        low=0,
+        high=1,
+    )
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
         options.check(self)
+        if self.message_size > 0 and self.learners != "per_agent":
+            raise ConfigError(lambda name: f"{name('message_size')} needs per-agent learners (owners that talk)")
+        if self.message_size > 0 and self.observation_history < 2 + int(self.message_late > 0):
+            raise ConfigError(
+                lambda name: (
+                    f"{name('message_size')} needs {name('observation_history')} of at least "
+                    f"{2 + int(self.message_late > 0)} (a message encodes a reading one interval old, "
+                    f"two when late), got {self.observation_history}"
+                )
+            )
         if self.adversarial_sensor_pu > 0 and self.observation_scaling != "band":
             raise ConfigError(
                 lambda name: (
@@ -288,8 +318,13 @@ class Trainer:
     env: MicrogridEnv
     config: TrainConfig
     training: TrainingDistribution | None = None
+    # Who listens to whom when the owners send messages (``message_graph[i][j]``: receiver i, sender j); the
+    # case's communication graph, which ``make_trainer`` reads.
+    message_graph: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self):
+        if self.messaging and self.message_graph is None:
+            raise ValueError("a config with messages needs the owners' communication graph (use make_trainer)")
         if self.config.randomize and self.training is None:
             raise ValueError("a randomize config needs the case's training distribution (use make_trainer)")
         if self.config.observation_history != self.env.config.observation_history:
@@ -319,12 +354,38 @@ class Trainer:
         return 1 if self.centralized else self.env.n_agents
 
     @property
+    def messaging(self) -> bool:
+        """Whether the owners send each other learned messages (``config.message_size``)."""
+        return self.config.message_size > 0
+
+    @property
+    def heard_size(self) -> int:
+        """The entries an owner's observation gains from what it hears: the mean message and the share that came."""
+        return self.config.message_size + 1 if self.messaging else 0
+
+    @property
+    def training_channel(self) -> MessageChannel:
+        """The message links the agents train with: lost and late as the config says."""
+        return MessageChannel.of(self.config.message_loss, self.config.message_late)
+
+    def hear(self, encoders: Any, obs: jax.Array, key: jax.Array, channel: MessageChannel) -> jax.Array:
+        """Every owner's normalised observation (..., n_agents, obs) with what it hears appended: its neighbours'
+        messages about their earlier readings, encoded by ``encoders`` (stacked per owner), delivered through
+        ``channel`` with draws from ``key``. Without messages, ``obs`` itself."""
+        if not self.messaging or self.message_graph is None:
+            return obs
+        age, arrived = draw_delivery(key, channel, obs.shape[:-1])
+        readings = message_readings(obs, self.env.observed_phases_per_agent, age)
+        messages = jax.vmap(self.sac.encode, in_axes=(0, -2), out_axes=-2)(encoders, readings)
+        return jnp.concatenate([obs, heard(messages, graph_array(self.message_graph), arrived)], axis=-1)
+
+    @property
     def actor_mask(self) -> tuple[float, ...] | None:
         """The SAC actor's input mask of one learner (None: it sees its whole observation)."""
         env = self.env
         if self.config.actor_sees_correction or not env.config.observe_previous_action:
             return None
-        agent = [1.0] * env.observed_voltage_width + [0.0]
+        agent = [1.0] * env.observed_voltage_width + [0.0] + [1.0] * self.heard_size
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
     @property
@@ -334,8 +395,8 @@ class Trainer:
         env, radius = self.env, self.config.adversarial_sensor_pu
         if radius <= 0:
             return None
-        agent = [radius / env.config.band] * env.observed_voltage_width + [0.0] * int(
-            env.config.observe_previous_action
+        agent = [radius / env.config.band] * env.observed_voltage_width + [0.0] * (
+            int(env.config.observe_previous_action) + self.heard_size
         )
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
@@ -352,7 +413,7 @@ class Trainer:
             (env.n_agents * env.observation_size, env.n_agents)
             if self.centralized
             else (
-                env.observation_size,
+                env.observation_size + self.heard_size,
                 env.action_size,
             )
         )
@@ -362,6 +423,8 @@ class Trainer:
             self.actor_mask,
             smoothness_radius=self.smoothness_radius,
             smoothness_weight=self.config.adversarial_weight,
+            message_size=self.config.message_size,
+            message_reading_width=env.observed_phases_per_agent,
         )
 
     # --- views between the environment's agents and the learners ---
@@ -378,10 +441,20 @@ class Trainer:
         return jnp.sum(reward, axis=-1, keepdims=True) if self.centralized else reward
 
     def policy_action(
-        self, agents: AgentState, stats: RunningStats, obs: jax.Array, key: jax.Array, deterministic: bool = False
+        self,
+        agents: AgentState,
+        stats: RunningStats,
+        obs: jax.Array,
+        key: jax.Array,
+        deterministic: bool = False,
+        channel: MessageChannel | None = None,
     ) -> jax.Array:
-        """Actions (n_envs, n_agents) of every learner for a batch of env observations."""
+        """Actions (n_envs, n_agents) of every learner for a batch of env observations; with messages, each owner
+        hears its neighbours through ``channel`` (None: healthy links)."""
         learner_obs = normalize(stats, self.learner_obs(obs))
+        if self.messaging:
+            channel = MessageChannel.healthy() if channel is None else channel
+            learner_obs = self.hear(agents.encoder, learner_obs, jax.random.fold_in(key, 7), channel)
         keys = jax.random.split(key, self.n_learners)
         act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k, deterministic), in_axes=(0, 1, 0), out_axes=1)
         return self.env_action(act(agents, learner_obs, keys))
@@ -506,7 +579,7 @@ class Trainer:
         config = self.config
         params = self.training_params(params)
         key, action_key, random_key, reset_key, update_key = jax.random.split(state.key, 5)
-        policy = self.policy_action(state.agents, state.stats, state.obs, action_key)
+        policy = self.policy_action(state.agents, state.stats, state.obs, action_key, channel=self.training_channel)
         uniform = jax.random.uniform(random_key, policy.shape, minval=-1.0, maxval=1.0)
         exploring = state.iteration * config.n_envs < config.random_env_steps
         action = jnp.where(exploring, uniform, policy)
@@ -537,7 +610,10 @@ class Trainer:
             batch = batch.replace(obs=normalize(stats, batch.obs), next_obs=normalize(stats, batch.next_obs))
             twin = updates < config.twin_fraction * config.total_updates
             keys = jax.random.split(step_key, n_learners)
-            agents, metrics = jax.vmap(self.sac.update, in_axes=(0, 1, 0, None))(agents, batch, keys, twin)
+            if self.messaging:
+                agents, metrics = self.update_with_messages(agents, batch, keys, twin, jax.random.fold_in(key, 5))
+            else:
+                agents, metrics = jax.vmap(self.sac.update, in_axes=(0, 1, 0, None))(agents, batch, keys, twin)
             aggregated = self.aggregate(agents, updates, aggregation)
             aggregate = is_aggregation_step(updates + 1, config.fed_start, config.fed_every)
             agents, aggregation = jax.tree_util.tree_map(
@@ -579,6 +655,23 @@ class Trainer:
             nonconverged=jnp.sum(~stepped.info["converged"]),
         )
 
+    def update_with_messages(
+        self, agents: AgentState, batch: Transition, keys: jax.Array, twin: jax.Array, key: jax.Array
+    ) -> tuple[AgentState, dict[str, jax.Array]]:
+        """One gradient step of every owner on ``batch`` (normalised, per owner on axis 1) with what each hears,
+        its messages drawn anew through the training channel; every encoder then steps on the gradients its
+        messages received from all its neighbours' losses."""
+        hear_key, next_key = jax.random.split(key)
+        channel = self.training_channel
+        obs, pullback = jax.vjp(lambda encoders: self.hear(encoders, batch.obs, hear_key, channel), agents.encoder)
+        next_obs = self.hear(agents.encoder, batch.next_obs, next_key, channel)
+        update = jax.vmap(self.sac.update_with_input_gradient, in_axes=(0, 1, 0, None), out_axes=(0, 0, 1))
+        agents, metrics, obs_grad = update(agents, batch.replace(obs=obs, next_obs=next_obs), keys, twin)
+        (encoder_grad,) = pullback(obs_grad)
+        optimizer = self.sac.optimizer
+        step, encoder_opt = jax.vmap(optimizer.update)(encoder_grad, agents.encoder_opt, agents.encoder)
+        return agents.replace(encoder=optax.apply_updates(agents.encoder, step), encoder_opt=encoder_opt), metrics
+
     def run(self, state: TrainState, params: EnvParams, iterations: int) -> tuple[TrainState, IterationMetrics]:
         """``iterations`` iterations inside one ``lax.scan`` (jit this with ``iterations`` static)."""
         return jax.lax.scan(lambda s, _: self.iterate(s, params), state, None, length=iterations)
@@ -605,7 +698,10 @@ def make_trainer(
     training = load_training_distribution(case, env.config) if config.randomize else None
     if training is not None and not config.benign_episodes:
         training = dataclasses.replace(training, events=None)
-    return Trainer(env, config, training), params
+    graph = None
+    if config.message_size > 0:
+        graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
+    return Trainer(env, config, training, graph), params
 
 
 __all__ = [

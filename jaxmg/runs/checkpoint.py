@@ -327,9 +327,10 @@ def set_aside_newer(folder: Path, step: int) -> list[Path]:
 def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     """The train state of checkpoint ``step``, checked against ``template``'s structure and shapes.
 
-    A checkpoint of the layout without an ``aggregation`` field restores too: its ``last_aggregate`` field (which
-    that layout held for the configs that read the last aggregate) becomes the state of every step of the
-    aggregation chain that keeps one.
+    Checkpoints of two earlier layouts restore too. One without an ``aggregation`` field: its
+    ``last_aggregate`` field (which that layout held for the configs that read the last aggregate) becomes the
+    state of every step of the aggregation chain that keeps one. One whose agents have no message encoder
+    (``AgentState.encoder``), written before messages existed: it restores into a config without messages.
     """
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
     why = damage(folder, step, _writes_checksums(folder))
@@ -337,35 +338,59 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged ({why})")
     checkpoints = _reader(folder)
     try:
-        stored = _stored_fields(folder, step)
+        stored, stored_agent = _stored_fields(folder, step)
         before_chain_state = "aggregation" not in stored
-        if before_chain_state:
-            abstract = _without_chain_state(abstract, "last_aggregate" in stored, f"{folder}: checkpoint {step}")
+        before_messages = "encoder" not in stored_agent
+        layout: Any = abstract
+        if before_chain_state or before_messages:
+            where = f"{folder}: checkpoint {step}"
+            layout = {f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract)}
+            if before_chain_state:
+                layout = _without_chain_state(abstract, "last_aggregate" in stored, where)
+            if before_messages:
+                layout["agents"] = _without_encoder(abstract.agents, where)
         try:
-            restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+            restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(layout)))
         except Exception as error:
             raise _unreadable(folder, step, error) from None
     finally:
         checkpoints.close()
     state = restored["state"]
-    if not before_chain_state:
+    if not (before_chain_state or before_messages):
         return state
+    if before_messages:
+        state["agents"] = template.agents.replace(**state["agents"])
+    if not before_chain_state:
+        return template.replace(**state)
     last = state.pop("last_aggregate", None)
     kept = tuple(last if jax.tree_util.tree_leaves(own) else own for own in template.aggregation)
     return template.replace(**state, aggregation=kept)
 
 
-def _stored_fields(folder: Path, step: int) -> set[str]:
-    """The top-level fields of the train state that checkpoint ``step`` holds."""
+def _stored_fields(folder: Path, step: int) -> tuple[set[str], set[str]]:
+    """The top-level fields of the train state that checkpoint ``step`` holds, and those of its agents."""
     handlers = {"state": ocp.StandardCheckpointHandler(), "record": ocp.JsonCheckpointHandler()}
     options = ocp.CheckpointManagerOptions(create=False)
     reader = ocp.CheckpointManager(folder.resolve() / "checkpoints", options=options, item_handlers=handlers)
     try:
-        return set(reader.item_metadata(step)["state"].keys())
+        state = reader.item_metadata(step)["state"]
+        return set(state.keys()), set(state["agents"].keys())
     except Exception as error:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
     finally:
         reader.close()
+
+
+def _without_encoder(agents: Any, where: str) -> dict[str, Any]:
+    """The abstract agents of a checkpoint written before message encoders: every field but the encoder's,
+    which the config must not need."""
+    if jax.tree_util.tree_leaves((agents.encoder, agents.encoder_opt)):
+        raise CheckpointError(f"{where}: written without message encoders, which this config's messages need")
+    return {f.name: getattr(agents, f.name) for f in dataclasses.fields(agents) if f.name not in ENCODER_FIELDS}
+
+
+# The agents' fields that checkpoints written before learned messages lack.
+ENCODER_FIELDS = ("encoder", "encoder_opt")
 
 
 def _without_chain_state(abstract: TrainState, has_last_aggregate: bool, where: str) -> dict[str, Any]:

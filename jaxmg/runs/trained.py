@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.errors import DataError, UsageError
 from jaxmg.grid.case import Case, load_case
+from jaxmg.rl.messages import MessageChannel
 from jaxmg.rl.trainer import Trainer, TrainState, make_trainer
 from jaxmg.runs import checkpoint as ckpt
 
@@ -46,9 +47,22 @@ def check_case_of_runs(given: str | None, policies: Sequence[Path], flag: str = 
             )
 
 
-def policy_fn(trainer: Trainer, state: TrainState):
-    def policy(obs: jax.Array, carry: jax.Array):
-        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
-        return action, carry
+def policy_fn(trainer: Trainer, state: TrainState, channel: MessageChannel | None = None):
+    """The deterministic policy of a trained state for :func:`jaxmg.env.rollout.run_episode`, and its first carry.
 
-    return policy, jnp.zeros(())
+    With messages the owners hear each other through ``channel`` (None: healthy links); a faulty channel's
+    draws come from a key the policy carries from step to step. Without, the carry is unused."""
+    if not trainer.messaging or channel is None:
+
+        def policy(obs: jax.Array, carry: jax.Array):
+            action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
+            return action, carry
+
+        return policy, jnp.zeros(())
+
+    def policy_over_channel(obs: jax.Array, key: jax.Array):
+        key, draw = jax.random.split(key)
+        action = trainer.policy_action(state.agents, state.stats, obs[None], draw, True, channel)[0]
+        return action, key
+
+    return policy_over_channel, jax.random.key(0)

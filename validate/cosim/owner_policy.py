@@ -249,6 +249,11 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
+    if trainer.messaging:
+        raise PolicyFileError(
+            "a policy whose owners send each other messages needs their messages; the owners' federates do not "
+            "carry them over HELICS (train without --message-size to replay on GridLAB-D)"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     variance = np.asarray(state.stats.m2) / max(float(state.stats.count), 1.0)
     paths = []
