@@ -17,6 +17,7 @@ from jaxmg.rl.normalization import normalize
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.replay import Transition
 from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+from jaxmg.runs.trained import policy_fn
 
 
 @pytest.fixture(scope="module")
@@ -93,3 +94,15 @@ def test_messages_refuse_a_central_learner_and_a_history_too_short_for_their_age
     with pytest.raises(ConfigError, match="at least 3"):
         TrainConfig(message_size=4, observation_history=2)
     TrainConfig(message_size=4, observation_history=2, message_late=0.0)  # one interval old fits
+
+
+def test_over_a_dead_channel_the_deployed_policy_acts_on_silence(talking):
+    trainer, _, state = talking
+    policy, carry = policy_fn(trainer, state, MessageChannel.of(1.0, 0.0))
+    obs = state.obs[0]
+    action, carry = policy(obs, carry)
+    silent = jnp.concatenate([normalize(state.stats, obs), jnp.zeros((3, trainer.heard_size))], axis=-1)
+    alone = jax.vmap(lambda agent, o: trainer.sac.act(agent, o, jax.random.key(0), True))(state.agents, silent)
+    np.testing.assert_allclose(np.asarray(action), np.asarray(alone[:, 0]), rtol=1e-6)
+    healthy, _ = policy_fn(trainer, state)[0](obs, jnp.zeros(()))
+    assert not np.allclose(np.asarray(healthy), np.asarray(action))  # what the neighbours say matters
