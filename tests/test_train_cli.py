@@ -333,6 +333,10 @@ SHARED = {
     "poisoned_owner": 0,
     "dp_clip_norm": 0.0,
     "dp_noise_multiplier": 0.0,
+    # Learned messages, off (added after the presets became files).
+    "message_size": 0,
+    "message_loss": 0.25,
+    "message_late": 0.25,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,
@@ -505,5 +509,5 @@ def test_the_help_is_one_paragraph_and_the_grouped_options():
     usage, description, *sections = text.split("\n\n")
     assert usage.startswith("usage: python -m train.fedsac") and "--resume" in description
     titles = [section.splitlines()[0] for section in sections]
-    assert titles == ["options:", "run:", "method:", "environment:", "SAC:", "robustness:", "privacy:"]
+    assert titles == ["options:", "run:", "method:", "environment:", "SAC:", "robustness:", "privacy:", "messages:"]
     assert "--twin-fraction X" in sections[2] and "--batch-size N" in sections[4]
