@@ -302,9 +302,8 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     if args.message_loss > 0 or args.message_late > 0:
         channel = MessageChannel.of(args.message_loss, args.message_late)
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
-        name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator})"
-        if trainer.messaging:
-            name = f"{name[:-1]}+messages)"
+        talks = "+messages" if trainer.messaging else ""
+        name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator}{talks})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state, channel))
     for spec in args.external:
         where, name = check_spec(spec, "--external")

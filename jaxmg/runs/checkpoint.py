@@ -344,9 +344,10 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
         layout: Any = abstract
         if before_chain_state or before_messages:
             where = f"{folder}: checkpoint {step}"
-            layout = {f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract)}
             if before_chain_state:
                 layout = _without_chain_state(abstract, "last_aggregate" in stored, where)
+            else:
+                layout = {f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract)}
             if before_messages:
                 layout["agents"] = _without_encoder(abstract.agents, where)
         try:
