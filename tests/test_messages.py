@@ -104,5 +104,5 @@ def test_over_a_dead_channel_the_deployed_policy_acts_on_silence(talking):
     silent = jnp.concatenate([normalize(state.stats, obs), jnp.zeros((3, trainer.heard_size))], axis=-1)
     alone = jax.vmap(lambda agent, o: trainer.sac.act(agent, o, jax.random.key(0), True))(state.agents, silent)
     np.testing.assert_allclose(np.asarray(action), np.asarray(alone[:, 0]), rtol=1e-6)
-    healthy, _ = policy_fn(trainer, state)[0](obs, jnp.zeros(()))
+    healthy, _ = policy_fn(trainer, state)[0](obs, jax.random.key(0))
     assert not np.allclose(np.asarray(healthy), np.asarray(action))  # what the neighbours say matters

@@ -337,6 +337,9 @@ SHARED = {
     "message_size": 0,
     "message_loss": 0.25,
     "message_late": 0.25,
+    "message_listening": "mean",
+    "message_dp_clip_norm": 0.0,
+    "message_dp_noise_multiplier": 0.0,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,

@@ -33,6 +33,13 @@ owner's critic update to C and adds Gaussian noise of Z C to their sum (``jaxmg.
 ``--aggregator mean`` or ``secagg``); ``run.json`` records the owner-level (epsilon, delta) of the run,
 accounted by ``dp_accounting``.
 
+``--message-size N`` lets every owner send its neighbours a learned message of N entries every interval
+(``jaxmg.rl.messages``), lost with ``--message-loss`` and late with ``--message-late`` in training.
+``--message-dp-clip-norm C --message-dp-noise-multiplier Z`` clips every message to C and adds Gaussian noise
+of 2 Z C to it (``jaxmg.rl.message_privacy``), and ``--message-epsilon E`` in place of Z picks the smallest
+noise that keeps one reading's epsilon over the whole training at E; ``run.json`` records that epsilon and
+the deployed one.
+
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
 agents' mean episode returns, losses and the share of solves that did not converge to ``OUT/progress.csv``
@@ -67,7 +74,7 @@ from jaxmg import cli, outputs
 from jaxmg.env.environment import EnvParams, load_env_config
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
-from jaxmg.rl import options, privacy
+from jaxmg.rl import message_privacy, options, privacy
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import (
     MODES,
@@ -149,6 +156,13 @@ def build_parser() -> cli.ArgumentParser:
         metavar="X",
         help="the delta at which the run's epsilon is reported (default 1e-05)",
     )
+    groups["messages"].add_argument(
+        "--message-epsilon",
+        type=cli.positive_float,
+        metavar="E",
+        help="the privacy budget of one reading over the whole training: sets --message-dp-noise-multiplier to "
+        "the smallest noise that keeps it (at --dp-delta, with --message-dp-clip-norm)",
+    )
     return parser
 
 
@@ -187,9 +201,24 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     mode = getattr(args, "mode", None)
     values = {**MODES[DEFAULT_MODE], **file_values(args), **(MODES[mode] if mode else {})}
     try:
-        return options.build(TrainConfig, values | options.given_values(TrainConfig, args))
+        config = options.build(TrainConfig, values | options.given_values(TrainConfig, args))
     except ConfigError as error:
         raise UsageError(error.naming(FLAGS)) from None
+    return _with_message_epsilon(config, args)
+
+
+def _with_message_epsilon(config: TrainConfig, args: argparse.Namespace) -> TrainConfig:
+    """``config`` with the messages' noise that ``--message-epsilon`` asks for (none asked: ``config`` itself)."""
+    epsilon = getattr(args, "message_epsilon", None)
+    if epsilon is None:
+        return config
+    if "message_dp_noise_multiplier" in args.given:
+        raise UsageError("--message-epsilon sets --message-dp-noise-multiplier: give one of them")
+    if not config.message_dp_clip_norm > 0:
+        raise UsageError("--message-epsilon needs a --message-dp-clip-norm (the noise is a multiple of it)")
+    delta = getattr(args, "dp_delta", 1e-5)
+    noise = message_privacy.noise_multiplier_for(epsilon, config.release_schedule, delta)
+    return dataclasses.replace(config, message_dp_noise_multiplier=noise)
 
 
 def resumed_config(saved: TrainConfig, args: argparse.Namespace) -> tuple[TrainConfig, list[str]]:
@@ -338,6 +367,22 @@ def _run_record(case: Case, source: str | Path, config: TrainConfig, seed: int, 
         print(
             f"differential privacy per owner: epsilon {record['privacy']['epsilon']:.3g} at delta {dp_delta:g} "
             f"over {rounds} rounds"
+        )
+    if config.message_dp_noise_multiplier > 0:
+        noise = config.message_dp_noise_multiplier
+        record["message_privacy"] = {
+            "unit": "one reading of one owner",
+            "noise_multiplier": noise,
+            "delta": dp_delta,
+            "training_epsilon": message_privacy.training_epsilon(noise, config.release_schedule, dp_delta),
+            "deployed_epsilon": message_privacy.deployed_epsilon(noise, dp_delta),
+            "accountant": "dp_accounting RDP, Poisson-sampled Gaussian mechanism (jaxmg.rl.message_privacy)",
+        }
+        print(
+            f"differential privacy of the messages, per reading: epsilon "
+            f"{record['message_privacy']['training_epsilon']:.3g} over the training, "
+            f"{record['message_privacy']['deployed_epsilon']:.3g} deployed, at delta {dp_delta:g} "
+            f"(noise multiplier {noise:.3g})"
         )
     return record
 

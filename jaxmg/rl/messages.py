@@ -92,6 +92,33 @@ def heard(messages: jax.Array, graph: jax.Array, arrived: jax.Array) -> jax.Arra
     return jnp.concatenate([mean, share[..., None]], axis=-1)
 
 
+def heard_median(messages: jax.Array, graph: jax.Array, arrived: jax.Array) -> jax.Array:
+    """What every owner hears under robust listening: entry by entry, the median of its neighbours' messages that
+    arrived and of one silent (zero) message, and the share that arrived.
+
+    The silent vote bounds what one lying neighbour can do: with an honest neighbour beside it, the median of the
+    two and silence lies between silence and the honest message, so the liar can at most silence an honest
+    neighbour, never make an owner hear more than it would from that neighbour alone.
+
+    Args:
+      messages: (..., n_agents, size) what each owner sent.
+      graph: (n_agents, n_agents) 1 where receiver ``i`` listens to sender ``j``.
+      arrived: (..., n_agents, n_agents) bool, whether sender ``j``'s message reached receiver ``i``.
+    Returns:
+      (..., n_agents, size + 1).
+    """
+    listened = (graph > 0) & arrived  # (..., receivers, senders)
+    votes = jnp.where(listened[..., None], messages[..., None, :, :], jnp.nan)  # (..., receivers, senders, size)
+    silence = jnp.zeros((*votes.shape[:-2], 1, votes.shape[-1]), votes.dtype)
+    median = jnp.nanmedian(jnp.concatenate([votes, silence], axis=-2), axis=-2)
+    share = jnp.sum(listened, axis=-1) / jnp.maximum(jnp.sum(graph > 0, axis=-1), 1)
+    return jnp.concatenate([median, share[..., None].astype(messages.dtype)], axis=-1)
+
+
+# How an owner combines what its neighbours sent (TrainConfig.message_listening).
+LISTENING = {"mean": heard, "median": heard_median}
+
+
 def draw_delivery(key: jax.Array, channel: MessageChannel, shape: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
     """Each sender's message age (1, or ``1 + delay`` when late) and whether each message arrives.
 
@@ -116,10 +143,12 @@ def graph_array(graph: tuple[tuple[float, ...], ...]) -> jax.Array:
 
 __all__ = [
     "ENCODER_HIDDEN",
+    "LISTENING",
     "MessageChannel",
     "MessageEncoder",
     "draw_delivery",
     "graph_array",
     "heard",
+    "heard_median",
     "message_readings",
 ]

@@ -34,11 +34,11 @@ from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, Mic
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import RunError
 from jaxmg.grid.case import Case
-from jaxmg.rl import options, privacy
+from jaxmg.rl import message_privacy, options, privacy
 from jaxmg.rl import poisoning as poisonings
 from jaxmg.rl.aggregation import CriticTransform, aggregation_round
 from jaxmg.rl.aggregators import AGGREGATORS, aggregation_chain, check_learners, is_aggregation_step, round_key
-from jaxmg.rl.messages import MessageChannel, draw_delivery, graph_array, heard, message_readings
+from jaxmg.rl.messages import LISTENING, MessageChannel, draw_delivery, graph_array, message_readings
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.options import ConfigError, option
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
@@ -186,10 +186,38 @@ class TrainConfig:
         low=0,
         high=1,
     )
+    message_listening: str = option(
+        "mean",
+        help="how an owner combines its neighbours' messages: their mean, or the median with a silent vote "
+        "(robust to one lying neighbour)",
+        group="messages",
+        choices=tuple(LISTENING),
+    )
+    message_dp_clip_norm: float = option(
+        0.0,
+        help="differential privacy of the messages (jaxmg.rl.message_privacy): each clipped to this L2 norm (0: off)",
+        group="messages",
+        low=0,
+    )
+    message_dp_noise_multiplier: float = option(
+        0.0,
+        help="Gaussian noise on every message sent, in units of its sensitivity (twice the clip norm)",
+        group="messages",
+        low=0,
+    )
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
         options.check(self)
+        if self.message_dp_clip_norm > 0 and self.message_size == 0:
+            raise ConfigError(lambda name: f"{name('message_dp_clip_norm')} needs {name('message_size')} (messages)")
+        if self.message_dp_noise_multiplier > 0 and not self.message_dp_clip_norm > 0:
+            raise ConfigError(
+                lambda name: (
+                    f"{name('message_dp_noise_multiplier')} needs a {name('message_dp_clip_norm')} "
+                    "(the noise is a multiple of it)"
+                )
+            )
         if self.message_size > 0 and self.learners != "per_agent":
             raise ConfigError(lambda name: f"{name('message_size')} needs per-agent learners (owners that talk)")
         if self.message_size > 0 and self.observation_history < 2 + int(self.message_late > 0):
@@ -248,6 +276,23 @@ class TrainConfig:
     @property
     def iterations(self) -> int:
         return self.total_env_steps // self.n_envs
+
+    @property
+    def buffer_capacity(self) -> int:
+        """The replay buffer's slots: ``buffer_size``, at most the run's env-steps (at least one iteration's)."""
+        return min(self.buffer_size, max(self.total_env_steps, self.n_envs))
+
+    @property
+    def release_schedule(self) -> message_privacy.ReleaseSchedule:
+        """How often the run releases a reading in its messages (what the messages' privacy accounting needs)."""
+        return message_privacy.ReleaseSchedule(
+            n_envs=self.n_envs,
+            exploring_iterations=self.exploring_iterations,
+            iterations=self.iterations,
+            updates_per_iteration=self.updates_per_iteration,
+            batch_size=self.sac.batch_size,
+            capacity=self.buffer_capacity,
+        )
 
     @property
     def total_updates(self) -> int:
@@ -368,16 +413,36 @@ class Trainer:
         """The message links the agents train with: lost and late as the config says."""
         return MessageChannel.of(self.config.message_loss, self.config.message_late)
 
-    def hear(self, encoders: Any, obs: jax.Array, key: jax.Array, channel: MessageChannel) -> jax.Array:
+    def hear(
+        self,
+        encoders: Any,
+        obs: jax.Array,
+        key: jax.Array,
+        channel: MessageChannel,
+        forged: tuple[int, jax.Array] | None = None,
+    ) -> jax.Array:
         """Every owner's normalised observation (..., n_agents, obs) with what it hears appended: its neighbours'
-        messages about their earlier readings, encoded by ``encoders`` (stacked per owner), delivered through
-        ``channel`` with draws from ``key``. Without messages, ``obs`` itself."""
+        messages about their earlier readings, encoded by ``encoders`` (stacked per owner), clipped and noised
+        when the config makes them private, delivered through ``channel`` with draws from ``key`` and combined by
+        the config's listening rule. ``forged``, ``(owner, message (size,))``: that owner is compromised and
+        sends the message given in place of its own. Without messages, ``obs`` itself."""
         if not self.messaging or self.message_graph is None:
             return obs
         age, arrived = draw_delivery(key, channel, obs.shape[:-1])
         readings = message_readings(obs, self.env.observed_phases_per_agent, age)
         messages = jax.vmap(self.sac.encode, in_axes=(0, -2), out_axes=-2)(encoders, readings)
-        return jnp.concatenate([obs, heard(messages, graph_array(self.message_graph), arrived)], axis=-1)
+        if self.config.message_dp_clip_norm > 0:
+            messages = message_privacy.privatize(
+                messages,
+                jax.random.fold_in(key, 11),
+                self.config.message_dp_clip_norm,
+                self.config.message_dp_noise_multiplier,
+            )
+        if forged is not None:
+            liar, message = forged
+            messages = messages.at[..., liar, :].set(jnp.broadcast_to(message, messages[..., liar, :].shape))
+        listen = LISTENING[self.config.message_listening]
+        return jnp.concatenate([obs, listen(messages, graph_array(self.message_graph), arrived)], axis=-1)
 
     @property
     def actor_mask(self) -> tuple[float, ...] | None:
@@ -448,13 +513,15 @@ class Trainer:
         key: jax.Array,
         deterministic: bool = False,
         channel: MessageChannel | None = None,
+        forged: tuple[int, jax.Array] | None = None,
     ) -> jax.Array:
         """Actions (n_envs, n_agents) of every learner for a batch of env observations; with messages, each owner
-        hears its neighbours through ``channel`` (None: healthy links)."""
+        hears its neighbours through ``channel`` (None: healthy links), a compromised one's ``forged`` message
+        in place of its own (:meth:`hear`)."""
         learner_obs = normalize(stats, self.learner_obs(obs))
         if self.messaging:
             channel = MessageChannel.healthy() if channel is None else channel
-            learner_obs = self.hear(agents.encoder, learner_obs, jax.random.fold_in(key, 7), channel)
+            learner_obs = self.hear(agents.encoder, learner_obs, jax.random.fold_in(key, 7), channel, forged)
         keys = jax.random.split(key, self.n_learners)
         act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k, deterministic), in_axes=(0, 1, 0), out_axes=1)
         return self.env_action(act(agents, learner_obs, keys))
@@ -516,7 +583,7 @@ class Trainer:
             next_obs=learner,
             done=jnp.zeros(self.n_learners),
         )
-        capacity = min(config.buffer_size, max(config.total_env_steps, config.n_envs))
+        capacity = config.buffer_capacity
         state = TrainState(
             agents=agents,
             buffer=init_buffer(capacity, example),

@@ -50,9 +50,10 @@ def check_case_of_runs(given: str | None, policies: Sequence[Path], flag: str = 
 def policy_fn(trainer: Trainer, state: TrainState, channel: MessageChannel | None = None):
     """The deterministic policy of a trained state for :func:`jaxmg.env.rollout.run_episode`, and its first carry.
 
-    With messages the owners hear each other through ``channel`` (None: healthy links); a faulty channel's
-    draws come from a key the policy carries from step to step. Without, the carry is unused."""
-    if not trainer.messaging or channel is None:
+    With messages the owners hear each other through ``channel`` (None: healthy links); the channel's draws and
+    the messages' privacy noise come from a key the policy carries from step to step. Without, the carry is
+    unused."""
+    if not trainer.messaging:
 
         def policy(obs: jax.Array, carry: jax.Array):
             action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]

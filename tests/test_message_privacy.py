@@ -1,0 +1,124 @@
+"""Differential privacy of the learned messages (jaxmg.rl.message_privacy): the mechanism's clipping and noise,
+the accounting of a reading's releases over a run against the Gaussian mechanism's closed-form RDP bound, the
+noise that a budget asks for, and the refusals."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmg.grid.case import load_case
+from jaxmg.rl.message_privacy import (
+    ReleaseSchedule,
+    deployed_epsilon,
+    noise_multiplier_for,
+    privatize,
+    training_epsilon,
+)
+from jaxmg.rl.options import ConfigError
+from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+DELTA = 1e-5
+
+
+def _gaussian_rdp_epsilon(noise_multiplier: float, releases: float, delta: float) -> float:
+    """The classic bound of ``releases`` Gaussian releases: RDP ``alpha releases / (2 z^2)`` at every order,
+    converted by ``eps = rdp + log(1/delta) / (alpha - 1)`` (Mironov 2017), minimised over a fine grid."""
+    alphas = np.linspace(1.01, 512.0, 200_000)
+    return float(np.min(alphas * releases / (2 * noise_multiplier**2) + math.log(1 / delta) / (alphas - 1)))
+
+
+def test_a_sent_message_is_clipped_to_the_norm_and_carries_noise_of_twice_the_norm_times_the_multiplier():
+    messages = jnp.asarray([[3.0, 4.0], [0.3, 0.4]])  # norms 5 and 0.5
+    np.testing.assert_allclose(privatize(messages, jax.random.key(0), 1.0, 0.0), [[0.6, 0.8], [0.3, 0.4]], rtol=1e-6)
+    many = jnp.broadcast_to(messages[1], (200_000, 2))
+    noisy = privatize(many, jax.random.key(1), 0.5, 3.0)
+    np.testing.assert_allclose(np.mean(noisy, axis=0), [0.3, 0.4], atol=0.03)
+    np.testing.assert_allclose(np.std(noisy, axis=0), [3.0, 3.0], rtol=0.01)  # 3 x 2 x 0.5
+
+
+def test_a_deployed_reading_spends_at_most_the_gaussian_mechanisms_closed_form_bound_of_its_two_releases():
+    for z in (0.8, 2.0, 8.0):
+        epsilon = deployed_epsilon(z, DELTA)
+        assert 0 < epsilon <= _gaussian_rdp_epsilon(z, 2, DELTA) * (1 + 1e-6)
+    assert deployed_epsilon(0.0, DELTA) == math.inf
+
+
+def test_a_run_that_samples_every_transition_every_step_spends_what_unsampled_releases_would():
+    # A buffer no larger than a third of a batch: the reading's transitions are in every batch (rate 1), so each
+    # update is two plain Gaussian releases, and the run is 2 + 2 x updates of them.
+    always = ReleaseSchedule(
+        n_envs=4, exploring_iterations=2, iterations=12, updates_per_iteration=3, batch_size=32, capacity=8
+    )
+    assert always.sampling_rates() == [(1.0, 30)]
+    for z in (4.0, 20.0):
+        releases = 2 + 2 * 30
+        assert training_epsilon(z, always, DELTA) <= _gaussian_rdp_epsilon(z, releases, DELTA) * (1 + 1e-6)
+        assert training_epsilon(z, always, DELTA) >= 0.8 * _gaussian_rdp_epsilon(z, releases, DELTA)
+
+
+def test_sampling_amplifies_privacy_and_a_longer_run_spends_more():
+    def schedule(iterations: int) -> ReleaseSchedule:
+        return ReleaseSchedule(
+            n_envs=256,
+            exploring_iterations=40,
+            iterations=iterations,
+            updates_per_iteration=4,
+            batch_size=256,
+            capacity=10**6,
+        )
+
+    rates = schedule(585).sampling_rates()
+    assert sum(updates for _, updates in rates) == (585 - 40) * 4
+    assert rates[0][0] == pytest.approx(3 * 256 / (256 * 41))  # the first learning iteration's, the highest
+    assert all(later < earlier for (earlier, _), (later, _) in itertools.pairwise(rates))
+    short, long = training_epsilon(2.0, schedule(300), DELTA), training_epsilon(2.0, schedule(585), DELTA)
+    assert short < long < _gaussian_rdp_epsilon(2.0, 2 + 2 * (585 - 40) * 4, DELTA)
+
+
+def test_the_noise_for_a_budget_is_the_smallest_that_keeps_it():
+    schedule = ReleaseSchedule(  # one bin of rate 1: plain Gaussian releases, quick to account
+        n_envs=4, exploring_iterations=2, iterations=12, updates_per_iteration=3, batch_size=32, capacity=8
+    )
+    for epsilon in (1.0, 8.0):
+        z = noise_multiplier_for(epsilon, schedule, DELTA)
+        assert training_epsilon(z, schedule, DELTA) <= epsilon < training_epsilon(z / 1.011, schedule, DELTA)
+    with pytest.raises(ValueError, match="epsilon"):
+        noise_multiplier_for(0.0, schedule, DELTA)
+
+
+def test_with_privacy_the_messages_heard_are_noised_and_the_config_refuses_noise_without_a_clip():
+    small = {**PRESETS["robust"], "n_envs": 4, "total_env_steps": 40, "buffer_size": 64, "message_size": 4}
+    config = TrainConfig(**small, message_dp_clip_norm=0.5, message_dp_noise_multiplier=1.0)
+    trainer, params = make_trainer(load_case("ieee123_3mg"), config)
+    state = trainer.init(jax.random.key(0), params)
+    obs = state.obs[:1]
+
+    def heard(key):
+        return np.asarray(trainer.hear(state.agents.encoder, obs, key, trainer.training_channel))[..., -5:-1]
+
+    assert not np.allclose(heard(jax.random.key(1)), heard(jax.random.key(2)))  # fresh noise for every message
+    with pytest.raises(ConfigError):
+        TrainConfig(**small, message_dp_noise_multiplier=1.0)
+    with pytest.raises(ConfigError):
+        TrainConfig(**{**small, "message_size": 0}, message_dp_clip_norm=1.0)
+
+
+def test_the_train_command_picks_the_noise_for_a_budget_and_refuses_both(tmp_path, capsys):
+    from train.fedsac import main, parse_args
+
+    tiny = ["--n-envs", "4", "--total-steps", "80", "--random-steps", "40", "--batch-size", "16", "--buffer-size", "8"]
+    tiny += ["--message-size", "2", "--message-dp-clip-norm", "1", "--out", str(tmp_path / "run")]
+    args = parse_args([*tiny, "--message-epsilon", "4"])
+    from train.fedsac import config_from_args
+
+    config = config_from_args(args)
+    assert training_epsilon(config.message_dp_noise_multiplier, config.release_schedule, 1e-5) <= 4.0
+    assert main([*tiny, "--message-epsilon", "4", "--message-dp-noise-multiplier", "2"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert err == ["error: --message-epsilon sets --message-dp-noise-multiplier: give one of them"]
