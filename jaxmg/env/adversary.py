@@ -38,7 +38,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -336,11 +336,27 @@ def _starts(problem: _SearchProblem, scenario: AttackScenario, key: jax.Array, r
     return jax.tree_util.tree_map(lambda drawn_starts, f: drawn_starts.at[0].set(f), starts, first)
 
 
-def _ascend(
-    problem: _SearchProblem, raw: dict[str, jax.Array], steps: int
+class AscentProblem(Protocol):
+    """What :func:`signed_gradient_ascent` climbs: raw attack values in boxes, a surrogate with its episode, and
+    a rank that puts the attacks that break the controller first (:class:`_SearchProblem` is one; a search
+    over other channels, such as a compromised owner's messages, brings its own)."""
+
+    @property
+    def boxes(self) -> dict[str, jax.Array]: ...
+
+    def objective(self, raw: dict[str, jax.Array]) -> tuple[jax.Array, Any]: ...
+
+    def rank_of(self, value: jax.Array, trajectory: Any) -> jax.Array: ...
+
+    def project(self, raw: dict[str, jax.Array]) -> dict[str, jax.Array]: ...
+
+
+def signed_gradient_ascent(
+    problem: AscentProblem, raw: dict[str, jax.Array], steps: int
 ) -> tuple[dict[str, jax.Array], jax.Array, jax.Array]:
     """``steps`` projected signed-gradient steps from ``raw``: the best raw attack met, its rank and surrogate."""
-    boxes, dtype = problem.boxes, problem.params.v_steady.dtype
+    boxes = problem.boxes
+    dtype = jax.tree_util.tree_leaves(raw)[0].dtype
 
     def keep_better(best, raw, value, trajectory):
         best_raw, best_rank, best_value = best
@@ -385,7 +401,7 @@ def attack_search(
     problem = _search_problem(env, params, scenario, policy, carry, budget, frequency_band_pu)
     starts = _starts(problem, scenario, key, restarts)
     random_recovered, random_converged, _ = jax.vmap(lambda raw: problem.judge(problem.episode(raw)))(starts)
-    found, ranks, values = jax.vmap(lambda raw: _ascend(problem, raw, steps))(starts)
+    found, ranks, values = jax.vmap(lambda raw: signed_gradient_ascent(problem, raw, steps))(starts)
     winner = jnp.argmax(ranks)
     best = jax.tree_util.tree_map(lambda leaf: leaf[winner], found)
     trajectory = problem.episode(best)
@@ -441,8 +457,10 @@ def summary(result: SearchResult) -> dict[str, float]:
 
 
 __all__ = [
+    "BROKEN_BONUS",
     "STEALTH_PENALTY",
     "STEALTH_SHARE_OF_BAND",
+    "AscentProblem",
     "AttackBudget",
     "SearchResult",
     "attack_search",
@@ -451,5 +469,6 @@ __all__ = [
     "parse_attack_budget",
     "search_grid",
     "searched_scenario",
+    "signed_gradient_ascent",
     "summary",
 ]
