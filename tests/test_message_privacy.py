@@ -21,7 +21,15 @@ from jaxmg.rl.message_privacy import (
     training_epsilon,
 )
 from jaxmg.rl.options import ConfigError
-from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+from jaxmg.rl.replay import Transition
+from jaxmg.rl.trainer import (
+    PRESETS,
+    IterationMetrics,
+    NonFiniteLearningError,
+    TrainConfig,
+    check_finite,
+    make_trainer,
+)
 
 DELTA = 1e-5
 
@@ -122,3 +130,30 @@ def test_the_train_command_picks_the_noise_for_a_budget_and_refuses_both(tmp_pat
     assert main([*tiny, "--message-epsilon", "4", "--message-dp-noise-multiplier", "2"]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert err == ["error: --message-epsilon sets --message-dp-noise-multiplier: give one of them"]
+
+
+def test_messages_of_readings_at_their_steady_state_train_with_finite_losses_under_privacy():
+    # A reading at its steady state is exactly 0 in band units, and so is a fresh encoder's message of it: the
+    # clip's norm must still have a finite gradient there.
+    small = {**PRESETS["robust"], "n_envs": 4, "total_env_steps": 40, "buffer_size": 64, "message_size": 4}
+    config = TrainConfig(**small, message_dp_clip_norm=1.0, message_dp_noise_multiplier=2.0)
+    trainer, params = make_trainer(load_case("ieee123_3mg"), config)
+    state = trainer.init(jax.random.key(0), params)
+    zeros = jnp.zeros((8, *state.obs.shape[1:]))
+    batch = Transition(
+        obs=zeros, action=jnp.zeros((8, 3, 1)), reward=jnp.zeros((8, 3)), next_obs=zeros, done=jnp.zeros((8, 3))
+    )
+    keys = jax.random.split(jax.random.key(1), 3)
+    agents, metrics = trainer.update_with_messages(state.agents, batch, keys, jnp.asarray(True), jax.random.key(2))
+    assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves((agents, metrics)))
+
+
+def test_a_loss_that_is_not_finite_stops_training_naming_the_iteration_and_the_owner():
+    finite = jnp.ones((5, 3))
+    metrics = IterationMetrics(
+        finished_return=finite, finished_episodes=jnp.ones(5), critic_loss=finite.at[3, 1].set(jnp.nan),
+        actor_loss=finite, alpha=finite, entropy=finite, nonconverged=jnp.zeros(5),
+    )  # fmt: skip
+    with pytest.raises(NonFiniteLearningError, match=r"^iteration 19: the critic loss of MG2 is not finite"):
+        check_finite(metrics, 20, ("MG1", "MG2", "MG3"))
+    check_finite(metrics.replace(critic_loss=finite), 20, ("MG1", "MG2", "MG3"))  # finite: nothing raised

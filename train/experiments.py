@@ -32,7 +32,7 @@ from jaxmg.env.environment import make
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE
 from jaxmg.rl import options
-from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_solves, nonconverged_share
+from jaxmg.rl.trainer import MODES, TrainConfig, Trainer, check_finite, check_solves, nonconverged_share
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.evaluation import rollouts, summarize
 from jaxmg.runs.trained import policy_fn
@@ -50,6 +50,7 @@ def train_run(trainer: Trainer, params, seed: int, chunk: int, run_fn, bar, name
         n = min(chunk, config.iterations - int(state.iteration))
         state, metrics = run_fn(state, params, n)
         check_solves(nonconverged_share(metrics, config.n_envs), config, int(state.iteration))
+        check_finite(metrics, int(state.iteration), trainer.learner_names)
         episodes = float(np.asarray(metrics.finished_episodes).sum())
         if episodes:
             returns = np.asarray(metrics.finished_return).sum(axis=0) / episodes

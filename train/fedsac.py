@@ -84,6 +84,7 @@ from jaxmg.rl.trainer import (
     TrainConfig,
     Trainer,
     TrainState,
+    check_finite,
     check_solves,
     make_trainer,
     nonconverged_share,
@@ -403,7 +404,7 @@ def _train_chunks(
 
     from tensorboardX import SummaryWriter
 
-    names = list(trainer.env.microgrid_names) if trainer.n_learners > 1 else ["central"]
+    names = list(trainer.learner_names)
     first = int(state.iteration)
     rows = _read_rows(out / "progress.csv", until=first)
     wall = rows[-1]["wall_s"] if rows else 0.0
@@ -437,6 +438,7 @@ def _train_chunks(
                 }
                 _write_row(table, handle, writer, row)
                 check_solves(row["nonconverged"], config, iteration)
+                check_finite(metrics, iteration, names)
                 bar.update(n)
                 shown = last_finite(shown, row)
                 bar.set_postfix({f"R {n_}": f"{shown[n_]:.2f}" for n_ in names})

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import optax
 
 # A reading is encoded in at most this many stored transitions, and at most twice in one of them.
 TRANSITIONS_PER_READING = 3
@@ -40,6 +41,7 @@ COLLECTION_RELEASES = 2  # one interval after the reading, and two when the mess
 # The training's sampling rates are grouped into bins whose highest rate is at most this factor above their
 # lowest (each bin counted at its highest rate: an upper bound, and one accountant event per bin).
 RATE_BIN_FACTOR = 1.1
+MIN_NORM = 1e-12  # the norm below which a message counts as of this norm (no clipping, a finite gradient)
 
 
 def privatize(messages: jax.Array, key: jax.Array, clip_norm: float, noise_multiplier: float) -> jax.Array:
@@ -53,8 +55,10 @@ def privatize(messages: jax.Array, key: jax.Array, clip_norm: float, noise_multi
     Returns:
       (..., size) the messages as sent.
     """
-    norms = jnp.linalg.norm(messages, axis=-1, keepdims=True)
-    clipped = messages * jnp.minimum(1.0, clip_norm / jnp.maximum(norms, 1e-12))
+    # A message of exactly zero (a reading at its steady state through an encoder without bias yet) has a norm
+    # whose gradient is 0/0: the safe norm's is 0 there.
+    norms = optax.safe_norm(messages, MIN_NORM, axis=-1, keepdims=True)
+    clipped = messages * jnp.minimum(1.0, clip_norm / norms)
     if noise_multiplier <= 0.0:
         return clipped
     std = noise_multiplier * 2.0 * clip_norm

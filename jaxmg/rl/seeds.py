@@ -32,9 +32,11 @@ import numpy as np
 from jaxmg.env.environment import EnvParams
 from jaxmg.rl.trainer import (
     IterationMetrics,
+    NonFiniteLearningError,
     SolveFailureError,
     Trainer,
     TrainState,
+    check_finite,
     check_solves,
     nonconverged_share,
 )
@@ -149,11 +151,12 @@ def train_seeds(
         run_s += time.perf_counter() - start
         iteration += n
         shares = np.array([nonconverged_share(select_seed(metrics, k), config.n_envs) for k in range(len(seeds))])
-        for seed, share in zip(seeds, shares, strict=True):
+        for k, (seed, share) in enumerate(zip(seeds, shares, strict=True)):
             try:
                 check_solves(float(share), config, iteration)
-            except SolveFailureError as error:
-                raise SolveFailureError(f"seed {seed}: {error}") from None
+                check_finite(select_seed(metrics, k), iteration, trainer.learner_names)
+            except (SolveFailureError, NonFiniteLearningError) as error:
+                raise type(error)(f"seed {seed}: {error}") from None
         steps.append(iteration * config.n_envs)
         returns.append(chunk_returns(metrics))
         failed.append(shares)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -342,6 +343,25 @@ def nonconverged_share(metrics: IterationMetrics, n_envs: int) -> float:
     return float(failed.sum()) / (failed.size * n_envs)
 
 
+class NonFiniteLearningError(RunError):
+    """A learner's losses or temperature stopped being finite: nothing it learns from then on means anything."""
+
+
+def check_finite(metrics: IterationMetrics, iteration: int, names: Sequence[str]) -> None:
+    """Raise ``NonFiniteLearningError`` when a chunk of iterations (``metrics`` stacked over them, ending at
+    ``iteration``) holds a loss or a temperature that is not finite, naming the first iteration and learner
+    (``names``) where it happened."""
+    chunk = np.asarray(metrics.critic_loss).shape[0]
+    for quantity in ("critic_loss", "actor_loss", "alpha"):
+        bad = ~np.isfinite(np.asarray(getattr(metrics, quantity)))
+        if bad.any():
+            step, learner = (int(i) for i in np.argwhere(bad)[0])
+            raise NonFiniteLearningError(
+                f"iteration {iteration - chunk + step + 1}: the {quantity.replace('_', ' ')} of {names[learner]} is "
+                "not finite; training stopped there (the checkpoints before it are kept)"
+            )
+
+
 def check_solves(share: float, config: TrainConfig, iteration: int) -> None:
     """Raise ``SolveFailureError`` when a chunk's share of failed solves is past the config's threshold.
 
@@ -397,6 +417,11 @@ class Trainer:
     @property
     def n_learners(self) -> int:
         return 1 if self.centralized else self.env.n_agents
+
+    @property
+    def learner_names(self) -> tuple[str, ...]:
+        """The learners' names in logs and errors: the microgrids', or ``central``."""
+        return ("central",) if self.centralized else tuple(self.env.microgrid_names)
 
     @property
     def messaging(self) -> bool:
@@ -777,10 +802,12 @@ __all__ = [
     "OBSERVATION_SCALINGS",
     "PRESETS",
     "IterationMetrics",
+    "NonFiniteLearningError",
     "SolveFailureError",
     "TrainConfig",
     "TrainState",
     "Trainer",
+    "check_finite",
     "check_solves",
     "make_trainer",
     "nonconverged_share",
