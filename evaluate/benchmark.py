@@ -302,7 +302,7 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     if args.message_loss > 0 or args.message_late > 0:
         channel = MessageChannel.of(args.message_loss, args.message_late)
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
-        talks = "+messages" if trainer.messaging else ""
+        talks = "+messages" if trainer.messaging else "+vertical" if trainer.vertical else ""
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator}{talks})"
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state, channel))
     for spec in args.external:

@@ -324,14 +324,19 @@ np.savez({str(tmp_path / "read.npz")!r}, before=np.array(before), after=np.array
 
 @pytest.mark.slow
 @pytest.mark.cosim
-def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_agents(tmp_path, islanded_case):
+@pytest.mark.parametrize("vertical_embedding", [0, 4])
+def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_agents(
+    tmp_path, islanded_case, vertical_embedding
+):
     """The robust preset's policy (incremental actions, an actor that does not see its correction, three readings
-    per observation, band-scaled observations) exported to owner files and run as the federates run them, from
-    their own readings: the same corrections as the environment's, step by step through an attack."""
+    per observation, band-scaled observations; with and without a vertical critic, whose combination the actor
+    never reads) exported to owner files and run as the federates run them, from their own readings: the same
+    corrections as the environment's, step by step through an attack."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
     from validate.cosim.owner_policy import observation
 
-    config = TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16})
+    small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16}
+    config = TrainConfig(**small, vertical_embedding=vertical_embedding)
     trainer, params = make_trainer(islanded_case, config)
     env = trainer.deployed_env  # behind the owners' voltage alarm, as the replay deploys it
     state = trainer.init(jax.random.key(4), params)

@@ -340,6 +340,8 @@ SHARED = {
     "message_listening": "mean",
     "message_dp_clip_norm": 0.0,
     "message_dp_noise_multiplier": 0.0,
+    "vertical_embedding": 0,
+    "vertical_rule": "mean",
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,
@@ -512,5 +514,15 @@ def test_the_help_is_one_paragraph_and_the_grouped_options():
     usage, description, *sections = text.split("\n\n")
     assert usage.startswith("usage: python -m train.fedsac") and "--resume" in description
     titles = [section.splitlines()[0] for section in sections]
-    assert titles == ["options:", "run:", "method:", "environment:", "SAC:", "robustness:", "privacy:", "messages:"]
+    assert titles == [
+        "options:",
+        "run:",
+        "method:",
+        "environment:",
+        "SAC:",
+        "robustness:",
+        "privacy:",
+        "messages:",
+        "vertical critic:",
+    ]
     assert "--twin-fraction X" in sections[2] and "--batch-size N" in sections[4]

@@ -157,6 +157,11 @@ def trainer_of(args: argparse.Namespace) -> tuple[object, Trainer, object]:
             f"--message-size {trainer.config.message_size}: the owners' processes do not exchange messages; "
             "train a communicating policy in one process (python -m train.fedsac --message-size N)"
         )
+    if trainer.vertical:
+        raise UsageError(
+            f"--vertical-embedding {trainer.config.vertical_embedding}: the owners' processes do not exchange "
+            "embeddings; train a vertical critic in one process (python -m train.fedsac --vertical-embedding N)"
+        )
     if args.owner is not None and args.owner >= owners:
         raise UsageError(f"--owner {args.owner}: case {case.name} has {owners} owners")
     return case, trainer, params

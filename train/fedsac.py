@@ -40,6 +40,11 @@ of 2 Z C to it (``jaxmg.rl.message_privacy``), and ``--message-epsilon E`` in pl
 noise that keeps one reading's epsilon over the whole training at E; ``run.json`` records that epsilon and
 the deployed one.
 
+``--vertical-embedding K`` gives the owners a vertical critic (``jaxmg.rl.vertical``): every owner's encoder
+embeds its observation and action in K entries, the embeddings are combined by ``--vertical-rule`` (a rule of
+the aggregation registry, ``secagg`` among them), and every owner's critic reads its own observation beside the
+combination; the actors still act on their own observations alone.
+
 The collect + update loop runs ``--chunk`` iterations per jitted call (one iteration = one step of every
 environment + ``--updates-per-iteration`` gradient steps of every agent). After each chunk it logs the
 agents' mean episode returns, losses and the share of solves that did not converge to ``OUT/progress.csv``
@@ -101,7 +106,7 @@ INTEGER_FIELDS = frozenset({"iteration", "env_steps", "updates", "episodes"})
 DEFAULT_MODE = "fed"
 DEFAULT_PRESET = "robust"
 # The headings of --help, in order; a TrainConfig option names its own (jaxmg.rl.options.option's group).
-GROUPS = ("run", "method", "environment", "SAC", "robustness", "privacy")
+GROUPS = ("run", "method", "environment", "SAC", "robustness", "privacy", "messages", "vertical critic")
 FLAGS = options.flags(TrainConfig)
 
 

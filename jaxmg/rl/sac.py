@@ -49,7 +49,8 @@ class AgentState(struct.PyTreeNode):
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     alpha_opt: optax.OptState
-    # The owner's message encoder (jaxmg.rl.messages) and its optimizer's state; empty without messages.
+    # The owner's encoder of what it shares and its optimizer's state: its messages' (jaxmg.rl.messages) or its
+    # embedding's for the vertical critic (jaxmg.rl.vertical); empty when it shares neither.
     encoder: VariableDict = struct.field(default_factory=dict)
     encoder_opt: optax.OptState = struct.field(default_factory=dict)
 
@@ -74,6 +75,15 @@ class SAC:
     # reading it encodes. ``obs_size`` counts what the agent hears, which the trainer appends.
     message_size: int = 0
     message_reading_width: int = 0
+    # The vertical critic (jaxmg.rl.vertical): the entries of the embedding this agent's encoder makes of its own
+    # observation and action (0: none), and of that input. ``obs_size`` counts the combination, which the trainer
+    # appends and the actor does not read.
+    embedding_size: int = 0
+    embedding_input_width: int = 0
+
+    def __post_init__(self):
+        if self.message_size > 0 and self.embedding_size > 0:
+            raise ValueError("an agent's encoder makes messages or embeddings, not both")
 
     def actor_obs(self, obs: jax.Array) -> jax.Array:
         return obs if self.actor_mask is None else obs * jnp.asarray(self.actor_mask, obs.dtype)
@@ -92,17 +102,22 @@ class SAC:
 
     @property
     def encoder_net(self) -> MessageEncoder:
-        return MessageEncoder(self.message_size)
+        return MessageEncoder(self.message_size or self.embedding_size)
+
+    @property
+    def encoder_input_width(self) -> int:
+        """The entries the encoder reads: one reading (messages) or the observation and action (embeddings)."""
+        return self.message_reading_width if self.message_size > 0 else self.embedding_input_width
 
     def encode(self, encoder: VariableDict, reading: jax.Array) -> jax.Array:
-        """The message this agent sends about ``reading`` (..., message_reading_width)."""
+        """What this agent shares of ``reading`` (..., :attr:`encoder_input_width`): its message or embedding."""
         return cast(jax.Array, self.encoder_net.apply(encoder, reading))
 
     def init(self, key: jax.Array) -> AgentState:
         actor_key, critic_key = jax.random.split(key)
         encoder: VariableDict = {}
-        if self.message_size > 0:
-            encoder = self.encoder_net.init(jax.random.fold_in(key, 3), jnp.zeros((1, self.message_reading_width)))
+        if self.message_size > 0 or self.embedding_size > 0:
+            encoder = self.encoder_net.init(jax.random.fold_in(key, 3), jnp.zeros((1, self.encoder_input_width)))
         obs = jnp.zeros((1, self.obs_size))
         action = jnp.zeros((1, self.action_size))
         actor = self.actor_net.init(actor_key, obs)
@@ -174,10 +189,11 @@ class SAC:
 
     def update_with_input_gradient(
         self, agent: AgentState, batch: Transition, key: jax.Array, twin: jax.Array, input_gradient: bool = True
-    ) -> tuple[AgentState, dict[str, jax.Array], jax.Array | None]:
-        """:meth:`update`, and with ``input_gradient`` the gradient of the critics' and the actor's losses with
-        respect to ``batch.obs`` (what carries the messages' gradients to their senders), else None. The encoder
-        is left as it is: the trainer updates it from the gradients of every receiver."""
+    ) -> tuple[AgentState, dict[str, jax.Array], tuple[jax.Array, jax.Array] | None]:
+        """:meth:`update`, and with ``input_gradient`` the gradients of the critics' loss and of the actor's loss
+        with respect to ``batch.obs`` (what carries the gradients of shared messages or embeddings back to their
+        owners), else None. The encoder is left as it is: the trainer updates it from the gradients of every
+        receiver."""
         config = self.config
         target_key, actor_key = jax.random.split(key)
         smooth_key = jax.random.fold_in(key, 2)  # a stream of its own: the other keys stay as they were
@@ -240,8 +256,8 @@ class SAC:
             "q_mean": q_mean,
             "entropy": -jnp.mean(log_prob),
         }
-        obs_grad = None if c_obs_grad is None or a_obs_grad is None else c_obs_grad + a_obs_grad
-        return new_agent, metrics, obs_grad
+        obs_grads = None if c_obs_grad is None or a_obs_grad is None else (c_obs_grad, a_obs_grad)
+        return new_agent, metrics, obs_grads
 
 
 __all__ = ["SAC", "AgentState", "SACConfig"]

@@ -44,6 +44,7 @@ from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normal
 from jaxmg.rl.options import ConfigError, option
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
 from jaxmg.rl.sac import SAC, AgentState, SACConfig
+from jaxmg.rl.vertical import VERTICAL_RULES, combine
 
 LEARNERS = ("per_agent", "central")
 # "running": a running mean and variance (the paper's); "band": V / V_ss - 1 in units of the band, fixed.
@@ -206,10 +207,32 @@ class TrainConfig:
         group="messages",
         low=0,
     )
+    # The vertical critic (jaxmg.rl.vertical): the critics read the combination of every owner's embedding.
+    vertical_embedding: int = option(
+        0,
+        help="entries of the embedding of its observation and action that each owner's encoder gives the vertical "
+        "critic (0: every critic reads its own owner alone)",
+        group="vertical critic",
+        low=0,
+    )
+    vertical_rule: str = option(
+        "mean",
+        help="how the owners' embeddings are combined, a rule of the aggregation registry",
+        group="vertical critic",
+        choices=VERTICAL_RULES,
+    )
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
         options.check(self)
+        if self.vertical_embedding > 0 and self.learners != "per_agent":
+            raise ConfigError(lambda name: f"{name('vertical_embedding')} needs per-agent learners (owners' critics)")
+        if self.vertical_embedding > 0 and self.message_size > 0:
+            raise ConfigError(
+                lambda name: (
+                    f"{name('vertical_embedding')} and {name('message_size')} together: not yet (one or the other)"
+                )
+            )
         if self.message_dp_clip_norm > 0 and self.message_size == 0:
             raise ConfigError(lambda name: f"{name('message_dp_clip_norm')} needs {name('message_size')} (messages)")
         if self.message_dp_noise_multiplier > 0 and not self.message_dp_clip_norm > 0:
@@ -429,6 +452,16 @@ class Trainer:
         return self.config.message_size > 0
 
     @property
+    def vertical(self) -> bool:
+        """Whether the critics read the owners' combined embeddings (``config.vertical_embedding``)."""
+        return self.config.vertical_embedding > 0
+
+    @property
+    def combined_size(self) -> int:
+        """The entries a learner's observation gains from the vertical critic's combination (the actor hides them)."""
+        return self.config.vertical_embedding
+
+    @property
     def heard_size(self) -> int:
         """The entries an owner's observation gains from what it hears: the mean message and the share that came."""
         return self.config.message_size + 1 if self.messaging else 0
@@ -469,13 +502,33 @@ class Trainer:
         listen = LISTENING[self.config.message_listening]
         return jnp.concatenate([obs, listen(messages, graph_array(self.message_graph), arrived)], axis=-1)
 
+    def without_combination(self, obs: jax.Array) -> jax.Array:
+        """``obs`` (..., obs) with the vertical critic's combination as zeros, the actors' view (without the
+        vertical critic: ``obs`` itself)."""
+        if not self.vertical:
+            return obs
+        return jnp.concatenate([obs, jnp.zeros((*obs.shape[:-1], self.combined_size), obs.dtype)], axis=-1)
+
+    def embeddings(self, encoders: Any, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """(..., n_agents, size) every owner's embedding of its observation (..., n_agents, obs) and action."""
+        inputs = jnp.concatenate([obs, action], axis=-1)
+        return jax.vmap(self.sac.encode, in_axes=(0, -2), out_axes=-2)(encoders, inputs)
+
+    def with_combination(self, encoders: Any, obs: jax.Array, action: jax.Array, key: jax.Array) -> jax.Array:
+        """Every owner's ``obs`` (..., n_agents, obs) with the combination of the owners' embeddings appended."""
+        combined = combine(self.config.vertical_rule, self.embeddings(encoders, obs, action), key)
+        combined = jnp.broadcast_to(combined[..., None, :], (*obs.shape[:-1], self.combined_size))
+        return jnp.concatenate([obs, combined], axis=-1)
+
     @property
     def actor_mask(self) -> tuple[float, ...] | None:
         """The SAC actor's input mask of one learner (None: it sees its whole observation)."""
         env = self.env
-        if self.config.actor_sees_correction or not env.config.observe_previous_action:
+        hides_correction = not self.config.actor_sees_correction and env.config.observe_previous_action
+        if not hides_correction and not self.vertical:
             return None
-        agent = [1.0] * env.observed_voltage_width + [0.0] + [1.0] * self.heard_size
+        correction = [0.0 if hides_correction else 1.0] * int(env.config.observe_previous_action)
+        agent = [1.0] * env.observed_voltage_width + correction + [1.0] * self.heard_size + [0.0] * self.combined_size
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
     @property
@@ -486,7 +539,7 @@ class Trainer:
         if radius <= 0:
             return None
         agent = [radius / env.config.band] * env.observed_voltage_width + [0.0] * (
-            int(env.config.observe_previous_action) + self.heard_size
+            int(env.config.observe_previous_action) + self.heard_size + self.combined_size
         )
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
@@ -503,7 +556,7 @@ class Trainer:
             (env.n_agents * env.observation_size, env.n_agents)
             if self.centralized
             else (
-                env.observation_size + self.heard_size,
+                env.observation_size + self.heard_size + self.combined_size,
                 env.action_size,
             )
         )
@@ -515,6 +568,8 @@ class Trainer:
             smoothness_weight=self.config.adversarial_weight,
             message_size=self.config.message_size,
             message_reading_width=env.observed_phases_per_agent,
+            embedding_size=self.config.vertical_embedding,
+            embedding_input_width=env.observation_size + env.action_size,
         )
 
     # --- views between the environment's agents and the learners ---
@@ -547,6 +602,7 @@ class Trainer:
         if self.messaging:
             channel = MessageChannel.healthy() if channel is None else channel
             learner_obs = self.hear(agents.encoder, learner_obs, jax.random.fold_in(key, 7), channel, forged)
+        learner_obs = self.without_combination(learner_obs)
         keys = jax.random.split(key, self.n_learners)
         act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k, deterministic), in_axes=(0, 1, 0), out_axes=1)
         return self.env_action(act(agents, learner_obs, keys))
@@ -702,8 +758,11 @@ class Trainer:
             batch = batch.replace(obs=normalize(stats, batch.obs), next_obs=normalize(stats, batch.next_obs))
             twin = updates < config.twin_fraction * config.total_updates
             keys = jax.random.split(step_key, n_learners)
+            shared_key = jax.random.fold_in(key, 5)  # the messages' or the embeddings' draws
             if self.messaging:
-                agents, metrics = self.update_with_messages(agents, batch, keys, twin, jax.random.fold_in(key, 5))
+                agents, metrics = self.update_with_messages(agents, batch, keys, twin, shared_key)
+            elif self.vertical:
+                agents, metrics = self.update_with_vertical_critic(agents, batch, keys, twin, shared_key)
             else:
                 agents, metrics = jax.vmap(self.sac.update, in_axes=(0, 1, 0, None))(agents, batch, keys, twin)
             aggregated = self.aggregate(agents, updates, aggregation)
@@ -758,10 +817,37 @@ class Trainer:
         obs, pullback = jax.vjp(lambda encoders: self.hear(encoders, batch.obs, hear_key, channel), agents.encoder)
         next_obs = self.hear(agents.encoder, batch.next_obs, next_key, channel)
         update = jax.vmap(self.sac.update_with_input_gradient, in_axes=(0, 1, 0, None), out_axes=(0, 0, 1))
-        agents, metrics, obs_grad = update(agents, batch.replace(obs=obs, next_obs=next_obs), keys, twin)
-        (encoder_grad,) = pullback(obs_grad)
+        agents, metrics, grads = update(agents, batch.replace(obs=obs, next_obs=next_obs), keys, twin)
+        assert grads is not None  # asked for (input_gradient's default)
+        (encoder_grad,) = pullback(grads[0] + grads[1])
         optimizer = self.sac.optimizer
         step, encoder_opt = jax.vmap(optimizer.update)(encoder_grad, agents.encoder_opt, agents.encoder)
+        return agents.replace(encoder=optax.apply_updates(agents.encoder, step), encoder_opt=encoder_opt), metrics
+
+    def update_with_vertical_critic(
+        self, agents: AgentState, batch: Transition, keys: jax.Array, twin: jax.Array, key: jax.Array
+    ) -> tuple[AgentState, dict[str, jax.Array]]:
+        """One gradient step of every owner on ``batch`` (normalised, per owner on axis 1) with the vertical
+        critic (:mod:`jaxmg.rl.vertical`): every critic reads the combination of the owners' embeddings of the
+        batch's observations and actions, and every encoder steps on the gradients that all the owners' critic
+        losses send back through the combination."""
+        combine_key, next_key, action_key = jax.random.split(key, 3)
+        encoders = agents.encoder
+
+        def observed(encoders: Any) -> jax.Array:
+            return self.with_combination(encoders, batch.obs, batch.action, combine_key)
+
+        obs, pullback = jax.vjp(observed, encoders)
+        action_keys = jax.random.split(action_key, self.n_learners)
+        actors_view = self.without_combination(batch.next_obs)
+        act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k), in_axes=(0, 1, 0), out_axes=1)
+        next_action = act(agents, actors_view, action_keys)
+        next_obs = jax.lax.stop_gradient(self.with_combination(encoders, batch.next_obs, next_action, next_key))
+        update = jax.vmap(self.sac.update_with_input_gradient, in_axes=(0, 1, 0, None), out_axes=(0, 0, 1))
+        agents, metrics, grads = update(agents, batch.replace(obs=obs, next_obs=next_obs), keys, twin)
+        assert grads is not None  # asked for (input_gradient's default)
+        (encoder_grad,) = pullback(grads[0])  # the critics' losses alone train the embeddings
+        step, encoder_opt = jax.vmap(self.sac.optimizer.update)(encoder_grad, agents.encoder_opt, agents.encoder)
         return agents.replace(encoder=optax.apply_updates(agents.encoder, step), encoder_opt=encoder_opt), metrics
 
     def run(self, state: TrainState, params: EnvParams, iterations: int) -> tuple[TrainState, IterationMetrics]:

@@ -265,6 +265,9 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
         if trainer.actor_mask is not None:
             # The actor's input mask (what it may not see), folded into its first layer: the same function.
             kernels[0] = kernels[0] * np.asarray(trainer.actor_mask, np.float64)[:, None]
+        if trainer.vertical:
+            # The vertical critic's combination, which the actor never reads (its rows are masked to zero).
+            kernels[0] = kernels[0][: -trainer.combined_size]
         incremental = env.config.action_mode == "incremental"
         policy = OwnerPolicy(
             microgrid=name,
