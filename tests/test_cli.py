@@ -28,6 +28,7 @@ from jaxmg.grid.powerflow.__main__ import main as powerflow_main
         "evaluate.benchmark",
         "evaluate.selection",
         "evaluate.attack",
+        "evaluate.false_messages",
         "benchmarks.train_throughput",
         "validate.gridlabd",
         "validate.gridlabd.federate",

@@ -32,6 +32,7 @@ MODULES = (
     "evaluate.benchmark",
     "evaluate.selection",
     "evaluate.attack",
+    "evaluate.false_messages",
     "train.federated",
     "validate.opendss.crosscheck",
     "validate.gridlabd.__main__",

@@ -98,6 +98,8 @@ def test_the_noise_for_a_budget_is_the_smallest_that_keeps_it():
         assert training_epsilon(z, schedule, DELTA) <= epsilon < training_epsilon(z / 1.011, schedule, DELTA)
     with pytest.raises(ValueError, match="epsilon"):
         noise_multiplier_for(0.0, schedule, DELTA)
+    with pytest.raises(ValueError, match="needs a noise multiplier above"):
+        noise_multiplier_for(1e-9, schedule, DELTA)
 
 
 def test_with_privacy_the_messages_heard_are_noised_and_the_config_refuses_noise_without_a_clip():

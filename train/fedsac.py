@@ -223,7 +223,10 @@ def _with_message_epsilon(config: TrainConfig, args: argparse.Namespace) -> Trai
     if not config.message_dp_clip_norm > 0:
         raise UsageError("--message-epsilon needs a --message-dp-clip-norm (the noise is a multiple of it)")
     delta = getattr(args, "dp_delta", 1e-5)
-    noise = message_privacy.noise_multiplier_for(epsilon, config.release_schedule, delta)
+    try:
+        noise = message_privacy.noise_multiplier_for(epsilon, config.release_schedule, delta)
+    except ValueError as error:
+        raise UsageError(f"--message-epsilon {error}") from None
     return dataclasses.replace(config, message_dp_noise_multiplier=noise)
 
 

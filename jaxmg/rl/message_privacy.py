@@ -41,6 +41,7 @@ COLLECTION_RELEASES = 2  # one interval after the reading, and two when the mess
 # The training's sampling rates are grouped into bins whose highest rate is at most this factor above their
 # lowest (each bin counted at its highest rate: an upper bound, and one accountant event per bin).
 RATE_BIN_FACTOR = 1.1
+LARGEST_NOISE_MULTIPLIER = 1e4  # a budget that needs more noise is refused (its messages would carry nothing)
 MIN_NORM = 1e-12  # the norm below which a message counts as of this norm (no clipping, a finite gradient)
 
 
@@ -136,6 +137,8 @@ def noise_multiplier_for(epsilon: float, schedule: ReleaseSchedule, delta: float
     if training_epsilon(low, schedule, delta) <= epsilon:
         return low
     while training_epsilon(high, schedule, delta) > epsilon:
+        if high >= LARGEST_NOISE_MULTIPLIER:
+            raise ValueError(f"epsilon {epsilon:g}: needs a noise multiplier above {LARGEST_NOISE_MULTIPLIER:g}")
         low, high = high, 2.0 * high
     while high / low > 1.01:
         middle = math.sqrt(low * high)
