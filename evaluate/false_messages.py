@@ -71,7 +71,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         _, record = ckpt.latest_record(policy)
         if not record["config"].get("message_size", 0):
             raise UsageError(f"--policy {policy}: its owners send no messages (trained without --message-size)")
-        owners.add(len(ckpt.recorded_case(record, policy).microgrids))
+        owners.add(len(ckpt.recorded_case(record, policy).microgrid_names))
     if args.liar != "any" and (not args.liar.isdigit() or int(args.liar) >= min(owners)):
         raise UsageError(f"--liar {args.liar}: not any or an owner's index below {min(owners)}")
     cli.check_output_folder(args.out, "--out")

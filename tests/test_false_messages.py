@@ -6,6 +6,7 @@ owners' buses of an independent rollout."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -77,3 +78,24 @@ def test_the_search_judges_its_worst_lie_by_the_exact_rule_on_the_honest_owners_
     start = np.asarray(scenario.first_start_s)[None]
     expected = recovered_mask(honest, start, env.config.control_interval_s, float(params.band))[0]
     assert bool(result.recovered) == bool(expected and np.all(np.asarray(trajectory.converged)))
+
+
+@pytest.mark.slow
+def test_the_command_reports_the_honest_owners_recovery_and_refuses_a_policy_without_messages(tmp_path, capsys):
+    from evaluate.false_messages import main as false_messages
+    from train.fedsac import main as train
+
+    tiny = ["--n-envs", "4", "--total-steps", "40", "--random-steps", "20", "--batch-size", "8", "--quiet"]
+    assert train([*tiny, "--message-size", "2", "--out", str(tmp_path / "talk")]) == 0
+    assert train([*tiny, "--out", str(tmp_path / "mute")]) == 0
+    out = tmp_path / "lies"
+    argv = ["--policy", str(tmp_path / "talk"), "--liar", "1", "--cases", "2", "--steps", "1", "--restarts", "1"]
+    assert false_messages([*argv, "--out", str(out)]) == 0
+    report = json.loads((out / "false_messages.json").read_text())
+    figures = report["results"][str(tmp_path / "talk")]
+    assert set(figures["per_liar_worst_recovery"]) == {"1"}
+    # The search keeps the worst of what it visited, its starts included: never better than the random lies.
+    assert figures["worst_recovery"] <= figures["random_recovery"] <= 1.0
+    capsys.readouterr()
+    assert false_messages(["--policy", str(tmp_path / "mute"), "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --policy {tmp_path / 'mute'}: its owners send no messages")

@@ -623,3 +623,38 @@ def test_the_replay_subcommand_replays_a_trained_run_on_gridlabd_and_resumes(tmp
     assert again["gridlabd"]["controller"]["recovered"] == gridlabd["controller"]["recovered"]
     assert again["jax_vs_gridlabd_controlled"] == summary["jax_vs_gridlabd_controlled"]
     assert again["wall_s"] < summary["wall_s"] / 5
+
+
+@pytest.mark.parametrize("listening", ["mean", "median"])
+def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_them(tmp_path, islanded_case, listening):
+    """A communicating policy exported to owner files, its owners run as the federates run them and exchange
+    their messages as the federates do (each about its steady state before the first interval, then each
+    interval's message read in the next): the same corrections as the environment's, step by step through an
+    attack, and a neighbour's message changes what an owner does."""
+    from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+    small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
+    trainer, params = make_trainer(islanded_case, TrainConfig(**small, message_listening=listening))
+    env = trainer.deployed_env
+    state = trainer.init(jax.random.key(4), params)
+    owners = [OwnerPolicy.load(p) for p in export_owner_policies(env, trainer, state, tmp_path)]
+    names = [o.microgrid for o in owners]
+    assert all(o.message_size == 4 and set(o.neighbours) == set(names) - {o.microgrid} for o in owners)
+    controllers = [OwnerController(o, env.config.control_interval_s) for o in owners]
+    sent = {o.microgrid: c.outgoing(1) for o, c in zip(owners, controllers, strict=True)}
+    obs, env_state = env.reset_to(params.scenarios.take(0), params)
+    width = env.observed_phases_per_agent
+    for _ in range(15):
+        reading = np.asarray(obs[:, :width], np.float64)
+        heard = [c.hear([sent[nb] for nb in o.neighbours]) for o, c in zip(owners, controllers, strict=True)]
+        ours = [c.step(reading[k], heard[k]) for k, c in enumerate(controllers)]
+        sent = {o.microgrid: c.outgoing(1) for o, c in zip(owners, controllers, strict=True)}
+        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
+        obs, env_state, *_, info = env.step_env(env_state, action, params)
+        theirs = np.asarray(info["applied_correction"]) / float(params.v_correction_scale)
+        np.testing.assert_allclose(ours, theirs, atol=2e-5)
+    assert np.any(np.asarray(info["armed"]))
+    silent = controllers[0].hear([None] * len(owners[0].neighbours))
+    assert owners[0].action(np.zeros(owners[0].observation_size) + 1.0, silent) != owners[0].action(
+        np.zeros(owners[0].observation_size) + 1.0, heard[0]
+    )

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxmg import outputs
@@ -53,18 +54,36 @@ class OwnerPolicy:
     # Inverters per reading in its observation: the largest microgrid's (the environment pads a smaller
     # microgrid's readings with steady-state ratios of 1); 0: its own.
     padded_inverters: int = 0
+    # Learned messages (jaxmg.rl.messages): its message encoder's Dense layers (none: it sends no messages), the
+    # owners it listens to, how it combines what they send, and its messages' privacy (clip norm 0: none).
+    encoder_kernels: tuple[np.ndarray, ...] = ()
+    encoder_biases: tuple[np.ndarray, ...] = ()
+    neighbours: tuple[str, ...] = ()
+    listening: str = "mean"
+    message_clip_norm: float = 0.0
+    message_noise_multiplier: float = 0.0
 
-    def correction(self, observation: np.ndarray, previous: float) -> float:
+    def correction(self, observation: np.ndarray, previous: float, heard: np.ndarray | None = None) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
         ``previous``: the action itself, or the previous correction moved by it (the env's action modes)."""
-        action = float(np.clip(self.action(observation), -1.0, 1.0))
+        action = float(np.clip(self.action(observation, heard), -1.0, 1.0))
         if self.action_increment:
             return float(np.clip(previous + self.action_increment * action, -1.0, 1.0))
         return action
 
     @property
+    def message_size(self) -> int:
+        """The entries of the messages it sends (0: none)."""
+        return self.encoder_kernels[-1].shape[1] if self.encoder_kernels else 0
+
+    @property
+    def heard_size(self) -> int:
+        """The entries its actor reads beside its observation: the mean message and the share that arrived."""
+        return self.message_size + 1 if self.message_size else 0
+
+    @property
     def observation_size(self) -> int:
-        return self.kernels[0].shape[0]
+        return self.kernels[0].shape[0] - self.heard_size
 
     @property
     def voltage_width(self) -> int:
@@ -76,22 +95,35 @@ class OwnerPolicy:
         """The width of one reading in its observation, padding included."""
         return PHASES_PER_INVERTER * max(self.padded_inverters, len(self.inverters))
 
-    def action(self, observation: np.ndarray) -> float:
-        """The deterministic action in [-1, 1] for one observation (its V/V_ss values [, previous action])."""
+    def normalized(self, observation: np.ndarray) -> np.ndarray:
+        """One observation (its V/V_ss values [, previous action]) as the trainer normalizes it."""
         x = np.asarray(observation, np.float64)
         if x.shape != (self.observation_size,):
             raise ValueError(f"{self.microgrid}: observation of shape {x.shape}, expected ({self.observation_size},)")
-        x = np.clip((x - self.obs_mean) / self.obs_std, -CLIP, CLIP)
-        for k, (w, b) in enumerate(zip(self.kernels, self.biases, strict=True)):
-            x = x @ w + b
-            if k < len(self.kernels) - 1:
-                x = np.maximum(x, 0.0)
-        mean = x[: x.shape[0] // 2]
-        return float(np.tanh(mean[0]))
+        return np.clip((x - self.obs_mean) / self.obs_std, -CLIP, CLIP)
+
+    def action(self, observation: np.ndarray, heard: np.ndarray | None = None) -> float:
+        """The deterministic action in [-1, 1] for one observation, and what it hears from its neighbours when
+        it listens to messages (:meth:`OwnerController.hear`)."""
+        x = self.normalized(observation)
+        if self.heard_size:
+            if heard is None or np.shape(heard) != (self.heard_size,):
+                raise ValueError(f"{self.microgrid}: its actor reads {self.heard_size} entries of what it hears")
+            x = np.concatenate([x, heard])
+        out = _dense_layers(self.kernels, self.biases, x)
+        return float(np.tanh(out[: out.shape[0] // 2][0]))
+
+    def message(self, observation: np.ndarray, age: int) -> np.ndarray:
+        """The message it sends about the reading ``age`` intervals old in ``observation`` (before privacy)."""
+        width = self.reading_width
+        reading = self.normalized(observation)[age * width : (age + 1) * width]
+        return np.tanh(_dense_layers(self.encoder_kernels, self.encoder_biases, reading))
 
     def save(self, path: Path) -> None:
         arrays = {f"kernel_{k}": w for k, w in enumerate(self.kernels)}
         arrays |= {f"bias_{k}": b for k, b in enumerate(self.biases)}
+        arrays |= {f"encoder_kernel_{k}": w for k, w in enumerate(self.encoder_kernels)}
+        arrays |= {f"encoder_bias_{k}": b for k, b in enumerate(self.encoder_biases)}
         outputs.write_npz(
             path,
             format=FORMAT,
@@ -107,6 +139,10 @@ class OwnerPolicy:
             arming_level=self.arming_level,
             arming_filter_s=self.arming_filter_s,
             padded_inverters=self.padded_inverters,
+            neighbours=np.array(self.neighbours, dtype=np.str_),
+            listening=self.listening,
+            message_clip_norm=self.message_clip_norm,
+            message_noise_multiplier=self.message_noise_multiplier,
             **arrays,
         )
 
@@ -129,6 +165,9 @@ class OwnerPolicy:
             n = sum(1 for key in data.files if key.startswith("kernel_"))
             kernels = tuple(np.asarray(data[f"kernel_{k}"], np.float64) for k in range(n))
             biases = tuple(np.asarray(data[f"bias_{k}"], np.float64) for k in range(n))
+            m = sum(1 for key in data.files if key.startswith("encoder_kernel_"))
+            encoder_kernels = tuple(np.asarray(data[f"encoder_kernel_{k}"], np.float64) for k in range(m))
+            encoder_biases = tuple(np.asarray(data[f"encoder_bias_{k}"], np.float64) for k in range(m))
             policy = cls(
                 microgrid=str(data["microgrid"]),
                 agent=int(data["agent"]),
@@ -144,6 +183,12 @@ class OwnerPolicy:
                 arming_level=float(data["arming_level"]) if "arming_level" in data else 0.0,
                 arming_filter_s=float(data["arming_filter_s"]) if "arming_filter_s" in data else 0.0,
                 padded_inverters=int(data["padded_inverters"]) if "padded_inverters" in data else 0,
+                encoder_kernels=encoder_kernels,
+                encoder_biases=encoder_biases,
+                neighbours=tuple(str(n) for n in np.atleast_1d(data["neighbours"])) if m else (),
+                listening=str(data["listening"]) if m else "mean",
+                message_clip_norm=float(data["message_clip_norm"]) if m else 0.0,
+                message_noise_multiplier=float(data["message_noise_multiplier"]) if m else 0.0,
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
@@ -249,11 +294,6 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
-    if trainer.messaging:
-        raise PolicyFileError(
-            "a policy whose owners send each other messages needs their messages; the owners' federates do not "
-            "carry them over HELICS (train without --message-size to replay on GridLAB-D)"
-        )
     out_dir.mkdir(parents=True, exist_ok=True)
     variance = np.asarray(state.stats.m2) / max(float(state.stats.count), 1.0)
     paths = []
@@ -270,6 +310,7 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             kernels[0] = kernels[0][: -trainer.combined_size]
         incremental = env.config.action_mode == "incremental"
         policy = OwnerPolicy(
+            **_message_fields(trainer, state, agent),
             microgrid=name,
             agent=agent,
             inverters=tuple(env.agent_inverters[agent]),
@@ -291,6 +332,45 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
     return paths
 
 
+def _dense_layers(kernels: Sequence[np.ndarray], biases: Sequence[np.ndarray], x: np.ndarray) -> np.ndarray:
+    """An MLP's output (jaxmg.rl.networks.MLP): Dense layers with ReLU between them."""
+    for k, (w, b) in enumerate(zip(kernels, biases, strict=True)):
+        x = x @ w + b
+        if k < len(kernels) - 1:
+            x = np.maximum(x, 0.0)
+    return x
+
+
+def _layers(variables) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """The kernels and biases of a flax MLP's Dense layers, in order, as float64."""
+    dense = variables["params"]["MLP_0"]
+    names = sorted(dense, key=lambda key: int(key.split("_")[1]))
+    return tuple(np.asarray(dense[k]["kernel"], np.float64) for k in names), tuple(
+        np.asarray(dense[k]["bias"], np.float64) for k in names
+    )
+
+
+def _message_fields(trainer: Trainer, state: TrainState, agent: int) -> dict:
+    """An owner's message encoder, neighbours, listening rule and privacy (nothing without messages)."""
+    if not trainer.messaging or trainer.message_graph is None:
+        return {}
+    import jax
+
+    encoder = jax.tree_util.tree_map(lambda leaf: leaf[agent], state.agents.encoder)
+    kernels, biases = _layers(encoder)
+    names = trainer.env.microgrid_names
+    graph = trainer.message_graph[agent]
+    config = trainer.config
+    return {
+        "encoder_kernels": kernels,
+        "encoder_biases": biases,
+        "neighbours": tuple(names[j] for j in range(len(names)) if j != agent and graph[j] > 0),
+        "listening": config.message_listening,
+        "message_clip_norm": config.message_dp_clip_norm,
+        "message_noise_multiplier": config.message_dp_noise_multiplier,
+    }
+
+
 class OwnerController:
     """One owner's controller through an episode, as its federate runs it: from each interval's reading (its
     V / V_ss values, GFM bus first) to the correction it sends, with its memory (its previous correction, its
@@ -304,18 +384,58 @@ class OwnerController:
         self.filtered = np.zeros((1, len(policy.inverters)))
         self.alpha = filter_gain(control_interval_s, policy.arming_filter_s)
 
-    def step(self, reading: np.ndarray) -> float:
-        """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``."""
+    def step(self, reading: np.ndarray, heard: np.ndarray | None = None) -> float:
+        """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, and what the
+        owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`)."""
         policy = self.policy
         armed, filtered = alarm(
             self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha
         )
         self.armed, self.filtered = np.asarray(armed), np.asarray(filtered)
         obs = observation(reading, self.previous, policy, self.past)
-        correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0
+        if isinstance(policy, OwnerPolicy):
+            correction = policy.correction(obs, self.previous, heard) if self.armed[0] else 0.0
+        else:
+            correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0
         self.previous = correction
         self.past = [np.asarray(reading), *self.past][: policy.observation_history - 1]
         return correction
+
+    def outgoing(self, age: int, key=None) -> np.ndarray:
+        """The message this owner sends for the next interval: about the reading ``age`` intervals old in that
+        interval's observation (1, or 2 when late), from the readings it has had (before the first: its steady
+        state, V/V_ss = 1, which the environment's first observation holds), clipped and noised with ``key``'s
+        draws when its messages are private."""
+        from jaxmg.rl.message_privacy import privatize
+
+        policy = self.policy
+        if not isinstance(policy, OwnerPolicy) or not policy.message_size:
+            raise ValueError(f"{policy.microgrid}: its policy sends no messages")
+        steady = np.ones(policy.voltage_width)
+        message = policy.message(observation(steady, 0.0, policy, self.past or [steady]), age)
+        if policy.message_clip_norm > 0:
+            clip, noise = policy.message_clip_norm, policy.message_noise_multiplier
+            message = np.asarray(privatize(jnp.asarray(message, jnp.float32), key, clip, noise), np.float64)
+        return message
+
+    def hear(self, messages: Sequence[np.ndarray | None]) -> np.ndarray:
+        """What the owner hears from its neighbours' ``messages`` (one per neighbour, in the policy's order; None:
+        lost), by its listening rule (:data:`jaxmg.rl.messages.LISTENING`): the combined message and the share
+        of its neighbours whose messages arrived."""
+        from jaxmg.rl.messages import LISTENING
+
+        policy = self.policy
+        if not isinstance(policy, OwnerPolicy) or not policy.message_size:
+            raise ValueError(f"{policy.microgrid}: its policy listens to no messages")
+        size = policy.message_size
+        # Row 0 is this owner, which listens to every neighbour (rows 1..) and to nobody else.
+        rows = np.stack([np.zeros(size), *[np.zeros(size) if m is None else np.asarray(m) for m in messages]])
+        graph = np.zeros((len(rows), len(rows)), np.float32)
+        graph[0, 1:] = 1.0
+        arrived = np.ones(graph.shape, bool)
+        arrived[0, 1:] = [m is not None for m in messages]
+        heard = LISTENING[policy.listening](jnp.asarray(rows, jnp.float32), jnp.asarray(graph), jnp.asarray(arrived))
+        return np.asarray(heard[0], np.float64)
 
 
 def observation(

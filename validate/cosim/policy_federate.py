@@ -7,7 +7,10 @@ voltages (``gridlabd/<MG>/voltage``, three per inverter that its policy file nam
 ``<MG>/v_correction`` (per unit) once per control interval; it never sees another owner's voltages or actor.
 Its observation is V over the voltages it measured before the attack (the first interval's values; the owner's
 own steady state), plus its previous action. Until its voltage alarm fires (the policy file's arming level,
-:mod:`jaxmg.env.arming`, the environment's rule) it publishes no correction.
+:mod:`jaxmg.env.arming`, the environment's rule) it publishes no correction. An owner whose policy sends learned
+messages also publishes ``<MG>/message`` (before the first interval about its steady state, then at
+:data:`validate.cosim.protocol.MESSAGE_SLOT_S` into each interval about that interval's reading) and hears its
+neighbours' ``<NB>/message`` of the interval before, by its policy's listening rule.
 """
 
 from __future__ import annotations
@@ -17,13 +20,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxmg import cli
 from jaxmg.errors import RunError
 from jaxmg.processes import ValueFederate
-from validate.cosim.owner_policy import OwnerController, load_owner
-from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES
+from validate.cosim.owner_policy import OwnerController, OwnerPolicy, load_owner
+from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, MESSAGE_SLOT_S
 
 
 def build_parser() -> cli.ArgumentParser:
@@ -48,12 +52,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 def serve(args: argparse.Namespace) -> int:
     policy = load_owner(args.policy)  # a bad file: PolicyFileError, one line
     mg = policy.microgrid
+    talks = isinstance(policy, OwnerPolicy) and policy.message_size > 0
     with ValueFederate(f"owner_{mg}", args.broker, args.timeout) as fed:
         voltage_in = fed.subscribe(f"gridlabd/{mg}/voltage")
         correction_out = fed.publish(f"{mg}/v_correction", "double")
+        if talks:
+            message_out = fed.publish(f"{mg}/message", "vector")
+            heard_in = [fed.subscribe(f"{neighbour}/message") for neighbour in policy.neighbours]
         fed.enter()
         v_steady = None
         controller = OwnerController(policy, args.interval)
+        noise_key = jax.random.key(policy.agent) if talks else None  # a private policy's message noise
+        if talks:
+            fed.send_vector(message_out, list(controller.outgoing(1, _draw(noise_key, -1))))
         for n in range(args.steps):
             for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
                 fed.request_time(n * args.interval + k * HANDSHAKE_S)
@@ -69,9 +80,30 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            correction = controller.step(voltage / v_steady)
+            heard = (
+                controller.hear([_message(fed, heard_in[k], nb, n) for k, nb in enumerate(policy.neighbours)])
+                if talks
+                else None
+            )
+            correction = controller.step(voltage / v_steady, heard)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
+            if talks and n + 1 < args.steps:
+                fed.request_time(n * args.interval + MESSAGE_SLOT_S)
+                fed.send_vector(message_out, list(controller.outgoing(1, _draw(noise_key, n))))
     return 0
+
+
+def _message(fed: ValueFederate, subscription, neighbour: str, interval: int) -> np.ndarray:
+    """A neighbour's message for ``interval`` (sent in the interval before); one that never came is an error of
+    the exchange, not a lost message."""
+    message = np.asarray(fed.get_vector(subscription), np.float64)
+    if message.size == 0:
+        raise RunError(f"no message from {neighbour} for the interval at step {interval}")
+    return message
+
+
+def _draw(key, interval: int):
+    return None if key is None else jax.random.fold_in(key, interval + 1)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,9 @@ answers with its correction on ``<MG>/v_correction`` at a handshake step of :dat
 (at most :data:`HANDSHAKE_TRIES`), and the GridLAB-D federate reads the answers before it simulates the interval.
 A case with communication faults then holds each correction back ``correction_delay_steps`` intervals and loses
 it with ``correction_drop_prob``, each loss drawn from the spec's ``fault_seed`` per owner and interval; an owner
-whose correction is lost or not yet due keeps its last one in force, as a GFM does in the JAX environment. Its
+whose correction is lost or not yet due keeps its last one in force, as a GFM does in the JAX environment.
+Owners whose policies send learned messages publish them on ``<MG>/message`` at :data:`MESSAGE_SLOT_S` into
+each interval, and read their neighbours' at the next interval's handshake: one interval late, as in training. Its
 stdout carries one ``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
 
 Why the GridLAB-D federate applies the link faults rather than HELICS's own delay and random-drop filters (which
@@ -34,6 +36,10 @@ from jaxmg.errors import InputError
 
 HANDSHAKE_S = 1e-3
 HANDSHAKE_TRIES = 40  # handshake times per interval (40 ms of HELICS time, inside the 100 ms interval)
+# When, after the start of an interval, an owner publishes its message for the next one: after every handshake
+# time, so that no owner reads a neighbour's message of the same interval (HELICS delivers a value only to a
+# federate granted a time after it was sent).
+MESSAGE_SLOT_S = (HANDSHAKE_TRIES + 5) * HANDSHAKE_S
 PROGRESS = "PROGRESS"
 PHASES_PER_INVERTER = 3  # an owner observes every phase of each of its inverters' terminals
 
@@ -158,6 +164,7 @@ def _whole(value: object) -> bool:
 __all__ = [
     "HANDSHAKE_S",
     "HANDSHAKE_TRIES",
+    "MESSAGE_SLOT_S",
     "PHASES_PER_INVERTER",
     "PROGRESS",
     "CaseSpec",
