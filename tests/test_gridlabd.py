@@ -658,3 +658,30 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
     assert owners[0].action(np.zeros(owners[0].observation_size) + 1.0, silent) != owners[0].action(
         np.zeros(owners[0].observation_size) + 1.0, heard[0]
     )
+
+
+@pytest.mark.slow
+def test_a_short_cosimulation_carries_the_owners_messages_one_interval_late(tmp_path, islanded_case):
+    """Owners whose policy sends learned messages, replayed through HELICS: every correction is what the owners'
+    own controllers answer to the voltages they were shown and to their neighbours' messages of the interval
+    before (exchanged here in Python as the protocol says), so no message arrived early, late or lost."""
+    from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+    small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
+    small["arming_level"] = 0.0  # always armed: every correction acts
+    trainer, params = make_trainer(islanded_case, TrainConfig(**small))
+    state = trainer.init(jax.random.key(4), params)
+    owners = export_owner_policies(trainer.deployed_env, trainer, state, tmp_path / "owners")
+    result = run_case(_spec(), tmp_path / "case.npz", owner_policies=owners, timeout_s=400)
+    voltage, correction, v_pre = result["interval_voltage"], result["interval_correction"], result["v_pre"]
+    shown = np.concatenate([v_pre[None], voltage[:-1]])
+    policies = [OwnerPolicy.load(path) for path in owners]
+    controllers = [OwnerController(p, 0.1) for p in policies]
+    sent = {p.microgrid: c.outgoing(1) for p, c in zip(policies, controllers, strict=True)}
+    for n in range(3):
+        heard = [c.hear([sent[nb] for nb in p.neighbours]) for p, c in zip(policies, controllers, strict=True)]
+        for a, (p, c) in enumerate(zip(policies, controllers, strict=True)):
+            ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a])
+            assert correction[n, a] == pytest.approx(ours * p.v_correction_scale_pu, abs=1e-9)
+        sent = {p.microgrid: c.outgoing(1) for p, c in zip(policies, controllers, strict=True)}
+    assert np.any(correction != 0.0)
