@@ -7,8 +7,9 @@ critic and its target are used and trained (FedSAC's second half), with every sh
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import cast
+from typing import NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +22,14 @@ from jaxmg.rl.messages import MessageEncoder
 from jaxmg.rl.networks import Actor, TwinCritic, sample_action
 from jaxmg.rl.options import option
 from jaxmg.rl.replay import Transition
+
+
+class CriticView(NamedTuple):
+    """What a critic reads for an action its actor samples, at the batch's observation and at the next one:
+    ``(obs, action) -> obs`` each, for a critic whose observation holds the agent's own action too."""
+
+    current: Callable[[jax.Array, jax.Array], jax.Array]
+    next: Callable[[jax.Array, jax.Array], jax.Array]
 
 
 @dataclass(frozen=True)
@@ -188,19 +197,27 @@ class SAC:
         return new_agent, metrics
 
     def update_with_input_gradient(
-        self, agent: AgentState, batch: Transition, key: jax.Array, twin: jax.Array, input_gradient: bool = True
+        self,
+        agent: AgentState,
+        batch: Transition,
+        key: jax.Array,
+        twin: jax.Array,
+        input_gradient: bool = True,
+        critic_view: CriticView | None = None,
     ) -> tuple[AgentState, dict[str, jax.Array], tuple[jax.Array, jax.Array] | None]:
         """:meth:`update`, and with ``input_gradient`` the gradients of the critics' loss and of the actor's loss
         with respect to ``batch.obs`` (what carries the gradients of shared messages or embeddings back to their
         owners), else None. The encoder is left as it is: the trainer updates it from the gradients of every
-        receiver."""
+        receiver. ``critic_view``: what the critic reads for an action the actor samples, where that action is
+        part of the critic's observation too (the vertical critic's combination); None: the observation as it is."""
         config = self.config
         target_key, actor_key = jax.random.split(key)
         smooth_key = jax.random.fold_in(key, 2)  # a stream of its own: the other keys stay as they were
         alpha = jnp.exp(agent.log_alpha)
 
         next_action, next_log_prob = self._policy(agent.actor, batch.next_obs, target_key)
-        next_q = self._value(self.critic_output(agent.target_critic, batch.next_obs, next_action), twin)
+        next_seen = batch.next_obs if critic_view is None else critic_view.next(batch.next_obs, next_action)
+        next_q = self._value(self.critic_output(agent.target_critic, next_seen, next_action), twin)
         target = batch.reward + config.gamma * (1.0 - batch.done) * (next_q - alpha * next_log_prob)
         target = jax.lax.stop_gradient(target)
 
@@ -218,7 +235,8 @@ class SAC:
 
         def actor_loss(actor, obs):
             action, log_prob = self._policy(actor, obs, actor_key)
-            q = self._value(self.critic_output(critic, obs, action), twin)
+            seen = obs if critic_view is None else critic_view.current(obs, action)
+            q = self._value(self.critic_output(critic, seen, action), twin)
             loss = jnp.mean(alpha * log_prob - q)
             if self.smoothness_radius is not None:
                 loss = loss + self.smoothness_weight * self.sensitivity(actor, obs, smooth_key)
@@ -260,4 +278,4 @@ class SAC:
         return new_agent, metrics, obs_grads
 
 
-__all__ = ["SAC", "AgentState", "SACConfig"]
+__all__ = ["SAC", "AgentState", "CriticView", "SACConfig"]

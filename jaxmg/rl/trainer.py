@@ -43,7 +43,7 @@ from jaxmg.rl.messages import LISTENING, MessageChannel, draw_delivery, graph_ar
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.options import ConfigError, option
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
-from jaxmg.rl.sac import SAC, AgentState, SACConfig
+from jaxmg.rl.sac import SAC, AgentState, CriticView, SACConfig
 from jaxmg.rl.vertical import VERTICAL_RULES, combine
 
 LEARNERS = ("per_agent", "central")
@@ -830,21 +830,41 @@ class Trainer:
         """One gradient step of every owner on ``batch`` (normalised, per owner on axis 1) with the vertical
         critic (:mod:`jaxmg.rl.vertical`): every critic reads the combination of the owners' embeddings of the
         batch's observations and actions, and every encoder steps on the gradients that all the owners' critic
-        losses send back through the combination."""
+        losses send back through the combination. Where an owner's critic values an action its actor samples
+        (its actor's loss, its target), its own embedding in the combination is of that action."""
         combine_key, next_key, action_key = jax.random.split(key, 3)
-        encoders = agents.encoder
+        encoders, rule, width = agents.encoder, self.config.vertical_rule, self.combined_size
 
         def observed(encoders: Any) -> jax.Array:
             return self.with_combination(encoders, batch.obs, batch.action, combine_key)
 
         obs, pullback = jax.vjp(observed, encoders)
-        action_keys = jax.random.split(action_key, self.n_learners)
-        actors_view = self.without_combination(batch.next_obs)
         act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k), in_axes=(0, 1, 0), out_axes=1)
-        next_action = act(agents, actors_view, action_keys)
+        next_action = act(
+            agents, self.without_combination(batch.next_obs), jax.random.split(action_key, self.n_learners)
+        )
         next_obs = jax.lax.stop_gradient(self.with_combination(encoders, batch.next_obs, next_action, next_key))
-        update = jax.vmap(self.sac.update_with_input_gradient, in_axes=(0, 1, 0, None), out_axes=(0, 0, 1))
-        agents, metrics, grads = update(agents, batch.replace(obs=obs, next_obs=next_obs), keys, twin)
+        frozen = jax.lax.stop_gradient(encoders)
+        current = jax.lax.stop_gradient(self.embeddings(encoders, batch.obs, batch.action))
+        following = jax.lax.stop_gradient(self.embeddings(encoders, batch.next_obs, next_action))
+
+        def view(embeddings: jax.Array, own: int, encoder: Any, draw: jax.Array):
+            def seen(agent_obs: jax.Array, action: jax.Array) -> jax.Array:
+                own_obs = agent_obs[..., :-width]
+                mine = self.sac.encode(encoder, jnp.concatenate([own_obs, action], axis=-1))
+                combined = combine(rule, embeddings.at[..., own, :].set(mine), draw)
+                return jnp.concatenate([own_obs, combined], axis=-1)
+
+            return seen
+
+        def update_one(agent, agent_batch, agent_key, own, encoder):
+            critic_view = CriticView(view(current, own, encoder, combine_key), view(following, own, encoder, next_key))
+            return self.sac.update_with_input_gradient(agent, agent_batch, agent_key, twin, True, critic_view)
+
+        update = jax.vmap(update_one, in_axes=(0, 1, 0, 0, 0), out_axes=(0, 0, 1))
+        agents, metrics, grads = update(
+            agents, batch.replace(obs=obs, next_obs=next_obs), keys, jnp.arange(self.n_learners), frozen
+        )
         assert grads is not None  # asked for (input_gradient's default)
         (encoder_grad,) = pullback(grads[0])  # the critics' losses alone train the embeddings
         step, encoder_opt = jax.vmap(self.sac.optimizer.update)(encoder_grad, agents.encoder_opt, agents.encoder)
