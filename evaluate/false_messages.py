@@ -2,14 +2,15 @@
 lie found by gradient.
 
     python -m evaluate.false_messages --policy RUN [--policy RUN ...] [--liar any|0|1|...] [--cases 32]
-                                      [--seed S] [--steps 50] [--restarts 3]
+                                      [--seed S | --family NAME] [--steps 50] [--restarts 3]
                                       [--message-loss P] [--message-late P] [--out false_messages/]
 
 For each ``--policy`` run whose owners send messages (``train.fedsac --message-size``), and for each owner in
 turn as the compromised one (``--liar any``, the default) or the one named, the search of
 :mod:`jaxmg.rl.false_messages` looks for the messages that owner can send, every interval inside an honest
 message's range, that make the honest owners' buses fail the recovery rule on each of ``--cases`` held-out test
-cases (drawn from ``[test_attacks]`` with its own seed, or ``--seed``; the case's own attack runs as drawn). A
+cases (drawn from ``[test_attacks]`` with its own seed, or ``--seed``, or from the suite's test family
+``--family`` with its faults and seed; the case's own attack runs as drawn). A
 case counts as recovered under ``any`` liar only when the honest owners recover whoever lies.
 
 Reports, per run: the honest owners' recovery when every owner tells the truth, under random lies (the
@@ -33,6 +34,7 @@ from jaxmg.errors import UsageError
 from jaxmg.rl.false_messages import false_message_search
 from jaxmg.rl.messages import MessageChannel
 from jaxmg.runs import checkpoint as ckpt
+from jaxmg.runs.evaluation import family_inputs
 from jaxmg.runs.trained import load_trained
 
 SEARCH_SEED = 0  # the searches' random starts: a search, not a draw of cases
@@ -47,6 +49,10 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--cases", type=cli.positive_int, default=32, help="test cases (default 32)")
     parser.add_argument(
         "--seed", type=cli.non_negative_int, help="draw the cases from this seed (default: the test seed)"
+    )
+    parser.add_argument(
+        "--family",
+        help="draw the cases (and the faults) from this test family of the suite instead, with its own seed",
     )
     parser.add_argument("--steps", type=cli.positive_int, default=50, help="PGD steps per start (default 50)")
     parser.add_argument("--restarts", type=cli.positive_int, default=3, help="starts per case (default 3)")
@@ -72,6 +78,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         if not record["config"].get("message_size", 0):
             raise UsageError(f"--policy {policy}: its owners send no messages (trained without --message-size)")
         owners.add(len(ckpt.recorded_case(record, policy).microgrid_names))
+    if args.family is not None and args.seed is not None:
+        raise UsageError("--family draws with the family's own seed: leave --seed out")
     if args.liar != "any" and (not args.liar.isdigit() or int(args.liar) >= min(owners)):
         raise UsageError(f"--liar {args.liar}: not any or an owner's index below {min(owners)}")
     cli.check_output_folder(args.out, "--out")
@@ -92,7 +100,7 @@ def report(args: argparse.Namespace) -> int:
     print(f"compiling and running {searches} searches (each compiles its program before it runs)", flush=True)
     with tqdm(total=searches, desc="false-message searches", unit="search") as bar:
         for policy, (_, env, params, trainer, state, step) in zip(args.policy, loaded, strict=True):
-            cases = env.config.test_attacks.sample(args.cases, seed=args.seed)
+            params, cases = _cases(args, env, params)
             per_liar, seconds = {}, 0.0
             for liar in _liars(args, env.n_agents):
 
@@ -112,6 +120,7 @@ def report(args: argparse.Namespace) -> int:
     record = {
         "cases": args.cases,
         "seed": args.seed,
+        "family": args.family,
         "liar": args.liar,
         "steps": args.steps,
         "restarts": args.restarts,
@@ -124,6 +133,17 @@ def report(args: argparse.Namespace) -> int:
     print(markdown(record))
     print(f"wrote {out / 'false_messages.json'}")
     return 0
+
+
+def _cases(args: argparse.Namespace, env, params):
+    """The parameters and test cases of the search: ``--family``'s (its faults, its seed), or the case's
+    ``[test_attacks]`` drawn from ``--seed``."""
+    if args.family is None:
+        return params, env.config.test_attacks.sample(args.cases, seed=args.seed)
+    families = {family.name: family for family in env.config.test_families}
+    if args.family not in families:
+        raise UsageError(f"--family {args.family}: not one of the case's test families {sorted(families)}")
+    return family_inputs(params, families[args.family], args.cases)
 
 
 def _liars(args: argparse.Namespace, owners: int) -> list[int]:
