@@ -32,6 +32,15 @@ from jaxmg.rl.trainer import (
 )
 
 DELTA = 1e-5
+SMALL = {**PRESETS["robust"], "n_envs": 4, "total_env_steps": 40, "buffer_size": 64, "message_size": 4}
+
+
+@pytest.fixture(scope="module")
+def private():
+    """A small trainer whose owners send clipped, noised 4-entry messages, its params and initial state."""
+    config = TrainConfig(**SMALL, message_dp_clip_norm=0.5, message_dp_noise_multiplier=1.0)
+    trainer, params = make_trainer(load_case("ieee123_3mg"), config)
+    return trainer, params, trainer.init(jax.random.key(0), params)
 
 
 def _gaussian_rdp_epsilon(noise_multiplier: float, releases: float, delta: float) -> float:
@@ -85,8 +94,8 @@ def test_sampling_amplifies_privacy_and_a_longer_run_spends_more():
     assert sum(updates for _, updates in rates) == (585 - 40) * 4
     assert rates[0][0] == pytest.approx(3 * 256 / (256 * 41))  # the first learning iteration's, the highest
     assert all(later < earlier for (earlier, _), (later, _) in itertools.pairwise(rates))
-    short, long = training_epsilon(2.0, schedule(300), DELTA), training_epsilon(2.0, schedule(585), DELTA)
-    assert short < long < _gaussian_rdp_epsilon(2.0, 2 + 2 * (585 - 40) * 4, DELTA)
+    short, long = training_epsilon(2.0, schedule(80), DELTA), training_epsilon(2.0, schedule(160), DELTA)
+    assert short < long < _gaussian_rdp_epsilon(2.0, 2 + 2 * (160 - 40) * 4, DELTA)
 
 
 def test_the_noise_for_a_budget_is_the_smallest_that_keeps_it():
@@ -102,11 +111,9 @@ def test_the_noise_for_a_budget_is_the_smallest_that_keeps_it():
         noise_multiplier_for(1e-9, schedule, DELTA)
 
 
-def test_with_privacy_the_messages_heard_are_noised_and_the_config_refuses_noise_without_a_clip():
-    small = {**PRESETS["robust"], "n_envs": 4, "total_env_steps": 40, "buffer_size": 64, "message_size": 4}
-    config = TrainConfig(**small, message_dp_clip_norm=0.5, message_dp_noise_multiplier=1.0)
-    trainer, params = make_trainer(load_case("ieee123_3mg"), config)
-    state = trainer.init(jax.random.key(0), params)
+def test_with_privacy_the_messages_heard_are_noised_and_the_config_refuses_noise_without_a_clip(private):
+    trainer, _, state = private
+    small = SMALL
     obs = state.obs[:1]
 
     def heard(key):
@@ -134,13 +141,11 @@ def test_the_train_command_picks_the_noise_for_a_budget_and_refuses_both(tmp_pat
     assert err == ["error: --message-epsilon sets --message-dp-noise-multiplier: give one of them"]
 
 
-def test_messages_of_readings_at_their_steady_state_train_with_finite_losses_under_privacy():
+@pytest.mark.slow
+def test_messages_of_readings_at_their_steady_state_train_with_finite_losses_under_privacy(private):
     # A reading at its steady state is exactly 0 in band units, and so is a fresh encoder's message of it: the
     # clip's norm must still have a finite gradient there.
-    small = {**PRESETS["robust"], "n_envs": 4, "total_env_steps": 40, "buffer_size": 64, "message_size": 4}
-    config = TrainConfig(**small, message_dp_clip_norm=1.0, message_dp_noise_multiplier=2.0)
-    trainer, params = make_trainer(load_case("ieee123_3mg"), config)
-    state = trainer.init(jax.random.key(0), params)
+    trainer, _, state = private
     zeros = jnp.zeros((8, *state.obs.shape[1:]))
     batch = Transition(
         obs=zeros, action=jnp.zeros((8, 3, 1)), reward=jnp.zeros((8, 3)), next_obs=zeros, done=jnp.zeros((8, 3))

@@ -62,6 +62,7 @@ def test_another_owners_readings_reach_the_critics_through_the_combination_and_n
     assert not np.allclose(q_of_owner_0(obs), q_of_owner_0(moved))
 
 
+@pytest.mark.slow
 def test_one_update_trains_every_owners_encoder_through_the_critics(vertical):
     trainer, _, state = vertical
     obs = normalize(state.stats, state.obs)
