@@ -342,6 +342,11 @@ SHARED = {
     "message_dp_noise_multiplier": 0.0,
     "vertical_embedding": 0,
     "vertical_rule": "mean",
+    # Adversarial training against whole-episode attacks, off.
+    "adversarial_attacks": "",
+    "adversarial_share": 0.25,
+    "adversarial_every": 50,
+    "adversarial_steps": 5,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,

@@ -162,6 +162,11 @@ def trainer_of(args: argparse.Namespace) -> tuple[object, Trainer, object]:
             f"--vertical-embedding {trainer.config.vertical_embedding}: the owners' processes do not exchange "
             "embeddings; train a vertical critic in one process (python -m train.fedsac --vertical-embedding N)"
         )
+    if trainer.adversary is not None:
+        raise UsageError(
+            f"--adversarial-attacks {trainer.config.adversarial_attacks}: the owners' processes do not search "
+            "attacks against the joint policy; train against them in one process (python -m train.fedsac)"
+        )
     if args.owner is not None and args.owner >= owners:
         raise UsageError(f"--owner {args.owner}: case {case.name} has {owners} owners")
     return case, trainer, params

@@ -312,6 +312,8 @@ def add_flags(
             keywords["action"] = argparse.BooleanOptionalAction
         elif item.option.choices is not None:
             keywords["choices"] = item.option.choices
+        elif item.kind is str:
+            keywords |= {"type": str, "metavar": "NAME"}
         else:
             keywords |= {"type": _argument_type(item), "metavar": "N" if item.kind is int else "X"}
         target.add_argument(item.flag, **{**keywords, **overrides.get(item.dest, {})})

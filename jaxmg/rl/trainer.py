@@ -30,6 +30,8 @@ import numpy as np
 import optax
 from flax import struct
 
+from jaxmg.env.adversary import load_attack_budgets
+from jaxmg.env.config import CONFIG_FILE
 from jaxmg.env.controllers import microgrid_adjacency
 from jaxmg.env.environment import ACTION_MODES, EnvParams, EnvState, Faults, MicrogridEnv, faults_in_axes, make
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
@@ -37,6 +39,14 @@ from jaxmg.errors import RunError
 from jaxmg.grid.case import Case
 from jaxmg.rl import message_privacy, options, privacy
 from jaxmg.rl import poisoning as poisonings
+from jaxmg.rl.adversarial_training import (
+    ADVERSARY_STREAM,
+    AdversarySettings,
+    TrainingAdversary,
+    initial_adversary,
+    searched_adversary,
+    started_episodes,
+)
 from jaxmg.rl.aggregation import CriticTransform, aggregation_round
 from jaxmg.rl.aggregators import AGGREGATORS, aggregation_chain, check_learners, is_aggregation_step, round_key
 from jaxmg.rl.messages import LISTENING, MessageChannel, draw_delivery, graph_array, message_readings
@@ -221,6 +231,21 @@ class TrainConfig:
         group="vertical critic",
         choices=VERTICAL_RULES,
     )
+    # Adversarial training against whole-episode attacks (jaxmg.rl.adversarial_training): some environments'
+    # episodes carry the worst attacks within a budget of the case, searched against the current policy.
+    adversarial_attacks: str = option(
+        "",
+        help="a budget of the case's [attack_budgets]: a share of the training episodes carry its worst attacks, "
+        "searched against the current policy by gradient through the grid ('': off)",
+        group="robustness",
+    )
+    adversarial_share: float = option(
+        0.25, help="the share of the environments whose episodes carry them", group="robustness", above=0, below=1
+    )
+    adversarial_every: int = option(
+        50, help="iterations between the adversary's searches against the current policy", group="robustness", low=1
+    )
+    adversarial_steps: int = option(5, help="projected signed-gradient steps of each search", group="robustness", low=1)
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
@@ -335,6 +360,7 @@ class TrainState(struct.PyTreeNode):
     updates: jax.Array  # int32
     episode_return: jax.Array  # (n_envs, n_learners) return of the running episodes
     aggregation: Any  # the aggregation chain's state (``Trainer.aggregation``; no leaves for a stateless chain)
+    adversary: TrainingAdversary | None = None  # the training adversary's attacks (None without adversarial_attacks)
 
 
 class SteppedEnvironments(struct.PyTreeNode):
@@ -344,6 +370,7 @@ class SteppedEnvironments(struct.PyTreeNode):
     obs: jax.Array  # the observations to act on next: next_obs, or the new episode's first where one ended
     env_state: EnvState
     env_faults: Faults
+    adversary: TrainingAdversary | None  # with the attacks the new episodes carry
     reward: jax.Array  # (n_envs, n_agents)
     terminated: jax.Array
     done: jax.Array  # terminated or truncated
@@ -409,8 +436,12 @@ class Trainer:
     # Who listens to whom when the owners send messages (``message_graph[i][j]``: receiver i, sender j); the
     # case's communication graph, which ``make_trainer`` reads.
     message_graph: tuple[tuple[float, ...], ...] | None = None
+    # The adversary of ``config.adversarial_attacks``: its budget, read from the case by ``make_trainer``.
+    adversary: AdversarySettings | None = None
 
     def __post_init__(self):
+        if bool(self.config.adversarial_attacks) != (self.adversary is not None):
+            raise ValueError("config.adversarial_attacks needs its case's budget, and only it (use make_trainer)")
         if self.messaging and self.message_graph is None:
             raise ValueError("a config with messages needs the owners' communication graph (use make_trainer)")
         if self.config.randomize and self.training is None:
@@ -607,6 +638,25 @@ class Trainer:
         act = jax.vmap(lambda agent, o, k: self.sac.act(agent, o, k, deterministic), in_axes=(0, 1, 0), out_axes=1)
         return self.env_action(act(agents, learner_obs, keys))
 
+    def episode_policy(self, agents: AgentState, stats: RunningStats, channel: MessageChannel | None = None):
+        """The deterministic policy of ``agents`` for :func:`jaxmg.env.rollout.run_episode`, and its first carry.
+
+        With messages the owners hear each other through ``channel`` (None: healthy links); the channel's draws
+        and the messages' privacy noise come from a key the policy carries from step to step. Without, the carry
+        is unused."""
+        if not self.messaging:
+
+            def policy(obs: jax.Array, carry: jax.Array):
+                return self.policy_action(agents, stats, obs[None], jax.random.key(0), True)[0], carry
+
+            return policy, jnp.zeros(())
+
+        def policy_over_channel(obs: jax.Array, key: jax.Array):
+            key, draw = jax.random.split(key)
+            return self.policy_action(agents, stats, obs[None], draw, True, channel)[0], key
+
+        return policy_over_channel, jax.random.key(0)
+
     # --- the training environment ---
 
     @property
@@ -634,9 +684,15 @@ class Trainer:
             return jax.vmap(lambda k: faults.sample(k, self.env.n_agents, params.v_steady.dtype))(keys)
         return jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (n, *leaf.shape)), params.faults)
 
-    def batched_params(self, params: EnvParams, faults: Faults) -> tuple[EnvParams, EnvParams]:
-        """``params`` carrying one row of faults per env, and the ``in_axes`` that ``vmap`` needs for it."""
-        return params.replace(faults=faults), faults_in_axes(params)
+    def batched_params(
+        self, params: EnvParams, faults: Faults, adversary: TrainingAdversary | None = None
+    ) -> tuple[EnvParams, EnvParams]:
+        """``params`` carrying one row of faults per env (and with an ``adversary``, the attack sequences every
+        running episode carries), and the ``in_axes`` that ``vmap`` needs for it."""
+        if adversary is None:
+            return params.replace(faults=faults), faults_in_axes(params)
+        axes = faults_in_axes(params).replace(attack_sequences=jax.tree_util.tree_map(lambda _: 0, adversary.running))
+        return params.replace(faults=faults, attack_sequences=adversary.running), axes
 
     def initial_stats(self, shape: tuple[int, ...], params: EnvParams) -> RunningStats:
         if self.config.observation_scaling == "running":
@@ -677,6 +733,11 @@ class Trainer:
             updates=jnp.int32(0),
             episode_return=jnp.zeros((config.n_envs, self.n_learners)),
             aggregation=self.aggregation.init((agents.critic, agents.target_critic)),
+            adversary=None
+            if self.adversary is None
+            else initial_adversary(
+                self.adversary, self.env, params, config.n_envs, jax.random.fold_in(reset_key, ADVERSARY_STREAM)
+            ),
         )
         # Distinct buffers for every leaf (a target starts as its critic), so the state can be donated.
         return jax.tree_util.tree_map(jnp.copy, state)
@@ -691,12 +752,19 @@ class Trainer:
         return agents.replace(critic=critics[0], target_critic=critics[1]), aggregation
 
     def step_environments(
-        self, env_state: EnvState, env_faults: Faults, action: jax.Array, reset_key: jax.Array, params: EnvParams
+        self,
+        env_state: EnvState,
+        env_faults: Faults,
+        action: jax.Array,
+        reset_key: jax.Array,
+        params: EnvParams,
+        adversary: TrainingAdversary | None = None,
     ) -> SteppedEnvironments:
         """Every environment stepped with ``action`` (n_envs, n_agents) on the training ``params``; those whose
-        episode ended start the next one (its faults drawn first: the reset reads them)."""
+        episode ended start the next one (its faults drawn first: the reset reads them; where the ``adversary``
+        attacks, with its newest attack)."""
         config, env = self.config, self.env
-        batched, axes = self.batched_params(params, env_faults)
+        batched, axes = self.batched_params(params, env_faults, adversary)
         next_obs, env_state, reward, terminated, truncated, info = jax.vmap(env.step_env, in_axes=(0, 0, axes))(
             env_state, action, batched
         )
@@ -712,11 +780,16 @@ class Trainer:
         reset_obs, reset_state = jax.vmap(env.reset, in_axes=(0, axes))(
             jax.random.split(reset_key, config.n_envs), batched
         )
+        if adversary is not None:
+            assert self.adversary is not None  # the config's (__post_init__)
+            adversary, scenario = started_episodes(self.adversary, adversary, done, reset_state.scenario)
+            reset_state = reset_state.replace(scenario=scenario)
         return SteppedEnvironments(
             next_obs=next_obs,
             obs=select(reset_obs, next_obs),
             env_state=jax.tree_util.tree_map(select, reset_state, env_state),
             env_faults=env_faults,
+            adversary=adversary,
             reward=reward,
             terminated=terminated,
             done=done,
@@ -732,7 +805,8 @@ class Trainer:
         exploring = state.iteration * config.n_envs < config.random_env_steps
         action = jnp.where(exploring, uniform, policy)
 
-        stepped = self.step_environments(state.env_state, state.env_faults, action, reset_key, params)
+        adversary = self.refreshed_adversary(state, params, exploring, jax.random.fold_in(update_key, ADVERSARY_STREAM))
+        stepped = self.step_environments(state.env_state, state.env_faults, action, reset_key, params, adversary)
         next_obs, reward, terminated, done = stepped.next_obs, stepped.reward, stepped.terminated, stepped.done
 
         learner_reward = self.learner_reward(reward)
@@ -750,6 +824,60 @@ class Trainer:
         )
         episode_return = state.episode_return + learner_reward
         finished = done.astype(jnp.float32)[:, None]
+
+        agents, updates, aggregation, metrics = self.learn(state, buffer, stats, update_key, exploring)
+        new_state = TrainState(
+            agents=agents,
+            buffer=buffer,
+            stats=stats,
+            env_state=stepped.env_state,
+            env_faults=stepped.env_faults,
+            obs=stepped.obs,
+            key=key,
+            iteration=state.iteration + 1,
+            updates=updates,
+            episode_return=episode_return * (1.0 - finished),
+            aggregation=aggregation,
+            adversary=stepped.adversary,
+        )
+        last = jax.tree_util.tree_map(lambda m: m[-1], metrics)
+        return new_state, IterationMetrics(
+            finished_return=jnp.sum(episode_return * finished, axis=0),
+            finished_episodes=jnp.sum(finished),
+            critic_loss=last["critic_loss"],
+            actor_loss=last["actor_loss"],
+            alpha=last["alpha"],
+            entropy=last["entropy"],
+            nonconverged=jnp.sum(~stepped.info["converged"]),
+        )
+
+    def refreshed_adversary(
+        self, state: TrainState, params: EnvParams, exploring: jax.Array, key: jax.Array
+    ) -> TrainingAdversary | None:
+        """The training adversary of this iteration (``params``: the training ones): every ``adversarial_every``
+        iterations after the exploring ones, new attacks searched against the current deterministic policy."""
+        if self.adversary is None or state.adversary is None:
+            return state.adversary
+        settings, adversary = self.adversary, state.adversary
+        policy, carry = self.episode_policy(state.agents, state.stats, self.training_channel)
+        due = (state.iteration % settings.every == 0) & ~exploring
+        return jax.lax.cond(
+            due,
+            lambda: searched_adversary(settings, self.env, params, policy, carry, adversary, key),
+            lambda: adversary,
+        )
+
+    def learn(
+        self, state: TrainState, buffer: Any, stats: RunningStats, update_key: jax.Array, exploring: jax.Array
+    ) -> tuple[AgentState, jax.Array, Any, dict[str, jax.Array]]:
+        """One iteration's ``updates_per_iteration`` gradient steps of every learner on batches of ``buffer``
+        (normalised by ``stats``), each followed by an aggregation where one is due; while ``exploring`` the
+        agents, their update count and the aggregation's state stay as they were.
+
+        Returns:
+            The agents, the update count, the aggregation's state and every step's metrics.
+        """
+        config, n_learners = self.config, self.n_learners
 
         def update(carry, key):
             agents, updates, aggregation = carry
@@ -782,29 +910,7 @@ class Trainer:
             lambda new, old: jnp.where(learning, new, old), (agents, aggregation), (state.agents, state.aggregation)
         )
         updates = jnp.where(learning, updates, state.updates)
-        new_state = TrainState(
-            agents=agents,
-            buffer=buffer,
-            stats=stats,
-            env_state=stepped.env_state,
-            env_faults=stepped.env_faults,
-            obs=stepped.obs,
-            key=key,
-            iteration=state.iteration + 1,
-            updates=updates,
-            episode_return=episode_return * (1.0 - finished),
-            aggregation=aggregation,
-        )
-        last = jax.tree_util.tree_map(lambda m: m[-1], metrics)
-        return new_state, IterationMetrics(
-            finished_return=jnp.sum(episode_return * finished, axis=0),
-            finished_episodes=jnp.sum(finished),
-            critic_loss=last["critic_loss"],
-            actor_loss=last["actor_loss"],
-            alpha=last["alpha"],
-            entropy=last["entropy"],
-            nonconverged=jnp.sum(~stepped.info["converged"]),
-        )
+        return agents, updates, aggregation, metrics
 
     def update_with_messages(
         self, agents: AgentState, batch: Transition, keys: jax.Array, twin: jax.Array, key: jax.Array
@@ -899,7 +1005,29 @@ def make_trainer(
     graph = None
     if config.message_size > 0:
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
-    return Trainer(env, config, training, graph), params
+    return Trainer(env, config, training, graph, _adversary_settings(case, config)), params
+
+
+def _adversary_settings(case: Case, config: TrainConfig) -> AdversarySettings | None:
+    """The adversary of ``config.adversarial_attacks``: the case's budget of that name, or a one-line refusal."""
+    name = config.adversarial_attacks
+    if not name:
+        return None
+    budgets = load_attack_budgets(case)
+    if name not in budgets:
+        known = ", ".join(sorted(budgets)) or "none"
+        raise ConfigError(
+            lambda flag: (
+                f"{flag('adversarial_attacks')} {name!r}: {case.folder / CONFIG_FILE} has no [attack_budgets.{name}] "
+                f"(its budgets: {known})"
+            )
+        )
+    budget = budgets[name]
+    empty = budget.emptiness()
+    if empty is not None:
+        raise ConfigError(lambda flag: f"{flag('adversarial_attacks')} {name!r}: {empty}")
+    n_attacked = max(1, round(config.adversarial_share * config.n_envs))
+    return AdversarySettings(budget, n_attacked, config.adversarial_every, config.adversarial_steps)
 
 
 __all__ = [

@@ -327,10 +327,12 @@ def set_aside_newer(folder: Path, step: int) -> list[Path]:
 def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     """The train state of checkpoint ``step``, checked against ``template``'s structure and shapes.
 
-    Checkpoints of two earlier layouts restore too. One without an ``aggregation`` field: its
-    ``last_aggregate`` field (which that layout held for the configs that read the last aggregate) becomes the
-    state of every step of the aggregation chain that keeps one. One whose agents have no message encoder
-    (``AgentState.encoder``), written before messages existed: it restores into a config without messages.
+    A state without a training adversary (``TrainState.adversary`` None) is stored without that field, as every
+    checkpoint written before adversarial training was. Checkpoints of two earlier layouts restore too. One
+    without an ``aggregation`` field: its ``last_aggregate`` field (which that layout held for the configs that
+    read the last aggregate) becomes the state of every step of the aggregation chain that keeps one. One whose
+    agents have no message encoder (``AgentState.encoder``), written before messages existed: it restores into a
+    config without messages.
     """
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
     why = damage(folder, step, _writes_checksums(folder))
@@ -341,8 +343,9 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
         stored, stored_agent = _stored_fields(folder, step)
         before_chain_state = "aggregation" not in stored
         before_messages = "encoder" not in stored_agent
+        without_adversary = "adversary" not in stored
         layout: Any = abstract
-        if before_chain_state or before_messages:
+        if before_chain_state or before_messages or without_adversary:
             where = f"{folder}: checkpoint {step}"
             if before_chain_state:
                 layout = _without_chain_state(abstract, "last_aggregate" in stored, where)
@@ -350,6 +353,10 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
                 layout = {f.name: getattr(abstract, f.name) for f in dataclasses.fields(abstract)}
             if before_messages:
                 layout["agents"] = _without_encoder(abstract.agents, where)
+            if without_adversary:
+                if template.adversary is not None:
+                    raise CheckpointError(f"{where}: written without the training adversary this config trains against")
+                del layout["adversary"]
         try:
             restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(layout)))
         except Exception as error:
@@ -357,7 +364,7 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     finally:
         checkpoints.close()
     state = restored["state"]
-    if not (before_chain_state or before_messages):
+    if not (before_chain_state or before_messages or without_adversary):
         return state
     if before_messages:
         state["agents"] = template.agents.replace(**state["agents"])

@@ -6,7 +6,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.errors import DataError, UsageError
@@ -48,22 +47,6 @@ def check_case_of_runs(given: str | None, policies: Sequence[Path], flag: str = 
 
 
 def policy_fn(trainer: Trainer, state: TrainState, channel: MessageChannel | None = None):
-    """The deterministic policy of a trained state for :func:`jaxmg.env.rollout.run_episode`, and its first carry.
-
-    With messages the owners hear each other through ``channel`` (None: healthy links); the channel's draws and
-    the messages' privacy noise come from a key the policy carries from step to step. Without, the carry is
-    unused."""
-    if not trainer.messaging:
-
-        def policy(obs: jax.Array, carry: jax.Array):
-            action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
-            return action, carry
-
-        return policy, jnp.zeros(())
-
-    def policy_over_channel(obs: jax.Array, key: jax.Array):
-        key, draw = jax.random.split(key)
-        action = trainer.policy_action(state.agents, state.stats, obs[None], draw, True, channel)[0]
-        return action, key
-
-    return policy_over_channel, jax.random.key(0)
+    """The deterministic policy of a trained state for :func:`jaxmg.env.rollout.run_episode`, and its first carry
+    (:meth:`jaxmg.rl.trainer.Trainer.episode_policy`; ``channel``: the message links, None for healthy ones)."""
+    return trainer.episode_policy(state.agents, state.stats, channel)
