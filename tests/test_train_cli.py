@@ -346,7 +346,7 @@ SHARED = {
     "adversarial_attacks": "",
     "adversarial_share": 0.25,
     "adversarial_every": 50,
-    "adversarial_steps": 5,
+    "adversarial_steps": 10,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,

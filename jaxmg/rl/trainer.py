@@ -245,7 +245,11 @@ class TrainConfig:
     adversarial_every: int = option(
         50, help="iterations between the adversary's searches against the current policy", group="robustness", low=1
     )
-    adversarial_steps: int = option(5, help="projected signed-gradient steps of each search", group="robustness", low=1)
+    # Ten steps: the search's step sizes (jaxmg.env.adversary) then add up to more than a box, so false data on
+    # the meters, which starts at zero, can reach its bound.
+    adversarial_steps: int = option(
+        10, help="projected signed-gradient steps of each search", group="robustness", low=1
+    )
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
