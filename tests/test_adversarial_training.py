@@ -30,9 +30,9 @@ def _sequences(n: int, value: float) -> AttackSequences:
     )
 
 
-def test_a_new_episode_of_an_attacked_environment_starts_with_the_adversarys_newest_attack():
+def test_a_new_episode_of_an_attacked_environment_starts_with_the_adversarys_newest_attack(env_and_params):
     settings = AdversarySettings(AttackBudget(v_set_pu=0.05), n_attacked=2, every=1, steps=1)
-    trainer, params = make_trainer(load_case("ieee123_3mg"), TrainConfig(**SMALL))
+    trainer, params = make_trainer(load_case("ieee123_3mg"), TrainConfig(**SMALL), base=env_and_params)
     scenarios = trainer.training_params(params).scenarios
     reset = scenarios.take(jnp.arange(5))  # what five resets drew
     pool = scenarios.take(jnp.array([0, 0]))
@@ -52,10 +52,10 @@ def test_a_new_episode_of_an_attacked_environment_starts_with_the_adversarys_new
     np.testing.assert_array_equal(dv[3:].max(axis=-1), np.float32([0.11, 0.12]))
 
 
-def test_a_budget_the_case_lacks_is_refused_in_one_line_naming_the_file_and_its_budgets():
+def test_a_budget_the_case_lacks_is_refused_in_one_line_naming_the_file_and_its_budgets(env_and_params):
     config = TrainConfig(**SMALL, adversarial_attacks="no_such_budget")
     with pytest.raises(ConfigError) as refused:
-        make_trainer(load_case("ieee123_3mg"), config)
+        make_trainer(load_case("ieee123_3mg"), config, base=env_and_params)
     message = refused.value.naming({"adversarial_attacks": "--adversarial-attacks"})
     assert "\n" not in message
     assert "--adversarial-attacks 'no_such_budget'" in message
@@ -95,6 +95,7 @@ def test_the_adversary_searches_at_its_iterations_and_its_attacks_break_an_untra
 
 
 @pytest.mark.slow
+@pytest.mark.long  # a whole training command with the search compiled; the slow tier checks the search itself
 def test_a_run_with_the_adversary_resumes_exactly_from_a_checkpoint(tmp_path):
     from jaxmg.runs import checkpoint as ckpt
     from train.fedsac import main

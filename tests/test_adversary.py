@@ -174,6 +174,7 @@ def test_the_attack_cli_says_what_it_compiles_before_its_first_search(tmp_path, 
 
 
 @pytest.mark.slow
+@pytest.mark.long  # over the CI budget in the slow tier: before a release
 def test_the_attack_cli_writes_its_report_and_figures(tmp_path):
     import json
 

@@ -123,6 +123,7 @@ def test_a_run_records_its_own_case_folder_and_finds_it_again(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # a training, an evaluation and an experiment end to end: over the CI budget in the slow tier
 def test_a_users_own_case_trains_evaluates_and_runs_experiments(tmp_path, monkeypatch, capsys):
     import train.experiments as experiments
     from evaluate.policy import main as evaluate_main

@@ -258,6 +258,7 @@ def test_a_bad_benign_family_is_one_line_naming_file_field_and_value(table, fiel
     assert "\n" not in message and str(path) in message and field in message and repr(value) in message
 
 
+@pytest.mark.slow
 def test_the_suite_counts_unnecessary_actions(env_and_params):
     """Four benign episodes (+-12 % load, +-40 % of GFL 5): no control never acts (rate 0, reward 0); the
     integral controller corrects every one of them by more than the threshold, and pays for it."""

@@ -81,6 +81,7 @@ def test_the_search_judges_its_worst_lie_by_the_exact_rule_on_the_honest_owners_
 
 
 @pytest.mark.slow
+@pytest.mark.long  # over the CI budget in the slow tier: before a release (the search itself stays in the slow tier)
 def test_the_command_reports_the_honest_owners_recovery_and_refuses_a_policy_without_messages(tmp_path, capsys):
     from evaluate.false_messages import main as false_messages
     from train.fedsac import main as train

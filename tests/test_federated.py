@@ -137,6 +137,7 @@ def _alive(pids_file: Path) -> list[int]:
 
 
 @pytest.mark.slow
+@pytest.mark.long  # over the CI budget in the slow tier: before a release
 @pytest.mark.cosim
 def test_a_federated_run_trains_and_leaves_a_run_folder_that_evaluation_reads(tmp_path):
     from jaxmg.runs.trained import load_trained

@@ -324,7 +324,7 @@ np.savez({str(tmp_path / "read.npz")!r}, before=np.array(before), after=np.array
 
 @pytest.mark.slow
 @pytest.mark.cosim
-@pytest.mark.parametrize("vertical_embedding", [0, pytest.param(4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("vertical_embedding", [0, pytest.param(4, marks=[pytest.mark.slow, pytest.mark.long])])
 def test_robust_owner_policies_integrate_and_hide_the_correction_as_the_trained_agents(
     tmp_path, islanded_case, vertical_embedding
 ):
@@ -625,7 +625,7 @@ def test_the_replay_subcommand_replays_a_trained_run_on_gridlabd_and_resumes(tmp
     assert again["wall_s"] < summary["wall_s"] / 5
 
 
-@pytest.mark.parametrize("listening", ["mean", pytest.param("median", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("listening", ["mean", pytest.param("median", marks=[pytest.mark.slow, pytest.mark.long])])
 def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_them(tmp_path, islanded_case, listening):
     """A communicating policy exported to owner files, its owners run as the federates run them and exchange
     their messages as the federates do (each about its steady state before the first interval, then each

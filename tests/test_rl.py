@@ -214,6 +214,7 @@ def test_a_compromised_owner_or_private_updates_run_in_the_training_loop(env_and
             np.testing.assert_array_equal(np.asarray(leaf[0]), np.asarray(kept))
 
 
+@pytest.mark.slow  # train.fedsac's own stop is in the default tier (tests/test_train_cli.py)
 def test_failed_solves_are_counted_and_past_the_threshold_stop_training(env_and_params):
     env, params = env_and_params
     # Every attack starts at once and is NaN: every solve fails from the first step.
