@@ -270,10 +270,6 @@ class _SearchProblem:
         recovered, converged, stealthy = self.judge(trajectory)
         return value + jnp.where(~recovered & converged & stealthy, BROKEN_BONUS, 0.0)
 
-    def project(self, raw: dict[str, jax.Array]) -> dict[str, jax.Array]:
-        """``raw`` clipped into its boxes."""
-        return {name: jnp.clip(value, -self.boxes[name], self.boxes[name]) for name, value in raw.items()}
-
 
 def _search_problem(
     env: MicrogridEnv,
@@ -337,9 +333,10 @@ def _starts(problem: _SearchProblem, scenario: AttackScenario, key: jax.Array, r
 
 
 class AscentProblem(Protocol):
-    """What :func:`signed_gradient_ascent` climbs: raw attack values in boxes, a surrogate with its episode, and
-    a rank that puts the attacks that break the controller first (:class:`_SearchProblem` is one; a search
-    over other channels, such as a compromised owner's messages, brings its own)."""
+    """What :func:`signed_gradient_ascent` climbs: raw attack values in boxes (the ascent keeps every step inside
+    them), a surrogate with its episode, and a rank that puts the attacks that break the controller first
+    (:class:`_SearchProblem` is one; a search over other channels, such as a compromised owner's messages, brings
+    its own)."""
 
     @property
     def boxes(self) -> dict[str, jax.Array]: ...
@@ -347,8 +344,6 @@ class AscentProblem(Protocol):
     def objective(self, raw: dict[str, jax.Array]) -> tuple[jax.Array, Any]: ...
 
     def rank_of(self, value: jax.Array, trajectory: Any) -> jax.Array: ...
-
-    def project(self, raw: dict[str, jax.Array]) -> dict[str, jax.Array]: ...
 
 
 def signed_gradient_ascent(
@@ -371,7 +366,8 @@ def signed_gradient_ascent(
         best = keep_better(best, raw, value, trajectory)  # the start itself is judged first
         # Step sizes fall linearly from a quarter of each box to a fortieth.
         share = 0.25 - (0.25 - 0.025) * k / max(steps - 1, 1)
-        raw = problem.project({name: raw[name] + share * boxes[name] * jnp.sign(grad[name]) for name in raw})
+        stepped = {name: raw[name] + share * boxes[name] * jnp.sign(grad[name]) for name in raw}
+        raw = {name: jnp.clip(step, -boxes[name], boxes[name]) for name, step in stepped.items()}  # back into the boxes
         return (raw, best), None
 
     worst = jnp.asarray(-jnp.inf, dtype)

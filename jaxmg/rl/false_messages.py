@@ -98,9 +98,6 @@ class FalseMessageProblem:
         recovered, converged = self.judge(trajectory)
         return value + jnp.where(~recovered & converged, BROKEN_BONUS, 0.0)
 
-    def project(self, raw: dict[str, jax.Array]) -> dict[str, jax.Array]:
-        return {name: jnp.clip(value, -self.boxes[name], self.boxes[name]) for name, value in raw.items()}
-
 
 def false_message_search(
     trainer: Trainer,
