@@ -220,7 +220,8 @@ def test_a_checkpoint_with_the_last_aggregate_as_a_field_of_the_train_state_rest
     from jaxmg.runs import checkpoint as ckpt
 
     env, params = env_and_params
-    # Three readings of the voltages: orbax writes no zero-size array (a single reading keeps no past ones).
+    # Three readings of the voltages: orbax writes no zero-size array (a single reading keeps none of the past
+    # ones), and this writer, unlike checkpoint.save, does not leave them out.
     env = dataclasses.replace(env, config=dataclasses.replace(env.config, observation_history=3))
     tiny = {"n_envs": 4, "total_env_steps": 8, "random_env_steps": 8, "sac": SACConfig(batch_size=8)}
     tiny["observation_history"] = 3

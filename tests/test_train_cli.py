@@ -286,6 +286,24 @@ def test_resume_with_a_larger_total_extends_the_run(tmp_path, tiny_run, monkeypa
     assert len((out / "progress.csv").read_text().splitlines()) == 1 + 3
 
 
+def test_the_paper_preset_one_reading_and_no_past_ones_checkpoints_and_resumes(
+    tmp_path, monkeypatch, capsys, env_and_params
+):
+    """A one-reading history keeps an empty array of past readings, which orbax cannot write: the checkpoint
+    stores it as nothing and the restore takes it from the config's shapes."""
+    from train.fedsac import main
+
+    monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
+    out = tmp_path / "paper"
+    assert main(["--preset", "paper", *TINY, "--out", str(out)]) == 0
+    assert main(["--preset", "paper", *TINY, "--out", str(out), "--resume", "--total-steps", "120"]) == 0
+    assert "error" not in capsys.readouterr().err
+    step, _ = ckpt.latest_record(out)
+    state = _state(out, step, env_and_params)
+    assert step == 30 and state.env_state.history.older.shape[-3] == 0
+    assert np.all(np.isfinite(np.asarray(jax.tree_util.tree_leaves(state.agents)[0])))
+
+
 def test_resume_says_which_flags_it_ignores(tiny_run, monkeypatch, capsys, env_and_params):
     from train.fedsac import main
 

@@ -156,7 +156,9 @@ def save(checkpoints: ocp.CheckpointManager, state: TrainState, record: dict[str
             try:
                 checkpoints.save(
                     step,
-                    args=ocp.args.Composite(state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(record)),
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardSave(_without_empty(state)), record=ocp.args.JsonSave(record)
+                    ),
                 )
                 checkpoints.wait_until_finished()
             except Exception:
@@ -334,7 +336,7 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     agents have no message encoder (``AgentState.encoder``), written before messages existed: it restores into a
     config without messages.
     """
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
+    abstract = _without_empty(jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template))
     why = damage(folder, step, _writes_checksums(folder))
     if why is not None:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged ({why})")
@@ -365,14 +367,26 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
         checkpoints.close()
     state = restored["state"]
     if not (before_chain_state or before_messages or without_adversary):
-        return state
+        return _refilled(template, state)
     if before_messages:
         state["agents"] = template.agents.replace(**state["agents"])
     if not before_chain_state:
-        return template.replace(**state)
+        return _refilled(template, template.replace(**state))
     last = state.pop("last_aggregate", None)
     kept = tuple(last if jax.tree_util.tree_leaves(own) else own for own in template.aggregation)
-    return template.replace(**state, aggregation=kept)
+    return _refilled(template, template.replace(**state, aggregation=kept))
+
+
+def _without_empty(tree: Any) -> Any:
+    """``tree`` with every leaf of zero size as None. Orbax cannot store an empty array, and an empty array
+    holds nothing to store (the earlier readings of a one-reading history, for one): :func:`restore` takes it
+    back from the template, whose shapes the config gives."""
+    return jax.tree_util.tree_map(lambda leaf: None if 0 in getattr(leaf, "shape", ()) else leaf, tree)
+
+
+def _refilled(template: TrainState, restored: TrainState) -> TrainState:
+    """``restored`` with the template's empty leaves where :func:`_without_empty` stored None."""
+    return jax.tree_util.tree_map(lambda own, stored: own if stored is None else stored, template, restored)
 
 
 def _stored_fields(folder: Path, step: int) -> tuple[set[str], set[str]]:
