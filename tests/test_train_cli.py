@@ -365,6 +365,8 @@ SHARED = {
     "adversarial_share": 0.25,
     "adversarial_every": 50,
     "adversarial_steps": 10,
+    # The monotone actor, off.
+    "monotone_actor": False,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,

@@ -89,6 +89,9 @@ class SAC:
     # appends and the actor does not read.
     embedding_size: int = 0
     embedding_input_width: int = 0
+    # The monotone actor (jaxmg.rl.networks.Actor): 1 per observation entry its mean must not rise with (the
+    # voltage readings), 0 per free one; None: an unconstrained actor.
+    monotone_mask: tuple[float, ...] | None = None
 
     def __post_init__(self):
         if self.message_size > 0 and self.embedding_size > 0:
@@ -99,7 +102,7 @@ class SAC:
 
     @property
     def actor_net(self) -> Actor:
-        return Actor(self.config.hidden, self.action_size)
+        return Actor(self.config.hidden, self.action_size, self.monotone_mask)
 
     @property
     def critic_net(self) -> TwinCritic:

@@ -250,6 +250,14 @@ class TrainConfig:
     adversarial_steps: int = option(
         10, help="projected signed-gradient steps of each search", group="robustness", low=1
     )
+    # An actor whose correction cannot rise with any voltage reading (jaxmg.rl.networks.Actor): false data of
+    # +-b on the readings carries where an owner settles by at most b, as it carries an integral controller.
+    monotone_actor: bool = option(
+        False,
+        help="an actor whose correction never rises with a voltage reading: false data of +-b moves where it "
+        "settles by at most b",
+        group="robustness",
+    )
     sac: SACConfig = field(default_factory=SACConfig)
 
     def __post_init__(self):
@@ -567,6 +575,17 @@ class Trainer:
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
     @property
+    def monotone_mask(self) -> tuple[float, ...] | None:
+        """1 per learner observation entry the monotone actor's correction must not rise with (every voltage
+        reading), 0 per other entry; None without ``monotone_actor``."""
+        if not self.config.monotone_actor:
+            return None
+        env = self.env
+        others = int(env.config.observe_previous_action) + self.heard_size + self.combined_size
+        agent = [1.0] * env.observed_voltage_width + [0.0] * others
+        return tuple(agent * (env.n_agents if self.centralized else 1))
+
+    @property
     def smoothness_radius(self) -> tuple[float, ...] | None:
         """The adversarial radius per normalised entry of one learner's observation (None: off): the readings'
         ``adversarial_sensor_pu`` in units of the band, 0 for the previous correction (the owner's own memory)."""
@@ -605,6 +624,7 @@ class Trainer:
             message_reading_width=env.observed_phases_per_agent,
             embedding_size=self.config.vertical_embedding,
             embedding_input_width=env.observation_size + env.action_size,
+            monotone_mask=self.monotone_mask,
         )
 
     # --- views between the environment's agents and the learners ---

@@ -294,6 +294,10 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
+    if trainer.config.monotone_actor:
+        raise PolicyFileError(
+            "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     variance = np.asarray(state.stats.m2) / max(float(state.stats.count), 1.0)
     paths = []
