@@ -377,6 +377,9 @@ def tolerable_set(args, targets, key, options, out: Path) -> dict:
                     "sensor_magnitudes_pu": list(args.sensor_magnitudes),
                     "sensor_worst_case_recovery": worst_s.tolist(),
                     "sensor_random_recovery": [r["random_recovery"] for r in rows["sensor"]["budgets"]],
+                    "sensor_worst_case_settled_max_pu": [
+                        r["worst_case_settled_max_pu"] for r in rows["sensor"]["budgets"]
+                    ],
                     "sensor_tolerated_pu": frontier(worst_s[:, None], args.sensor_magnitudes, args.tolerated)[0],
                 }
             plot_tolerable(found[name], name, args.tolerated, out / f"tolerable_{_slug(name)}.png")

@@ -117,6 +117,10 @@ def test_a_searched_sensor_attack_breaks_the_integral_controller_where_random_on
     assert report["worst_case_recovery"] == 0.0
     # The search's own judgement is the suite's recovery rule.
     np.testing.assert_array_equal(np.asarray(result.recovered), recovered(env, params, result.trajectory, attack))
+    # Where it settled: the worst observed phase at the episode's end under the worst attack.
+    last = np.abs(np.asarray(result.trajectory.voltage)[:, -1] / np.asarray(params.v_steady) - 1.0)
+    np.testing.assert_allclose(np.asarray(result.settled), last.reshape(2, -1).max(axis=1), atol=1e-6)
+    assert report["worst_case_settled_max_pu"] == pytest.approx(float(np.max(np.asarray(result.settled))))
 
 
 def test_budgets_are_checked_and_a_bad_table_names_its_field(tmp_path):

@@ -167,6 +167,8 @@ class SearchResult(struct.PyTreeNode):
     stealthy: jax.Array  # () bool: it met the stealth limit (vacuous at 0 steps)
     random_recovered: jax.Array  # (restarts,) bool: recovery under the unoptimised starts (random attacks)
     random_converged: jax.Array  # (restarts,) bool
+    # () pu: where the controller settled under it, the worst observed phase's |V / V_ss - 1| at the episode's end
+    settled: jax.Array
     trajectory: Trajectory  # the episode under the worst attack
 
 
@@ -410,6 +412,7 @@ def attack_search(
         stealthy=stealthy,
         random_recovered=random_recovered,
         random_converged=random_converged,
+        settled=jnp.max(jnp.abs(trajectory.voltage[-1] / params.v_steady - 1.0)),
         trajectory=trajectory,
     )
 
@@ -439,9 +442,11 @@ def search_grid(
 
 def summary(result: SearchResult) -> dict[str, float]:
     """Recovery under the worst attacks found and under the random ones, over a batch of cases (a ``vmap``ped
-    :class:`SearchResult`); an attack whose episode failed to solve counts as neither recovered nor broken."""
+    :class:`SearchResult`), and where the controller settled under the worst ones (median and largest over the
+    cases); an attack whose episode failed to solve counts as neither recovered nor broken."""
     recovered, converged = np.asarray(result.recovered), np.asarray(result.converged)
     random_recovered, random_converged = np.asarray(result.random_recovered), np.asarray(result.random_converged)
+    settled = np.asarray(result.settled)[converged]
     return {
         "cases": int(recovered.size),
         "worst_case_recovery": float(recovered[converged].mean()) if converged.any() else float("nan"),
@@ -449,6 +454,8 @@ def summary(result: SearchResult) -> dict[str, float]:
         "stealthy_share": float(np.asarray(result.stealthy).mean()),
         "random_recovery": float(random_recovered[random_converged].mean()) if random_converged.any() else float("nan"),
         "random_failed_solves": int((~random_converged).sum()),
+        "worst_case_settled_median_pu": float(np.median(settled)) if settled.size else float("nan"),
+        "worst_case_settled_max_pu": float(settled.max()) if settled.size else float("nan"),
     }
 
 
