@@ -92,8 +92,14 @@ def test_level_zero_is_always_armed(islanded_case):
     assert np.all(np.asarray(trajectory.action) == np.float32(0.3))
 
 
-# consensus in the slow tier, to keep the README's test command in budget
-@pytest.mark.parametrize("controller", ["integral", pytest.param("consensus", marks=pytest.mark.slow)])
+# integral in the slow tier and consensus in the long one, to keep the README's test command and the CI in budget
+@pytest.mark.parametrize(
+    "controller",
+    [
+        pytest.param("integral", marks=pytest.mark.slow),
+        pytest.param("consensus", marks=[pytest.mark.slow, pytest.mark.long]),
+    ],
+)
 def test_the_reference_controllers_do_not_wind_up_while_silent(islanded_case, armed_env, controller):
     """Under a benign load step their integrators would move (level 0); armed, they stay at 0 throughout, and
     after an attack arms them they act at once, from zero."""

@@ -51,7 +51,8 @@ def _link(tmp_path: Path, intervals: int, **faults) -> np.ndarray:
 
 
 @pytest.mark.cosim
-@pytest.mark.parametrize("delay", [1, 2])
+# two intervals in the long tier, to keep the README's test command in budget (one interval stays)
+@pytest.mark.parametrize("delay", [1, pytest.param(2, marks=[pytest.mark.slow, pytest.mark.long])])
 def test_a_late_link_makes_every_correction_arrive_that_many_intervals_late(tmp_path, delay):
     sent_for = _link(tmp_path, 30, correction_delay_steps=delay)
     n = np.arange(30)[:, None]

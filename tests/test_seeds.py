@@ -134,6 +134,7 @@ def test_chunk_returns_are_nan_where_no_episode_ended():
 
 
 @pytest.mark.slow
+@pytest.mark.long  # out of CI's slow tier for its budget; train.fedsac's own stop is in the default tier
 def test_a_seed_whose_solves_fail_stops_training_and_is_named(env_and_params):
     import jax.numpy as jnp
 

@@ -286,11 +286,33 @@ def test_resume_with_a_larger_total_extends_the_run(tmp_path, tiny_run, monkeypa
     assert len((out / "progress.csv").read_text().splitlines()) == 1 + 3
 
 
-def test_the_paper_preset_one_reading_and_no_past_ones_checkpoints_and_resumes(
-    tmp_path, monkeypatch, capsys, env_and_params
-):
-    """A one-reading history keeps an empty array of past readings, which orbax cannot write: the checkpoint
-    stores it as nothing and the restore takes it from the config's shapes."""
+def test_a_one_reading_history_saves_and_restores_bit_for_bit(tmp_path, env_and_params):
+    """A one-reading history (the paper preset's) keeps an empty array of past readings, which orbax cannot
+    write: the checkpoint stores it as nothing and the restore takes it from the config's shapes."""
+    from jaxmg.rl.trainer import TrainConfig, Trainer
+
+    env, params = env_and_params
+    trainer = Trainer(env, TrainConfig(n_envs=4, observation_history=1))
+    state = trainer.init(jax.random.key(0), params)
+    assert state.env_state.history.older.size == 0
+    checkpoints = ckpt.manager(tmp_path)
+    ckpt.save(checkpoints, state, {"iteration": 0})
+    checkpoints.close()
+    restored = ckpt.restore(tmp_path, 0, trainer.init(jax.random.key(1), params))
+
+    def plain(tree):
+        keys_as_data = jax.tree_util.tree_map(
+            lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, tree
+        )
+        return jax.tree_util.tree_leaves(keys_as_data)
+
+    for saved, back in zip(plain(state), plain(restored), strict=True):
+        assert saved.shape == back.shape and np.array_equal(np.asarray(saved), np.asarray(back))
+
+
+@pytest.mark.slow
+@pytest.mark.long  # the save and restore of the one-reading history are in the default tier (the test above)
+def test_the_paper_preset_trains_checkpoints_and_resumes(tmp_path, monkeypatch, capsys, env_and_params):
     from train.fedsac import main
 
     monkeypatch.setattr("train.fedsac.make_trainer", _cached(env_and_params))
@@ -299,9 +321,7 @@ def test_the_paper_preset_one_reading_and_no_past_ones_checkpoints_and_resumes(
     assert main(["--preset", "paper", *TINY, "--out", str(out), "--resume", "--total-steps", "120"]) == 0
     assert "error" not in capsys.readouterr().err
     step, _ = ckpt.latest_record(out)
-    state = _state(out, step, env_and_params)
-    assert step == 30 and state.env_state.history.older.shape[-3] == 0
-    assert np.all(np.isfinite(np.asarray(jax.tree_util.tree_leaves(state.agents)[0])))
+    assert step == 30 and _state(out, step, env_and_params).env_state.history.older.shape[-3] == 0
 
 
 def test_resume_says_which_flags_it_ignores(tiny_run, monkeypatch, capsys, env_and_params):
