@@ -52,8 +52,12 @@ def _state(folder: Path, step: int, env_and_params):
     _, record = ckpt.latest_record(folder)
     config = ckpt.config_from_json(record["config"])
     trainer, params = make_trainer(ckpt.recorded_case(record, folder), config, base=env_and_params)
-    state = ckpt.restore(folder, step, trainer.init(jax.random.key(0), params))
-    # Typed keys (the trainer's, and each environment's in its state) have no NumPy view: compare their data.
+    return _keys_as_data(ckpt.restore(folder, step, trainer.init(jax.random.key(0), params)))
+
+
+def _keys_as_data(state):
+    """``state`` with its typed keys (the trainer's, and each environment's in its state) as their data, which has
+    a NumPy view to compare."""
     return jax.tree_util.tree_map(
         lambda leaf: jax.random.key_data(leaf) if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key) else leaf,
         state,
@@ -299,14 +303,8 @@ def test_a_one_reading_history_saves_and_restores_bit_for_bit(tmp_path, env_and_
     ckpt.save(checkpoints, state, {"iteration": 0})
     checkpoints.close()
     restored = ckpt.restore(tmp_path, 0, trainer.init(jax.random.key(1), params))
-
-    def plain(tree):
-        keys_as_data = jax.tree_util.tree_map(
-            lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, tree
-        )
-        return jax.tree_util.tree_leaves(keys_as_data)
-
-    for saved, back in zip(plain(state), plain(restored), strict=True):
+    leaves = [jax.tree_util.tree_leaves(_keys_as_data(tree)) for tree in (state, restored)]
+    for saved, back in zip(*leaves, strict=True):
         assert saved.shape == back.shape and np.array_equal(np.asarray(saved), np.asarray(back))
 
 

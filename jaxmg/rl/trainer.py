@@ -570,20 +570,29 @@ class Trainer:
         hides_correction = not self.config.actor_sees_correction and env.config.observe_previous_action
         if not hides_correction and not self.vertical:
             return None
-        correction = [0.0 if hides_correction else 1.0] * int(env.config.observe_previous_action)
-        agent = [1.0] * env.observed_voltage_width + correction + [1.0] * self.heard_size + [0.0] * self.combined_size
+        return self.per_learner_entry(readings=1.0, correction=0.0 if hides_correction else 1.0, heard=1.0)
+
+    def per_learner_entry(
+        self, readings: float, correction: float = 0.0, heard: float = 0.0, combined: float = 0.0
+    ) -> tuple[float, ...]:
+        """One value per entry of a learner's observation, laid out as the observation is: ``readings`` for each
+        voltage reading, ``correction`` for the previous correction (where observed), ``heard`` for each entry
+        of what it hears and ``combined`` for each of the vertical critic's combination; repeated for every
+        agent a centralized learner sees."""
+        env = self.env
+        agent = (
+            [readings] * env.observed_voltage_width
+            + [correction] * int(env.config.observe_previous_action)
+            + [heard] * self.heard_size
+            + [combined] * self.combined_size
+        )
         return tuple(agent * (env.n_agents if self.centralized else 1))
 
     @property
     def monotone_mask(self) -> tuple[float, ...] | None:
         """1 per learner observation entry the monotone actor's correction must not rise with (every voltage
         reading), 0 per other entry; None without ``monotone_actor``."""
-        if not self.config.monotone_actor:
-            return None
-        env = self.env
-        others = int(env.config.observe_previous_action) + self.heard_size + self.combined_size
-        agent = [1.0] * env.observed_voltage_width + [0.0] * others
-        return tuple(agent * (env.n_agents if self.centralized else 1))
+        return self.per_learner_entry(readings=1.0) if self.config.monotone_actor else None
 
     @property
     def smoothness_radius(self) -> tuple[float, ...] | None:
@@ -592,10 +601,7 @@ class Trainer:
         env, radius = self.env, self.config.adversarial_sensor_pu
         if radius <= 0:
             return None
-        agent = [radius / env.config.band] * env.observed_voltage_width + [0.0] * (
-            int(env.config.observe_previous_action) + self.heard_size + self.combined_size
-        )
-        return tuple(agent * (env.n_agents if self.centralized else 1))
+        return self.per_learner_entry(readings=radius / env.config.band)
 
     @functools.cached_property
     def aggregation(self) -> CriticTransform:
