@@ -89,9 +89,10 @@ class Actor(nn.Module):
             mask = jnp.asarray(self.monotone_mask, obs.dtype)
             rising, free = MonotoneMLP(self.hidden, self.action_size), MLP(self.hidden, self.action_size)
             # Both parts are 0 at zero inputs (readings at their set values): an owner whose readings are all at
-            # their set values holds its correction, rather than drifting at the networks' offsets.
-            zeros = jnp.zeros_like(obs)
-            mean = free(obs * (1.0 - mask)) - free(zeros) - (rising(obs * mask) - rising(zeros))
+            # their set values holds its correction, rather than drifting at the networks' offsets. The offsets
+            # are one row's, broadcast over the batch.
+            zero = jnp.zeros(obs.shape[-1:], obs.dtype)
+            mean = free(obs * (1.0 - mask)) - free(zero) - (rising(obs * mask) - rising(zero))
             log_std = MLP(self.hidden, self.action_size)(obs)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
