@@ -42,7 +42,8 @@ def test_with_one_liar_beside_an_honest_neighbour_an_owner_hears_between_silence
 
 def test_a_forged_message_reaches_exactly_the_owners_that_listen_to_the_liar(talking):
     trainer, _, state = talking
-    trainer = dataclasses.replace(trainer, message_graph=((0, 1, 0), (0, 0, 0), (1, 0, 0)))  # 0 hears 1, 2 hears 0
+    graph = ((0, 1, 0), (0, 0, 0), (1, 0, 0))  # 0 hears 1, 2 hears 0
+    trainer = dataclasses.replace(trainer, communication_graph=graph)
     obs = state.obs[:1]
     channel = MessageChannel.healthy()
 

@@ -54,7 +54,7 @@ def test_a_message_encodes_the_reading_one_interval_old_or_two_when_late():
 def test_an_owner_acts_on_a_neighbours_older_reading_through_its_message_and_never_on_its_newest(talking):
     trainer, _, state = talking
     graph = ((0, 1, 0), (0, 0, 0), (0, 0, 0))  # owner 0 listens to owner 1; nobody else listens
-    trainer = dataclasses.replace(trainer, message_graph=graph)
+    trainer = dataclasses.replace(trainer, communication_graph=graph)
     obs = state.obs[:1]
     width = trainer.env.observed_phases_per_agent
 
@@ -73,7 +73,7 @@ def test_an_owner_acts_on_a_neighbours_older_reading_through_its_message_and_nev
 
 def test_the_receivers_losses_train_the_senders_encoders_and_only_those_that_are_heard(talking):
     trainer, _, state = talking
-    trainer = dataclasses.replace(trainer, message_graph=((0, 1, 0), (1, 0, 0), (0, 0, 0)))  # nobody hears 2
+    trainer = dataclasses.replace(trainer, communication_graph=((0, 1, 0), (1, 0, 0), (0, 0, 0)))  # nobody hears 2
     obs = normalize(state.stats, state.obs)  # (4 envs, 3 owners, obs): the batch, with readings moved at random
     obs = obs + 0.5 * jax.random.normal(jax.random.key(3), obs.shape) * (obs != 0)
     n = obs.shape[0]

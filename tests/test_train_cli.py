@@ -385,6 +385,8 @@ SHARED = {
     "adversarial_steps": 10,
     # The monotone actor, off.
     "monotone_actor": False,
+    # The neighbourhood reward, off.
+    "neighbour_reward": 0.0,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,

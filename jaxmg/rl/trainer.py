@@ -105,6 +105,15 @@ class TrainConfig:
     twin_fraction: float = option(
         0.5, help="share of the updates with clipped double-Q (one critic afterwards)", group="method", low=0, high=1
     )
+    # Networked MARL's neighbourhood reward: an owner learns what its correction does to its neighbours' buses
+    # too, which a per-owner reward never charges it for. The neighbours send their reward, one scalar per step, over
+    # the communication graph; their readings stay theirs.
+    neighbour_reward: float = option(
+        0.0,
+        help="weight of the neighbours' rewards in each owner's training reward (0: its own alone, the paper's)",
+        group="method",
+        low=0,
+    )
     max_nonconverged_fraction: float = option(
         0.01,
         help="share of failed solves in a logged chunk that stops training",
@@ -445,17 +454,19 @@ class Trainer:
     env: MicrogridEnv
     config: TrainConfig
     training: TrainingDistribution | None = None
-    # Who listens to whom when the owners send messages (``message_graph[i][j]``: receiver i, sender j); the
-    # case's communication graph, which ``make_trainer`` reads.
-    message_graph: tuple[tuple[float, ...], ...] | None = None
+    # Who hears whom when the owners send messages or rewards (``communication_graph[i][j]``: receiver i, sender
+    # j); the case's communication graph, which ``make_trainer`` reads.
+    communication_graph: tuple[tuple[float, ...], ...] | None = None
     # The adversary of ``config.adversarial_attacks``: its budget, read from the case by ``make_trainer``.
     adversary: AdversarySettings | None = None
 
     def __post_init__(self):
         if bool(self.config.adversarial_attacks) != (self.adversary is not None):
             raise ValueError("config.adversarial_attacks needs its case's budget, and only it (use make_trainer)")
-        if self.messaging and self.message_graph is None:
-            raise ValueError("a config with messages needs the owners' communication graph (use make_trainer)")
+        if (self.messaging or self.config.neighbour_reward > 0) and self.communication_graph is None:
+            raise ValueError("a config with messages or neighbour rewards needs the owners' communication graph")
+        if self.config.neighbour_reward > 0 and self.centralized:
+            raise ValueError("neighbour_reward is for per-owner learners: a central learner has every reward")
         if self.config.randomize and self.training is None:
             raise ValueError("a randomize config needs the case's training distribution (use make_trainer)")
         if self.config.observation_history != self.env.config.observation_history:
@@ -527,7 +538,7 @@ class Trainer:
         when the config makes them private, delivered through ``channel`` with draws from ``key`` and combined by
         the config's listening rule. ``forged``, ``(owner, message (size,))``: that owner is compromised and
         sends the message given in place of its own. Without messages, ``obs`` itself."""
-        if not self.messaging or self.message_graph is None:
+        if not self.messaging or self.communication_graph is None:
             return obs
         age, arrived = draw_delivery(key, channel, obs.shape[:-1])
         readings = message_readings(obs, self.env.observed_phases_per_agent, age)
@@ -543,7 +554,7 @@ class Trainer:
             liar, message = forged
             messages = messages.at[..., liar, :].set(jnp.broadcast_to(message, messages[..., liar, :].shape))
         listen = LISTENING[self.config.message_listening]
-        return jnp.concatenate([obs, listen(messages, graph_array(self.message_graph), arrived)], axis=-1)
+        return jnp.concatenate([obs, listen(messages, graph_array(self.communication_graph), arrived)], axis=-1)
 
     def without_combination(self, obs: jax.Array) -> jax.Array:
         """``obs`` (..., obs) with the vertical critic's combination as zeros, the actors' view (without the
@@ -644,7 +655,15 @@ class Trainer:
         return action.reshape(*action.shape[:-2], self.env.n_agents)
 
     def learner_reward(self, reward: jax.Array) -> jax.Array:
-        return jnp.sum(reward, axis=-1, keepdims=True) if self.centralized else reward
+        """(..., n_agents) environment rewards -> (..., n_learners) training rewards: the sum for a central
+        learner; each owner's own, plus ``neighbour_reward`` times the sum of the rewards its neighbours send."""
+        if self.centralized:
+            return jnp.sum(reward, axis=-1, keepdims=True)
+        graph = self.communication_graph  # present with a weight (checked at construction)
+        if self.config.neighbour_reward > 0 and graph is not None:
+            heard = reward @ graph_array(graph).T.astype(reward.dtype)  # receiver i: sum_j g_ij r_j
+            return reward + self.config.neighbour_reward * heard
+        return reward
 
     def policy_action(
         self,
@@ -1033,7 +1052,7 @@ def make_trainer(
     if training is not None and not config.benign_episodes:
         training = dataclasses.replace(training, events=None)
     graph = None
-    if config.message_size > 0:
+    if config.message_size > 0 or config.neighbour_reward > 0:
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
     return Trainer(env, config, training, graph, _adversary_settings(case, config)), params
 

@@ -356,14 +356,14 @@ def _layers(variables) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
 
 def _message_fields(trainer: Trainer, state: TrainState, agent: int) -> dict:
     """An owner's message encoder, neighbours, listening rule and privacy (nothing without messages)."""
-    if not trainer.messaging or trainer.message_graph is None:
+    if not trainer.messaging or trainer.communication_graph is None:
         return {}
     import jax
 
     encoder = jax.tree_util.tree_map(lambda leaf: leaf[agent], state.agents.encoder)
     kernels, biases = _layers(encoder)
     names = trainer.env.microgrid_names
-    graph = trainer.message_graph[agent]
+    graph = trainer.communication_graph[agent]
     config = trainer.config
     return {
         "encoder_kernels": kernels,

@@ -1,0 +1,44 @@
+"""The neighbourhood reward (``TrainConfig.neighbour_reward``): what each owner's learner is trained on, who it
+hears, and what is refused."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+
+@pytest.fixture(scope="module")
+def built(islanded_case, env_and_params):
+    """The default case and its environment (the session's), so that no trainer below builds the model again."""
+    return islanded_case, env_and_params
+
+
+def _config(**changes) -> TrainConfig:
+    return TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 20, "buffer_size": 32, **changes})
+
+
+def test_an_owner_is_trained_on_its_reward_plus_the_weighted_rewards_its_neighbours_send(built):
+    case, base = built
+    trainer, _ = make_trainer(case, _config(neighbour_reward=0.5), base)
+    assert trainer.communication_graph == ((0.0, 1.0, 1.0), (1.0, 0.0, 1.0), (1.0, 1.0, 0.0))  # the case's ties
+    # Owner 0 hears owner 1; owner 1 nobody; owner 2 hears 0 and 1 (receiver i, sender j). Its own row is ignored.
+    trainer = dataclasses.replace(trainer, communication_graph=((1, 1, 0), (0, 0, 0), (1, 1, 0)))
+    reward = jnp.asarray([[-1.0, -2.0, -4.0], [0.0, -8.0, 0.0]])  # (envs, owners)
+    np.testing.assert_allclose(trainer.learner_reward(reward), [[-2.0, -2.0, -5.5], [-4.0, -8.0, -4.0]])
+
+
+def test_without_a_weight_each_owner_keeps_its_own_reward_and_a_central_learner_the_sum(built):
+    case, base = built
+    reward = jnp.asarray([[-1.0, -2.0, -4.0]])
+    own, _ = make_trainer(case, _config(), base)
+    assert own.communication_graph is None  # nothing is sent
+    np.testing.assert_array_equal(own.learner_reward(reward), reward)
+    central, _ = make_trainer(case, _config(learners="central"), base)
+    np.testing.assert_array_equal(central.learner_reward(reward), [[-7.0]])
+    with pytest.raises(ValueError, match="per-owner learners"):
+        make_trainer(case, _config(learners="central", neighbour_reward=1.0), base)
