@@ -110,9 +110,10 @@ class TrainConfig:
     # the communication graph; their readings stay theirs.
     neighbour_reward: float = option(
         0.0,
-        help="weight of the neighbours' rewards in each owner's training reward (0: its own alone, the paper's)",
+        help="share of the neighbours' mean reward in each owner's training reward (0: its own alone, the paper's)",
         group="method",
         low=0,
+        high=1,
     )
     max_nonconverged_fraction: float = option(
         0.01,
@@ -656,13 +657,17 @@ class Trainer:
 
     def learner_reward(self, reward: jax.Array) -> jax.Array:
         """(..., n_agents) environment rewards -> (..., n_learners) training rewards: the sum for a central
-        learner; each owner's own, plus ``neighbour_reward`` times the sum of the rewards its neighbours send."""
+        learner; for each owner, ``1 - neighbour_reward`` of its own and ``neighbour_reward`` of the mean of the
+        rewards its neighbours send (its own where it has none), so that the reward keeps its scale."""
         if self.centralized:
             return jnp.sum(reward, axis=-1, keepdims=True)
         graph = self.communication_graph  # present with a weight (checked at construction)
-        if self.config.neighbour_reward > 0 and graph is not None:
-            heard = reward @ graph_array(graph).T.astype(reward.dtype)  # receiver i: sum_j g_ij r_j
-            return reward + self.config.neighbour_reward * heard
+        share = self.config.neighbour_reward
+        if share > 0 and graph is not None:
+            weights = graph_array(graph).astype(reward.dtype)  # receiver i, sender j
+            neighbours = (reward @ weights.T) / jnp.maximum(jnp.sum(weights, axis=-1), 1.0)  # their mean
+            has = jnp.sum(weights, axis=-1) > 0  # an owner nobody talks to keeps its own reward
+            return jnp.where(has, (1 - share) * reward + share * neighbours, reward)
         return reward
 
     def policy_action(
