@@ -227,6 +227,11 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         help="a third-party policy (repeatable): FACTORY(env, params) in MODULE or PATH.py returns a plain "
         "function from the observations (n_agents, size) to the corrections (n_agents,) (jaxmg.runs.external)",
     )
+    add_message_link_arguments(parser)
+
+
+def add_message_link_arguments(parser: cli.ArgumentParser) -> None:
+    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs."""
     parser.add_argument(
         "--message-loss",
         type=cli.probability,
@@ -240,6 +245,13 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
         "(1: always; default 0)",
     )
+
+
+def message_channel(args: argparse.Namespace) -> MessageChannel | None:
+    """The message links of :func:`add_message_link_arguments`'s flags; None for healthy ones."""
+    if args.message_loss > 0 or args.message_late > 0:
+        return MessageChannel.of(args.message_loss, args.message_late)
+    return None
 
 
 def check_controller_arguments(args: argparse.Namespace) -> None:
@@ -298,9 +310,7 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     # in the environment it was trained in (its action mode).
     env, params = make(case, action_mode="absolute")
     controllers = baseline_controllers(case, env, params, args.gains)
-    channel = None
-    if args.message_loss > 0 or args.message_late > 0:
-        channel = MessageChannel.of(args.message_loss, args.message_late)
+    channel = message_channel(args)
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         talks = "+messages" if trainer.messaging else "+vertical" if trainer.vertical else ""
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator}{talks})"

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from evaluate.benchmark import add_message_link_arguments
 from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.rl.false_messages import false_message_search
@@ -56,15 +57,7 @@ def build_parser() -> cli.ArgumentParser:
     )
     parser.add_argument("--steps", type=cli.positive_int, default=50, help="PGD steps per start (default 50)")
     parser.add_argument("--restarts", type=cli.positive_int, default=3, help="starts per case (default 3)")
-    parser.add_argument(
-        "--message-loss", type=cli.probability, default=0.0, help="probability that a message is lost (default 0)"
-    )
-    parser.add_argument(
-        "--message-late",
-        type=cli.probability,
-        default=0.0,
-        help="probability that a sender's messages arrive one interval late (default 0)",
-    )
+    add_message_link_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("false_messages"), help="report folder")
     return parser
 

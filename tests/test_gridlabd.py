@@ -24,7 +24,7 @@ from jaxmg.env.attacks import scenarios
 from jaxmg.rl.normalization import RunningStats
 from validate.cosim.orchestrator import CosimError, run_case
 from validate.cosim.owner_policy import OwnerController, OwnerPolicy, PolicyFileError, export_owner_policies
-from validate.cosim.protocol import CaseSpec, SpecError
+from validate.cosim.protocol import CaseSpec, SpecError, message_is_late, message_is_lost
 from validate.gridlabd.glm_export import export_glm
 from validate.gridlabd.grid import GridLabDError, parse_complex, parse_real
 
@@ -661,10 +661,11 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
 
 
 @pytest.mark.slow
-def test_a_short_cosimulation_carries_the_owners_messages_one_interval_late(tmp_path, islanded_case):
-    """Owners whose policy sends learned messages, replayed through HELICS: every correction is what the owners'
-    own controllers answer to the voltages they were shown and to their neighbours' messages of the interval
-    before (exchanged here in Python as the protocol says), so no message arrived early, late or lost."""
+def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(tmp_path, islanded_case):
+    """Owners whose policy sends learned messages, replayed through HELICS over links that lose half the messages
+    and make half of them late: every correction is what the owners' own controllers answer to the voltages they
+    were shown and to their neighbours' messages of the interval before, lost and late by the case's fault seed
+    (exchanged here in Python as the protocol says), so no message arrived early, or late or lost otherwise."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
@@ -672,16 +673,29 @@ def test_a_short_cosimulation_carries_the_owners_messages_one_interval_late(tmp_
     trainer, params = make_trainer(islanded_case, TrainConfig(**small))
     state = trainer.init(jax.random.key(4), params)
     owners = export_owner_policies(trainer.deployed_env, trainer, state, tmp_path / "owners")
-    result = run_case(_spec(), tmp_path / "case.npz", owner_policies=owners, timeout_s=400)
+    seed, rate = 4, 0.5  # this seed's draws, over the 3 intervals: 4 of 6 later messages late, 8 of 18 lost
+    spec = _spec(fault_seed=seed, message_loss=rate, message_late=rate)
+    result = run_case(spec, tmp_path / "case.npz", owner_policies=owners, timeout_s=400)
     voltage, correction, v_pre = result["interval_voltage"], result["interval_correction"], result["v_pre"]
     shown = np.concatenate([v_pre[None], voltage[:-1]])
     policies = [OwnerPolicy.load(path) for path in owners]
     controllers = [OwnerController(p, 0.1) for p in policies]
-    sent = {p.microgrid: c.outgoing(1) for p, c in zip(policies, controllers, strict=True)}
+
+    def sent(n: int) -> dict:  # every owner's message for interval n: about a reading 2 intervals old when late
+        pairs = zip(policies, controllers, strict=True)
+        return {p.microgrid: c.outgoing(2 if message_is_late(seed, p.agent, n, rate) else 1) for p, c in pairs}
+
+    messages, lost = sent(0), []
     for n in range(3):
-        heard = [c.hear([sent[nb] for nb in p.neighbours]) for p, c in zip(policies, controllers, strict=True)]
+        heard = []
+        for p, c in zip(policies, controllers, strict=True):
+            gone = [message_is_lost(seed, p.agent, k, n, rate) for k in range(len(p.neighbours))]
+            heard.append(c.hear([None if g else messages[nb] for nb, g in zip(p.neighbours, gone, strict=True)]))
+            lost += gone
         for a, (p, c) in enumerate(zip(policies, controllers, strict=True)):
             ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a])
             assert correction[n, a] == pytest.approx(ours * p.v_correction_scale_pu, abs=1e-9)
-        sent = {p.microgrid: c.outgoing(1) for p, c in zip(policies, controllers, strict=True)}
+        messages = sent(n + 1)
+    late = [message_is_late(seed, p.agent, n, rate) for p in policies for n in (1, 2)]
+    assert 0 < sum(late) < len(late) and 0 < sum(lost) < len(lost)  # both faults, and messages that arrived
     assert np.any(correction != 0.0)

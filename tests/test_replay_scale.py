@@ -21,7 +21,7 @@ import pytest
 from jaxmg.errors import UsageError
 from jaxmg.processes import ProcessGroup, free_port
 from validate.cosim.orchestrator import start_owners
-from validate.cosim.protocol import SpecError
+from validate.cosim.protocol import SpecError, message_is_late, message_is_lost
 from validate.cosim.scheduling import Job, run_cases
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -80,10 +80,30 @@ def test_without_faults_every_correction_arrives_in_its_own_interval(tmp_path):
 
 
 def test_fault_fields_out_of_range_are_refused_naming_the_field():
-    for field, value in (("noise_std", -0.1), ("correction_delay_steps", 1.5), ("correction_drop_prob", 1.0)):
+    refused = (
+        ("noise_std", -0.1),
+        ("correction_delay_steps", 1.5),
+        ("correction_drop_prob", 1.0),
+        ("message_loss", 1.0),
+        ("message_late", -0.5),
+    )
+    for field, value in refused:
         with pytest.raises(SpecError, match=field):
             _spec(**{field: value}).check_faults()
-    _spec(noise_std=0.005, correction_delay_steps=1, correction_drop_prob=0.3).check_faults()
+    _spec(noise_std=0.005, correction_delay_steps=1, correction_drop_prob=0.3, message_late=1.0).check_faults()
+
+
+def test_message_faults_are_drawn_at_their_rates_from_the_case_seed_alone():
+    intervals, probability = 2000, 0.3
+    late = np.array([[message_is_late(7, a, n, probability) for n in range(intervals)] for a in range(3)])
+    lost = np.array([[message_is_lost(7, 2, k, n, probability) for n in range(intervals)] for k in range(2)])
+    for draws in (late, lost):  # 6,000 and 4,000 draws: within 4 standard deviations of the rate
+        assert abs(draws.mean() - probability) < 4 * np.sqrt(probability * (1 - probability) / draws.size)
+    assert late.tolist() == [[message_is_late(7, a, n, probability) for n in range(intervals)] for a in range(3)]
+    assert not np.array_equal(late[0], late[1]) and not np.array_equal(lost[0], lost[1])  # each owner its own
+    assert [message_is_late(8, 0, n, probability) for n in range(intervals)] != late[0].tolist()  # a seed's own
+    assert not any(message_is_lost(7, 0, 0, n, 0.0) for n in range(100))
+    assert all(message_is_late(7, 0, n, 1.0) for n in range(100))
 
 
 def test_workers_and_a_scheduler_together_are_refused_in_one_line(tmp_path):

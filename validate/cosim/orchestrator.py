@@ -71,6 +71,12 @@ def start_owners(group: ProcessGroup, spec: CaseSpec, owner_policies: list[Path]
                 str(spec.control_interval_s),
                 "--timeout",
                 f"{HELICS_TIMEOUT_S:g}",
+                "--fault-seed",
+                str(spec.fault_seed),
+                "--message-loss",
+                repr(spec.message_loss),
+                "--message-late",
+                repr(spec.message_late),
             ],
         )
     return spec

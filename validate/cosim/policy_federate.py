@@ -10,7 +10,9 @@ own steady state), plus its previous action. Until its voltage alarm fires (the 
 :mod:`jaxmg.env.arming`, the environment's rule) it publishes no correction. An owner whose policy sends learned
 messages also publishes ``<MG>/message`` (before the first interval about its steady state, then at
 :data:`validate.cosim.protocol.MESSAGE_SLOT_S` into each interval about that interval's reading) and hears its
-neighbours' ``<NB>/message`` of the interval before, by its policy's listening rule.
+neighbours' ``<NB>/message`` of the interval before, by its policy's listening rule. Its messages' links fail as
+the case spec says (``--message-late``, ``--message-loss`` from ``--fault-seed``: the draws of
+:func:`validate.cosim.protocol.message_is_late` and :func:`~validate.cosim.protocol.message_is_lost`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from jaxmg import cli
 from jaxmg.errors import RunError
 from jaxmg.processes import ValueFederate
 from validate.cosim.owner_policy import OwnerController, OwnerPolicy, load_owner
-from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, MESSAGE_SLOT_S
+from validate.cosim.protocol import HANDSHAKE_S, HANDSHAKE_TRIES, MESSAGE_SLOT_S, message_is_late, message_is_lost
 
 
 def build_parser() -> cli.ArgumentParser:
@@ -37,6 +39,16 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--steps", type=cli.positive_int, required=True, help="control intervals in the episode")
     parser.add_argument("--interval", type=cli.positive_float, required=True, help="control interval, s")
     parser.add_argument("--timeout", type=cli.positive_float, default=60.0, help="HELICS connection timeout, s")
+    parser.add_argument("--fault-seed", type=int, default=0, help="the case's fault seed (default 0)")
+    parser.add_argument(
+        "--message-loss", type=cli.probability, default=0.0, help="probability that a message is lost (default 0)"
+    )
+    parser.add_argument(
+        "--message-late",
+        type=cli.probability,
+        default=0.0,
+        help="probability that this owner's message is one interval older (default 0)",
+    )
     return parser
 
 
@@ -64,7 +76,7 @@ def serve(args: argparse.Namespace) -> int:
         controller = OwnerController(policy, args.interval)
         noise_key = jax.random.key(policy.agent) if talks else None  # a private policy's message noise
         if talks:
-            fed.send_vector(message_out, list(controller.outgoing(1, _draw(noise_key, -1))))
+            fed.send_vector(message_out, list(controller.outgoing(_age(args, policy.agent, 0), _draw(noise_key, -1))))
         for n in range(args.steps):
             for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
                 fed.request_time(n * args.interval + k * HANDSHAKE_S)
@@ -80,16 +92,13 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            heard = (
-                controller.hear([_message(fed, heard_in[k], nb, n) for k, nb in enumerate(policy.neighbours)])
-                if talks
-                else None
-            )
+            heard = controller.hear(_arrived(fed, heard_in, policy, n, args)) if talks else None
             correction = controller.step(voltage / v_steady, heard)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
             if talks and n + 1 < args.steps:
                 fed.request_time(n * args.interval + MESSAGE_SLOT_S)
-                fed.send_vector(message_out, list(controller.outgoing(1, _draw(noise_key, n))))
+                message = controller.outgoing(_age(args, policy.agent, n + 1), _draw(noise_key, n))
+                fed.send_vector(message_out, list(message))
     return 0
 
 
@@ -100,6 +109,18 @@ def _message(fed: ValueFederate, subscription, neighbour: str, interval: int) ->
     if message.size == 0:
         raise RunError(f"no message from {neighbour} for the interval at step {interval}")
     return message
+
+
+def _arrived(fed: ValueFederate, heard_in: list, policy: OwnerPolicy, interval: int, args: argparse.Namespace):
+    """The neighbours' messages for ``interval`` as the owner receives them: None where its link lost one."""
+    messages = [_message(fed, heard_in[k], nb, interval) for k, nb in enumerate(policy.neighbours)]
+    seed, loss = args.fault_seed, args.message_loss
+    return [None if message_is_lost(seed, policy.agent, k, interval, loss) else m for k, m in enumerate(messages)]
+
+
+def _age(args: argparse.Namespace, agent: int, interval: int) -> int:
+    """How old the reading is that owner ``agent``'s message heard in ``interval`` is about: 1, or 2 when late."""
+    return 2 if message_is_late(args.fault_seed, agent, interval, args.message_late) else 1
 
 
 def _draw(key, interval: int):

@@ -8,8 +8,12 @@ A case with communication faults then holds each correction back ``correction_de
 it with ``correction_drop_prob``, each loss drawn from the spec's ``fault_seed`` per owner and interval; an owner
 whose correction is lost or not yet due keeps its last one in force, as a GFM does in the JAX environment.
 Owners whose policies send learned messages publish them on ``<MG>/message`` at :data:`MESSAGE_SLOT_S` into
-each interval, and read their neighbours' at the next interval's handshake: one interval late, as in training. Its
-stdout carries one ``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
+each interval, and read their neighbours' at the next interval's handshake: one interval late, as in training.
+The messages' links fail as the environment's :class:`jaxmg.rl.messages.MessageChannel` does: a sender's message
+is about the reading one interval older with ``message_late`` (:func:`message_is_late`, per sender and interval),
+and a receiver loses a neighbour's message with ``message_loss`` (:func:`message_is_lost`, per receiver,
+neighbour and interval), each drawn from the spec's ``fault_seed``. The GridLAB-D federate's stdout carries one
+``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
 
 Why the GridLAB-D federate applies the link faults rather than HELICS's own delay and random-drop filters (which
 act on endpoint messages only): with HELICS 3.6.1 every arrangement tried on this exchange deadlocked its time
@@ -84,6 +88,9 @@ class CaseSpec:
     fault_seed: int = 0
     correction_delay_steps: int = 0
     correction_drop_prob: float = 0.0
+    # The messages' links of owners that send learned messages (message_is_late, message_is_lost).
+    message_loss: float = 0.0
+    message_late: float = 0.0
 
     @classmethod
     def read(cls, path: Path) -> CaseSpec:
@@ -123,6 +130,8 @@ class CaseSpec:
             ("noise_std", self.noise_std >= 0 and np.isfinite(self.noise_std)),
             ("correction_delay_steps", _whole(self.correction_delay_steps)),
             ("correction_drop_prob", 0.0 <= self.correction_drop_prob < 1.0),
+            ("message_loss", 0.0 <= self.message_loss < 1.0),
+            ("message_late", 0.0 <= self.message_late <= 1.0),
         )
         for name, ok in checks:
             if not ok:
@@ -157,6 +166,24 @@ class CaseSpec:
         return float(grid[on[0]]), float(grid[on[-1] + 1])
 
 
+# Separate streams of a case's fault seed for the two kinds of message fault.
+_LATE_STREAM, _LOSS_STREAM = 1, 2
+
+
+def message_is_late(fault_seed: int, sender: int, interval: int, probability: float) -> bool:
+    """Whether owner ``sender``'s message heard in ``interval`` is about the reading two intervals before it (one
+    interval older than on time), with ``probability``."""
+    rng = np.random.default_rng([fault_seed, _LATE_STREAM, sender, interval])
+    return bool(probability > 0 and rng.random() < probability)
+
+
+def message_is_lost(fault_seed: int, receiver: int, neighbour: int, interval: int, probability: float) -> bool:
+    """Whether owner ``receiver`` loses the message for ``interval`` of its ``neighbour``-th neighbour (in its policy
+    file's order), with ``probability``."""
+    rng = np.random.default_rng([fault_seed, _LOSS_STREAM, receiver, neighbour, interval])
+    return bool(probability > 0 and rng.random() < probability)
+
+
 def _whole(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
@@ -169,4 +196,6 @@ __all__ = [
     "PROGRESS",
     "CaseSpec",
     "SpecError",
+    "message_is_late",
+    "message_is_lost",
 ]

@@ -62,11 +62,12 @@ class TrainedRun:
     state: Any
     step: int
 
-    def policy(self) -> tuple:
-        """The trained agents as a JAX controller ``(policy, carry)``."""
+    def policy(self, channel=None) -> tuple:
+        """The trained agents as a JAX controller ``(policy, carry)``, their messages over ``channel``
+        (:class:`jaxmg.rl.messages.MessageChannel`; None: healthy links)."""
         from jaxmg.runs.trained import policy_fn
 
-        return policy_fn(self.trainer, self.state)
+        return policy_fn(self.trainer, self.state, channel)
 
     def gfm_bus_labels(self) -> list[str]:
         """The agents' GFM buses, as the plots name their panels."""

@@ -3,7 +3,9 @@ whose faults the replay expresses, ``--cases-per-family`` cases each, on GridLAB
 federates and with owners running the integral controller (its gain and alarm from ``--baselines``, as in
 ``evaluate.benchmark``), and in JAX on the same cases. Meter noise is added to the readings the owners receive
 and the corrections travel over a link that is late or lossy as the family says (``validate.cosim.protocol``);
-a family with other faults (bias, dropout, stuck or spoofed meters) is listed as not replayed. Writes
+a family with other faults (bias, dropout, stuck or spoofed meters) is listed as not replayed. A communicating
+policy's messages travel over links that ``--message-loss`` and ``--message-late`` make lossy or late, on both
+engines (each engine draws its own faults: the rates agree, not the draws). Writes
 ``suite.json`` (per family and controller: recovery on both engines and whether the verdicts agree, case by
 case; the median case's cost by part) and ``suite.md`` in ``--out`` (default POLICY/gridlabd_suite).
 """
@@ -17,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from evaluate.benchmark import add_message_link_arguments, message_channel
 from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case
@@ -57,6 +60,7 @@ def add_arguments(parser: cli.ArgumentParser) -> None:
         default=CONTROLLERS,
         help=f"the controllers replayed, comma-separated (default {','.join(CONTROLLERS)})",
     )
+    add_message_link_arguments(parser)
 
 
 def _fault_fields(family, case_index: int) -> dict:
@@ -113,16 +117,18 @@ def _owners(run: pipeline.TrainedRun, integral: IntegralBaseline, out: Path) -> 
     }
 
 
-def _jax_family(run: pipeline.TrainedRun, integral: IntegralBaseline, family, count: int) -> tuple[list[dict], dict]:
+def _jax_family(
+    run: pipeline.TrainedRun, integral: IntegralBaseline, family, count: int, channel
+) -> tuple[list[dict], dict]:
     """``count`` cases of ``family``'s own draw: their scenario rows, and per controller the JAX verdicts by the
-    family's criterion."""
+    family's criterion (the agents' messages over ``channel``)."""
     from jaxmg.env.controllers import integral_controller
     from jaxmg.runs.evaluation import family_inputs, recovered, rollouts
 
     policy_params, scenarios = family_inputs(run.params, family, count)
     integral_params, _ = family_inputs(integral.params, family, count)
     controllers = {
-        "fedsac": (run.env, policy_params, run.policy()),
+        "fedsac": (run.env, policy_params, run.policy(channel)),
         "integral": (
             integral.env,
             integral_params,
@@ -138,14 +144,19 @@ def _jax_family(run: pipeline.TrainedRun, integral: IntegralBaseline, family, co
 
 
 def _jobs(
-    run: pipeline.TrainedRun, family, rows: list[dict], owners: dict[str, pipeline.Owners], controllers: tuple
+    run: pipeline.TrainedRun,
+    family,
+    rows: list[dict],
+    owners: dict[str, pipeline.Owners],
+    args: argparse.Namespace,
 ) -> list[Job]:
-    """Each case of ``family`` once per controller, with the family's faults."""
+    """Each case of ``family`` once per controller of ``args``, with the family's faults and the messages' links."""
     steps = run.env.config.episode_steps
+    links = {"message_loss": args.message_loss, "message_late": args.message_late}
     jobs = []
     for k, row in enumerate(rows):
-        for name in controllers:
-            fields = {"policy_digest": owners[name].digest, **_fault_fields(family, k)}
+        for name in args.controllers:
+            fields = {"policy_digest": owners[name].digest, **_fault_fields(family, k), **links}
             spec = pipeline.case_spec(run.case, run.env, row, steps, **fields)
             jobs.append(Job(f"{family.name}_{k:03d}_{name}", spec, owners[name].paths))
     return jobs
@@ -208,13 +219,18 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.families or ()) - {f.name for f in trained.env.config.test_families})
     if unknown:
         raise UsageError(f"--families: no test family {unknown[0]!r} in the case {trained.case.name}")
+    channel = message_channel(args)
+    if channel is not None and not trained.trainer.messaging:
+        raise UsageError(f"--message-loss, --message-late: the owners of --policy {args.policy} send no messages")
     out = cli.output_folder(args.out, "--out")
     owners = _owners(trained, integral, out)
     families, skipped = _families(trained.env, args.families)
     jobs, rows_of, in_jax = [], {}, {}
     for family in families:
-        rows_of[family.name], in_jax[family.name] = _jax_family(trained, integral, family, args.cases_per_family)
-        jobs += _jobs(trained, family, rows_of[family.name], owners, args.controllers)
+        rows_of[family.name], in_jax[family.name] = _jax_family(
+            trained, integral, family, args.cases_per_family, channel
+        )
+        jobs += _jobs(trained, family, rows_of[family.name], owners, args)
     results, wall = pipeline.schedule(jobs, out / "cases", args, "GridLAB-D suite")
     table = {
         f.name: _family_verdicts(trained, f, results, rows_of[f.name], in_jax[f.name], args.controllers)
@@ -228,6 +244,8 @@ def run(args: argparse.Namespace) -> int:
         "integral_arming_level": integral.env.config.arming_level,
         "jax_case": args.jax_case or trained.case.name,
         "cases_per_family": args.cases_per_family,
+        "message_loss": args.message_loss,
+        "message_late": args.message_late,
         "families": table,
         "skipped_families": skipped,
         "scenarios": rows_of,
