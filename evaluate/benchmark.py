@@ -52,7 +52,6 @@ from jaxmg.env.events import BenignFamily, load_benign_families
 from jaxmg.env.recovery import RECOVERY_STEPS
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
-from jaxmg.rl.messages import MessageChannel
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.baselines import baseline_controllers, load_gains
 from jaxmg.runs.evaluation import family_inputs
@@ -65,7 +64,13 @@ from jaxmg.runs.suite import (
     recoverability,
     suite_table,
 )
-from jaxmg.runs.trained import check_case_of_runs, load_trained, policy_fn
+from jaxmg.runs.trained import (
+    add_message_link_arguments,
+    check_case_of_runs,
+    load_trained,
+    message_channel,
+    policy_fn,
+)
 
 # --- physical recoverability: the clairvoyant oracle on the cases no controller recovered ------------------
 
@@ -228,30 +233,6 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         "function from the observations (n_agents, size) to the corrections (n_agents,) (jaxmg.runs.external)",
     )
     add_message_link_arguments(parser)
-
-
-def add_message_link_arguments(parser: cli.ArgumentParser) -> None:
-    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs."""
-    parser.add_argument(
-        "--message-loss",
-        type=cli.probability,
-        default=0.0,
-        help="runs whose owners send messages: probability that a message is lost (default 0)",
-    )
-    parser.add_argument(
-        "--message-late",
-        type=cli.probability,
-        default=0.0,
-        help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
-        "(1: always; default 0)",
-    )
-
-
-def message_channel(args: argparse.Namespace) -> MessageChannel | None:
-    """The message links of :func:`add_message_link_arguments`'s flags; None for healthy ones."""
-    if args.message_loss > 0 or args.message_late > 0:
-        return MessageChannel.of(args.message_loss, args.message_late)
-    return None
 
 
 def check_controller_arguments(args: argparse.Namespace) -> None:

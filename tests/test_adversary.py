@@ -104,6 +104,7 @@ def test_a_coordinated_budget_adds_every_other_gfm_over_the_cases_whole_window()
 
 
 @pytest.mark.slow
+@pytest.mark.long  # in the long tier, to keep the CI script in budget
 def test_a_searched_sensor_attack_breaks_the_integral_controller_where_random_ones_of_its_size_do_not(absolute_env):
     env, params = absolute_env
     # Two shipped-like cases; +-0.8 % of false data on every reading, below the band.

@@ -180,6 +180,7 @@ def test_the_numpy_twin_is_bit_equal_on_the_20ms_and_1ms_grids():
             np.testing.assert_array_equal(np.asarray(both[1][k]), twin[1])
 
 
+@pytest.mark.slow  # in the slow tier, to keep the README's test command in budget
 def test_reset_draws_the_event_on_a_stream_of_its_own(env_and_params):
     """With a table of events, ``reset`` draws the same attack and fault key as with none (the existing streams
     are untouched), and every row of the table turns up; the event then drives the episode's set-points."""

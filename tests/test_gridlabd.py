@@ -262,10 +262,9 @@ np.savez({str(tmp_path / "obs.npz")!r}, v=obs.terminal_voltage, f=obs.gfm_freque
 
 @pytest.mark.slow
 @pytest.mark.cosim
-# GridLAB-D's own deltamode driving in the long tier, to keep the CI script in budget.
-@pytest.mark.parametrize(
-    "time_accurate", [True, pytest.param(False, marks=pytest.mark.long)], ids=["per-step", "gridlabd-deltamode"]
-)
+# Both drivings in the long tier, to keep the CI script in budget.
+@pytest.mark.long
+@pytest.mark.parametrize("time_accurate", [True, False], ids=["per-step", "gridlabd-deltamode"])
 def test_gridlabds_gfm_regulates_a_reading_that_moves_less_than_its_bus(tmp_path, islanded_case, time_accurate):
     """After a +1 % Vset step at GFM 1, every GFM's own voltage reading (``pCircuit_V_Avg_pu``, the mean phase
     magnitude its voltage loop regulates) moves 0.75-0.85 of the mean magnitude of the node it is attached to,

@@ -60,6 +60,8 @@ def test_a_late_link_makes_every_correction_arrive_that_many_intervals_late(tmp_
     assert np.all(sent_for == np.maximum(n - delay, -1))
 
 
+@pytest.mark.slow
+@pytest.mark.long  # in the long tier, to keep the README's test command in budget
 @pytest.mark.cosim
 def test_a_lossy_link_loses_corrections_at_its_rate_and_the_gfm_keeps_the_last(tmp_path):
     intervals, probability = 200, 0.3

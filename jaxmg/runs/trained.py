@@ -1,12 +1,15 @@
-"""Restoring a trained policy from its run folder, and the deterministic policy it deploys."""
+"""Restoring a trained policy from its run folder, the deterministic policy it deploys, and the flags of the message
+links it is judged over."""
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
 import jax
 
+from jaxmg import cli
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.errors import DataError, UsageError
 from jaxmg.grid.case import Case, load_case
@@ -24,6 +27,30 @@ def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, 
     env = trainer.deployed_env  # the trained agents as deployed: behind the owners' alarm, if any
     state = ckpt.restore(policy, step, trainer.init(jax.random.key(0), params))
     return case, env, params, trainer, state, step
+
+
+def add_message_link_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs."""
+    parser.add_argument(
+        "--message-loss",
+        type=cli.probability,
+        default=0.0,
+        help="runs whose owners send messages: probability that a message is lost (default 0)",
+    )
+    parser.add_argument(
+        "--message-late",
+        type=cli.probability,
+        default=0.0,
+        help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
+        "(1: always; default 0)",
+    )
+
+
+def message_channel(args: argparse.Namespace) -> MessageChannel | None:
+    """The message links of :func:`add_message_link_arguments`'s flags; None for healthy ones."""
+    if args.message_loss > 0 or args.message_late > 0:
+        return MessageChannel.of(args.message_loss, args.message_late)
+    return None
 
 
 def check_case_of_runs(given: str | None, policies: Sequence[Path], flag: str = "--case") -> None:

@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from evaluate.benchmark import add_message_link_arguments, message_channel
 from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case
+from jaxmg.runs.trained import add_message_link_arguments, message_channel
 from validate.cosim.scheduling import Job
 from validate.gridlabd import pipeline
 
