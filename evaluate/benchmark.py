@@ -65,7 +65,6 @@ from jaxmg.runs.suite import (
     suite_table,
 )
 from jaxmg.runs.trained import (
-    add_message_link_arguments,
     check_case_of_runs,
     load_trained,
     message_channel,
@@ -233,6 +232,23 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
         "function from the observations (n_agents, size) to the corrections (n_agents,) (jaxmg.runs.external)",
     )
     add_message_link_arguments(parser)
+
+
+def add_message_link_arguments(parser: cli.ArgumentParser) -> None:
+    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs."""
+    parser.add_argument(
+        "--message-loss",
+        type=cli.probability,
+        default=0.0,
+        help="runs whose owners send messages: probability that a message is lost (default 0)",
+    )
+    parser.add_argument(
+        "--message-late",
+        type=cli.probability,
+        default=0.0,
+        help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
+        "(1: always; default 0)",
+    )
 
 
 def check_controller_arguments(args: argparse.Namespace) -> None:

@@ -29,13 +29,14 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from evaluate.benchmark import add_message_link_arguments
 from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.rl.false_messages import false_message_search
 from jaxmg.rl.messages import MessageChannel
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.evaluation import family_inputs
-from jaxmg.runs.trained import add_message_link_arguments, load_trained
+from jaxmg.runs.trained import load_trained
 
 SEARCH_SEED = 0  # the searches' random starts: a search, not a draw of cases
 

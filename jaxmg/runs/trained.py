@@ -1,5 +1,5 @@
-"""Restoring a trained policy from its run folder, the deterministic policy it deploys, and the flags of the message
-links it is judged over."""
+"""Restoring a trained policy from its run folder, the deterministic policy it deploys, and the message links it
+is judged over."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from pathlib import Path
 
 import jax
 
-from jaxmg import cli
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.errors import DataError, UsageError
 from jaxmg.grid.case import Case, load_case
@@ -29,25 +28,8 @@ def load_trained(policy: Path) -> tuple[Case, MicrogridEnv, EnvParams, Trainer, 
     return case, env, params, trainer, state, step
 
 
-def add_message_link_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs."""
-    parser.add_argument(
-        "--message-loss",
-        type=cli.probability,
-        default=0.0,
-        help="runs whose owners send messages: probability that a message is lost (default 0)",
-    )
-    parser.add_argument(
-        "--message-late",
-        type=cli.probability,
-        default=0.0,
-        help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
-        "(1: always; default 0)",
-    )
-
-
 def message_channel(args: argparse.Namespace) -> MessageChannel | None:
-    """The message links of :func:`add_message_link_arguments`'s flags; None for healthy ones."""
+    """The message links of a command's ``--message-loss`` and ``--message-late`` flags; None for healthy ones."""
     if args.message_loss > 0 or args.message_late > 0:
         return MessageChannel.of(args.message_loss, args.message_late)
     return None

@@ -22,7 +22,7 @@ import numpy as np
 from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case
-from jaxmg.runs.trained import add_message_link_arguments, message_channel
+from jaxmg.runs.trained import message_channel
 from validate.cosim.scheduling import Job
 from validate.gridlabd import pipeline
 
@@ -60,7 +60,20 @@ def add_arguments(parser: cli.ArgumentParser) -> None:
         default=CONTROLLERS,
         help=f"the controllers replayed, comma-separated (default {','.join(CONTROLLERS)})",
     )
-    add_message_link_arguments(parser)
+    # The message links' flags of evaluate.benchmark (a command package of its own, so declared here again).
+    parser.add_argument(
+        "--message-loss",
+        type=cli.probability,
+        default=0.0,
+        help="a policy whose owners send messages: probability that a message is lost (default 0)",
+    )
+    parser.add_argument(
+        "--message-late",
+        type=cli.probability,
+        default=0.0,
+        help="a policy whose owners send messages: probability that an owner's message is one interval older "
+        "(1: always; default 0)",
+    )
 
 
 def _fault_fields(family, case_index: int) -> dict:
