@@ -665,9 +665,10 @@ class Trainer:
         share = self.config.neighbour_reward
         if share > 0 and graph is not None:
             weights = graph_array(graph).astype(reward.dtype)  # receiver i, sender j
-            neighbours = (reward @ weights.T) / jnp.maximum(jnp.sum(weights, axis=-1), 1.0)  # their mean
-            has = jnp.sum(weights, axis=-1) > 0  # an owner nobody talks to keeps its own reward
-            return jnp.where(has, (1 - share) * reward + share * neighbours, reward)
+            heard_from = jnp.sum(weights, axis=-1)
+            neighbours = (reward @ weights.T) / jnp.maximum(heard_from, 1.0)  # their mean
+            # An owner nobody talks to keeps its own reward.
+            return jnp.where(heard_from > 0, (1 - share) * reward + share * neighbours, reward)
         return reward
 
     def policy_action(
