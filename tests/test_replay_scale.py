@@ -273,3 +273,14 @@ def test_the_gridlabd_suite_tabulates_only_the_controllers_replayed():
     with pytest.raises(UsageError) as refused:  # a controller it does not know: one line
         parse_args(["suite", "--policy", "x", "--controllers", "integral,pid"])
     assert str(refused.value) == "argument --controllers: 'pid' is not one of fedsac, integral"
+
+
+def test_a_suite_that_would_lose_every_message_is_refused_before_anything_runs(tmp_path):
+    import argparse
+
+    from validate.gridlabd import suite
+
+    args = argparse.Namespace(message_loss=1.0, message_late=0.0, policy=tmp_path / "run", out=tmp_path / "out")
+    with pytest.raises(UsageError, match=r"^--message-loss 1: must be below 1, as a replay's case spec takes it$"):
+        suite.run(args)
+    assert not (tmp_path / "out").exists()

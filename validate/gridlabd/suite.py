@@ -225,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
     from jaxmg.grid.case import load_case
     from jaxmg.outputs import write_json
 
+    if args.message_loss >= 1:
+        raise UsageError(f"--message-loss {args.message_loss:g}: must be below 1, as a replay's case spec takes it")
     trained = pipeline.load_run(args.policy)
     if args.jax_case is not None and "fedsac" in args.controllers:
         raise UsageError("--jax-case: judges the integral controller only; pass --controllers integral")
