@@ -5,9 +5,17 @@ mode it moves the correction the owner holds, ``u_t = clip(u_{t-1} + increment *
 the owner's side, so that holding a correction that cancels a persistent offset needs no exact output, and a
 small action means a small change. A non-finite action is a failed step that sends no correction, so nothing
 non-finite reaches the grid, the observation or the reward.
+
+Under the incremental mode an owner may also run a consensus base controller (:class:`ConsensusBase`): the
+distributed secondary voltage control of :func:`jaxmg.env.controllers.consensus_controller`, whose step
+(:func:`consensus_update`) moves the held correction before the owner's own increment does. The learned action
+is then a residual on a controller that already shares an attacked neighbour's burden, which a policy trained
+on its own microgrid's reward does not learn to do by itself.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -44,4 +52,44 @@ def sent_correction(previous: jax.Array, action: jax.Array, mode: str, increment
     return action
 
 
-__all__ = ["ACTION_MODES", "finite_action", "sent_correction"]
+@dataclass(frozen=True)
+class ConsensusBase:
+    """The owners' consensus base controller (static: a ``jit`` constant).
+
+    ``adjacency[i][j]`` is 1 when owner ``i`` reads owner ``j``'s last correction over the secondary-control
+    link (the case's tie-line graph, :func:`jaxmg.env.controllers.microgrid_adjacency`), as the consensus
+    controller does.
+    """
+
+    error_gain: float  # k: per unit of the own GFM bus's voltage error, in units of the scale
+    consensus_gain: float  # c: per unit of disagreement with a neighbour's correction
+    adjacency: tuple[tuple[float, ...], ...]
+
+
+def consensus_update(
+    correction: jax.Array,
+    error: jax.Array,
+    adjacency: jax.Array,
+    error_gain: float | jax.Array,
+    consensus_gain: float | jax.Array,
+    scale: float | jax.Array,
+) -> jax.Array:
+    """One step of distributed-averaging secondary voltage control, in action units::
+
+        u_i <- clip(u_i + error_gain e_i / scale + consensus_gain sum_j a_ij (u_j - u_i), -1, 1)
+
+    Args:
+        correction: (n_agents,) each owner's correction ``u`` at the previous step.
+        error: (n_agents,) ``1 - mean V / V_ss`` of each owner's GFM bus, as its meter reads it.
+        adjacency: (n_agents, n_agents) ``a_ij``, receiver ``i``, sender ``j``; the diagonal is ignored.
+        error_gain: (n_agents,) the gain ``k`` of each owner (may be traced).
+        consensus_gain: the gain ``c`` (may be traced).
+        scale: pu of set-point per unit of correction.
+    Returns:
+        (n_agents,) in [-1, 1].
+    """
+    disagreement = adjacency @ correction - jnp.sum(adjacency, axis=1) * correction  # sum_j a_ij (u_j - u_i)
+    return jnp.clip(correction + error_gain * error / scale + consensus_gain * disagreement, -1.0, 1.0)
+
+
+__all__ = ["ACTION_MODES", "ConsensusBase", "consensus_update", "finite_action", "sent_correction"]

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from jaxmg.env.actions import ACTION_MODES
+from jaxmg.env.actions import ACTION_MODES, ConsensusBase
 from jaxmg.env.arming import filter_gain
 from jaxmg.env.attacks import (
     AttackScenario,
@@ -57,6 +57,9 @@ class EnvConfig:
     # 0: always armed (the paper's). A controller's setting, not the case's: ``make(..., arming_level=)`` sets it.
     arming_level: float = 0.0
     arming_filter_s: float = 0.0  # s: the time constant of the alarm's low-pass (0: the newest reading alone)
+    # The owners' consensus base controller under their increments (jaxmg.env.actions; None: none). A controller's
+    # setting, not the case's: the trainer sets it (train.fedsac --consensus-base-gain).
+    consensus_base: ConsensusBase | None = None
 
     @property
     def arming_alpha(self) -> float:

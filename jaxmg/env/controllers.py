@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg.env.actions import consensus_update
 from jaxmg.env.arming import alarm
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, MicrogridEnv
@@ -185,9 +186,8 @@ def consensus_controller(
     def policy(obs: jax.Array, carry: Carry):
         correction, on = _arm(env, obs, carry)
         error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
-        local = correction + enabled * error_gain * error / params.v_correction_scale  # integral_controller's
-        disagreement = a @ correction - jnp.sum(a, axis=1) * correction  # sum_j a_ij (u_j - u_i)
-        return _silenced(jnp.clip(local + consensus_gain * disagreement, -1.0, 1.0), on)
+        scale = params.v_correction_scale
+        return _silenced(consensus_update(correction, error, a, enabled * error_gain, consensus_gain, scale), on)
 
     return policy, _initial_carry(env, dtype)
 

@@ -33,7 +33,8 @@ voltages, a non-finite action is applied as no correction).
 The owners' extras around the physics, each a module of pure functions over its own slice of the state,
 all off by default (and then every number is the same as without them):
 
-- :mod:`jaxmg.env.actions`: what an action means (``absolute`` or ``incremental``), a non-finite one as none.
+- :mod:`jaxmg.env.actions`: what an action means (``absolute`` or ``incremental``), a non-finite one as none, and
+  the owners' consensus base controller under their increments (``EnvConfig.consensus_base``, off by default).
 - :mod:`jaxmg.env.arming`: the owner's voltage alarm (``EnvConfig.arming_level``, off at 0): until the filtered
   deviation of one of an agent's observed buses has exceeded that level, the correction it sends is 0 (in the
   incremental mode its integrator stays at 0). ``info["armed"]`` says which owners are armed.
@@ -76,7 +77,7 @@ from jaxmg.dynamics.model import (
     advance,
     build_model,
 )
-from jaxmg.env.actions import ACTION_MODES, finite_action, sent_correction
+from jaxmg.env.actions import ACTION_MODES, consensus_update, finite_action, sent_correction
 from jaxmg.env.arming import AlarmState, silenced, sound_alarm
 from jaxmg.env.attacks import AttackScenario, AttackSequences, attack_started, set_point_offsets
 from jaxmg.env.config import EnvConfig, load_env_config
@@ -308,7 +309,8 @@ class MicrogridEnv:
         chex.assert_shape(action, (self.n_agents,))
         config = self.config
         action_valid, action = finite_action(action)
-        action = sent_correction(state.previous_action, action, config.action_mode, config.action_increment)
+        held = self.held_correction(state, params)
+        action = sent_correction(held, action, config.action_mode, config.action_increment)
         # The alarm reads the readings the action was chosen from; a silent owner sends no correction.
         alarm = sound_alarm(state.alarm, state.history.newest, config.arming_level, config.arming_alpha)
         action = silenced(alarm, action)
@@ -340,6 +342,19 @@ class MicrogridEnv:
         terminated = ~(converged & action_valid)
         truncated = time_step >= config.episode_steps
         return self.observe(next_state, params), next_state, reward, terminated, truncated, info
+
+    def held_correction(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """(n_agents,) the correction an owner's action moves: the one it sent last, or, with a consensus base
+        controller (``config.consensus_base``), that one after the base's step on the owner's newest reading of
+        its GFM bus and its neighbours' last corrections (:func:`jaxmg.env.actions.consensus_update`)."""
+        base = self.config.consensus_base
+        if base is None:
+            return state.previous_action
+        error = 1.0 - jnp.mean(state.history.newest[:, GFM_SLOT], axis=-1)
+        dtype = state.previous_action.dtype
+        gain = jnp.ones(self.n_agents, dtype) * base.error_gain
+        adjacency, scale = jnp.asarray(base.adjacency, dtype), params.v_correction_scale
+        return consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale)
 
     def solved_voltages(
         self, outputs: Outputs, status: StepStatus, last_valid: jax.Array, params: EnvParams

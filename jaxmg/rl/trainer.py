@@ -30,6 +30,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from jaxmg.env.actions import ConsensusBase
 from jaxmg.env.adversary import load_attack_budgets
 from jaxmg.env.config import CONFIG_FILE
 from jaxmg.env.controllers import microgrid_adjacency
@@ -125,6 +126,20 @@ class TrainConfig:
     )
     action_mode: str = option(
         "absolute", help="absolute corrections or increments of them", group="environment", choices=ACTION_MODES
+    )
+    # A residual on classical control: the owners' own distributed secondary control (jaxmg.env.actions'
+    # consensus base controller) moves each held correction, and the learned increment moves it further.
+    consensus_base_gain: float = option(
+        0.0,
+        help="error gain k of a consensus base controller under the learned increments (with the coupling 0: none)",
+        group="environment",
+        low=0,
+    )
+    consensus_base_coupling: float = option(
+        0.0,
+        help="consensus gain c of that controller, towards the neighbours' last corrections (with k 0: none)",
+        group="environment",
+        low=0,
     )
     observation_scaling: str = option(
         "running",
@@ -280,6 +295,16 @@ class TrainConfig:
                     f"{name('vertical_embedding')} and {name('message_size')} together: not yet (one or the other)"
                 )
             )
+        if self.has_consensus_base and self.action_mode != "incremental":
+            raise ConfigError(
+                lambda name: (
+                    f"{name('consensus_base_gain')} and {name('consensus_base_coupling')} need "
+                    f"{name('action_mode')} 'incremental' (the base controller moves the correction an owner "
+                    f"holds), got {self.action_mode!r}"
+                )
+            )
+        if self.has_consensus_base and self.learners != "per_agent":
+            raise ConfigError(lambda name: f"{name('consensus_base_gain')} needs per-agent learners (the owners')")
         if self.message_dp_clip_norm > 0 and self.message_size == 0:
             raise ConfigError(lambda name: f"{name('message_dp_clip_norm')} needs {name('message_size')} (messages)")
         if self.message_dp_noise_multiplier > 0 and not self.message_dp_clip_norm > 0:
@@ -328,6 +353,11 @@ class TrainConfig:
                     f"({', '.join(sorted(privacy.DP_AGGREGATORS))}), got aggregator {self.aggregator!r}"
                 )
             )
+
+    @property
+    def has_consensus_base(self) -> bool:
+        """Whether the owners run a consensus base controller under their increments."""
+        return self.consensus_base_gain > 0 or self.consensus_base_coupling > 0
 
     @property
     def exploring_iterations(self) -> int:
@@ -1057,10 +1087,14 @@ def make_trainer(
     training = load_training_distribution(case, env.config) if config.randomize else None
     if training is not None and not config.benign_episodes:
         training = dataclasses.replace(training, events=None)
+    talks = config.message_size > 0 or config.neighbour_reward > 0  # messages or rewards between owners
     graph = None
-    if config.message_size > 0 or config.neighbour_reward > 0:
+    if talks or config.has_consensus_base:
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
-    return Trainer(env, config, training, graph, _adversary_settings(case, config)), params
+    if config.has_consensus_base and graph is not None:
+        base = ConsensusBase(config.consensus_base_gain, config.consensus_base_coupling, graph)
+        env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=base))
+    return Trainer(env, config, training, graph if talks else None, _adversary_settings(case, config)), params
 
 
 def _adversary_settings(case: Case, config: TrainConfig) -> AdversarySettings | None:

@@ -294,6 +294,11 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
+    if trainer.config.has_consensus_base:
+        raise PolicyFileError(
+            "a consensus base controller (--consensus-base-gain, --consensus-base-coupling) is not carried by the "
+            "owners' policy files: their federates hear no neighbour's correction"
+        )
     if trainer.config.monotone_actor:
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"

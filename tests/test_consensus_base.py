@@ -1,0 +1,106 @@
+"""The owners' consensus base controller under their learned increments (``--consensus-base-gain``,
+``--consensus-base-coupling``; ``jaxmg.env.actions.ConsensusBase``): with no learned action the owners act as the
+consensus controller does, a learned increment moves the correction the base has moved, and what cannot carry it
+refuses it in one line."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmg.env.actions import ConsensusBase
+from jaxmg.env.attacks import scenarios
+from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
+from jaxmg.env.rollout import run_episode
+from jaxmg.rl.options import ConfigError
+from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+
+K, C = 0.4, 0.1
+
+
+@pytest.fixture(scope="module")
+def based(islanded_case, env_and_params):
+    """The default environment (always armed), in the incremental mode, with the base controller of K and C."""
+    env, params = env_and_params
+    adjacency = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(islanded_case, env))
+    config = dataclasses.replace(
+        env.config, action_mode="incremental", episode_steps=12, consensus_base=ConsensusBase(K, C, adjacency)
+    )
+    return dataclasses.replace(env, config=config), params, np.asarray(adjacency)
+
+
+def test_with_no_learned_action_the_owners_are_the_consensus_controller(based):
+    env, params, adjacency = based
+    absolute = dataclasses.replace(
+        env, config=dataclasses.replace(env.config, consensus_base=None, action_mode="absolute")
+    )
+    attack = scenarios(gfm_index=[1], dv=[-0.12], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
+    zero = (lambda obs, carry: (jnp.zeros(env.n_agents, obs.dtype), carry), jnp.zeros(()))
+    residual = jax.jit(lambda s: run_episode(env, params, s, *zero))(attack)
+    policy, carry = consensus_controller(absolute, params, adjacency, error_gain=K, consensus_gain=C)
+    reference = jax.jit(lambda s, c: run_episode(absolute, params, s, policy, c))(attack, carry)
+    # The same rule (jaxmg.env.actions.consensus_update) on two paths, the env's state and the controller's
+    # carry, which XLA fuses differently: equal to float32 rounding.
+    for name in ("action", "reward", "voltage", "obs"):
+        got, want = np.asarray(getattr(residual, name)), np.asarray(getattr(reference, name))
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=name)
+    final = np.asarray(reference.action)[-1]
+    assert final[1] > 0.5 and np.all(final[[0, 2]] > 0.05)  # the attacked owner corrects, its neighbours help
+
+
+def test_a_learned_increment_moves_the_correction_the_base_has_moved(based):
+    env, params, adjacency = based
+    _, state = env.reset_to(
+        scenarios(gfm_index=[0], dv=[0.0], dp=[0.0], start_s=[9.0], duration_s=[1.0]).take(0), params
+    )
+    previous = jnp.asarray([0.5, -0.2, 0.0], state.previous_action.dtype)
+    newest = state.history.newest.at[:, 0].set(jnp.asarray([0.99, 1.0, 1.003])[:, None])  # GFM buses' readings
+    state = state.replace(previous_action=previous, history=state.history.replace(newest=newest))
+    error = np.array([0.01, 0.0, -0.003])
+    u = np.asarray(previous, np.float64)
+    scale = float(params.v_correction_scale)
+    expected = np.clip(u + K * error / scale + C * (adjacency @ u - adjacency.sum(axis=1) * u), -1, 1)
+    np.testing.assert_allclose(env.held_correction(state, params), expected, rtol=1e-5, atol=1e-6)
+    action = jnp.asarray([1.0, 0.0, -1.0], state.previous_action.dtype)
+    sent = jax.jit(env.step_env)(state, action, params)[-1]["action"]
+    increment = env.config.action_increment
+    np.testing.assert_allclose(sent, np.clip(expected + increment * np.asarray(action), -1, 1), rtol=1e-5, atol=1e-6)
+
+
+def _config(**changes) -> TrainConfig:
+    return TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 20, "buffer_size": 32, **changes})
+
+
+def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner_more(islanded_case, env_and_params):
+    trainer, _ = make_trainer(islanded_case, _config(consensus_base_gain=K, consensus_base_coupling=C), env_and_params)
+    base = trainer.deployed_env.config.consensus_base  # deployed as trained
+    assert base == ConsensusBase(K, C, ((0.0, 1.0, 1.0), (1.0, 0.0, 1.0), (1.0, 1.0, 0.0)))
+    assert trainer.communication_graph is None  # the base's link carries corrections, no message or reward
+    plain, _ = make_trainer(islanded_case, _config(), env_and_params)
+    assert plain.env.config.consensus_base is None
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"action_mode": "absolute"}, "--consensus-base-gain and --consensus-base-coupling need --action-mode"),
+        ({"learners": "central"}, "--consensus-base-gain needs per-agent learners"),
+    ],
+)
+def test_what_cannot_hold_a_base_controller_refuses_it_in_one_line(changes, message):
+    with pytest.raises(ConfigError) as error:
+        _config(consensus_base_coupling=C, **changes)
+    assert message in error.value.message(lambda field: "--" + field.replace("_", "-"))
+
+
+def test_the_owners_policy_files_refuse_a_base_controller_in_one_line(islanded_case, env_and_params, tmp_path):
+    from validate.cosim.owner_policy import PolicyFileError, export_owner_policies
+
+    trainer, _ = make_trainer(islanded_case, _config(consensus_base_gain=K), env_and_params)
+    with pytest.raises(PolicyFileError, match="consensus base controller"):
+        export_owner_policies(trainer.deployed_env, trainer, None, tmp_path / "owners")  # type: ignore[arg-type]
+    assert not (tmp_path / "owners").exists()
