@@ -285,10 +285,8 @@ def export_integral_owners(env: MicrogridEnv, gain: float, out_dir: Path) -> lis
     return paths
 
 
-def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
-    """Split a decentralized or federated training state into one owner policy file per microgrid."""
-    import jax
-
+def check_carried(trainer: Trainer) -> None:
+    """Raise :class:`PolicyFileError`, in one line, if the owners' policy files cannot carry ``trainer``'s agents."""
     if trainer.centralized:
         raise PolicyFileError(
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
@@ -303,6 +301,13 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
         )
+
+
+def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
+    """Split a decentralized or federated training state into one owner policy file per microgrid."""
+    import jax
+
+    check_carried(trainer)
     out_dir.mkdir(parents=True, exist_ok=True)
     variance = np.asarray(state.stats.m2) / max(float(state.stats.count), 1.0)
     paths = []

@@ -92,8 +92,11 @@ def load_run(policy: Path) -> TrainedRun:
     """The run of ``--policy`` (its folder already checked by the command line)."""
     from jaxmg.runs.trained import load_trained
 
+    from validate.cosim.owner_policy import check_carried
+
     run = TrainedRun(*load_trained(policy))
     gridlabd_case(run.case)  # refuses, before anything is written, a case GridLAB-D cannot run
+    check_carried(run.trainer)  # and agents the owners' federates cannot run
     return run
 
 
