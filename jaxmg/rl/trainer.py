@@ -1092,8 +1092,8 @@ def make_trainer(
     if talks or config.has_consensus_base:
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
     if config.has_consensus_base and graph is not None:
-        base = ConsensusBase(config.consensus_base_gain, config.consensus_base_coupling, graph)
-        env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=base))
+        consensus = ConsensusBase(config.consensus_base_gain, config.consensus_base_coupling, graph)
+        env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=consensus))
     return Trainer(env, config, training, graph if talks else None, _adversary_settings(case, config)), params
 
 

@@ -91,7 +91,6 @@ class Owners:
 def load_run(policy: Path) -> TrainedRun:
     """The run of ``--policy`` (its folder already checked by the command line)."""
     from jaxmg.runs.trained import load_trained
-
     from validate.cosim.owner_policy import check_carried
 
     run = TrainedRun(*load_trained(policy))
