@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
@@ -71,10 +73,43 @@ def interrupt_on_termination() -> None:
         signal.signal(signum, _terminated)
 
 
-def free_port() -> int:
+# A HELICS zmq broker binds its port and the one after it, and hands each federate's core ports of its own after
+# those: a case needs a block of free ports, not one.
+PORT_BLOCK = 32
+_EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_LOWEST_PORT = 10_000
+
+
+def free_port(block: int = PORT_BLOCK) -> int:
+    """A port of 127.0.0.1 that is free with the ``block - 1`` after it, below the kernel's ephemeral range.
+
+    The kernel gives every outgoing connection a port of its ephemeral range; a broker there sees the ports
+    after its own taken by other programs' connections at any moment, and a federate's core then fails to
+    bind. Below that range only programs that ask for a port get one. Falls back to a port the kernel picks
+    where the range leaves no room.
+    """
+    try:
+        ephemeral_low = int(_EPHEMERAL_RANGE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        ephemeral_low = 32_768  # Linux's default
+    candidates = range(_LOWEST_PORT, ephemeral_low - block)
+    pick = random.Random(os.getpid() ^ time.monotonic_ns())
+    for _ in range(100 if len(candidates) else 0):
+        start = pick.choice(candidates)
+        if all(_bindable(port) for port in range(start, start + block)):
+            return start
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket() as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
 
 
 class ProcessGroup:

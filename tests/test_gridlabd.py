@@ -415,6 +415,28 @@ def test_searched_false_data_reach_each_owner_on_its_own_reading(tmp_path):
             previous = action
 
 
+def test_a_brokers_port_is_free_with_the_block_after_it_and_below_the_ephemeral_range(monkeypatch, tmp_path):
+    import socket
+
+    from jaxmg import processes
+
+    port = processes.free_port()
+    ephemeral_low = int(processes._EPHEMERAL_RANGE.read_text().split()[0])
+    assert port >= processes._LOWEST_PORT and port + processes.PORT_BLOCK <= ephemeral_low
+    held = socket.socket()
+    held.bind(("127.0.0.1", port + 5))  # a port of the block in use: that block is never returned
+    try:
+        for _ in range(20):
+            start = processes.free_port()
+            assert not start <= port + 5 < start + processes.PORT_BLOCK
+    finally:
+        held.close()
+    # With no room below the ephemeral range, a port the kernel picks.
+    (tmp_path / "range").write_text("10010 60999\n")
+    monkeypatch.setattr(processes, "_EPHEMERAL_RANGE", tmp_path / "range")
+    assert processes.free_port() >= 1024
+
+
 @pytest.mark.cosim
 def test_a_case_past_its_time_limit_leaves_no_process(tmp_path):
     owners = _owner_policies(tmp_path)
