@@ -387,6 +387,9 @@ SHARED = {
     "monotone_actor": False,
     # The neighbourhood reward, off.
     "neighbour_reward": 0.0,
+    # The consensus base controller, off.
+    "consensus_base_gain": 0.0,
+    "consensus_base_coupling": 0.0,
     "reward_margin": 0.0,
     "sac": {
         "batch_size": 256,
