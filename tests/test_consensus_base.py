@@ -71,6 +71,16 @@ def test_a_learned_increment_moves_the_correction_the_base_has_moved(based):
     np.testing.assert_allclose(sent, np.clip(expected + increment * np.asarray(action), -1, 1), rtol=1e-5, atol=1e-6)
 
 
+def test_an_environment_with_absolute_actions_refuses_a_base_it_would_ignore(based):
+    env, params, _ = based
+    absolute = dataclasses.replace(env, config=dataclasses.replace(env.config, action_mode="absolute"))
+    _, state = absolute.reset_to(
+        scenarios(gfm_index=[0], dv=[0.0], dp=[0.0], start_s=[9.0], duration_s=[1.0]).take(0), params
+    )
+    with pytest.raises(ValueError, match="needs the incremental action mode, got 'absolute'"):
+        absolute.step_env(state, jnp.zeros(env.n_agents), params)
+
+
 def _config(**changes) -> TrainConfig:
     return TrainConfig(**{**PRESETS["robust"], "n_envs": 2, "total_env_steps": 20, "buffer_size": 32, **changes})
 

@@ -350,6 +350,11 @@ class MicrogridEnv:
         base = self.config.consensus_base
         if base is None:
             return state.previous_action
+        if self.config.action_mode != "incremental":
+            raise ValueError(
+                f"a consensus base controller needs the incremental action mode, got {self.config.action_mode!r}: "
+                "an absolute action would replace the correction the base moved"
+            )
         error = 1.0 - jnp.mean(state.history.newest[:, GFM_SLOT], axis=-1)
         dtype = state.previous_action.dtype
         gain = jnp.ones(self.n_agents, dtype) * base.error_gain
