@@ -66,6 +66,14 @@ class ConsensusBase:
     adjacency: tuple[tuple[float, ...], ...]
 
 
+def gfm_bus_error(gfm_phases):
+    """(...,) an owner's voltage error at its GFM bus from its readings of the bus's phases (..., 3), V / V_ss:
+    1 less their mean. The error the integral and consensus controllers integrate, the consensus base in the
+    environment and the integral owner's federate on GridLAB-D alike. NumPy in, NumPy out (the federate's own
+    precision); a JAX array (traced or not) in, a JAX array out."""
+    return 1.0 - gfm_phases.mean(axis=-1)
+
+
 def consensus_update(
     correction: jax.Array,
     error: jax.Array,

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmg.env.actions import consensus_update
+from jaxmg.env.actions import consensus_update, gfm_bus_error
 from jaxmg.env.arming import alarm
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, MicrogridEnv
@@ -77,7 +77,7 @@ def integral_controller(
 
     def policy(obs: jax.Array, carry: Carry):
         correction, on = _arm(env, obs, carry)
-        error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
+        error = gfm_bus_error(obs[:, gfm_bus])
         correction = jnp.clip(correction + enabled * gain * error / params.v_correction_scale, -1.0, 1.0)
         return _silenced(correction, on)
 
@@ -185,7 +185,7 @@ def consensus_controller(
 
     def policy(obs: jax.Array, carry: Carry):
         correction, on = _arm(env, obs, carry)
-        error = 1.0 - jnp.mean(obs[:, gfm_bus], axis=-1)
+        error = gfm_bus_error(obs[:, gfm_bus])
         scale = params.v_correction_scale
         return _silenced(consensus_update(correction, error, a, enabled * error_gain, consensus_gain, scale), on)
 

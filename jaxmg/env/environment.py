@@ -77,7 +77,7 @@ from jaxmg.dynamics.model import (
     advance,
     build_model,
 )
-from jaxmg.env.actions import ACTION_MODES, consensus_update, finite_action, sent_correction
+from jaxmg.env.actions import ACTION_MODES, consensus_update, finite_action, gfm_bus_error, sent_correction
 from jaxmg.env.arming import AlarmState, silenced, sound_alarm
 from jaxmg.env.attacks import AttackScenario, AttackSequences, attack_started, set_point_offsets
 from jaxmg.env.config import EnvConfig, load_env_config
@@ -355,7 +355,7 @@ class MicrogridEnv:
                 f"a consensus base controller needs the incremental action mode, got {self.config.action_mode!r}: "
                 "an absolute action would replace the correction the base moved"
             )
-        error = 1.0 - jnp.mean(state.history.newest[:, GFM_SLOT], axis=-1)
+        error = gfm_bus_error(state.history.newest[:, GFM_SLOT])
         dtype = state.previous_action.dtype
         gain = jnp.ones(self.n_agents, dtype) * base.error_gain
         adjacency, scale = jnp.asarray(base.adjacency, dtype), params.v_correction_scale

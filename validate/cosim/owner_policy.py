@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmg import outputs
+from jaxmg.env.actions import gfm_bus_error
 from jaxmg.env.arming import alarm, filter_gain
 from jaxmg.env.environment import MicrogridEnv
 from jaxmg.errors import InputError
@@ -227,7 +228,7 @@ class IntegralOwner:
         return self.voltage_width
 
     def correction(self, observation: np.ndarray, previous: float) -> float:
-        error = 1.0 - float(np.mean(observation[:PHASES_PER_INVERTER]))  # its GFM bus: the reading's first three
+        error = float(gfm_bus_error(observation[:PHASES_PER_INVERTER]))  # its GFM bus: the reading's first three
         return float(np.clip(previous + self.gain * error / self.v_correction_scale_pu, -1.0, 1.0))
 
     def save(self, path: Path) -> None:
