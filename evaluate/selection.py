@@ -1,6 +1,7 @@
 """Validation on training draws: how a controller does on the case's training distribution, never on a test draw.
 
-    python -m evaluate.selection --policy ckpt/ [--policy ...] [--baselines baselines.json] [--cases 100] [--out DIR]
+    python -m evaluate.selection --policy ckpt/ [--policy ...] [--baselines baselines.json] [--cases 100]
+                                 [--draws training|suite] [--out DIR]
 
 The evaluation suite (``evaluate.benchmark``) judges controllers on the held-out test families; choosing a
 hyper-parameter, a reward variant or a training length by those figures would tune to the test draws. This
@@ -9,6 +10,12 @@ module is where such choices are made instead. It draws every ``[training_famili
 :data:`VALIDATION_SEED_OFFSET`; a validation seed equal to a test seed is refused), gives every episode faults
 drawn from ``[training_faults]`` (per episode and agent, as in training, from a fixed key), and, where the case
 has ``[training_events]``, draws benign episodes (an event, no attack) from its ranges on its validation seed.
+
+With ``--draws suite`` the draws are the evaluation suite's own families instead (:func:`suite_parts`): each
+test family's attacks and faults and each benign family's events, from validation seeds (the family's test
+seed plus the same offset), never its test draws. The training families are built harder than the suite, so
+that training meets every fault with margin; a choice that must hold on the suite's mix of clean and faulty
+families is made on these.
 
 Per family and controller it reports the recovery rate (the suite's rule, :func:`jaxmg.runs.evaluation.recovered`),
 on the benign episodes the unnecessary-action rate (:func:`jaxmg.runs.suite.benign_metrics`), and one
@@ -25,26 +32,29 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
 from jaxmg import cli, outputs
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes
-from jaxmg.env.events import BenignEvent, never_attacked
+from jaxmg.env.events import BenignEvent, load_benign_families, never_attacked
 from jaxmg.env.rollout import Trajectory, run_episode
 from jaxmg.env.training import TrainingDistribution, load_training_distribution
 from jaxmg.errors import DataError
 from jaxmg.grid.case import Case
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.evaluation import recovered
-from jaxmg.runs.suite import benign_metrics
+from jaxmg.runs.suite import benign_metrics, out_of_vset_reach
 
 # A validation draw's seed is its training seed plus this: far from the training seeds (1001...) and from the
 # test seeds (2026xxxx), so the three never meet; load_validation checks it for the case at hand.
 VALIDATION_SEED_OFFSET = 500_000
-BENIGN = "benign"  # the name of the benign part in the report
+BENIGN = "benign"  # the name of the benign part of the training draws in the report
+DRAWS = ("training", "suite")  # where the validation draws come from (validation_parts)
 DEFAULT_CASES = 100
 
 
@@ -65,7 +75,7 @@ def validation_seeds(case: Case, env: MicrogridEnv, training: TrainingDistributi
 
 @struct.dataclass
 class ValidationPart:
-    """One family's validation draws: attacks (or none, for the benign part), events, per-episode faults and
+    """One family's validation draws: attacks (or none, for a benign part), events, per-episode faults and
     the episodes' keys (each field with a leading axis of cases)."""
 
     name: str = struct.field(pytree_node=False)
@@ -73,10 +83,19 @@ class ValidationPart:
     events: BenignEvent
     faults: Faults
     keys: jax.Array
+    benign: bool = struct.field(pytree_node=False, default=False)  # judged by its unnecessary actions
 
 
-def validation_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> list[ValidationPart]:
-    """Every training family's validation draws, then the benign part where the case has ``[training_events]``."""
+def validation_parts(
+    case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES, draws: str = "training"
+) -> list[ValidationPart]:
+    """The validation draws of ``draws`` (one of :data:`DRAWS`): every training family's, then the benign part
+    where the case has ``[training_events]`` (``"training"``); or the evaluation suite's families
+    (``"suite"``, :func:`suite_parts`)."""
+    if draws not in DRAWS:
+        raise ValueError(f"draws must be one of {DRAWS}, got {draws!r}")
+    if draws == "suite":
+        return suite_parts(case, env, cases)
     training = load_training_distribution(case, env.config)
     seeds = validation_seeds(case, env, training)
     parts = [(family.name, family.attacks.sample(cases, seeds[family.name])) for family in training.families]
@@ -94,6 +113,68 @@ def validation_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) 
                 events=training.events.events.sample(cases, seeds[name]) if benign else BenignEvent.none(cases),
                 faults=jax.vmap(lambda k: training.faults.sample(k, env.n_agents))(fault_keys),
                 keys=jax.random.split(jax.random.fold_in(key, 1), cases),
+                benign=benign,
+            )
+        )
+    return drawn
+
+
+def suite_seeds(case: Case, env: MicrogridEnv) -> dict[str, int]:
+    """``{family: validation seed}`` for the evaluation suite's test and benign families: each family's test seed
+    plus :data:`VALIDATION_SEED_OFFSET`; raises DataError if one is a seed the case already uses (a test, a
+    training or a training validation seed) or another family's."""
+    training = load_training_distribution(case, env.config)
+    used = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
+    used |= {f.events.seed for f in load_benign_families(case)} | set(validation_seeds(case, env, training).values())
+    used |= {f.attacks.seed for f in training.families}
+    if training.events is not None:
+        used.add(training.events.events.seed)
+    seeds: dict[str, int] = {}
+    sections = [("test_families", f.name, f.attacks.seed) for f in env.config.test_families]
+    sections += [("benign_families", f.name, f.events.seed) for f in load_benign_families(case)]
+    for section, name, seed in sections:
+        validation = seed + VALIDATION_SEED_OFFSET
+        if validation in used or validation in seeds.values():
+            raise DataError(case.folder / "environment.toml", None, f"{section}.{name}.seed", seed,
+                            f"its validation seed {validation} is a seed the case already uses")  # fmt: skip
+        seeds[name] = validation
+    return seeds
+
+
+def suite_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> list[ValidationPart]:
+    """The evaluation suite's families drawn again from validation seeds (:func:`suite_seeds`): each test
+    family's attacks and faults, each benign family's events, never their test draws. The training families
+    are deliberately harder than the suite (every faulty training link is late, by up to two intervals), so a
+    choice that must hold on the suite's mix of clean and faulty families is made here. A family beyond every
+    Vset controller's reach (:func:`jaxmg.runs.suite.out_of_vset_reach`, judged by its frequency) is left out."""
+    seeds = suite_seeds(case, env)
+    drawn = []
+    for family in env.config.test_families:
+        if out_of_vset_reach(family) or family.criterion != "voltage":
+            continue
+        seed = seeds[family.name]
+        faults = Faults.none(env.n_agents).with_values(env.n_agents, jnp.float32, **dict(family.faults))
+        drawn.append(
+            ValidationPart(
+                name=family.name,
+                scenarios=family.attacks.sample(cases, seed),
+                events=BenignEvent.none(cases),
+                faults=jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (cases, *leaf.shape)), faults),
+                keys=jax.random.split(jax.random.key(seed), cases),
+            )
+        )
+    for benign in load_benign_families(case):
+        seed = seeds[benign.name]
+        drawn.append(
+            ValidationPart(
+                name=benign.name,
+                scenarios=never_attacked(cases, len(case.gfms)),
+                events=benign.events.sample(cases, seed),
+                faults=jax.tree_util.tree_map(
+                    lambda leaf: jnp.broadcast_to(leaf, (cases, *leaf.shape)), Faults.none(env.n_agents)
+                ),
+                keys=jax.random.split(jax.random.key(seed), cases),
+                benign=True,
             )
         )
     return drawn
@@ -113,40 +194,58 @@ def part_rollouts(env: MicrogridEnv, params: EnvParams, part: ValidationPart, po
 
 def part_figures(env: MicrogridEnv, params: EnvParams, part: ValidationPart, trajectory: Trajectory) -> dict:
     """The benign part's :func:`jaxmg.runs.suite.benign_metrics`, else the recovery rate and mean global reward."""
-    if part.name == BENIGN:
+    if part.benign:
         return benign_metrics(params, trajectory)
     total = np.asarray(trajectory.reward).sum(axis=(1, 2))
     rate = recovered(env, params, trajectory, part.scenarios).mean()
     return {"recovery_rate": float(rate), "mean_reward": float(np.nan_to_num(total, nan=-np.inf).mean())}
 
 
-def validation_table(case: Case, controllers: dict, cases: int = DEFAULT_CASES) -> dict[str, dict[str, dict]]:
-    """``{family: {controller: figures}}`` on the validation draws; ``controllers`` maps a name to
-    ``(env, params, (policy, carry))``."""
+def validation_table(
+    case: Case, controllers: dict, cases: int = DEFAULT_CASES, draws: str = "training"
+) -> dict[str, dict[str, dict]]:
+    """``{family: {controller: figures}}`` on the validation draws of ``draws`` (:func:`validation_parts`);
+    ``controllers`` maps a name to ``(env, params, (policy, carry))``."""
     env = next(iter(controllers.values()))[0]
     table: dict[str, dict[str, dict]] = {}
-    for part in validation_parts(case, env, cases):
-        table[part.name] = {}
-        for name, (controller_env, params, (policy, carry)) in controllers.items():
-            run = jax.jit(functools.partial(part_rollouts, controller_env, policy=policy, carry=carry))
-            table[part.name][name] = part_figures(controller_env, params, part, run(params, part))
+    parts = validation_parts(case, env, cases, draws)
+    with tqdm(total=len(parts) * len(controllers), desc="validation", unit="rollout set", leave=False) as bar:
+        for part in parts:
+            table[part.name] = {}
+            for name, (controller_env, params, (policy, carry)) in controllers.items():
+                bar.set_postfix_str(f"{part.name} / {name}")
+                run = jax.jit(functools.partial(part_rollouts, controller_env, policy=policy, carry=carry))
+                table[part.name][name] = part_figures(controller_env, params, part, run(params, part))
+                bar.update()
     return table
 
 
 def validation_scores(table: dict[str, dict[str, dict]]) -> dict[str, float]:
     """Per controller: the mean over the families of the recovery rate (benign: 1 - unnecessary-action rate)."""
     scores: dict[str, list[float]] = {}
-    for family, rows in table.items():
+    for rows in table.values():
         for name, row in rows.items():
-            value = 1.0 - row["unnecessary_action_rate"] if family == BENIGN else row["recovery_rate"]
+            value = 1.0 - row["unnecessary_action_rate"] if "unnecessary_action_rate" in row else row["recovery_rate"]
             scores.setdefault(name, []).append(value)
     return {name: float(np.mean(values)) for name, values in scores.items()}
+
+
+def add_draws_argument(parser: argparse.ArgumentParser) -> None:
+    """``--draws``: which families the validation draws come from (:func:`validation_parts`)."""
+    parser.add_argument(
+        "--draws",
+        choices=DRAWS,
+        default="training",
+        help="training: the case's training families with their faults (default); suite: the evaluation suite's "
+        "families, their faults and benign events, drawn from validation seeds",
+    )
 
 
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     add_controller_arguments(parser)
     parser.add_argument("--cases", type=cli.positive_int, default=DEFAULT_CASES, help="draws per family (100)")
+    add_draws_argument(parser)
     parser.add_argument("--out", type=Path, default=Path("validation"), help="report folder (default validation/)")
     return parser
 
@@ -166,18 +265,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 def validate(args: argparse.Namespace) -> int:
     out = cli.output_folder(args.out, "--out")
     case, _, _, controllers = load_controllers(args)
-    table = validation_table(case, controllers, args.cases)
+    table = validation_table(case, controllers, args.cases, args.draws)
     scores = validation_scores(table)
     names = list(controllers)
     print("| family | " + " | ".join(names) + " |")
     print("|---" * (len(names) + 1) + "|")
     for family, rows in table.items():
-        key = "unnecessary_action_rate" if family == BENIGN else "recovery_rate"
+        key = "unnecessary_action_rate" if "unnecessary_action_rate" in rows[names[0]] else "recovery_rate"
         print(f"| {family} ({key.split('_')[0]}) | " + " | ".join(f"{rows[n][key]:.1%}" for n in names) + " |")
     print("| **validation score** | " + " | ".join(f"{scores[n]:.3f}" for n in names) + " |")
     report = {
         "case": case.name,
         "cases": args.cases,
+        "draws": args.draws,
         "table": table,
         "score": scores,
         "git_revision": ckpt.git_revision(),

@@ -1,14 +1,15 @@
 """Tune the classical baselines' gains on training draws only, never on the test draws.
 
     python -m evaluate.tune_baselines [--case CASE] [--cases 100] [--integral-gains G,G,...]
-        [--error-gains G,...] [--consensus-gains G,...] [--arming-levels L,...] --out DIR
+        [--error-gains G,...] [--consensus-gains G,...] [--arming-levels L,...] [--draws training|suite] --out DIR
 
 The tuning set is the validation set of ``evaluate.selection``: every ``[training_families.<name>]`` of the
 case drawn on its validation seed, each episode with faults from ``[training_faults]`` (meter noise, bias,
 stale readings, late and dropped corrections), and the benign episodes of ``[training_events]``; ``--cases``
 draws per family. A gain that the test families' faults would punish is punished here by the same kinds
-of faults, drawn from the training ranges. Two controllers are tuned by grid search, each grid rolled out in
-one ``vmap`` per family:
+of faults, drawn from the training ranges. With ``--draws suite`` the tuning set is the evaluation suite's
+families drawn from validation seeds instead (:func:`evaluate.selection.suite_parts`). Two controllers are
+tuned by grid search, each grid rolled out in one ``vmap`` per family:
 
 - the local integral controller (``integral_controller``), over ``--integral-gains``;
 - the distributed consensus controller (``consensus_controller``, the tie lines' communication graph), over
@@ -35,9 +36,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluate.selection import (
-    BENIGN,
     DEFAULT_CASES,
     VALIDATION_SEED_OFFSET,
+    add_draws_argument,
     part_figures,
     part_rollouts,
     validation_parts,
@@ -81,7 +82,7 @@ def score_grid(env, params, make_policy, gains: np.ndarray, parts) -> list[dict]
             tables[g][part.name] = {"point": part_figures(env, params, part, one)}
     rows = []
     for table in tables:
-        rewards = [rows_["point"]["mean_reward"] for name, rows_ in table.items() if name != BENIGN]
+        rewards = [rows_["point"]["mean_reward"] for rows_ in table.values() if "recovery_rate" in rows_["point"]]
         rows.append(
             {
                 "validation_score": validation_scores(table)["point"],
@@ -162,13 +163,22 @@ def _chosen(points: list[dict]) -> dict:
     }
 
 
+def _listed(values: Sequence[float]) -> str:
+    return "default " + ",".join(f"{v:g}" for v in values)
+
+
 def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help="a case name or a case folder")
     parser.add_argument("--cases", type=cli.positive_int, default=DEFAULT_CASES, help="validation draws per family")
-    parser.add_argument("--integral-gains", type=GAINS, default=DEFAULT_INTEGRAL_GAINS)
-    parser.add_argument("--error-gains", type=GAINS, default=DEFAULT_ERROR_GAINS)
-    parser.add_argument("--consensus-gains", type=GAINS, default=DEFAULT_CONSENSUS_GAINS)
+    add_draws_argument(parser)
+    parser.add_argument(
+        "--integral-gains", type=GAINS, default=DEFAULT_INTEGRAL_GAINS, help=_listed(DEFAULT_INTEGRAL_GAINS)
+    )
+    parser.add_argument("--error-gains", type=GAINS, default=DEFAULT_ERROR_GAINS, help=_listed(DEFAULT_ERROR_GAINS))
+    parser.add_argument(
+        "--consensus-gains", type=GAINS, default=DEFAULT_CONSENSUS_GAINS, help=_listed(DEFAULT_CONSENSUS_GAINS)
+    )
     parser.add_argument(
         "--arming-levels",
         type=GAINS,
@@ -197,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--arming-levels {max(args.arming_levels):g}: must be below the band, {config.band:g}")
     env, params = make(case)
     adjacency = microgrid_adjacency(case, env)
-    parts = validation_parts(case, env, args.cases)
+    parts = validation_parts(case, env, args.cases, args.draws)
     out = cli.output_folder(args.out, "--out")
     started = time.perf_counter()
     result = tune(
@@ -209,8 +219,11 @@ def run(args: argparse.Namespace) -> int:
         "tuning_set": {
             "families": [part.name for part in parts],
             "cases_per_family": args.cases,
+            "draws": args.draws,
             "seed_offset": VALIDATION_SEED_OFFSET,
-            "faults": "per episode and agent from [training_faults]",
+            "faults": "per episode and agent from [training_faults]"
+            if args.draws == "training"
+            else "each test family's own",
         },
         "recovery_rule": f"inside +-{float(params.band):.0%} from {RECOVERY_STEPS} control steps after the attack "
         "to the episode end",
