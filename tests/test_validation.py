@@ -44,13 +44,24 @@ def test_validation_draws_are_neither_the_training_rows_nor_the_test_draws(case)
         assert not (drawn[:, None, :] == trained[None, :, :]).all(axis=-1).any(), family.name
 
 
-def test_a_validation_seed_on_a_test_seed_is_refused(edited_case, case):
+@pytest.mark.parametrize(
+    ("seed_line", "field", "seeds"),
+    [
+        ("seed = 1003\n", r"training_families\.ramp\.seed", "training"),
+        ("seed = 20261240\n", r"benign_families\.load_step\.seed", "suite"),
+    ],
+)
+def test_a_validation_seed_on_a_test_seed_is_refused(edited_case, case, seed_line, field, seeds):
     env, _ = make(case)
-    test_seed = env.config.test_families[0].attacks.seed
-    copied = edited_case("seed = 1003\n", f"seed = {test_seed - VALIDATION_SEED_OFFSET}\n", 1)
+    test_seed = env.config.test_families[1].attacks.seed
+    # The family's validation seed would be that test family's test seed.
+    copied = edited_case(seed_line, f"seed = {test_seed - VALIDATION_SEED_OFFSET}\n", 1)
     env, _ = make(copied)
-    with pytest.raises(DataError, match=r"training_families\.ramp\.seed"):
-        validation_seeds(copied, env, load_training_distribution(copied, env.config))
+    with pytest.raises(DataError, match=field):
+        if seeds == "training":
+            validation_seeds(copied, env, load_training_distribution(copied, env.config))
+        else:
+            suite_seeds(copied, env)
 
 
 @pytest.mark.slow  # 49 s on 2 cores: every validation part, rolled out for two controllers
@@ -103,16 +114,6 @@ def test_suite_draws_are_the_suite_families_from_seeds_of_their_own(case):
         tested = family.events.sample(20)
         fields = ("load_step", "load_start_s", "gfl_step", "gfl_start_s")
         assert not all(np.array_equal(getattr(part.events, f), getattr(tested, f)) for f in fields), family.name
-
-
-def test_a_suite_validation_seed_on_a_used_seed_is_refused(edited_case, case):
-    env, _ = make(case)
-    test_seed = env.config.test_families[1].attacks.seed
-    # load_step's validation seed would be that test family's test seed.
-    copied = edited_case("seed = 20261240\n", f"seed = {test_seed - VALIDATION_SEED_OFFSET}\n", 1)
-    env, _ = make(copied)
-    with pytest.raises(DataError, match=r"benign_families\.load_step\.seed"):
-        suite_seeds(copied, env)
 
 
 @pytest.mark.slow  # the suite's 15 families, rolled out for two controllers
