@@ -84,6 +84,10 @@ class ValidationPart:
     faults: Faults
     keys: jax.Array
     benign: bool = struct.field(pytree_node=False, default=False)  # judged by its unnecessary actions
+    # the family's recovery criterion (jaxmg.env.attacks.CRITERIA) and, for one that judges the frequency, the
+    # case's base frequency, Hz
+    criterion: str = struct.field(pytree_node=False, default="voltage")
+    base_hz: float | None = struct.field(pytree_node=False, default=None)
 
 
 def validation_parts(
@@ -145,12 +149,13 @@ def suite_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> li
     """The evaluation suite's families drawn again from validation seeds (:func:`suite_seeds`): each test
     family's attacks and faults, each benign family's events, never their test draws. The training families
     are deliberately harder than the suite (every faulty training link is late, by up to two intervals), so a
-    choice that must hold on the suite's mix of clean and faulty families is made here. A family beyond every
-    Vset controller's reach (:func:`jaxmg.runs.suite.out_of_vset_reach`, judged by its frequency) is left out."""
+    choice that must hold on the suite's mix of clean and faulty families is made here. Each family is judged
+    by its own criterion; one beyond every Vset controller's reach (:func:`jaxmg.runs.suite.out_of_vset_reach`)
+    is left out."""
     seeds = suite_seeds(case, env)
     drawn = []
     for family in env.config.test_families:
-        if out_of_vset_reach(family) or family.criterion != "voltage":
+        if out_of_vset_reach(family):
             continue
         seed = seeds[family.name]
         faults = Faults.none(env.n_agents).with_values(env.n_agents, jnp.float32, **dict(family.faults))
@@ -161,6 +166,8 @@ def suite_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> li
                 events=BenignEvent.none(cases),
                 faults=jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (cases, *leaf.shape)), faults),
                 keys=jax.random.split(jax.random.key(seed), cases),
+                criterion=family.criterion,
+                base_hz=case.base.frequency_hz,
             )
         )
     for benign in load_benign_families(case):
@@ -197,7 +204,7 @@ def part_figures(env: MicrogridEnv, params: EnvParams, part: ValidationPart, tra
     if part.benign:
         return benign_metrics(params, trajectory)
     total = np.asarray(trajectory.reward).sum(axis=(1, 2))
-    rate = recovered(env, params, trajectory, part.scenarios).mean()
+    rate = recovered(env, params, trajectory, part.scenarios, part.criterion, part.base_hz).mean()
     return {"recovery_rate": float(rate), "mean_reward": float(np.nan_to_num(total, nan=-np.inf).mean())}
 
 
