@@ -1,4 +1,4 @@
-"""Validation on training draws: how a controller does on the case's training distribution, never on a test draw.
+"""Validation: how a controller does on the case's training distribution (or the suite's families), never a test draw.
 
     python -m evaluate.selection --policy ckpt/ [--policy ...] [--baselines baselines.json] [--cases 100]
                                  [--draws training|suite] [--out DIR]
