@@ -128,14 +128,15 @@ def suite_seeds(case: Case, env: MicrogridEnv) -> dict[str, int]:
     plus :data:`VALIDATION_SEED_OFFSET`; raises DataError if one is a seed the case already uses (a test, a
     training or a training validation seed) or another family's."""
     training = load_training_distribution(case, env.config)
+    benign = load_benign_families(case)
     used = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
-    used |= {f.events.seed for f in load_benign_families(case)} | set(validation_seeds(case, env, training).values())
+    used |= {f.events.seed for f in benign} | set(validation_seeds(case, env, training).values())
     used |= {f.attacks.seed for f in training.families}
     if training.events is not None:
         used.add(training.events.events.seed)
     seeds: dict[str, int] = {}
     sections = [("test_families", f.name, f.attacks.seed) for f in env.config.test_families]
-    sections += [("benign_families", f.name, f.events.seed) for f in load_benign_families(case)]
+    sections += [("benign_families", f.name, f.events.seed) for f in benign]
     for section, name, seed in sections:
         validation = seed + VALIDATION_SEED_OFFSET
         if validation in used or validation in seeds.values():
@@ -164,7 +165,7 @@ def suite_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> li
                 name=family.name,
                 scenarios=family.attacks.sample(cases, seed),
                 events=BenignEvent.none(cases),
-                faults=jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (cases, *leaf.shape)), faults),
+                faults=_every_episode(faults, cases),
                 keys=jax.random.split(jax.random.key(seed), cases),
                 criterion=family.criterion,
                 base_hz=case.base.frequency_hz,
@@ -177,14 +178,17 @@ def suite_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> li
                 name=benign.name,
                 scenarios=never_attacked(cases, len(case.gfms)),
                 events=benign.events.sample(cases, seed),
-                faults=jax.tree_util.tree_map(
-                    lambda leaf: jnp.broadcast_to(leaf, (cases, *leaf.shape)), Faults.none(env.n_agents)
-                ),
+                faults=_every_episode(Faults.none(env.n_agents), cases),
                 keys=jax.random.split(jax.random.key(seed), cases),
                 benign=True,
             )
         )
     return drawn
+
+
+def _every_episode(faults: Faults, cases: int) -> Faults:
+    """``faults`` (each leaf per agent) on each of ``cases`` episodes: a leading axis of ``cases``."""
+    return jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(leaf, (cases, *leaf.shape)), faults)
 
 
 def part_rollouts(env: MicrogridEnv, params: EnvParams, part: ValidationPart, policy, carry) -> Trajectory:

@@ -1,4 +1,4 @@
-"""Tune the classical baselines' gains on training draws only, never on the test draws.
+"""Tune the classical baselines' gains on validation draws only, never on the test draws.
 
     python -m evaluate.tune_baselines [--case CASE] [--cases 100] [--integral-gains G,G,...]
         [--error-gains G,...] [--consensus-gains G,...] [--arming-levels L,...] [--draws training|suite] --out DIR
@@ -183,7 +183,7 @@ def build_parser() -> cli.ArgumentParser:
         "--arming-levels",
         type=GAINS,
         default=DEFAULT_ARMING_LEVELS,
-        help="pu: the owners' voltage alarm levels tried (0: always armed; default 0,0.006,0.008)",
+        help=f"pu: the owners' voltage alarm levels tried (0: always armed; {_listed(DEFAULT_ARMING_LEVELS)})",
     )
     parser.add_argument("--out", type=Path, required=True, help="folder for baselines.json")
     return parser
