@@ -101,7 +101,7 @@ def test_load_and_gfl_steps_settle_at_the_droop_steady_state_of_the_scaled_case(
         np.testing.assert_allclose(np.asarray(trajectory.frequency[k, -1]), frequency, atol=1e-6)
 
 
-@pytest.mark.slow  # 9 s on 2 cores: in the slow tier to keep the README's test command in budget
+@pytest.mark.slow  # in the slow tier to keep the README's test command in budget
 def test_the_rescaled_case_is_the_load_opendss_sees():
     """The reference of the test above, cross-checked: OpenDSS solves the rescaled case (loads +10 %, the
     exported DSS model from the case data) with the JAX droop EMFs, node-phase by node-phase."""
