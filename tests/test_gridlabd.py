@@ -665,13 +665,19 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
     sent = {o.microgrid: c.outgoing(1) for o, c in zip(owners, controllers, strict=True)}
     obs, env_state = env.reset_to(params.scenarios.take(0), params)
     width = env.observed_phases_per_agent
+
+    @jax.jit
+    def step(obs, env_state):  # the trained agents' deterministic action, then one interval
+        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
+        obs, env_state, *_, info = env.step_env(env_state, action, params)
+        return obs, env_state, info
+
     for _ in range(15):
         reading = np.asarray(obs[:, :width], np.float64)
         heard = [c.hear([sent[nb] for nb in o.neighbours]) for o, c in zip(owners, controllers, strict=True)]
         ours = [c.step(reading[k], heard[k]) for k, c in enumerate(controllers)]
         sent = {o.microgrid: c.outgoing(1) for o, c in zip(owners, controllers, strict=True)}
-        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
-        obs, env_state, *_, info = env.step_env(env_state, action, params)
+        obs, env_state, info = step(obs, env_state)
         theirs = np.asarray(info["applied_correction"]) / float(params.v_correction_scale)
         np.testing.assert_allclose(ours, theirs, atol=2e-5)
     assert np.any(np.asarray(info["armed"]))
@@ -683,13 +689,15 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
 
 @pytest.mark.slow
 def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(tmp_path, islanded_case):
-    """Owners whose policy sends learned messages, replayed through HELICS over links that lose half the messages
-    and make half of them late: every correction is what the owners' own controllers answer to the voltages they
-    were shown and to their neighbours' messages of the interval before, lost and late by the case's fault seed
-    (exchanged here in Python as the protocol says), so no message arrived early, or late or lost otherwise."""
+    """Owners whose policy sends learned messages on a consensus base, replayed through HELICS over message links
+    that lose half the messages and make half of them late: every correction is what the owners' own controllers
+    answer to the voltages they were shown, to their neighbours' messages of the interval before, lost and late by
+    the case's fault seed, and to their neighbours' corrections of the interval before (exchanged here in Python
+    as the protocol says), so no message or correction arrived early, or late or lost otherwise."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
+    small |= {"consensus_base_gain": 0.8, "consensus_base_coupling": 0.3}
     small["arming_level"] = 0.0  # always armed: every correction acts
     trainer, params = make_trainer(islanded_case, TrainConfig(**small))
     state = trainer.init(jax.random.key(4), params)
@@ -706,17 +714,18 @@ def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(
         pairs = zip(policies, controllers, strict=True)
         return {p.microgrid: c.outgoing(2 if message_is_late(seed, p.agent, n, rate) else 1) for p, c in pairs}
 
-    messages, lost = sent(0), []
+    messages, lost, last = sent(0), [], {p.microgrid: 0.0 for p in policies}
     for n in range(3):
         heard = []
         for p, c in zip(policies, controllers, strict=True):
             gone = [message_is_lost(seed, p.agent, k, n, rate) for k in range(len(p.neighbours))]
             heard.append(c.hear([None if g else messages[nb] for nb, g in zip(p.neighbours, gone, strict=True)]))
             lost += gone
+        ours = {}
         for a, (p, c) in enumerate(zip(policies, controllers, strict=True)):
-            ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a])
-            assert correction[n, a] == pytest.approx(ours * p.v_correction_scale_pu, abs=1e-9)
-        messages = sent(n + 1)
+            ours[p.microgrid] = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a], [last[b] for b in p.base_neighbours])
+            assert correction[n, a] == pytest.approx(ours[p.microgrid] * p.v_correction_scale_pu, abs=1e-9)
+        messages, last = sent(n + 1), ours
     late = [message_is_late(seed, p.agent, n, rate) for p in policies for n in (1, 2)]
     assert 0 < sum(late) < len(late) and 0 < sum(lost) < len(lost)  # both faults, and messages that arrived
     assert np.any(correction != 0.0)

@@ -16,9 +16,13 @@ on its own microgrid's reward does not learn to do by itself.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+Array = TypeVar("Array", jax.Array, np.ndarray)  # the consensus step's arrays: all JAX or all NumPy
 
 # "absolute": the action is the correction (the paper's); "incremental": the action moves the correction.
 ACTION_MODES = ("absolute", "incremental")
@@ -75,16 +79,19 @@ def gfm_bus_error(gfm_phases):
 
 
 def consensus_update(
-    correction: jax.Array,
-    error: jax.Array,
-    adjacency: jax.Array,
-    error_gain: float | jax.Array,
-    consensus_gain: float | jax.Array,
-    scale: float | jax.Array,
-) -> jax.Array:
+    correction: Array,
+    error: Array,
+    adjacency: Array,
+    error_gain: float | Array,
+    consensus_gain: float | Array,
+    scale: float | Array,
+) -> Array:
     """One step of distributed-averaging secondary voltage control, in action units::
 
         u_i <- clip(u_i + error_gain e_i / scale + consensus_gain sum_j a_ij (u_j - u_i), -1, 1)
+
+    The environment's consensus base, the consensus controller and an owner's federate on GridLAB-D alike:
+    NumPy arrays in, NumPy out (the federate's own precision); JAX arrays (traced or not) in, JAX out.
 
     Args:
         correction: (n_agents,) each owner's correction ``u`` at the previous step.
@@ -96,8 +103,8 @@ def consensus_update(
     Returns:
         (n_agents,) in [-1, 1].
     """
-    disagreement = adjacency @ correction - jnp.sum(adjacency, axis=1) * correction  # sum_j a_ij (u_j - u_i)
-    return jnp.clip(correction + error_gain * error / scale + consensus_gain * disagreement, -1.0, 1.0)
+    disagreement = adjacency @ correction - adjacency.sum(axis=1) * correction  # sum_j a_ij (u_j - u_i)
+    return (correction + error_gain * error / scale + consensus_gain * disagreement).clip(-1.0, 1.0)
 
 
 __all__ = ["ACTION_MODES", "ConsensusBase", "consensus_update", "finite_action", "sent_correction"]

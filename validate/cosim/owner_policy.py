@@ -2,7 +2,8 @@
 
 :func:`export_owner_policies` plays the training coordinator handing every owner its own agent: from a
 restored training state it writes one ``<MG>.npz`` per microgrid (the actor's weights, the observation
-normalization, the action scale, and which inverters it observes). A policy federate loads exactly one of
+normalization, the action scale, and which inverters it observes; a communicating policy's message encoder and
+neighbours; a consensus base controller's gains and neighbours). A policy federate loads exactly one of
 these files, so no process of the replay holds another owner's actor. :class:`OwnerPolicy` evaluates the
 deterministic action (``tanh`` of the actor's mean) in NumPy, the same arithmetic as
 :meth:`jaxmg.rl.trainer.Trainer.policy_action`.
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmg import outputs
-from jaxmg.env.actions import gfm_bus_error
+from jaxmg.env.actions import consensus_update, gfm_bus_error
 from jaxmg.env.arming import alarm, filter_gain
 from jaxmg.env.environment import MicrogridEnv
 from jaxmg.errors import InputError
@@ -63,6 +64,12 @@ class OwnerPolicy:
     listening: str = "mean"
     message_clip_norm: float = 0.0
     message_noise_multiplier: float = 0.0
+    # The consensus base controller under its increments (jaxmg.env.actions.ConsensusBase; both gains 0: none):
+    # its gains, the owners whose last corrections it reads, and their weights a_ij, in the same order.
+    base_error_gain: float = 0.0
+    base_coupling: float = 0.0
+    base_neighbours: tuple[str, ...] = ()
+    base_weights: tuple[float, ...] = ()
 
     def correction(self, observation: np.ndarray, previous: float, heard: np.ndarray | None = None) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
@@ -71,6 +78,30 @@ class OwnerPolicy:
         if self.action_increment:
             return float(np.clip(previous + self.action_increment * action, -1.0, 1.0))
         return action
+
+    @property
+    def has_base(self) -> bool:
+        """Whether its increments move a consensus base controller's correction (:meth:`held`)."""
+        return self.base_error_gain > 0 or self.base_coupling > 0
+
+    def held(self, reading: np.ndarray, previous: float, corrections: Sequence[float]) -> float:
+        """The correction its action moves (:meth:`jaxmg.env.environment.MicrogridEnv.held_correction`): its
+        ``previous`` one after the consensus base's step on this interval's ``reading`` (its V/V_ss values, GFM
+        bus first) and its neighbours' ``corrections`` of the interval before (in ``base_neighbours``' order);
+        ``previous`` itself without a base."""
+        if not self.has_base:
+            return previous
+        if len(corrections) != len(self.base_neighbours):
+            count = len(self.base_neighbours)
+            raise ValueError(f"{self.microgrid}: {len(corrections)} corrections for {count} neighbours")
+        # Row 0 is this owner, which reads every neighbour (rows 1..) and whose own error alone counts.
+        last = np.array([previous, *corrections], np.float64)
+        error, gain, adjacency = np.zeros_like(last), np.zeros_like(last), np.zeros((last.size, last.size))
+        error[0] = gfm_bus_error(np.asarray(reading, np.float64)[:PHASES_PER_INVERTER])
+        gain[0] = self.base_error_gain
+        adjacency[0, 1:] = self.base_weights
+        moved = consensus_update(last, error, adjacency, gain, self.base_coupling, self.v_correction_scale_pu)
+        return float(moved[0])
 
     @property
     def message_size(self) -> int:
@@ -144,6 +175,10 @@ class OwnerPolicy:
             listening=self.listening,
             message_clip_norm=self.message_clip_norm,
             message_noise_multiplier=self.message_noise_multiplier,
+            base_error_gain=self.base_error_gain,
+            base_coupling=self.base_coupling,
+            base_neighbours=np.array(self.base_neighbours, dtype=np.str_),
+            base_weights=np.array(self.base_weights, np.float64),
             **arrays,
         )
 
@@ -190,6 +225,12 @@ class OwnerPolicy:
                 listening=str(data["listening"]) if m else "mean",
                 message_clip_norm=float(data["message_clip_norm"]) if m else 0.0,
                 message_noise_multiplier=float(data["message_noise_multiplier"]) if m else 0.0,
+                **_base_fields_of(data),
+            )
+        if len(policy.base_weights) != len(policy.base_neighbours):
+            raise PolicyFileError(
+                f"{path}: field 'base_weights' has {len(policy.base_weights)} entries for "
+                f"{len(policy.base_neighbours)} base_neighbours"
             )
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
@@ -200,6 +241,18 @@ class OwnerPolicy:
                 f"the actor takes {policy.observation_size}"
             )
         return policy
+
+
+def _base_fields_of(data) -> dict:
+    """A policy file's consensus base (none in a file without one)."""
+    if "base_error_gain" not in data:
+        return {}
+    return {
+        "base_error_gain": float(data["base_error_gain"]),
+        "base_coupling": float(data["base_coupling"]),
+        "base_neighbours": tuple(str(n) for n in np.atleast_1d(data["base_neighbours"])),
+        "base_weights": tuple(float(w) for w in np.atleast_1d(data["base_weights"])),
+    }
 
 
 @dataclass(frozen=True)
@@ -293,11 +346,6 @@ def check_carried(trainer: Trainer) -> None:
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
-    if trainer.config.has_consensus_base:
-        raise PolicyFileError(
-            "a consensus base controller (--consensus-base-gain, --consensus-base-coupling) is not carried by the "
-            "owners' policy files: their federates hear no neighbour's correction"
-        )
     if trainer.config.monotone_actor:
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
@@ -326,6 +374,7 @@ def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState
         incremental = env.config.action_mode == "incremental"
         policy = OwnerPolicy(
             **_message_fields(trainer, state, agent),
+            **_base_fields(env, agent),
             microgrid=name,
             agent=agent,
             inverters=tuple(env.agent_inverters[agent]),
@@ -365,6 +414,21 @@ def _layers(variables) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
     )
 
 
+def _base_fields(env: MicrogridEnv, agent: int) -> dict:
+    """An owner's consensus base: its gains, its neighbours and their weights (nothing without a base)."""
+    base = env.config.consensus_base
+    if base is None:
+        return {}
+    row, names = base.adjacency[agent], env.microgrid_names
+    neighbours = [j for j in range(len(names)) if j != agent and row[j] > 0]
+    return {
+        "base_error_gain": float(base.error_gain),
+        "base_coupling": float(base.consensus_gain),
+        "base_neighbours": tuple(names[j] for j in neighbours),
+        "base_weights": tuple(float(row[j]) for j in neighbours),
+    }
+
+
 def _message_fields(trainer: Trainer, state: TrainState, agent: int) -> dict:
     """An owner's message encoder, neighbours, listening rule and privacy (nothing without messages)."""
     if not trainer.messaging or trainer.communication_graph is None:
@@ -399,9 +463,10 @@ class OwnerController:
         self.filtered = np.zeros((1, len(policy.inverters)))
         self.alpha = filter_gain(control_interval_s, policy.arming_filter_s)
 
-    def step(self, reading: np.ndarray, heard: np.ndarray | None = None) -> float:
-        """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, and what the
-        owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`)."""
+    def step(self, reading: np.ndarray, heard: np.ndarray | None = None, corrections: Sequence[float] = ()) -> float:
+        """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, what the
+        owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`), and their
+        ``corrections`` of the interval before when its policy has a consensus base (:meth:`OwnerPolicy.held`)."""
         policy = self.policy
         armed, filtered = alarm(
             self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha
@@ -409,7 +474,8 @@ class OwnerController:
         self.armed, self.filtered = np.asarray(armed), np.asarray(filtered)
         obs = observation(reading, self.previous, policy, self.past)
         if isinstance(policy, OwnerPolicy):
-            correction = policy.correction(obs, self.previous, heard) if self.armed[0] else 0.0
+            held = policy.held(reading, self.previous, corrections)
+            correction = policy.correction(obs, held, heard) if self.armed[0] else 0.0
         else:
             correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0
         self.previous = correction

@@ -12,7 +12,11 @@ messages also publishes ``<MG>/message`` (before the first interval about its st
 :data:`validate.cosim.protocol.MESSAGE_SLOT_S` into each interval about that interval's reading) and hears its
 neighbours' ``<NB>/message`` of the interval before, by its policy's listening rule. Its messages' links fail as
 the case spec says (``--message-late``, ``--message-loss`` from ``--fault-seed``: the draws of
-:func:`validate.cosim.protocol.message_is_late` and :func:`~validate.cosim.protocol.message_is_lost`).
+:func:`validate.cosim.protocol.message_is_late` and :func:`~validate.cosim.protocol.message_is_lost`). An owner
+whose policy has a consensus base controller under its increments publishes the correction it sent on
+``<MG>/shared_correction`` (0 before the first interval, then at the same slot each interval) and reads its
+base's neighbours' ``<NB>/shared_correction`` of the interval before, over a link that neither loses nor delays
+them, as in training.
 """
 
 from __future__ import annotations
@@ -65,18 +69,24 @@ def serve(args: argparse.Namespace) -> int:
     policy = load_owner(args.policy)  # a bad file: PolicyFileError, one line
     mg = policy.microgrid
     talks = isinstance(policy, OwnerPolicy) and policy.message_size > 0
+    based = isinstance(policy, OwnerPolicy) and policy.has_base
     with ValueFederate(f"owner_{mg}", args.broker, args.timeout) as fed:
         voltage_in = fed.subscribe(f"gridlabd/{mg}/voltage")
         correction_out = fed.publish(f"{mg}/v_correction", "double")
         if talks:
             message_out = fed.publish(f"{mg}/message", "vector")
             heard_in = [fed.subscribe(f"{neighbour}/message") for neighbour in policy.neighbours]
+        if based:
+            shared_out = fed.publish(f"{mg}/shared_correction", "vector")
+            shared_in = [fed.subscribe(f"{neighbour}/shared_correction") for neighbour in policy.base_neighbours]
         fed.enter()
         v_steady = None
         controller = OwnerController(policy, args.interval)
         noise_key = jax.random.key(policy.agent) if talks else None  # a private policy's message noise
         if talks:
             fed.send_vector(message_out, list(controller.outgoing(_age(args, policy.agent, 0), _draw(noise_key, -1))))
+        if based:
+            fed.send_vector(shared_out, [0.0])  # the environment's first step reads no correction sent
         for n in range(args.steps):
             for k in range(1, HANDSHAKE_TRIES + 1):  # the voltages may reach this process a step late
                 fed.request_time(n * args.interval + k * HANDSHAKE_S)
@@ -93,12 +103,16 @@ def serve(args: argparse.Namespace) -> int:
             if v_steady is None:
                 v_steady = voltage
             heard = controller.hear(_arrived(fed, heard_in, policy, n, args)) if talks else None
-            correction = controller.step(voltage / v_steady, heard)
+            corrections = _shared(fed, shared_in, policy, n) if based else []
+            correction = controller.step(voltage / v_steady, heard, corrections)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
-            if talks and n + 1 < args.steps:
+            if (talks or based) and n + 1 < args.steps:
                 fed.request_time(n * args.interval + MESSAGE_SLOT_S)
+            if talks and n + 1 < args.steps:
                 message = controller.outgoing(_age(args, policy.agent, n + 1), _draw(noise_key, n))
                 fed.send_vector(message_out, list(message))
+            if based and n + 1 < args.steps:
+                fed.send_vector(shared_out, [correction])
     return 0
 
 
@@ -109,6 +123,18 @@ def _message(fed: ValueFederate, subscription, neighbour: str, interval: int) ->
     if message.size == 0:
         raise RunError(f"no message from {neighbour} for the interval at step {interval}")
     return message
+
+
+def _shared(fed: ValueFederate, shared_in: list, policy: OwnerPolicy, interval: int) -> list[float]:
+    """The base's neighbours' corrections of the interval before ``interval`` (shares of their scale); one that
+    never came is an error of the exchange."""
+    corrections = []
+    for subscription, neighbour in zip(shared_in, policy.base_neighbours, strict=True):
+        value = np.asarray(fed.get_vector(subscription), np.float64)
+        if value.shape != (1,):
+            raise RunError(f"no correction from {neighbour} for the interval at step {interval}")
+        corrections.append(float(value[0]))
+    return corrections
 
 
 def _arrived(fed: ValueFederate, heard_in: list, policy: OwnerPolicy, interval: int, args: argparse.Namespace):
