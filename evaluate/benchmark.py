@@ -68,6 +68,7 @@ from jaxmg.runs.trained import (
     check_case_of_runs,
     load_trained,
     message_channel,
+    on_message_links,
     policy_fn,
 )
 
@@ -235,19 +236,21 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_message_link_arguments(parser: cli.ArgumentParser) -> None:
-    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs."""
+    """``--message-loss`` and ``--message-late``: the faults of the message links of communicating runs (their
+    learned messages, and the corrections a consensus base hears from the neighbours)."""
     parser.add_argument(
         "--message-loss",
         type=cli.probability,
         default=0.0,
-        help="runs whose owners send messages: probability that a message is lost (default 0)",
+        help="runs whose owners send messages or run a consensus base: probability that a message (a "
+        "neighbour's correction) is lost (default 0)",
     )
     parser.add_argument(
         "--message-late",
         type=cli.probability,
         default=0.0,
-        help="runs whose owners send messages: probability that a sender's messages arrive one interval late "
-        "(1: always; default 0)",
+        help="runs whose owners send messages or run a consensus base: probability that a sender's messages "
+        "(corrections) arrive one interval late (1: always; default 0)",
     )
 
 
@@ -311,6 +314,7 @@ def load_controllers(args: argparse.Namespace) -> tuple[Case, MicrogridEnv, EnvP
     for policy, _, policy_env, policy_params, trainer, state, _ in trained:
         talks = "+messages" if trainer.messaging else "+vertical" if trainer.vertical else ""
         name = f"{policy.name} ({trainer.config.learners}+{trainer.config.aggregator}{talks})"
+        policy_env = on_message_links(policy_env, channel)  # a consensus base's corrections travel as messages do
         controllers[name] = (policy_env, policy_params, policy_fn(trainer, state, channel))
     for spec in args.external:
         where, name = check_spec(spec, "--external")

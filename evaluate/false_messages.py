@@ -36,7 +36,7 @@ from jaxmg.rl.false_messages import false_message_search
 from jaxmg.rl.messages import MessageChannel
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.evaluation import family_inputs
-from jaxmg.runs.trained import load_trained
+from jaxmg.runs.trained import load_trained, on_message_links
 
 SEARCH_SEED = 0  # the searches' random starts: a search, not a draw of cases
 
@@ -93,6 +93,7 @@ def report(args: argparse.Namespace) -> int:
     print(f"compiling and running {searches} searches (each compiles its program before it runs)", flush=True)
     with tqdm(total=searches, desc="false-message searches", unit="search") as bar:
         for policy, (_, env, params, trainer, state, step) in zip(args.policy, loaded, strict=True):
+            env = on_message_links(env, channel)  # a consensus base's corrections travel as the messages do
             params, cases = _cases(args, env, params)
             per_liar, seconds = {}, 0.0
             for liar in _liars(args, env.n_agents):

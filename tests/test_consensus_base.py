@@ -52,23 +52,55 @@ def test_with_no_learned_action_the_owners_are_the_consensus_controller(based):
     assert final[1] > 0.5 and np.all(final[[0, 2]] > 0.05)  # the attacked owner corrects, its neighbours help
 
 
-def test_a_learned_increment_moves_the_correction_the_base_has_moved(based):
-    env, params, adjacency = based
+# A state before a step: the corrections each owner sent last and the interval before, and its GFM bus's error.
+PREVIOUS, EARLIER, ERROR = np.array([0.5, -0.2, 0.0]), np.array([0.1, 0.3, -0.4]), np.array([0.01, 0.0, -0.003])
+
+
+def _state_before_a_step(env, params):
     _, state = env.reset_to(
         scenarios(gfm_index=[0], dv=[0.0], dp=[0.0], start_s=[9.0], duration_s=[1.0]).take(0), params
     )
-    previous = jnp.asarray([0.5, -0.2, 0.0], state.previous_action.dtype)
-    newest = state.history.newest.at[:, 0].set(jnp.asarray([0.99, 1.0, 1.003])[:, None])  # GFM buses' readings
-    state = state.replace(previous_action=previous, history=state.history.replace(newest=newest))
-    error = np.array([0.01, 0.0, -0.003])
-    u = np.asarray(previous, np.float64)
-    scale = float(params.v_correction_scale)
-    expected = np.clip(u + K * error / scale + C * (adjacency @ u - adjacency.sum(axis=1) * u), -1, 1)
+    dtype = state.previous_action.dtype
+    newest = state.history.newest.at[:, 0].set(jnp.asarray(1.0 - ERROR, dtype)[:, None])  # GFM buses' readings
+    sent = state.link.sent.at[:, 0].set(jnp.asarray(PREVIOUS, dtype)).at[:, 1].set(jnp.asarray(EARLIER, dtype))
+    return state.replace(
+        previous_action=jnp.asarray(PREVIOUS, dtype),
+        history=state.history.replace(newest=newest),
+        link=state.link.replace(sent=sent),
+    )
+
+
+def test_a_learned_increment_moves_the_correction_the_base_has_moved(based):
+    env, params, adjacency = based
+    state = _state_before_a_step(env, params)
+    u, scale = PREVIOUS, float(params.v_correction_scale)
+    expected = np.clip(u + K * ERROR / scale + C * (adjacency @ u - adjacency.sum(axis=1) * u), -1, 1)
     np.testing.assert_allclose(env.held_correction(state, params), expected, rtol=1e-5, atol=1e-6)
     action = jnp.asarray([1.0, 0.0, -1.0], state.previous_action.dtype)
     sent = jax.jit(env.step_env)(state, action, params)[-1]["action"]
     increment = env.config.action_increment
     np.testing.assert_allclose(sent, np.clip(expected + increment * np.asarray(action), -1, 1), rtol=1e-5, atol=1e-6)
+
+
+def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_interval_older(based):
+    from jaxmg.rl.messages import MessageChannel
+    from jaxmg.runs.trained import on_message_links
+
+    env, params, adjacency = based
+    state = _state_before_a_step(env, params)
+    u, scale = PREVIOUS, float(params.v_correction_scale)
+    own = u + K * ERROR / scale
+
+    def held(loss: float, late: float) -> np.ndarray:  # the base's step over a link with these faults
+        return np.asarray(on_message_links(env, MessageChannel.of(loss, late)).held_correction(state, params))
+
+    np.testing.assert_allclose(held(1.0, 0.0), np.clip(own, -1, 1), rtol=1e-5, atol=1e-6)  # every one lost
+    late = np.clip(own + C * (adjacency @ EARLIER - adjacency.sum(axis=1) * u), -1, 1)
+    np.testing.assert_allclose(held(0.0, 1.0), late, rtol=1e-5, atol=1e-6)  # every one late
+    np.testing.assert_array_equal(held(0.0, 0.0), env.held_correction(state, params))  # a healthy link: to the bit
+    assert on_message_links(env, None) is env
+    with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
+        dataclasses.replace(env.config.consensus_base, loss=1.5)
 
 
 def test_an_environment_with_absolute_actions_refuses_a_base_it_would_ignore(based):

@@ -691,9 +691,9 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
 def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(tmp_path, islanded_case):
     """Owners whose policy sends learned messages on a consensus base, replayed through HELICS over message links
     that lose half the messages and make half of them late: every correction is what the owners' own controllers
-    answer to the voltages they were shown, to their neighbours' messages of the interval before, lost and late by
-    the case's fault seed, and to their neighbours' corrections of the interval before (exchanged here in Python
-    as the protocol says), so no message or correction arrived early, or late or lost otherwise."""
+    answer to the voltages they were shown and to their neighbours' messages and corrections of the interval
+    before, lost and late by the case's fault seed (exchanged here in Python as the protocol says), so no message
+    or correction arrived early, or late or lost otherwise."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
@@ -714,18 +714,24 @@ def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(
         pairs = zip(policies, controllers, strict=True)
         return {p.microgrid: c.outgoing(2 if message_is_late(seed, p.agent, n, rate) else 1) for p, c in pairs}
 
-    messages, lost, last = sent(0), [], {p.microgrid: 0.0 for p in policies}
+    def arrived(p, sent_to: dict, neighbours, n: int) -> list:  # what p receives for n: None where lost
+        return [None if message_is_lost(seed, p.agent, k, n, rate) else sent_to[nb] for k, nb in enumerate(neighbours)]
+
+    # The corrections each owner sent, newest first (none before the first interval), and those its neighbours
+    # hear for the next interval: the newest, or the one before it when late.
+    messages, lost, history = sent(0), [], {p.microgrid: [0.0] for p in policies}
+    shared = {p.microgrid: 0.0 for p in policies}
     for n in range(3):
         heard = []
         for p, c in zip(policies, controllers, strict=True):
-            gone = [message_is_lost(seed, p.agent, k, n, rate) for k in range(len(p.neighbours))]
-            heard.append(c.hear([None if g else messages[nb] for nb, g in zip(p.neighbours, gone, strict=True)]))
-            lost += gone
-        ours = {}
+            heard.append(c.hear(arrived(p, messages, p.neighbours, n)))
+            lost += [m is None for m in arrived(p, messages, p.neighbours, n)]
         for a, (p, c) in enumerate(zip(policies, controllers, strict=True)):
-            ours[p.microgrid] = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a], [last[b] for b in p.base_neighbours])
-            assert correction[n, a] == pytest.approx(ours[p.microgrid] * p.v_correction_scale_pu, abs=1e-9)
-        messages, last = sent(n + 1), ours
+            ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a], arrived(p, shared, p.base_neighbours, n))
+            assert correction[n, a] == pytest.approx(ours * p.v_correction_scale_pu, abs=1e-9)
+            history[p.microgrid] = [ours, *history[p.microgrid]][:2]
+        messages = sent(n + 1)
+        shared = {p.microgrid: history[p.microgrid][int(message_is_late(seed, p.agent, n + 1, rate))] for p in policies}
     late = [message_is_late(seed, p.agent, n, rate) for p in policies for n in (1, 2)]
     assert 0 < sum(late) < len(late) and 0 < sum(lost) < len(lost)  # both faults, and messages that arrived
     assert np.any(correction != 0.0)

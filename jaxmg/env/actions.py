@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmg.env.link import MAX_CORRECTION_DELAY
+
 Array = TypeVar("Array", jax.Array, np.ndarray)  # the consensus step's arrays: all JAX or all NumPy
 
 # "absolute": the action is the correction (the paper's); "incremental": the action moves the correction.
@@ -62,12 +64,32 @@ class ConsensusBase:
 
     ``adjacency[i][j]`` is 1 when owner ``i`` reads owner ``j``'s last correction over the secondary-control
     link (the case's tie-line graph, :func:`jaxmg.env.controllers.microgrid_adjacency`), as the consensus
-    controller does.
+    controller does. That link fails as the messages' links do (:class:`jaxmg.rl.messages.MessageChannel`): a
+    correction is lost with ``loss`` (per receiver and sender, every interval; a lost one drops out of the
+    receiver's consensus term for that interval), and a sender's corrections are heard ``delay`` intervals older
+    with ``late`` (per sender, every interval). All 0: a perfect link.
     """
 
     error_gain: float  # k: per unit of the own GFM bus's voltage error, in units of the scale
     consensus_gain: float  # c: per unit of disagreement with a neighbour's correction
     adjacency: tuple[tuple[float, ...], ...]
+    loss: float = 0.0  # probability that a neighbour's correction does not arrive
+    late: float = 0.0  # probability that a sender's correction is heard ``delay`` intervals older
+    delay: int = 1  # intervals, at most jaxmg.env.link.MAX_CORRECTION_DELAY
+
+    def __post_init__(self) -> None:
+        for name, ok in (
+            ("loss", 0.0 <= self.loss <= 1.0),
+            ("late", 0.0 <= self.late <= 1.0),
+            ("delay", 1 <= self.delay <= MAX_CORRECTION_DELAY),
+        ):
+            if not ok:
+                raise ValueError(f"ConsensusBase.{name} = {getattr(self, name)!r} is out of range")
+
+    @property
+    def faulty(self) -> bool:
+        """Whether its link loses or delays corrections (the environment then draws its faults)."""
+        return self.loss > 0 or self.late > 0
 
 
 def gfm_bus_error(gfm_phases):
@@ -85,6 +107,7 @@ def consensus_update(
     error_gain: float | Array,
     consensus_gain: float | Array,
     scale: float | Array,
+    neighbours: Array | None = None,
 ) -> Array:
     """One step of distributed-averaging secondary voltage control, in action units::
 
@@ -100,10 +123,13 @@ def consensus_update(
         error_gain: (n_agents,) the gain ``k`` of each owner (may be traced).
         consensus_gain: the gain ``c`` (may be traced).
         scale: pu of set-point per unit of correction.
+        neighbours: (n_agents,) each sender's correction as its receivers hear it (None: ``correction``, a
+            perfect link); a lost one is a zero of ``adjacency``.
     Returns:
         (n_agents,) in [-1, 1].
     """
-    disagreement = adjacency @ correction - adjacency.sum(axis=1) * correction  # sum_j a_ij (u_j - u_i)
+    heard = correction if neighbours is None else neighbours
+    disagreement = adjacency @ heard - adjacency.sum(axis=1) * correction  # sum_j a_ij (u_j - u_i)
     return (correction + error_gain * error / scale + consensus_gain * disagreement).clip(-1.0, 1.0)
 
 

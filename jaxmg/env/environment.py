@@ -90,6 +90,9 @@ from jaxmg.errors import DataError
 from jaxmg.grid.case import DEFAULT_ISLANDED_CASE, Case, load_case
 from jaxmg.grid.tables import PHASES
 
+# The stream of an interval's key (EnvState.key) from which the consensus base's faulty link draws its faults.
+NEIGHBOUR_LINK_STREAM = 1
+
 # Where ``make`` lists each agent's GFM among its inverters; its observation's GFM-bus phases follow.
 GFM_SLOT = 0
 # --- benign events (jaxmg.env.events) ---
@@ -346,7 +349,9 @@ class MicrogridEnv:
     def held_correction(self, state: EnvState, params: EnvParams) -> jax.Array:
         """(n_agents,) the correction an owner's action moves: the one it sent last, or, with a consensus base
         controller (``config.consensus_base``), that one after the base's step on the owner's newest reading of
-        its GFM bus and its neighbours' last corrections (:func:`jaxmg.env.actions.consensus_update`)."""
+        its GFM bus and its neighbours' last corrections as its link delivers them
+        (:func:`jaxmg.env.actions.consensus_update`; a faulty link's draws come from a stream of the state's key
+        that no other fault uses)."""
         base = self.config.consensus_base
         if base is None:
             return state.previous_action
@@ -359,7 +364,15 @@ class MicrogridEnv:
         dtype = state.previous_action.dtype
         gain = jnp.ones(self.n_agents, dtype) * base.error_gain
         adjacency, scale = jnp.asarray(base.adjacency, dtype), params.v_correction_scale
-        return consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale)
+        neighbours = None
+        if base.faulty:
+            late_key, loss_key = jax.random.split(jax.random.fold_in(state.key, NEIGHBOUR_LINK_STREAM))
+            late = jax.random.uniform(late_key, (self.n_agents,)) < base.late  # per sender
+            lost = jax.random.uniform(loss_key, adjacency.shape) < base.loss  # per receiver and sender
+            lost |= jnp.eye(self.n_agents, dtype=bool)  # nobody hears itself: the diagonal stays ignored
+            neighbours = jnp.where(late, state.link.sent[:, base.delay], state.previous_action)
+            adjacency = jnp.where(lost, 0.0, adjacency).astype(dtype)
+        return consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale, neighbours)
 
     def solved_voltages(
         self, outputs: Outputs, status: StepStatus, last_valid: jax.Array, params: EnvParams

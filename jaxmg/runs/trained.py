@@ -1,9 +1,10 @@
 """Restoring a trained policy from its run folder, the deterministic policy it deploys, and the message links it
-is judged over."""
+is judged over (its messages' and its consensus base's)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -33,6 +34,17 @@ def message_channel(args: argparse.Namespace) -> MessageChannel | None:
     if args.message_loss > 0 or args.message_late > 0:
         return MessageChannel.of(args.message_loss, args.message_late)
     return None
+
+
+def on_message_links(env: MicrogridEnv, channel: MessageChannel | None) -> MicrogridEnv:
+    """``env`` with its owners' consensus base (if any) hearing its neighbours' corrections over ``channel``'s
+    faults, as their messages travel (None: healthy links, ``env`` itself)."""
+    base = env.config.consensus_base
+    if base is None or channel is None:
+        return env
+    faulty = dataclasses.replace(base, loss=float(channel.loss), late=float(channel.late), delay=channel.delay)
+    config = dataclasses.replace(env.config, consensus_base=faulty)
+    return dataclasses.replace(env, config=config)
 
 
 def check_case_of_runs(given: str | None, policies: Sequence[Path], flag: str = "--case") -> None:

@@ -84,22 +84,22 @@ class OwnerPolicy:
         """Whether its increments move a consensus base controller's correction (:meth:`held`)."""
         return self.base_error_gain > 0 or self.base_coupling > 0
 
-    def held(self, reading: np.ndarray, previous: float, corrections: Sequence[float]) -> float:
+    def held(self, reading: np.ndarray, previous: float, corrections: Sequence[float | None]) -> float:
         """The correction its action moves (:meth:`jaxmg.env.environment.MicrogridEnv.held_correction`): its
         ``previous`` one after the consensus base's step on this interval's ``reading`` (its V/V_ss values, GFM
-        bus first) and its neighbours' ``corrections`` of the interval before (in ``base_neighbours``' order);
-        ``previous`` itself without a base."""
+        bus first) and its neighbours' ``corrections`` as they arrived (in ``base_neighbours``' order; None: lost,
+        out of this interval's consensus term); ``previous`` itself without a base."""
         if not self.has_base:
             return previous
         if len(corrections) != len(self.base_neighbours):
             count = len(self.base_neighbours)
             raise ValueError(f"{self.microgrid}: {len(corrections)} corrections for {count} neighbours")
         # Row 0 is this owner, which reads every neighbour (rows 1..) and whose own error alone counts.
-        last = np.array([previous, *corrections], np.float64)
+        last = np.array([previous, *[0.0 if c is None else c for c in corrections]], np.float64)
         error, gain, adjacency = np.zeros_like(last), np.zeros_like(last), np.zeros((last.size, last.size))
         error[0] = gfm_bus_error(np.asarray(reading, np.float64)[:PHASES_PER_INVERTER])
         gain[0] = self.base_error_gain
-        adjacency[0, 1:] = self.base_weights
+        adjacency[0, 1:] = [0.0 if c is None else w for c, w in zip(corrections, self.base_weights, strict=True)]
         moved = consensus_update(last, error, adjacency, gain, self.base_coupling, self.v_correction_scale_pu)
         return float(moved[0])
 
@@ -463,10 +463,12 @@ class OwnerController:
         self.filtered = np.zeros((1, len(policy.inverters)))
         self.alpha = filter_gain(control_interval_s, policy.arming_filter_s)
 
-    def step(self, reading: np.ndarray, heard: np.ndarray | None = None, corrections: Sequence[float] = ()) -> float:
+    def step(
+        self, reading: np.ndarray, heard: np.ndarray | None = None, corrections: Sequence[float | None] = ()
+    ) -> float:
         """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, what the
         owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`), and their
-        ``corrections`` of the interval before when its policy has a consensus base (:meth:`OwnerPolicy.held`)."""
+        ``corrections`` as they arrived when its policy has a consensus base (:meth:`OwnerPolicy.held`)."""
         policy = self.policy
         armed, filtered = alarm(
             self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha

@@ -15,8 +15,8 @@ the case spec says (``--message-late``, ``--message-loss`` from ``--fault-seed``
 :func:`validate.cosim.protocol.message_is_late` and :func:`~validate.cosim.protocol.message_is_lost`). An owner
 whose policy has a consensus base controller under its increments publishes the correction it sent on
 ``<MG>/shared_correction`` (0 before the first interval, then at the same slot each interval) and reads its
-base's neighbours' ``<NB>/shared_correction`` of the interval before, over a link that neither loses nor delays
-them, as in training.
+base's neighbours' ``<NB>/shared_correction`` of the interval before; those links fail as its messages' do (a
+late correction is the one of the interval before that, a lost one drops out of the interval's consensus term).
 """
 
 from __future__ import annotations
@@ -45,13 +45,16 @@ def build_parser() -> cli.ArgumentParser:
     parser.add_argument("--timeout", type=cli.positive_float, default=60.0, help="HELICS connection timeout, s")
     parser.add_argument("--fault-seed", type=int, default=0, help="the case's fault seed (default 0)")
     parser.add_argument(
-        "--message-loss", type=cli.probability, default=0.0, help="probability that a message is lost (default 0)"
+        "--message-loss",
+        type=cli.probability,
+        default=0.0,
+        help="probability that a message (a neighbour's correction) is lost (default 0)",
     )
     parser.add_argument(
         "--message-late",
         type=cli.probability,
         default=0.0,
-        help="probability that this owner's message is one interval older (default 0)",
+        help="probability that this owner's message (correction) is one interval older (default 0)",
     )
     return parser
 
@@ -85,6 +88,7 @@ def serve(args: argparse.Namespace) -> int:
         noise_key = jax.random.key(policy.agent) if talks else None  # a private policy's message noise
         if talks:
             fed.send_vector(message_out, list(controller.outgoing(_age(args, policy.agent, 0), _draw(noise_key, -1))))
+        shared = [0.0]  # the corrections it sent, newest first; none before the first interval
         if based:
             fed.send_vector(shared_out, [0.0])  # the environment's first step reads no correction sent
         for n in range(args.steps):
@@ -103,7 +107,7 @@ def serve(args: argparse.Namespace) -> int:
             if v_steady is None:
                 v_steady = voltage
             heard = controller.hear(_arrived(fed, heard_in, policy, n, args)) if talks else None
-            corrections = _shared(fed, shared_in, policy, n) if based else []
+            corrections = _shared(fed, shared_in, policy, n, args) if based else []
             correction = controller.step(voltage / v_steady, heard, corrections)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
             if (talks or based) and n + 1 < args.steps:
@@ -111,8 +115,9 @@ def serve(args: argparse.Namespace) -> int:
             if talks and n + 1 < args.steps:
                 message = controller.outgoing(_age(args, policy.agent, n + 1), _draw(noise_key, n))
                 fed.send_vector(message_out, list(message))
+            shared = [correction, *shared][:2]
             if based and n + 1 < args.steps:
-                fed.send_vector(shared_out, [correction])
+                fed.send_vector(shared_out, [shared[_age(args, policy.agent, n + 1) - 1]])
     return 0
 
 
@@ -125,15 +130,19 @@ def _message(fed: ValueFederate, subscription, neighbour: str, interval: int) ->
     return message
 
 
-def _shared(fed: ValueFederate, shared_in: list, policy: OwnerPolicy, interval: int) -> list[float]:
-    """The base's neighbours' corrections of the interval before ``interval`` (shares of their scale); one that
-    never came is an error of the exchange."""
-    corrections = []
-    for subscription, neighbour in zip(shared_in, policy.base_neighbours, strict=True):
+def _shared(
+    fed: ValueFederate, shared_in: list, policy: OwnerPolicy, interval: int, args: argparse.Namespace
+) -> list[float | None]:
+    """The base's neighbours' corrections for ``interval`` (shares of their scale, sent in the interval before) as
+    the owner receives them: None where its link lost one (the draws of its messages' links); one that never
+    came is an error of the exchange, not a lost correction."""
+    corrections: list[float | None] = []
+    for k, (subscription, neighbour) in enumerate(zip(shared_in, policy.base_neighbours, strict=True)):
         value = np.asarray(fed.get_vector(subscription), np.float64)
         if value.shape != (1,):
             raise RunError(f"no correction from {neighbour} for the interval at step {interval}")
-        corrections.append(float(value[0]))
+        lost = message_is_lost(args.fault_seed, policy.agent, k, interval, args.message_loss)
+        corrections.append(None if lost else float(value[0]))
     return corrections
 
 

@@ -12,8 +12,10 @@ each interval, and read their neighbours' at the next interval's handshake: one 
 The messages' links fail as the environment's :class:`jaxmg.rl.messages.MessageChannel` does: a sender's message
 is about the reading one interval older with ``message_late`` (:func:`message_is_late`, per sender and interval),
 and a receiver loses a neighbour's message with ``message_loss`` (:func:`message_is_lost`, per receiver,
-neighbour and interval), each drawn from the spec's ``fault_seed``. The GridLAB-D federate's stdout carries one
-``PROGRESS <episode seconds>`` line per interval for the orchestrator's progress bar.
+neighbour and interval), each drawn from the spec's ``fault_seed``. Owners on a consensus base controller publish
+the corrections they sent on ``<MG>/shared_correction`` at the same slot, over links that fail by the same draws.
+The GridLAB-D federate's stdout carries one ``PROGRESS <episode seconds>`` line per interval for the
+orchestrator's progress bar.
 
 Why the GridLAB-D federate applies the link faults rather than HELICS's own delay and random-drop filters (which
 act on endpoint messages only): with HELICS 3.6.1 every arrangement tried on this exchange deadlocked its time

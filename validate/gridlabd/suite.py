@@ -4,8 +4,9 @@ federates and with owners running the integral controller (its gain and alarm fr
 ``evaluate.benchmark``), and in JAX on the same cases. Meter noise is added to the readings the owners receive
 and the corrections travel over a link that is late or lossy as the family says (``validate.cosim.protocol``);
 a family with other faults (bias, dropout, stuck or spoofed meters) is listed as not replayed. A communicating
-policy's messages travel over links that ``--message-loss`` and ``--message-late`` make lossy or late, on both
-engines (each engine draws its own faults: the rates agree, not the draws). Writes
+policy's messages, and the corrections its owners' consensus base hears from their neighbours, travel over links
+that ``--message-loss`` and ``--message-late`` make lossy or late, on both engines (each engine draws its own
+losses: the rates agree, not the draws). Writes
 ``suite.json`` (per family and controller: recovery on both engines and whether the verdicts agree, case by
 case; the median case's cost by part) and ``suite.md`` in ``--out`` (default POLICY/gridlabd_suite).
 """
@@ -22,7 +23,7 @@ import numpy as np
 from jaxmg import cli, outputs
 from jaxmg.errors import UsageError
 from jaxmg.grid.case import Case
-from jaxmg.runs.trained import message_channel
+from jaxmg.runs.trained import message_channel, on_message_links
 from validate.cosim.scheduling import Job
 from validate.gridlabd import pipeline
 
@@ -65,14 +66,15 @@ def add_arguments(parser: cli.ArgumentParser) -> None:
         "--message-loss",
         type=cli.probability,
         default=0.0,
-        help="a policy whose owners send messages: probability that a message is lost (default 0)",
+        help="a policy whose owners send messages or run a consensus base: probability that a message (a "
+        "neighbour's correction) is lost (default 0)",
     )
     parser.add_argument(
         "--message-late",
         type=cli.probability,
         default=0.0,
-        help="a policy whose owners send messages: probability that an owner's message is one interval older "
-        "(1: always; default 0)",
+        help="a policy whose owners send messages or run a consensus base: probability that an owner's message "
+        "(correction) is one interval older (1: always; default 0)",
     )
 
 
@@ -141,7 +143,7 @@ def _jax_family(
     policy_params, scenarios = family_inputs(run.params, family, count)
     integral_params, _ = family_inputs(integral.params, family, count)
     controllers = {
-        "fedsac": (run.env, policy_params, run.policy(channel)),
+        "fedsac": (on_message_links(run.env, channel), policy_params, run.policy(channel)),
         "integral": (
             integral.env,
             integral_params,
@@ -235,8 +237,11 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise UsageError(f"--families: no test family {unknown[0]!r} in the case {trained.case.name}")
     channel = message_channel(args)
-    if channel is not None and not trained.trainer.messaging:
-        raise UsageError(f"--message-loss, --message-late: the owners of --policy {args.policy} send no messages")
+    if channel is not None and not trained.trainer.messaging and trained.env.config.consensus_base is None:
+        raise UsageError(
+            f"--message-loss, --message-late: the owners of --policy {args.policy} send no messages and run no "
+            "consensus base"
+        )
     out = cli.output_folder(args.out, "--out")
     owners = _owners(trained, integral, out)
     families, skipped = _families(trained.env, args.families)
