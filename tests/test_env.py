@@ -177,17 +177,19 @@ def test_a_bad_environment_file_names_file_field_and_value(tmp_path, old, new, f
     assert "environment.toml" in message and field in message
 
 
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+# Both infinities in one action: one compilation fewer than a case each.
+@pytest.mark.parametrize("bad", [(np.nan, 0.0), (np.inf, -np.inf)], ids=["nan", "inf"])
 def test_a_non_finite_action_is_a_failed_step_that_leaves_nothing_non_finite(env_and_params, bad):
     env, params = env_and_params
     _, state = env.reset_to(_attack(0, -0.05, start=0.0), params)
-    action = jnp.array([bad, 0.2, 0.0], jnp.float32)
+    action = jnp.array([bad[0], 0.2, bad[1]], jnp.float32)
     obs, next_state, reward, terminated, truncated, info = jax.jit(env.step_env)(state, action, params)
     for name, value in {"obs": obs, "reward": reward, "voltage": next_state.voltage, "action": info["action"]}.items():
         assert bool(jnp.all(jnp.isfinite(value))), name
     assert bool(terminated) and not bool(truncated)
     assert not bool(info["action_valid"]) and bool(info["converged"])
-    np.testing.assert_array_equal(np.asarray(info["action"]), np.asarray(action.at[0].set(0.0)))  # the bad one as 0
+    finite = jnp.where(jnp.isfinite(action), action, 0.0)  # the bad ones as 0
+    np.testing.assert_array_equal(np.asarray(info["action"]), np.asarray(finite))
     obs, state, reward, terminated, _, _ = jax.jit(env.step)(jax.random.key(0), state, action, params)
     assert bool(terminated) and int(state.time_step) == 0, "step starts a fresh episode after a failed one"
     assert bool(jnp.all(jnp.isfinite(obs))) and bool(jnp.all(jnp.isfinite(reward)))
