@@ -1,7 +1,7 @@
 """The owners' consensus base controller under their learned increments (``--consensus-base-gain``,
 ``--consensus-base-coupling``; ``jaxmg.env.actions.ConsensusBase``): with no learned action the owners act as the
 consensus controller does, a learned increment moves the correction the base has moved, what cannot carry it
-refuses it in one line, and the owners' policy files for GridLAB-D carry it."""
+refuses it in one line (the owners' policy files for GridLAB-D carry it: tests/test_gridlabd.py)."""
 
 from __future__ import annotations
 
@@ -137,42 +137,3 @@ def test_what_cannot_hold_a_base_controller_refuses_it_in_one_line(changes, mess
     with pytest.raises(ConfigError) as error:
         _config(consensus_base_coupling=C, **changes)
     assert message in error.value.message(lambda field: "--" + field.replace("_", "-"))
-
-
-def test_the_owners_policy_files_carry_the_base_and_act_as_the_trained_agents(islanded_case, env_and_params, tmp_path):
-    """A policy on the base exported to owner files, its owners run as the federates run them, each reading its
-    neighbours' corrections of the interval before: the same corrections as the environment's, step by step
-    through an attack, and a neighbour's correction changes what an owner holds."""
-    from validate.cosim.owner_policy import OwnerController, OwnerPolicy, export_owner_policies
-
-    trainer, params = make_trainer(
-        islanded_case, _config(consensus_base_gain=K, consensus_base_coupling=C, arming_level=0.0), env_and_params
-    )
-    env = trainer.deployed_env
-    state = trainer.init(jax.random.key(4), params)
-    owners = [OwnerPolicy.load(p) for p in export_owner_policies(env, trainer, state, tmp_path)]
-    names = [o.microgrid for o in owners]
-    assert all(set(o.base_neighbours) == set(names) - {o.microgrid} and o.base_weights == (1.0, 1.0) for o in owners)
-    controllers = [OwnerController(o, env.config.control_interval_s) for o in owners]
-    attack = scenarios(gfm_index=[1], dv=[-0.12], dp=[0.0], start_s=[0.3], duration_s=[100.0]).take(0)
-    obs, env_state = env.reset_to(attack, params)
-
-    @jax.jit
-    def step(obs, env_state):  # the trained agents' deterministic action, then one interval
-        action = trainer.policy_action(state.agents, state.stats, obs[None], jax.random.key(0), True)[0]
-        obs, env_state, *_, info = env.step_env(env_state, action, params)
-        return obs, env_state, info
-
-    width, sent = env.observed_phases_per_agent, dict.fromkeys(names, 0.0)
-    for _ in range(12):
-        reading = np.asarray(obs[:, :width], np.float64)
-        ours = [
-            c.step(reading[k], None, [sent[nb] for nb in o.base_neighbours])
-            for k, (o, c) in enumerate(zip(owners, controllers, strict=True))
-        ]
-        sent = dict(zip(names, ours, strict=True))
-        obs, env_state, info = step(obs, env_state)
-        np.testing.assert_allclose(ours, np.asarray(info["action"]), atol=2e-5)
-    assert np.all(np.abs(np.asarray(info["action"])) > 0.05)  # every owner moved: the base shares the burden
-    one = owners[0]
-    assert one.held(reading[0], 0.2, [0.2, 0.2]) != one.held(reading[0], 0.2, [0.2, 0.6])

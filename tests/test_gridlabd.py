@@ -648,19 +648,22 @@ def test_the_replay_subcommand_replays_a_trained_run_on_gridlabd_and_resumes(tmp
 
 @pytest.mark.parametrize("listening", ["mean", pytest.param("median", marks=[pytest.mark.slow, pytest.mark.long])])
 def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_them(tmp_path, islanded_case, listening):
-    """A communicating policy exported to owner files, its owners run as the federates run them and exchange
-    their messages as the federates do (each about its steady state before the first interval, then each
-    interval's message read in the next): the same corrections as the environment's, step by step through an
-    attack, and a neighbour's message changes what an owner does."""
+    """A communicating policy on the consensus base exported to owner files, its owners run as the federates run
+    them and exchange their messages and corrections as the federates do (each message about its steady state,
+    and a correction of 0, before the first interval, then each interval's read in the next): the same
+    corrections as the environment's, step by step through an attack, and a neighbour's message changes what an
+    owner does, a neighbour's correction what it holds."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
+    small |= {"consensus_base_gain": 0.4, "consensus_base_coupling": 0.1}
     trainer, params = make_trainer(islanded_case, TrainConfig(**small, message_listening=listening))
     env = trainer.deployed_env
     state = trainer.init(jax.random.key(4), params)
     owners = [OwnerPolicy.load(p) for p in export_owner_policies(env, trainer, state, tmp_path)]
     names = [o.microgrid for o in owners]
     assert all(o.message_size == 4 and set(o.neighbours) == set(names) - {o.microgrid} for o in owners)
+    assert all(o.base_neighbours == o.neighbours and o.base_weights == (1.0, 1.0) for o in owners)
     controllers = [OwnerController(o, env.config.control_interval_s) for o in owners]
     sent = {o.microgrid: c.outgoing(1) for o, c in zip(owners, controllers, strict=True)}
     obs, env_state = env.reset_to(params.scenarios.take(0), params)
@@ -672,11 +675,14 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
         obs, env_state, *_, info = env.step_env(env_state, action, params)
         return obs, env_state, info
 
+    shared = dict.fromkeys(names, 0.0)  # the corrections each owner sent last
     for _ in range(15):
         reading = np.asarray(obs[:, :width], np.float64)
         heard = [c.hear([sent[nb] for nb in o.neighbours]) for o, c in zip(owners, controllers, strict=True)]
-        ours = [c.step(reading[k], heard[k]) for k, c in enumerate(controllers)]
+        pairs = enumerate(zip(owners, controllers, strict=True))
+        ours = [c.step(reading[k], heard[k], [shared[nb] for nb in o.base_neighbours]) for k, (o, c) in pairs]
         sent = {o.microgrid: c.outgoing(1) for o, c in zip(owners, controllers, strict=True)}
+        shared = dict(zip(names, ours, strict=True))
         obs, env_state, info = step(obs, env_state)
         theirs = np.asarray(info["applied_correction"]) / float(params.v_correction_scale)
         np.testing.assert_allclose(ours, theirs, atol=2e-5)
@@ -685,6 +691,7 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
     assert owners[0].action(np.zeros(owners[0].observation_size) + 1.0, silent) != owners[0].action(
         np.zeros(owners[0].observation_size) + 1.0, heard[0]
     )
+    assert owners[0].held(reading[0], 0.2, [0.2, 0.2]) != owners[0].held(reading[0], 0.2, [0.2, 0.6])
 
 
 @pytest.mark.slow
