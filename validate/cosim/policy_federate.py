@@ -106,51 +106,47 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            heard = controller.hear(_arrived(fed, heard_in, policy, n, args)) if talks else None
-            corrections = _shared(fed, shared_in, policy, n, args) if based else []
+            heard, corrections = None, []
+            if talks:
+                size = policy.message_size
+                heard = controller.hear(_received(fed, heard_in, policy.neighbours, "message", size, policy, n, args))
+            if based:
+                sent = _received(fed, shared_in, policy.base_neighbours, "correction", 1, policy, n, args)
+                corrections = [None if c is None else float(c[0]) for c in sent]
             correction = controller.step(voltage / v_steady, heard, corrections)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
+            shared = [correction, *shared][:2]
             if (talks or based) and n + 1 < args.steps:
                 fed.request_time(n * args.interval + MESSAGE_SLOT_S)
-            if talks and n + 1 < args.steps:
-                message = controller.outgoing(_age(args, policy.agent, n + 1), _draw(noise_key, n))
-                fed.send_vector(message_out, list(message))
-            shared = [correction, *shared][:2]
-            if based and n + 1 < args.steps:
-                fed.send_vector(shared_out, [shared[_age(args, policy.agent, n + 1) - 1]])
+                age = _age(args, policy.agent, n + 1)
+                if talks:
+                    fed.send_vector(message_out, list(controller.outgoing(age, _draw(noise_key, n))))
+                if based:
+                    fed.send_vector(shared_out, [shared[age - 1]])
     return 0
 
 
-def _message(fed: ValueFederate, subscription, neighbour: str, interval: int) -> np.ndarray:
-    """A neighbour's message for ``interval`` (sent in the interval before); one that never came is an error of
-    the exchange, not a lost message."""
-    message = np.asarray(fed.get_vector(subscription), np.float64)
-    if message.size == 0:
-        raise RunError(f"no message from {neighbour} for the interval at step {interval}")
-    return message
-
-
-def _shared(
-    fed: ValueFederate, shared_in: list, policy: OwnerPolicy, interval: int, args: argparse.Namespace
-) -> list[float | None]:
-    """The base's neighbours' corrections for ``interval`` (shares of their scale, sent in the interval before) as
-    the owner receives them: None where its link lost one (the draws of its messages' links); one that never
-    came is an error of the exchange, not a lost correction."""
-    corrections: list[float | None] = []
-    for k, (subscription, neighbour) in enumerate(zip(shared_in, policy.base_neighbours, strict=True)):
+def _received(
+    fed: ValueFederate,
+    subscriptions: list,
+    neighbours: Sequence[str],
+    what: str,
+    size: int,
+    owner: OwnerPolicy,
+    interval: int,
+    args: argparse.Namespace,
+) -> list[np.ndarray | None]:
+    """The ``size`` values each of ``neighbours`` sent on its ``what`` topic for ``interval`` (in the interval
+    before), as the owner receives them: None where its link lost one (:func:`message_is_lost`, the same draws
+    for messages and corrections); one that never came is an error of the exchange, not a loss."""
+    received: list[np.ndarray | None] = []
+    for k, (subscription, neighbour) in enumerate(zip(subscriptions, neighbours, strict=True)):
         value = np.asarray(fed.get_vector(subscription), np.float64)
-        if value.shape != (1,):
-            raise RunError(f"no correction from {neighbour} for the interval at step {interval}")
-        lost = message_is_lost(args.fault_seed, policy.agent, k, interval, args.message_loss)
-        corrections.append(None if lost else float(value[0]))
-    return corrections
-
-
-def _arrived(fed: ValueFederate, heard_in: list, policy: OwnerPolicy, interval: int, args: argparse.Namespace):
-    """The neighbours' messages for ``interval`` as the owner receives them: None where its link lost one."""
-    messages = [_message(fed, heard_in[k], nb, interval) for k, nb in enumerate(policy.neighbours)]
-    seed, loss = args.fault_seed, args.message_loss
-    return [None if message_is_lost(seed, policy.agent, k, interval, loss) else m for k, m in enumerate(messages)]
+        if value.shape != (size,):
+            raise RunError(f"no {what} of {size} values from {neighbour} for the interval at step {interval}")
+        lost = message_is_lost(args.fault_seed, owner.agent, k, interval, args.message_loss)
+        received.append(None if lost else value)
+    return received
 
 
 def _age(args: argparse.Namespace, agent: int, interval: int) -> int:
