@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import subprocess
 import sys
 
@@ -12,59 +13,93 @@ import pytest
 from jaxmg import cli
 from jaxmg.grid.powerflow.__main__ import main as powerflow_main
 
-
-@pytest.mark.parametrize(
-    "module",
-    [
-        "jaxmg.grid.powerflow",
-        "validate.opendss",
-        "benchmarks.powerflow",
-        "jaxmg.env.simulate",
-        "benchmarks.env_throughput",
-        "train.fedsac",
-        "evaluate.policy",
-        "train.experiments",
-        "evaluate.tune_baselines",
-        "evaluate.benchmark",
-        "evaluate.selection",
-        "evaluate.attack",
-        "evaluate.false_messages",
-        "benchmarks.train_throughput",
-        "validate.gridlabd",
-        "validate.gridlabd.federate",
-        "validate.cosim.policy_federate",
-        "benchmarks.gridlabd_vs_jax",
-        "benchmarks.replay_scaling",
-        "jaxmg.grid.opendss",
-        "validate.opendss.imported",
-        "benchmarks.feeder_scaling",
-        "benchmarks.ecosystem",
-    ],
+HELP_MODULES = (
+    "jaxmg.grid.powerflow",
+    "validate.opendss",
+    "benchmarks.powerflow",
+    "jaxmg.env.simulate",
+    "benchmarks.env_throughput",
+    "train.fedsac",
+    "evaluate.policy",
+    "train.experiments",
+    "evaluate.tune_baselines",
+    "evaluate.benchmark",
+    "evaluate.selection",
+    "evaluate.attack",
+    "evaluate.false_messages",
+    "benchmarks.train_throughput",
+    "validate.gridlabd",
+    "validate.gridlabd.federate",
+    "validate.cosim.policy_federate",
+    "benchmarks.gridlabd_vs_jax",
+    "benchmarks.replay_scaling",
+    "jaxmg.grid.opendss",
+    "validate.opendss.imported",
+    "benchmarks.feeder_scaling",
+    "benchmarks.ecosystem",
 )
-def test_help(module):
-    done = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0
-    assert "usage:" in done.stdout and "--" in done.stdout
+EXPERIMENTS = ("paper", "seeds")
+GRIDLABD_REPORTS = ("replay", "suite", "attacks", "fidelity")
+
+# Runs each command line as ``python -m`` would (runpy, as ``__main__``), one after the other in one interpreter:
+# one JAX import for every command's --help. Prints, as JSON, each one's exit status (or the exception it
+# raised) and its standard output.
+_AS_MAIN = """
+import contextlib, io, json, runpy, sys, warnings
+warnings.simplefilter("ignore", RuntimeWarning)  # runpy's note on a package already imported by an earlier one
+answers = {}
+for line in json.loads(sys.argv[1]):
+    sys.argv = list(line)
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        try:
+            runpy.run_module(line[0], run_name="__main__", alter_sys=True)
+            code = 0
+        except SystemExit as done:
+            code = done.code or 0
+        except Exception as error:  # the command's own failure, reported as its status, not the others'
+            code = f"{type(error).__name__}: {error}"
+    answers[" ".join(line)] = [code, out.getvalue()]
+print(json.dumps(answers))
+"""
 
 
-@pytest.mark.parametrize("command", ["paper", "seeds"])
-def test_every_experiment_answers_help(command):
+@pytest.fixture(scope="module")
+def help_answers() -> dict[str, tuple[int, str]]:
+    """What every entry point (and subcommand) prints for ``--help``, with its exit status, keyed by its line."""
+    lines = [
+        *([m, "--help"] for m in HELP_MODULES),
+        *(["train.experiments", c, "--help"] for c in EXPERIMENTS),
+        *(["validate.gridlabd", c, "--help"] for c in GRIDLABD_REPORTS),
+    ]
     done = subprocess.run(
-        [sys.executable, "-m", "train.experiments", command, "--help"], capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", _AS_MAIN, json.dumps(lines)], capture_output=True, text=True, timeout=300
     )
-    assert done.returncode == 0
-    assert done.stdout.startswith("usage: ") and f" {command} " in done.stdout.splitlines()[0]
-    assert "--total-steps" in done.stdout
+    assert done.returncode == 0, done.stderr
+    return {line: (code, out) for line, (code, out) in json.loads(done.stdout.splitlines()[-1]).items()}
 
 
-@pytest.mark.parametrize("command", ["replay", "suite", "attacks", "fidelity"])
-def test_every_gridlabd_report_answers_help(command):
-    done = subprocess.run(
-        [sys.executable, "-m", "validate.gridlabd", command, "--help"], capture_output=True, text=True, timeout=120
-    )
-    assert done.returncode == 0
-    assert done.stdout.startswith("usage: ") and f" {command} " in done.stdout.splitlines()[0]
-    assert all(flag in done.stdout for flag in ("--workers", "--scheduler", "--out"))
+@pytest.mark.parametrize("module", HELP_MODULES)
+def test_help(module, help_answers):
+    code, out = help_answers[f"{module} --help"]
+    assert code == 0
+    assert "usage:" in out and "--" in out
+
+
+@pytest.mark.parametrize("command", EXPERIMENTS)
+def test_every_experiment_answers_help(command, help_answers):
+    code, out = help_answers[f"train.experiments {command} --help"]
+    assert code == 0
+    assert out.startswith("usage: ") and f" {command} " in out.splitlines()[0]
+    assert "--total-steps" in out
+
+
+@pytest.mark.parametrize("command", GRIDLABD_REPORTS)
+def test_every_gridlabd_report_answers_help(command, help_answers):
+    code, out = help_answers[f"validate.gridlabd {command} --help"]
+    assert code == 0
+    assert out.startswith("usage: ") and f" {command} " in out.splitlines()[0]
+    assert all(flag in out for flag in ("--workers", "--scheduler", "--out"))
 
 
 def test_powerflow_csv_has_one_row_per_node_phase(capsys, standard_network):

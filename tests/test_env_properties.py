@@ -26,7 +26,7 @@ STEPS = 4  # control steps of an episode: enough for every link and meter fault 
 FEW = settings(max_examples=10, deadline=None)
 
 ATTACKS = st.tuples(st.floats(-0.0625, 0.0625, width=32), st.floats(0.0625, 0.3125, width=32))  # (dv pu, start s)
-unit_floats = st.floats(-1.0, 1.0, width=32)
+unit_floats = st.floats(-1.0, 1.0, width=32, allow_subnormal=False)  # XLA on CPU flushes subnormals to 0
 ratios = st.lists(st.floats(0.875, 1.125, width=32), min_size=N_AGENTS * BUSES * 3, max_size=N_AGENTS * BUSES * 3)
 
 
