@@ -124,6 +124,10 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     assert trainer.communication_graph is None  # the base's link carries corrections, no message or reward
     plain, _ = make_trainer(islanded_case, _config(), env_and_params)
     assert plain.env.config.consensus_base is None
+    over_faults = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_faulty_links=True)
+    faulty, _ = make_trainer(islanded_case, over_faults, env_and_params)
+    assert faulty.env.config.consensus_base == dataclasses.replace(base, loss=0.25, late=0.25, delay=1)  # messages'
+    assert faulty.deployed_env.config.consensus_base == base  # judged on healthy links unless a command says not
 
 
 @pytest.mark.parametrize(
@@ -131,9 +135,13 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     [
         ({"action_mode": "absolute"}, "--consensus-base-gain and --consensus-base-coupling need --action-mode"),
         ({"learners": "central"}, "--consensus-base-gain needs per-agent learners"),
+        (
+            {"consensus_base_coupling": 0.0, "consensus_base_faulty_links": True},
+            "--consensus-base-faulty-links needs a consensus base (--consensus-base-gain or",
+        ),
     ],
 )
 def test_what_cannot_hold_a_base_controller_refuses_it_in_one_line(changes, message):
     with pytest.raises(ConfigError) as error:
-        _config(consensus_base_coupling=C, **changes)
+        _config(**{"consensus_base_coupling": C, **changes})
     assert message in error.value.message(lambda field: "--" + field.replace("_", "-"))

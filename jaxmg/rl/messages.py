@@ -20,12 +20,15 @@ make of it, and no owner ever sees another's readings.
 
 from __future__ import annotations
 
+import dataclasses
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxmg.env.actions import ConsensusBase
 from jaxmg.rl.networks import MLP
 
 # The hidden layer of each owner's message encoder.
@@ -59,6 +62,12 @@ class MessageChannel(struct.PyTreeNode):
     @classmethod
     def of(cls, loss: float, late: float, delay: int = 1) -> MessageChannel:
         return cls(loss=jnp.float32(loss), late=jnp.float32(late), delay=delay)
+
+
+def base_over(base: ConsensusBase, channel: MessageChannel) -> ConsensusBase:
+    """``base`` hearing its neighbours' corrections over ``channel``'s faults: the owners' corrections travel
+    the links their messages do, lost and late alike."""
+    return dataclasses.replace(base, loss=float(channel.loss), late=float(channel.late), delay=channel.delay)
 
 
 def message_readings(obs: jax.Array, reading_width: int, age: jax.Array) -> jax.Array:
@@ -146,6 +155,7 @@ __all__ = [
     "LISTENING",
     "MessageChannel",
     "MessageEncoder",
+    "base_over",
     "draw_delivery",
     "graph_array",
     "heard",

@@ -50,7 +50,7 @@ from jaxmg.rl.adversarial_training import (
 )
 from jaxmg.rl.aggregation import CriticTransform, aggregation_round
 from jaxmg.rl.aggregators import AGGREGATORS, aggregation_chain, check_learners, is_aggregation_step, round_key
-from jaxmg.rl.messages import LISTENING, MessageChannel, draw_delivery, graph_array, message_readings
+from jaxmg.rl.messages import LISTENING, MessageChannel, base_over, draw_delivery, graph_array, message_readings
 from jaxmg.rl.normalization import RunningStats, fixed_stats, init_stats, normalize, update_stats
 from jaxmg.rl.options import ConfigError, option
 from jaxmg.rl.replay import ReplayBuffer, Transition, add, init_buffer, sample
@@ -140,6 +140,12 @@ class TrainConfig:
         help="consensus gain c of that controller, towards the neighbours' last corrections (with k 0: none)",
         group="environment",
         low=0,
+    )
+    consensus_base_faulty_links: bool = option(
+        False,
+        help="in training: that controller hears its neighbours' corrections over the messages' training links "
+        "(lost and late as --message-loss and --message-late say; deployed on healthy ones)",
+        group="environment",
     )
     observation_scaling: str = option(
         "running",
@@ -301,6 +307,13 @@ class TrainConfig:
                     f"{name('consensus_base_gain')} and {name('consensus_base_coupling')} need "
                     f"{name('action_mode')} 'incremental' (the base controller moves the correction an owner "
                     f"holds), got {self.action_mode!r}"
+                )
+            )
+        if self.consensus_base_faulty_links and not self.has_consensus_base:
+            raise ConfigError(
+                lambda name: (
+                    f"{name('consensus_base_faulty_links')} needs a consensus base "
+                    f"({name('consensus_base_gain')} or {name('consensus_base_coupling')})"
                 )
             )
         if self.has_consensus_base and self.learners != "per_agent":
@@ -515,8 +528,14 @@ class Trainer:
     @property
     def deployed_env(self) -> MicrogridEnv:
         """The environment the trained agents are judged and deployed in: the training one, behind the owners'
-        voltage alarm at ``config.arming_level``."""
-        return self.env.with_arming_level(self.config.arming_level)
+        voltage alarm at ``config.arming_level``, with its consensus base (if any) on healthy links (a command
+        that judges them over faulty ones says so: :func:`jaxmg.runs.trained.on_message_links`)."""
+        env = self.env.with_arming_level(self.config.arming_level)
+        base = env.config.consensus_base
+        if base is None or not base.faulty:
+            return env
+        healthy = base_over(base, MessageChannel.healthy())
+        return dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=healthy))
 
     @property
     def centralized(self) -> bool:
@@ -1093,6 +1112,8 @@ def make_trainer(
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
     if config.has_consensus_base and graph is not None:
         consensus = ConsensusBase(config.consensus_base_gain, config.consensus_base_coupling, graph)
+        if config.consensus_base_faulty_links:
+            consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))
         env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=consensus))
     return Trainer(env, config, training, graph if talks else None, _adversary_settings(case, config)), params
 

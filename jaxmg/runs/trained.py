@@ -13,7 +13,7 @@ import jax
 from jaxmg.env.environment import EnvParams, MicrogridEnv
 from jaxmg.errors import DataError, UsageError
 from jaxmg.grid.case import Case, load_case
-from jaxmg.rl.messages import MessageChannel
+from jaxmg.rl.messages import MessageChannel, base_over
 from jaxmg.rl.trainer import Trainer, TrainState, make_trainer
 from jaxmg.runs import checkpoint as ckpt
 
@@ -42,8 +42,7 @@ def on_message_links(env: MicrogridEnv, channel: MessageChannel | None) -> Micro
     base = env.config.consensus_base
     if base is None or channel is None:
         return env
-    faulty = dataclasses.replace(base, loss=float(channel.loss), late=float(channel.late), delay=channel.delay)
-    config = dataclasses.replace(env.config, consensus_base=faulty)
+    config = dataclasses.replace(env.config, consensus_base=base_over(base, channel))
     return dataclasses.replace(env, config=config)
 
 
