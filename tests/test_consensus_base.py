@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.env.actions import ConsensusBase
+from jaxmg.env.actions import ConsensusBase, consensus_update
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
@@ -101,6 +101,31 @@ def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_int
     assert on_message_links(env, None) is env
     with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
         dataclasses.replace(env.config.consensus_base, loss=1.5)
+
+
+@pytest.mark.parametrize(
+    ("coupling", "healthy_modes", "late_modes"),
+    [(0.3, [0.1], [0.548, 0.6]), (0.134, [0.598], [0.268, 0.366])],  # docs/training.md: why a late link costs more
+)
+def test_the_consensus_term_follows_the_recursions_whose_modes_the_docs_give(coupling, healthy_modes, late_modes):
+    """With no voltage error, the base's step on a healthy link is ``u <- (I - C D) u + C A u`` and on a late one
+    ``u <- (I - C D) u + C A u_before``; their modes other than agreement (1) have the moduli docs/training.md
+    quotes for the three owners' graph."""
+    graph = np.ones((3, 3)) - np.eye(3)
+    step = np.eye(3) - coupling * np.diag(graph.sum(1))
+    late = np.block([[step, coupling * graph], [np.eye(3), np.zeros((3, 3))]])
+    start = np.array([0.3, -0.2, 0.05])
+    now, before = start, start
+    healthy = start
+    for t in range(1, 13):
+        now, before = consensus_update(now, np.zeros(3), graph, 0.0, coupling, 1.0, before), now
+        healthy = consensus_update(healthy, np.zeros(3), graph, 0.0, coupling, 1.0)
+        np.testing.assert_allclose(now, (np.linalg.matrix_power(late, t) @ np.r_[start, start])[:3], atol=1e-12)
+        np.testing.assert_allclose(healthy, np.linalg.matrix_power(step + coupling * graph, t) @ start, atol=1e-12)
+    for matrix, modes in ((step + coupling * graph, healthy_modes), (late, late_modes)):
+        moduli = np.abs(np.linalg.eigvals(matrix))
+        others = np.unique(np.round(moduli[~np.isclose(np.linalg.eigvals(matrix), 1.0)], 3))
+        np.testing.assert_allclose(others, modes, atol=1e-3)
 
 
 def test_an_environment_with_absolute_actions_refuses_a_base_it_would_ignore(based):
