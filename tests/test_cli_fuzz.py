@@ -48,7 +48,7 @@ MODULES = (
     "validate.opendss.imported",
     "benchmarks.feeder_scaling",
 )
-EXAMPLES_PER_MODULE = 400
+EXAMPLES_PER_MODULE = 200  # each run draws afresh (no example database), so runs add up
 FIXED_VALUES = (
     "0",
     "-1",

@@ -88,6 +88,7 @@ def test_consensus_controller_restores_the_band_after_a_5pct_attack_on_gfm4(env_
     assert action[GFM4] < 0.75 * alone[GFM4]
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in its budget
 def test_consensus_pulls_back_a_microgrid_whose_own_sensor_is_spoofed(env_and_params, adjacency):
     # No attack on the grid, but MG1's owner reads its GFM bus 2 % high. The local integrals fight: MG1 winds
     # its correction to the limit (-1) and its neighbours push back (a circulating reactive flow through the
@@ -116,6 +117,7 @@ def test_consensus_pulls_back_a_microgrid_whose_own_sensor_is_spoofed(env_and_pa
     assert deviation <= float(params.band)
 
 
+@pytest.mark.slow  # in the slow tier to keep the README's test command in its budget
 def test_batch_rollouts_matches_single_rollouts(env_and_params, adjacency):
     env, params = env_and_params
     table = scenarios(gfm_index=[0, GFM4], dv=[0.04, -0.05], dp=[0.0, 0.0], start_s=[0.6, 1.0], duration_s=[9, 9])
