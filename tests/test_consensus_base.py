@@ -18,6 +18,7 @@ from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
+from validate.cosim.owner_policy import PolicyFileError, check_carried
 
 K, C = 0.4, 0.1
 
@@ -98,6 +99,13 @@ def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_int
     late = np.clip(own + C * (adjacency @ EARLIER - adjacency.sum(axis=1) * u), -1, 1)
     np.testing.assert_allclose(held(0.0, 1.0), late, rtol=1e-5, atol=1e-6)  # every one late
     np.testing.assert_array_equal(held(0.0, 0.0), env.held_correction(state, params))  # a healthy link: to the bit
+    shared = dataclasses.replace(env.config.consensus_base, late_share=0.5)  # late corrections at half the coupling
+    halved = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=shared))
+    weighed = np.asarray(on_message_links(halved, MessageChannel.of(0.0, 1.0)).held_correction(state, params))
+    expected = np.clip(own + 0.5 * C * (adjacency @ EARLIER - adjacency.sum(axis=1) * u), -1, 1)
+    np.testing.assert_allclose(weighed, expected, rtol=1e-5, atol=1e-6)
+    healthy = np.asarray(halved.held_correction(state, params))  # nothing late: the share changes nothing
+    np.testing.assert_array_equal(healthy, env.held_correction(state, params))
     assert on_message_links(env, None) is env
     with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
         dataclasses.replace(env.config.consensus_base, loss=1.5)
@@ -153,6 +161,11 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     faulty, _ = make_trainer(islanded_case, over_faults, env_and_params)
     assert faulty.env.config.consensus_base == dataclasses.replace(base, loss=0.25, late=0.25, delay=1)  # messages'
     assert faulty.deployed_env.config.consensus_base == base  # judged on healthy links unless a command says not
+    weighing = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_late_share=0.45)
+    trainer, _ = make_trainer(islanded_case, weighing, env_and_params)
+    assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, late_share=0.45)
+    with pytest.raises(PolicyFileError, match=r"--consensus-base-late-share\) is not carried by the owners"):
+        check_carried(trainer)
 
 
 @pytest.mark.parametrize(
@@ -160,6 +173,10 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     [
         ({"action_mode": "absolute"}, "--consensus-base-gain and --consensus-base-coupling need --action-mode"),
         ({"learners": "central"}, "--consensus-base-gain needs per-agent learners"),
+        (
+            {"consensus_base_coupling": 0.0, "consensus_base_late_share": 0.5},
+            "--consensus-base-late-share needs a consensus base (--consensus-base-gain or",
+        ),
         (
             {"consensus_base_coupling": 0.0, "consensus_base_faulty_links": True},
             "--consensus-base-faulty-links needs a consensus base (--consensus-base-gain or",

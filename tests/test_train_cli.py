@@ -390,6 +390,7 @@ SHARED = {
     # The consensus base controller, off.
     "consensus_base_gain": 0.0,
     "consensus_base_coupling": 0.0,
+    "consensus_base_late_share": 1.0,
     "consensus_base_faulty_links": False,
     "reward_margin": 0.0,
     "sac": {

@@ -67,7 +67,10 @@ class ConsensusBase:
     controller does. That link fails as the messages' links do (:class:`jaxmg.rl.messages.MessageChannel`): a
     correction is lost with ``loss`` (per receiver and sender, every interval; a lost one drops out of the
     receiver's consensus term for that interval), and a sender's corrections are heard ``delay`` intervals older
-    with ``late`` (per sender, every interval). All 0: a perfect link.
+    with ``late`` (per sender, every interval). All 0: a perfect link. A receiver knows which corrections came
+    late (each is stamped with its interval) and couples to those at ``late_share`` of ``consensus_gain``: on a
+    late link the full coupling makes the owners' corrections swing (docs/training.md, why a late neighbour
+    link costs the base so much).
     """
 
     error_gain: float  # k: per unit of the own GFM bus's voltage error, in units of the scale
@@ -76,12 +79,14 @@ class ConsensusBase:
     loss: float = 0.0  # probability that a neighbour's correction does not arrive
     late: float = 0.0  # probability that a sender's correction is heard ``delay`` intervals older
     delay: int = 1  # intervals, at most jaxmg.env.link.MAX_CORRECTION_DELAY
+    late_share: float = 1.0  # share of consensus_gain for a correction heard late (its interval stamp tells)
 
     def __post_init__(self) -> None:
         for name, ok in (
             ("loss", 0.0 <= self.loss <= 1.0),
             ("late", 0.0 <= self.late <= 1.0),
             ("delay", 1 <= self.delay <= MAX_CORRECTION_DELAY),
+            ("late_share", 0.0 <= self.late_share <= 1.0),
         ):
             if not ok:
                 raise ValueError(f"ConsensusBase.{name} = {getattr(self, name)!r} is out of range")

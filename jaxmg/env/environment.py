@@ -372,6 +372,8 @@ class MicrogridEnv:
             lost |= jnp.eye(self.n_agents, dtype=bool)  # nobody hears itself: the diagonal stays ignored
             neighbours = jnp.where(late, state.link.sent[:, base.delay], state.previous_action)
             adjacency = jnp.where(lost, 0.0, adjacency).astype(dtype)
+            if base.late_share != 1.0:  # a late sender's correction weighs less in each receiver's term
+                adjacency = jnp.where(late[None, :], adjacency * base.late_share, adjacency).astype(dtype)
         return consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale, neighbours)
 
     def solved_voltages(

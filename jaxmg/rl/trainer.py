@@ -141,6 +141,13 @@ class TrainConfig:
         group="environment",
         low=0,
     )
+    consensus_base_late_share: float = option(
+        1.0,
+        help="share of that coupling for a neighbour's correction heard late (1: the full coupling)",
+        group="environment",
+        low=0,
+        high=1,
+    )
     consensus_base_faulty_links: bool = option(
         False,
         help="in training: that controller hears its neighbours' corrections over the messages' training links "
@@ -301,23 +308,7 @@ class TrainConfig:
                     f"{name('vertical_embedding')} and {name('message_size')} together: not yet (one or the other)"
                 )
             )
-        if self.has_consensus_base and self.action_mode != "incremental":
-            raise ConfigError(
-                lambda name: (
-                    f"{name('consensus_base_gain')} and {name('consensus_base_coupling')} need "
-                    f"{name('action_mode')} 'incremental' (the base controller moves the correction an owner "
-                    f"holds), got {self.action_mode!r}"
-                )
-            )
-        if self.consensus_base_faulty_links and not self.has_consensus_base:
-            raise ConfigError(
-                lambda name: (
-                    f"{name('consensus_base_faulty_links')} needs a consensus base "
-                    f"({name('consensus_base_gain')} or {name('consensus_base_coupling')})"
-                )
-            )
-        if self.has_consensus_base and self.learners != "per_agent":
-            raise ConfigError(lambda name: f"{name('consensus_base_gain')} needs per-agent learners (the owners')")
+        self._check_consensus_base()
         if self.message_dp_clip_norm > 0 and self.message_size == 0:
             raise ConfigError(lambda name: f"{name('message_dp_clip_norm')} needs {name('message_size')} (messages)")
         if self.message_dp_noise_multiplier > 0 and not self.message_dp_clip_norm > 0:
@@ -364,6 +355,34 @@ class TrainConfig:
                 lambda name: (
                     f"{name('dp_clip_norm')} needs per-agent learners and a mean "
                     f"({', '.join(sorted(privacy.DP_AGGREGATORS))}), got aggregator {self.aggregator!r}"
+                )
+            )
+
+    def _check_consensus_base(self) -> None:
+        """One line for a consensus base the rest of the config cannot carry, or a base option without a base."""
+        if self.has_consensus_base and self.action_mode != "incremental":
+            raise ConfigError(
+                lambda name: (
+                    f"{name('consensus_base_gain')} and {name('consensus_base_coupling')} need "
+                    f"{name('action_mode')} 'incremental' (the base controller moves the correction an owner "
+                    f"holds), got {self.action_mode!r}"
+                )
+            )
+        if self.has_consensus_base and self.learners != "per_agent":
+            raise ConfigError(lambda name: f"{name('consensus_base_gain')} needs per-agent learners (the owners')")
+        given = [
+            field_name
+            for field_name, is_set in (
+                ("consensus_base_late_share", self.consensus_base_late_share != 1.0),
+                ("consensus_base_faulty_links", self.consensus_base_faulty_links),
+            )
+            if is_set
+        ]
+        if given and not self.has_consensus_base:
+            raise ConfigError(
+                lambda name: (
+                    f"{name(given[0])} needs a consensus base "
+                    f"({name('consensus_base_gain')} or {name('consensus_base_coupling')})"
                 )
             )
 
@@ -1111,7 +1130,8 @@ def make_trainer(
     if talks or config.has_consensus_base:
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
     if config.has_consensus_base and graph is not None:
-        consensus = ConsensusBase(config.consensus_base_gain, config.consensus_base_coupling, graph)
+        gains = (config.consensus_base_gain, config.consensus_base_coupling)
+        consensus = ConsensusBase(*gains, graph, late_share=config.consensus_base_late_share)
         if config.consensus_base_faulty_links:
             consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))
         env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=consensus))

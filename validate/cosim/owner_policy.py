@@ -346,6 +346,11 @@ def check_carried(trainer: Trainer) -> None:
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
+    if trainer.config.consensus_base_late_share != 1.0:
+        raise PolicyFileError(
+            "a consensus base that weighs late corrections less (--consensus-base-late-share) is not carried by the "
+            "owners' federates, which do not tell late corrections from fresh ones"
+        )
     if trainer.config.monotone_actor:
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
