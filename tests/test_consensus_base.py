@@ -18,7 +18,7 @@ from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
-from validate.cosim.owner_policy import PolicyFileError, check_carried
+from validate.cosim.owner_policy import OwnerPolicy
 
 K, C = 0.4, 0.1
 
@@ -106,6 +106,20 @@ def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_int
     np.testing.assert_allclose(weighed, expected, rtol=1e-5, atol=1e-6)
     healthy = np.asarray(halved.held_correction(state, params))  # nothing late: the share changes nothing
     np.testing.assert_array_equal(healthy, env.held_correction(state, params))
+    for agent in range(env.n_agents):  # an owner's federate, told which corrections came late, holds the same
+        neighbours = [j for j in range(env.n_agents) if adjacency[agent, j] > 0]
+        owner = OwnerPolicy(
+            *("MG", agent, (0,), (), (), np.zeros(0), np.ones(0), float(params.v_correction_scale), False),
+            base_error_gain=K,
+            base_coupling=C,
+            base_neighbours=tuple(f"MG{j}" for j in neighbours),
+            base_neighbour_agents=tuple(neighbours),
+            base_weights=tuple(float(adjacency[agent, j]) for j in neighbours),
+            base_late_share=0.5,
+        )
+        reading = np.full(3, 1.0 - ERROR[agent])
+        held_there = owner.held(reading, PREVIOUS[agent], [EARLIER[j] for j in neighbours], [True] * len(neighbours))
+        assert held_there == pytest.approx(weighed[agent], rel=1e-5, abs=1e-6)
     assert on_message_links(env, None) is env
     with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
         dataclasses.replace(env.config.consensus_base, loss=1.5)
@@ -164,8 +178,6 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     weighing = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_late_share=0.45)
     trainer, _ = make_trainer(islanded_case, weighing, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, late_share=0.45)
-    with pytest.raises(PolicyFileError, match=r"--consensus-base-late-share\) is not carried by the owners"):
-        check_carried(trainer)
 
 
 @pytest.mark.parametrize(

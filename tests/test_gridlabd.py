@@ -696,15 +696,15 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
 
 @pytest.mark.slow
 def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(tmp_path, islanded_case):
-    """Owners whose policy sends learned messages on a consensus base, replayed through HELICS over message links
-    that lose half the messages and make half of them late: every correction is what the owners' own controllers
-    answer to the voltages they were shown and to their neighbours' messages and corrections of the interval
-    before, lost and late by the case's fault seed (exchanged here in Python as the protocol says), so no message
-    or correction arrived early, or late or lost otherwise."""
+    """Owners whose policy sends learned messages on a consensus base, replayed through HELICS over message links that
+    lose half the messages and make half of them late: every correction is what the owners' own controllers answer
+    to the voltages they were shown and to their neighbours' messages and corrections of the interval before (a late
+    correction at the base's late share of its coupling), lost and late by the case's fault seed (exchanged here in
+    Python as the protocol says), so no message or correction arrived early, or late or lost otherwise."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
-    small |= {"consensus_base_gain": 0.8, "consensus_base_coupling": 0.3}
+    small |= {"consensus_base_gain": 0.8, "consensus_base_coupling": 0.3, "consensus_base_late_share": 0.5}
     small["arming_level"] = 0.0  # always armed: every correction acts
     trainer, params = make_trainer(islanded_case, TrainConfig(**small))
     state = trainer.init(jax.random.key(4), params)
@@ -734,7 +734,8 @@ def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(
             heard.append(c.hear(arrived(p, messages, p.neighbours, n)))
             lost += [m is None for m in arrived(p, messages, p.neighbours, n)]
         for a, (p, c) in enumerate(zip(policies, controllers, strict=True)):
-            ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a], arrived(p, shared, p.base_neighbours, n))
+            stamped = [message_is_late(seed, j, n, rate) for j in p.base_neighbour_agents]  # at half the coupling
+            ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a], arrived(p, shared, p.base_neighbours, n), stamped)
             assert correction[n, a] == pytest.approx(ours * p.v_correction_scale_pu, abs=1e-9)
             history[p.microgrid] = [ours, *history[p.microgrid]][:2]
         messages = sent(n + 1)

@@ -65,11 +65,14 @@ class OwnerPolicy:
     message_clip_norm: float = 0.0
     message_noise_multiplier: float = 0.0
     # The consensus base controller under its increments (jaxmg.env.actions.ConsensusBase; both gains 0: none):
-    # its gains, the owners whose last corrections it reads, and their weights a_ij, in the same order.
+    # its gains, the owners whose last corrections it reads, their agent indices (what a late correction's draw
+    # is about) and their weights a_ij, in the same order, and the share of the coupling a late one gets.
     base_error_gain: float = 0.0
     base_coupling: float = 0.0
     base_neighbours: tuple[str, ...] = ()
+    base_neighbour_agents: tuple[int, ...] = ()
     base_weights: tuple[float, ...] = ()
+    base_late_share: float = 1.0
 
     def correction(self, observation: np.ndarray, previous: float, heard: np.ndarray | None = None) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
@@ -84,11 +87,14 @@ class OwnerPolicy:
         """Whether its increments move a consensus base controller's correction (:meth:`held`)."""
         return self.base_error_gain > 0 or self.base_coupling > 0
 
-    def held(self, reading: np.ndarray, previous: float, corrections: Sequence[float | None]) -> float:
+    def held(
+        self, reading: np.ndarray, previous: float, corrections: Sequence[float | None], late: Sequence[bool] = ()
+    ) -> float:
         """The correction its action moves (:meth:`jaxmg.env.environment.MicrogridEnv.held_correction`): its
         ``previous`` one after the consensus base's step on this interval's ``reading`` (its V/V_ss values, GFM
         bus first) and its neighbours' ``corrections`` as they arrived (in ``base_neighbours``' order; None: lost,
-        out of this interval's consensus term); ``previous`` itself without a base."""
+        out of this interval's consensus term; ``late``: which came late, coupled at ``base_late_share``, none if
+        empty); ``previous`` itself without a base."""
         if not self.has_base:
             return previous
         if len(corrections) != len(self.base_neighbours):
@@ -100,6 +106,8 @@ class OwnerPolicy:
         error[0] = gfm_bus_error(np.asarray(reading, np.float64)[:PHASES_PER_INVERTER])
         gain[0] = self.base_error_gain
         adjacency[0, 1:] = [0.0 if c is None else w for c, w in zip(corrections, self.base_weights, strict=True)]
+        if late:
+            adjacency[0, 1:] *= np.where(np.asarray(late, bool), self.base_late_share, 1.0)
         moved = consensus_update(last, error, adjacency, gain, self.base_coupling, self.v_correction_scale_pu)
         return float(moved[0])
 
@@ -178,7 +186,9 @@ class OwnerPolicy:
             base_error_gain=self.base_error_gain,
             base_coupling=self.base_coupling,
             base_neighbours=np.array(self.base_neighbours, dtype=np.str_),
+            base_neighbour_agents=np.array(self.base_neighbour_agents, np.int64),
             base_weights=np.array(self.base_weights, np.float64),
+            base_late_share=self.base_late_share,
             **arrays,
         )
 
@@ -227,11 +237,13 @@ class OwnerPolicy:
                 message_noise_multiplier=float(data["message_noise_multiplier"]) if m else 0.0,
                 **_base_fields_of(data),
             )
-        if len(policy.base_weights) != len(policy.base_neighbours):
-            raise PolicyFileError(
-                f"{path}: field 'base_weights' has {len(policy.base_weights)} entries for "
-                f"{len(policy.base_neighbours)} base_neighbours"
-            )
+        expected = len(policy.base_neighbours)
+        for field_name in ("base_weights", "base_neighbour_agents"):
+            count = len(getattr(policy, field_name))
+            if count != expected and (count or field_name == "base_weights"):  # a file before the agents: none
+                raise PolicyFileError(f"{path}: field {field_name!r} has {count} entries for {expected} neighbours")
+        if policy.base_late_share != 1.0 and not policy.base_neighbour_agents:
+            raise PolicyFileError(f"{path}: field 'base_late_share' needs 'base_neighbour_agents'")
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
         expected = policy.reading_width * policy.observation_history + int(policy.observe_previous_action)
@@ -252,6 +264,14 @@ def _base_fields_of(data) -> dict:
         "base_coupling": float(data["base_coupling"]),
         "base_neighbours": tuple(str(n) for n in np.atleast_1d(data["base_neighbours"])),
         "base_weights": tuple(float(w) for w in np.atleast_1d(data["base_weights"])),
+        **(
+            {
+                "base_neighbour_agents": tuple(int(j) for j in np.atleast_1d(data["base_neighbour_agents"])),
+                "base_late_share": float(data["base_late_share"]),
+            }
+            if "base_late_share" in data
+            else {}
+        ),
     }
 
 
@@ -346,11 +366,6 @@ def check_carried(trainer: Trainer) -> None:
             "a centralized policy needs every microgrid's voltages; the owners' federates cannot run it "
             "(train with --mode fed or decentralized)"
         )
-    if trainer.config.consensus_base_late_share != 1.0:
-        raise PolicyFileError(
-            "a consensus base that weighs late corrections less (--consensus-base-late-share) is not carried by the "
-            "owners' federates, which do not tell late corrections from fresh ones"
-        )
     if trainer.config.monotone_actor:
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
@@ -430,7 +445,9 @@ def _base_fields(env: MicrogridEnv, agent: int) -> dict:
         "base_error_gain": float(base.error_gain),
         "base_coupling": float(base.consensus_gain),
         "base_neighbours": tuple(names[j] for j in neighbours),
+        "base_neighbour_agents": tuple(neighbours),
         "base_weights": tuple(float(row[j]) for j in neighbours),
+        "base_late_share": float(base.late_share),
     }
 
 
@@ -469,11 +486,16 @@ class OwnerController:
         self.alpha = filter_gain(control_interval_s, policy.arming_filter_s)
 
     def step(
-        self, reading: np.ndarray, heard: np.ndarray | None = None, corrections: Sequence[float | None] = ()
+        self,
+        reading: np.ndarray,
+        heard: np.ndarray | None = None,
+        corrections: Sequence[float | None] = (),
+        late: Sequence[bool] = (),
     ) -> float:
         """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, what the
         owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`), and their
-        ``corrections`` as they arrived when its policy has a consensus base (:meth:`OwnerPolicy.held`)."""
+        ``corrections`` as they arrived, and which came ``late``, when its policy has a consensus base
+        (:meth:`OwnerPolicy.held`)."""
         policy = self.policy
         armed, filtered = alarm(
             self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha
@@ -481,7 +503,7 @@ class OwnerController:
         self.armed, self.filtered = np.asarray(armed), np.asarray(filtered)
         obs = observation(reading, self.previous, policy, self.past)
         if isinstance(policy, OwnerPolicy):
-            held = policy.held(reading, self.previous, corrections)
+            held = policy.held(reading, self.previous, corrections, late)
             correction = policy.correction(obs, held, heard) if self.armed[0] else 0.0
         else:
             correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0

@@ -16,7 +16,8 @@ the case spec says (``--message-late``, ``--message-loss`` from ``--fault-seed``
 whose policy has a consensus base controller under its increments publishes the correction it sent on
 ``<MG>/shared_correction`` (0 before the first interval, then at the same slot each interval) and reads its
 base's neighbours' ``<NB>/shared_correction`` of the interval before; those links fail as its messages' do (a
-late correction is the one of the interval before that, a lost one drops out of the interval's consensus term).
+late correction is the one of the interval before that, coupled at its base's late share since the owner
+knows it came late; a lost one drops out of the interval's consensus term).
 """
 
 from __future__ import annotations
@@ -106,14 +107,15 @@ def serve(args: argparse.Namespace) -> int:
                 )
             if v_steady is None:
                 v_steady = voltage
-            heard, corrections = None, []
+            heard, corrections, late = None, [], []
             if talks:
                 size = policy.message_size
                 heard = controller.hear(_received(fed, heard_in, policy.neighbours, "message", size, policy, n, args))
             if based:
                 sent = _received(fed, shared_in, policy.base_neighbours, "correction", 1, policy, n, args)
                 corrections = [None if c is None else float(c[0]) for c in sent]
-            correction = controller.step(voltage / v_steady, heard, corrections)
+                late = [_age(args, j, n) == 2 for j in policy.base_neighbour_agents]  # each is stamped
+            correction = controller.step(voltage / v_steady, heard, corrections, late)
             fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
             shared = [correction, *shared][:2]
             if (talks or based) and n + 1 < args.steps:
