@@ -182,6 +182,26 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
         OwnerPolicy.load(tmp_path / "short.npz")
 
 
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"base_late_share": float("nan")}, r"field 'base_late_share' = nan is not in \[0, 1\]"),
+        ({"base_late_share": 1.5}, r"field 'base_late_share' = 1.5 is not in \[0, 1\]"),
+        ({"base_neighbour_agents": (0, 2)}, r"field 'base_neighbour_agents' = \[0, 2\]$"),
+        ({"base_neighbour_agents": (1,)}, r"field 'base_neighbour_agents' has 1 entries for 2 base_neighbours"),
+    ],
+)
+def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_the_field(tmp_path, fields, message):
+    base = {"base_error_gain": 0.8, "base_coupling": 0.3, "base_neighbours": ("MG2", "MG3")}
+    base |= {"base_neighbour_agents": (1, 2), "base_weights": (1.0, 1.0), "base_late_share": 0.45}
+    policy = dataclasses.replace(OwnerPolicy.load(_owner_policies(tmp_path)[0]), **base)
+    policy.save(tmp_path / "based.npz")
+    assert OwnerPolicy.load(tmp_path / "based.npz").base_late_share == 0.45  # carried as written
+    dataclasses.replace(policy, **fields).save(tmp_path / "bad.npz")
+    with pytest.raises(PolicyFileError, match=r"bad\.npz: " + message):
+        OwnerPolicy.load(tmp_path / "bad.npz")
+
+
 def test_a_smaller_microgrids_owner_pads_its_readings_as_the_environment_does(tmp_path):
     from validate.cosim.owner_policy import observation
     from validate.gridlabd.federate import agent_voltages

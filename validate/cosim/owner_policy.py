@@ -237,13 +237,7 @@ class OwnerPolicy:
                 message_noise_multiplier=float(data["message_noise_multiplier"]) if m else 0.0,
                 **_base_fields_of(data),
             )
-        expected = len(policy.base_neighbours)
-        for field_name in ("base_weights", "base_neighbour_agents"):
-            count = len(getattr(policy, field_name))
-            if count != expected and (count or field_name == "base_weights"):  # a file before the agents: none
-                raise PolicyFileError(f"{path}: field {field_name!r} has {count} entries for {expected} neighbours")
-        if policy.base_late_share != 1.0 and not policy.base_neighbour_agents:
-            raise PolicyFileError(f"{path}: field 'base_late_share' needs 'base_neighbour_agents'")
+        _check_base(policy, path)
         if policy.obs_mean.shape != (policy.observation_size,) or not np.all(np.isfinite(policy.obs_std)):
             raise PolicyFileError(f"{path}: field 'obs_mean'/'obs_std' does not match the actor's input")
         expected = policy.reading_width * policy.observation_history + int(policy.observe_previous_action)
@@ -253,6 +247,23 @@ class OwnerPolicy:
                 f"the actor takes {policy.observation_size}"
             )
         return policy
+
+
+def _check_base(policy: OwnerPolicy, path: Path) -> None:
+    """Raise :class:`PolicyFileError`, in one line naming the field, if a policy file's consensus base is
+    inconsistent: a neighbour list of another length, another owner's index that is its own, or a late share
+    outside [0, 1]."""
+    expected = len(policy.base_neighbours)
+    for field_name in ("base_weights", "base_neighbour_agents"):
+        count = len(getattr(policy, field_name))
+        if count != expected and (count or field_name == "base_weights"):  # a file before the agents: none
+            raise PolicyFileError(f"{path}: field {field_name!r} has {count} entries for {expected} base_neighbours")
+    if policy.agent in policy.base_neighbour_agents or any(j < 0 for j in policy.base_neighbour_agents):
+        raise PolicyFileError(f"{path}: field 'base_neighbour_agents' = {list(policy.base_neighbour_agents)}")
+    if not 0.0 <= policy.base_late_share <= 1.0:
+        raise PolicyFileError(f"{path}: field 'base_late_share' = {policy.base_late_share!r} is not in [0, 1]")
+    if policy.base_late_share != 1.0 and not policy.base_neighbour_agents:
+        raise PolicyFileError(f"{path}: field 'base_late_share' needs 'base_neighbour_agents'")
 
 
 def _base_fields_of(data) -> dict:
