@@ -1,6 +1,7 @@
 """The aggregation chain: steps compose and keep their own state, a config's chain is the composition it names
 (its poisoning, clipping and noise, then its rule, each drawing from its own key stream), and the rules'
-properties over the owners (order invariance, a poisoned owner's bounded influence)."""
+properties over the owners (order invariance, a poisoned owner's bounded influence); and checkpoints of the train
+state's earlier layouts restore into today's."""
 
 from __future__ import annotations
 
@@ -244,3 +245,23 @@ def test_a_checkpoint_with_the_last_aggregate_as_a_field_of_the_train_state_rest
     with pytest.raises(ckpt.CheckpointError) as refused:
         ckpt.restore(tmp_path / "reading", 1, plain)
     assert "`last_aggregate` field" in str(refused.value) and "\n" not in str(refused.value)
+
+
+def test_a_checkpoint_whose_links_keep_no_heard_corrections_restores_with_nothing_heard(env_and_params, tmp_path):
+    from jaxmg.rl.sac import SACConfig
+    from jaxmg.rl.trainer import Trainer
+    from jaxmg.runs import checkpoint as ckpt
+
+    env, params = env_and_params
+    env = dataclasses.replace(env, config=dataclasses.replace(env.config, observation_history=3))  # as above
+    tiny = {"n_envs": 4, "total_env_steps": 8, "random_env_steps": 8, "sac": SACConfig(batch_size=8)}
+    state = Trainer(env, TrainConfig(**tiny, observation_history=3)).init(jax.random.key(0), params)
+    link = state.env_state.link
+    state = state.replace(env_state=state.env_state.replace(link=link.replace(sent=link.sent + 0.25)))
+    fields = {name: getattr(state, name) for name in state.__dataclass_fields__}
+    env_fields = {name: getattr(state.env_state, name) for name in state.env_state.__dataclass_fields__}
+    fields["env_state"] = {**env_fields, "link": {"sent": state.env_state.link.sent, "applied": link.applied}}
+    _write_checkpoint(tmp_path / "before", fields)
+    restored = ckpt.restore(tmp_path / "before", 1, state)
+    _assert_equal(restored, state)  # the sent corrections as written, nothing heard (the template's zeros)
+    assert not np.any(np.asarray(restored.env_state.link.heard))

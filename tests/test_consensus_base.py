@@ -18,7 +18,7 @@ from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
-from validate.cosim.owner_policy import OwnerPolicy
+from validate.cosim.owner_policy import OwnerController, OwnerPolicy
 
 K, C = 0.4, 0.1
 
@@ -76,7 +76,7 @@ def test_a_learned_increment_moves_the_correction_the_base_has_moved(based):
     state = _state_before_a_step(env, params)
     u, scale = PREVIOUS, float(params.v_correction_scale)
     expected = np.clip(u + K * ERROR / scale + C * (adjacency @ u - adjacency.sum(axis=1) * u), -1, 1)
-    np.testing.assert_allclose(env.held_correction(state, params), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(env.held_correction(state, params)[0], expected, rtol=1e-5, atol=1e-6)
     action = jnp.asarray([1.0, 0.0, -1.0], state.previous_action.dtype)
     sent = jax.jit(env.step_env)(state, action, params)[-1]["action"]
     increment = env.config.action_increment
@@ -93,19 +93,19 @@ def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_int
     own = u + K * ERROR / scale
 
     def held(loss: float, late: float) -> np.ndarray:  # the base's step over a link with these faults
-        return np.asarray(on_message_links(env, MessageChannel.of(loss, late)).held_correction(state, params))
+        return np.asarray(on_message_links(env, MessageChannel.of(loss, late)).held_correction(state, params)[0])
 
     np.testing.assert_allclose(held(1.0, 0.0), np.clip(own, -1, 1), rtol=1e-5, atol=1e-6)  # every one lost
     late = np.clip(own + C * (adjacency @ EARLIER - adjacency.sum(axis=1) * u), -1, 1)
     np.testing.assert_allclose(held(0.0, 1.0), late, rtol=1e-5, atol=1e-6)  # every one late
-    np.testing.assert_array_equal(held(0.0, 0.0), env.held_correction(state, params))  # a healthy link: to the bit
+    np.testing.assert_array_equal(held(0.0, 0.0), env.held_correction(state, params)[0])  # a healthy link: to the bit
     shared = dataclasses.replace(env.config.consensus_base, late_share=0.5)  # late corrections at half the coupling
     halved = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=shared))
-    weighed = np.asarray(on_message_links(halved, MessageChannel.of(0.0, 1.0)).held_correction(state, params))
+    weighed = np.asarray(on_message_links(halved, MessageChannel.of(0.0, 1.0)).held_correction(state, params)[0])
     expected = np.clip(own + 0.5 * C * (adjacency @ EARLIER - adjacency.sum(axis=1) * u), -1, 1)
     np.testing.assert_allclose(weighed, expected, rtol=1e-5, atol=1e-6)
-    healthy = np.asarray(halved.held_correction(state, params))  # nothing late: the share changes nothing
-    np.testing.assert_array_equal(healthy, env.held_correction(state, params))
+    healthy = np.asarray(halved.held_correction(state, params)[0])  # nothing late: the share changes nothing
+    np.testing.assert_array_equal(healthy, env.held_correction(state, params)[0])
     for agent in range(env.n_agents):  # an owner's federate, told which corrections came late, holds the same
         neighbours = [j for j in range(env.n_agents) if adjacency[agent, j] > 0]
         owner = OwnerPolicy(
@@ -123,6 +123,67 @@ def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_int
     assert on_message_links(env, None) is env
     with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
         dataclasses.replace(env.config.consensus_base, loss=1.5)
+
+
+# The corrections each owner heard last (receiver, sender; its own, the diagonal, is never heard).
+HEARD = np.array([[0.0, 0.2, -0.1], [0.4, 0.0, 0.05], [-0.3, 0.6, 0.0]])
+
+
+def test_holding_lost_corrections_a_receiver_keeps_the_last_one_it_heard_at_the_late_share(based):
+    from jaxmg.rl.messages import MessageChannel
+    from jaxmg.runs.trained import on_message_links
+
+    env, params, adjacency = based
+    state = _state_before_a_step(env, params)
+    dtype = state.previous_action.dtype
+    state = state.replace(link=state.link.replace(heard=jnp.asarray(HEARD, dtype)))
+    holding = dataclasses.replace(env.config.consensus_base, hold_lost=True, late_share=0.5)
+    env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=holding))
+    u, scale = PREVIOUS, float(params.v_correction_scale)
+    own = u + K * ERROR / scale
+
+    def held(loss: float, late: float):  # the base's step over a link with these faults, and what is heard after
+        moved, heard = on_message_links(env, MessageChannel.of(loss, late)).held_correction(state, params)
+        return np.asarray(moved), np.asarray(heard)
+
+    moved, heard = held(1.0, 0.0)  # every one lost: each holds what it heard last, at half the coupling
+    expected = np.clip(own + 0.5 * C * ((adjacency * HEARD).sum(axis=1) - adjacency.sum(axis=1) * u), -1, 1)
+    np.testing.assert_allclose(moved, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(heard, HEARD.astype(heard.dtype))  # and keeps it
+    for agent in range(env.n_agents):  # an owner's federate that heard the same and lost them all holds the same
+        neighbours = [j for j in range(env.n_agents) if adjacency[agent, j] > 0]
+        fields = {"base_error_gain": K, "base_coupling": C, "base_neighbours": tuple(f"MG{j}" for j in neighbours)}
+        fields |= {"base_neighbour_agents": tuple(neighbours), "base_late_share": 0.5, "base_hold_lost": True}
+        fields["base_weights"] = tuple(float(adjacency[agent, j]) for j in neighbours)
+        owner = OwnerPolicy(
+            *("MG", agent, (0,), (), (), np.zeros(0), np.ones(0), float(params.v_correction_scale), False), **fields
+        )
+        controller = OwnerController(owner, 0.1)
+        controller.last_heard = [float(HEARD[agent, j]) for j in neighbours]
+        reading, nothing = np.full(3, 1.0 - ERROR[agent]), [None] * len(neighbours)
+        there = owner.held(reading, PREVIOUS[agent], *controller.base_inputs(nothing))
+        assert there == pytest.approx(moved[agent], rel=1e-5, abs=1e-6)
+        dropping = dataclasses.replace(owner, base_hold_lost=False)  # the default: nothing heard, nothing coupled
+        there = dropping.held(reading, PREVIOUS[agent], *OwnerController(dropping, 0.1).base_inputs(nothing))
+        assert there == pytest.approx(np.clip(own[agent], -1, 1), rel=1e-5, abs=1e-6)
+    moved, heard = held(0.0, 1.0)  # every one late, none lost: the interval before's, held from now on
+    expected = np.clip(own + 0.5 * C * (adjacency @ EARLIER - adjacency.sum(axis=1) * u), -1, 1)
+    np.testing.assert_allclose(moved, expected, rtol=1e-5, atol=1e-6)
+    others = ~np.eye(env.n_agents, dtype=bool)
+    np.testing.assert_allclose(heard[others], np.broadcast_to(EARLIER, HEARD.shape)[others], rtol=1e-6)
+    np.testing.assert_array_equal(np.diag(heard), np.diag(HEARD))  # nobody hears itself
+    faulty = on_message_links(env, MessageChannel.of(0.5, 0.0))  # half of them lost: the step carries what is heard
+    action = jnp.zeros(env.n_agents, dtype)
+    after = jax.jit(faulty.step_env)(state, action, params)[1]
+    moved, heard = faulty.held_correction(state, params)
+    np.testing.assert_array_equal(after.link.heard, heard)
+    kept = np.isclose(np.asarray(heard), HEARD) & others  # each pair holds either what it heard or what arrived
+    arrived = np.isclose(np.asarray(heard), np.broadcast_to(PREVIOUS, HEARD.shape)) & others
+    assert np.all((kept | arrived)[others]) and kept[others].any() and arrived[others].any()
+    dropping = dataclasses.replace(faulty.config.consensus_base, hold_lost=False)  # the default drops them
+    plain = dataclasses.replace(faulty, config=dataclasses.replace(faulty.config, consensus_base=dropping))
+    assert not np.allclose(plain.held_correction(state, params)[0], moved)
+    np.testing.assert_array_equal(plain.held_correction(state, params)[1], state.link.heard)
 
 
 @pytest.mark.parametrize(
@@ -178,6 +239,9 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     weighing = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_late_share=0.45)
     trainer, _ = make_trainer(islanded_case, weighing, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, late_share=0.45)
+    holding = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_hold_lost=True)
+    trainer, _ = make_trainer(islanded_case, holding, env_and_params)
+    assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, hold_lost=True)
 
 
 @pytest.mark.parametrize(
@@ -188,6 +252,10 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
         (
             {"consensus_base_coupling": 0.0, "consensus_base_late_share": 0.5},
             "--consensus-base-late-share needs a consensus base (--consensus-base-gain or",
+        ),
+        (
+            {"consensus_base_coupling": 0.0, "consensus_base_hold_lost": True},
+            "--consensus-base-hold-lost needs a consensus base (--consensus-base-gain or",
         ),
         (
             {"consensus_base_coupling": 0.0, "consensus_base_faulty_links": True},

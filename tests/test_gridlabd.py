@@ -189,6 +189,10 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
         ({"base_late_share": 1.5}, r"field 'base_late_share' = 1.5 is not in \[0, 1\]"),
         ({"base_neighbour_agents": (0, 2)}, r"field 'base_neighbour_agents' = \[0, 2\]$"),
         ({"base_neighbour_agents": (1,)}, r"field 'base_neighbour_agents' has 1 entries for 2 base_neighbours"),
+        (
+            {"base_neighbour_agents": (), "base_late_share": 1.0, "base_hold_lost": True},
+            r"field 'base_hold_lost' needs 'base_neighbour_agents'$",
+        ),
     ],
 )
 def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_the_field(tmp_path, fields, message):
@@ -197,6 +201,8 @@ def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_t
     policy = dataclasses.replace(OwnerPolicy.load(_owner_policies(tmp_path)[0]), **base)
     policy.save(tmp_path / "based.npz")
     assert OwnerPolicy.load(tmp_path / "based.npz").base_late_share == 0.45  # carried as written
+    dataclasses.replace(policy, base_hold_lost=True).save(tmp_path / "holding.npz")
+    assert OwnerPolicy.load(tmp_path / "holding.npz").base_hold_lost
     dataclasses.replace(policy, **fields).save(tmp_path / "bad.npz")
     with pytest.raises(PolicyFileError, match=r"bad\.npz: " + message):
         OwnerPolicy.load(tmp_path / "bad.npz")
@@ -719,12 +725,14 @@ def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(
     """Owners whose policy sends learned messages on a consensus base, replayed through HELICS over message links that
     lose half the messages and make half of them late: every correction is what the owners' own controllers answer
     to the voltages they were shown and to their neighbours' messages and corrections of the interval before (a late
-    correction at the base's late share of its coupling), lost and late by the case's fault seed (exchanged here in
-    Python as the protocol says), so no message or correction arrived early, or late or lost otherwise."""
+    correction, and a lost one held at its last value, at the base's late share of its coupling), lost and late by
+    the case's fault seed (exchanged here in Python as the protocol says), so no message or correction arrived
+    early, or late or lost otherwise."""
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
     small |= {"consensus_base_gain": 0.8, "consensus_base_coupling": 0.3, "consensus_base_late_share": 0.5}
+    small["consensus_base_hold_lost"] = True  # a lost correction: the last one heard, at the late share
     small["arming_level"] = 0.0  # always armed: every correction acts
     trainer, params = make_trainer(islanded_case, TrainConfig(**small))
     state = trainer.init(jax.random.key(4), params)

@@ -70,7 +70,9 @@ class ConsensusBase:
     with ``late`` (per sender, every interval). All 0: a perfect link. A receiver knows which corrections came
     late (each is stamped with its interval) and couples to those at ``late_share`` of ``consensus_gain``: on a
     late link the full coupling makes the owners' corrections swing (docs/training.md, why a late neighbour
-    link costs the base so much).
+    link costs the base so much). With ``hold_lost`` a receiver that loses a correction holds the last one it
+    heard from that sender (``jaxmg.env.link.LinkState.heard``) in place of dropping the sender from its term;
+    a held correction is at least an interval old, so it is coupled at ``late_share`` too.
     """
 
     error_gain: float  # k: per unit of the own GFM bus's voltage error, in units of the scale
@@ -80,6 +82,7 @@ class ConsensusBase:
     late: float = 0.0  # probability that a sender's correction is heard ``delay`` intervals older
     delay: int = 1  # intervals, at most jaxmg.env.link.MAX_CORRECTION_DELAY
     late_share: float = 1.0  # share of consensus_gain for a correction heard late (its interval stamp tells)
+    hold_lost: bool = False  # a lost correction: hold the sender's last one heard (False: drop it from the term)
 
     def __post_init__(self) -> None:
         for name, ok in (
@@ -128,13 +131,15 @@ def consensus_update(
         error_gain: (n_agents,) the gain ``k`` of each owner (may be traced).
         consensus_gain: the gain ``c`` (may be traced).
         scale: pu of set-point per unit of correction.
-        neighbours: (n_agents,) each sender's correction as its receivers hear it (None: ``correction``, a
-            perfect link); a lost one is a zero of ``adjacency``.
+        neighbours: (n_agents,) each sender's correction as its receivers hear it, or (n_agents, n_agents) as
+            each receiver ``i`` hears sender ``j``'s (None: ``correction``, a perfect link); a lost one is a zero
+            of ``adjacency``.
     Returns:
         (n_agents,) in [-1, 1].
     """
     heard = correction if neighbours is None else neighbours
-    disagreement = adjacency @ heard - adjacency.sum(axis=1) * correction  # sum_j a_ij (u_j - u_i)
+    heard_sum = (adjacency * heard).sum(axis=1) if heard.ndim == 2 else adjacency @ heard
+    disagreement = heard_sum - adjacency.sum(axis=1) * correction  # sum_j a_ij (u_j - u_i)
     return (correction + error_gain * error / scale + consensus_gain * disagreement).clip(-1.0, 1.0)
 
 

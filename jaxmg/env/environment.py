@@ -312,13 +312,13 @@ class MicrogridEnv:
         chex.assert_shape(action, (self.n_agents,))
         config = self.config
         action_valid, action = finite_action(action)
-        held = self.held_correction(state, params)
+        held, heard = self.held_correction(state, params)
         action = sent_correction(held, action, config.action_mode, config.action_increment)
         # The alarm reads the readings the action was chosen from; a silent owner sends no correction.
         alarm = sound_alarm(state.alarm, state.history.newest, config.arming_level, config.arming_alpha)
         action = silenced(alarm, action)
         key, reading_key, drop_key = jax.random.split(state.key, 3)
-        link = deliver(state.link, params.faults.link, action, drop_key)
+        link = deliver(state.link.replace(heard=heard), params.faults.link, action, drop_key)
         set_points = self.set_points(state, link.applied, params)
         device, outputs, warm, status = advance(params.model, state.device, state.outputs, state.warm, set_points)
         voltage, converged = self.solved_voltages(outputs, status, state.voltage, params)
@@ -346,15 +346,16 @@ class MicrogridEnv:
         truncated = time_step >= config.episode_steps
         return self.observe(next_state, params), next_state, reward, terminated, truncated, info
 
-    def held_correction(self, state: EnvState, params: EnvParams) -> jax.Array:
+    def held_correction(self, state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
         """(n_agents,) the correction an owner's action moves: the one it sent last, or, with a consensus base
         controller (``config.consensus_base``), that one after the base's step on the owner's newest reading of
         its GFM bus and its neighbours' last corrections as its link delivers them
         (:func:`jaxmg.env.actions.consensus_update`; a faulty link's draws come from a stream of the state's key
-        that no other fault uses)."""
+        that no other fault uses); and (n_agents, n_agents) the corrections each owner has heard last after this
+        interval, ``state.link.heard`` unless the base holds lost corrections over a faulty link."""
         base = self.config.consensus_base
         if base is None:
-            return state.previous_action
+            return state.previous_action, state.link.heard
         if self.config.action_mode != "incremental":
             raise ValueError(
                 f"a consensus base controller needs the incremental action mode, got {self.config.action_mode!r}: "
@@ -364,17 +365,26 @@ class MicrogridEnv:
         dtype = state.previous_action.dtype
         gain = jnp.ones(self.n_agents, dtype) * base.error_gain
         adjacency, scale = jnp.asarray(base.adjacency, dtype), params.v_correction_scale
-        neighbours = None
+        neighbours, heard = None, state.link.heard
         if base.faulty:
             late_key, loss_key = jax.random.split(jax.random.fold_in(state.key, NEIGHBOUR_LINK_STREAM))
             late = jax.random.uniform(late_key, (self.n_agents,)) < base.late  # per sender
             lost = jax.random.uniform(loss_key, adjacency.shape) < base.loss  # per receiver and sender
-            lost |= jnp.eye(self.n_agents, dtype=bool)  # nobody hears itself: the diagonal stays ignored
-            neighbours = jnp.where(late, state.link.sent[:, base.delay], state.previous_action)
-            adjacency = jnp.where(lost, 0.0, adjacency).astype(dtype)
-            if base.late_share != 1.0:  # a late sender's correction weighs less in each receiver's term
-                adjacency = jnp.where(late[None, :], adjacency * base.late_share, adjacency).astype(dtype)
-        return consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale, neighbours)
+            itself = jnp.eye(self.n_agents, dtype=bool)  # nobody hears itself: the diagonal stays ignored
+            lost |= itself
+            arrived = jnp.where(late, state.link.sent[:, base.delay], state.previous_action)
+            stale = jnp.broadcast_to(late[None, :], adjacency.shape)  # per receiver and sender
+            if base.hold_lost:  # a lost correction: the receiver holds the last one it heard from that sender
+                heard = jnp.where(lost, heard, arrived[None, :])
+                neighbours, stale = heard, stale | lost
+                adjacency = jnp.where(itself, 0.0, adjacency).astype(dtype)
+            else:  # a lost correction drops out of the receiver's term
+                neighbours = arrived
+                adjacency = jnp.where(lost, 0.0, adjacency).astype(dtype)
+            if base.late_share != 1.0:  # a correction heard late (or held) weighs less in its receiver's term
+                adjacency = jnp.where(stale, adjacency * base.late_share, adjacency).astype(dtype)
+        moved = consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale, neighbours)
+        return moved, heard
 
     def solved_voltages(
         self, outputs: Outputs, status: StepStatus, last_valid: jax.Array, params: EnvParams

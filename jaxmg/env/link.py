@@ -38,16 +38,19 @@ class LinkFaults(struct.PyTreeNode):
 
 
 class LinkState(struct.PyTreeNode):
-    """What the links carry: the corrections sent, and the one each GFM holds."""
+    """What the links carry: the corrections sent, the one each GFM holds, and the neighbours' corrections each
+    owner heard last over the consensus base's link (:class:`jaxmg.env.actions.ConsensusBase`)."""
 
     sent: jax.Array  # (n_agents, MAX_CORRECTION_DELAY + 1) the corrections sent, newest first, action units
     applied: jax.Array  # (n_agents,) the correction each GFM holds (the last one that reached it), action units
+    heard: jax.Array  # (n_agents, n_agents) receiver i, sender j: the last correction i heard from j, action units
 
     @classmethod
     def idle(cls, n_agents: int, dtype: jnp.dtype) -> LinkState:
-        """Nothing sent yet, nothing applied."""
+        """Nothing sent yet, nothing applied, nothing heard (a correction is 0 before its owner's first)."""
         zeros = jnp.zeros(n_agents, dtype)
-        return cls(sent=jnp.zeros((n_agents, MAX_CORRECTION_DELAY + 1), dtype), applied=zeros)
+        sent = jnp.zeros((n_agents, MAX_CORRECTION_DELAY + 1), dtype)
+        return cls(sent=sent, applied=zeros, heard=jnp.zeros((n_agents, n_agents), dtype))
 
 
 def deliver(link: LinkState, faults: LinkFaults, correction: jax.Array, key: jax.Array) -> LinkState:
@@ -58,7 +61,7 @@ def deliver(link: LinkState, faults: LinkFaults, correction: jax.Array, key: jax
     arrived = jnp.take_along_axis(sent, delay[:, None], axis=1)[:, 0]
     drop_prob = faults.correction_drop_prob
     dropped = jax.random.uniform(key, correction.shape, drop_prob.dtype) < drop_prob
-    return LinkState(sent=sent, applied=jnp.where(dropped, link.applied, arrived))
+    return link.replace(sent=sent, applied=jnp.where(dropped, link.applied, arrived))
 
 
 __all__ = ["MAX_CORRECTION_DELAY", "LinkFaults", "LinkState", "deliver"]

@@ -148,6 +148,12 @@ class TrainConfig:
         low=0,
         high=1,
     )
+    consensus_base_hold_lost: bool = option(
+        False,
+        help="that controller holds a neighbour's last correction heard when one is lost, coupled at the late "
+        "share (off: a lost one drops out of its consensus term)",
+        group="environment",
+    )
     consensus_base_faulty_links: bool = option(
         False,
         help="in training: that controller hears its neighbours' corrections over the messages' training links "
@@ -374,6 +380,7 @@ class TrainConfig:
             field_name
             for field_name, is_set in (
                 ("consensus_base_late_share", self.consensus_base_late_share != 1.0),
+                ("consensus_base_hold_lost", self.consensus_base_hold_lost),
                 ("consensus_base_faulty_links", self.consensus_base_faulty_links),
             )
             if is_set
@@ -1131,7 +1138,9 @@ def make_trainer(
         graph = tuple(tuple(float(a) for a in row) for row in microgrid_adjacency(case, env))
     if config.has_consensus_base and graph is not None:
         gains = (config.consensus_base_gain, config.consensus_base_coupling)
-        consensus = ConsensusBase(*gains, graph, late_share=config.consensus_base_late_share)
+        consensus = ConsensusBase(
+            *gains, graph, late_share=config.consensus_base_late_share, hold_lost=config.consensus_base_hold_lost
+        )
         if config.consensus_base_faulty_links:
             consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))
         env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=consensus))

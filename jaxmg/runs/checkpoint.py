@@ -334,7 +334,8 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     without an ``aggregation`` field: its ``last_aggregate`` field (which that layout held for the configs that
     read the last aggregate) becomes the state of every step of the aggregation chain that keeps one. One whose
     agents have no message encoder (``AgentState.encoder``), written before messages existed: it restores into a
-    config without messages.
+    config without messages. One whose environment states' links keep no ``heard`` corrections, written before
+    the consensus base could hold lost ones: the template's (nothing heard), which no other config reads.
     """
     abstract = _without_empty(jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template))
     why = damage(folder, step, _writes_checksums(folder))
@@ -342,12 +343,14 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged ({why})")
     checkpoints = _reader(folder)
     try:
-        stored, stored_agent = _stored_fields(folder, step)
+        stored, stored_agent, stored_link = _stored_fields(folder, step)
         before_chain_state = "aggregation" not in stored
         before_messages = "encoder" not in stored_agent
         without_adversary = "adversary" not in stored
+        before_heard = "heard" not in stored_link
+        legacy = before_chain_state or before_messages or without_adversary or before_heard
         layout: Any = abstract
-        if before_chain_state or before_messages or without_adversary:
+        if legacy:
             where = f"{folder}: checkpoint {step}"
             if before_chain_state:
                 layout = _without_chain_state(abstract, "last_aggregate" in stored, where)
@@ -359,6 +362,8 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
                 if template.adversary is not None:
                     raise CheckpointError(f"{where}: written without the training adversary this config trains against")
                 del layout["adversary"]
+            if before_heard:
+                layout["env_state"] = _without_heard(abstract.env_state)
         try:
             restored = checkpoints.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(layout)))
         except Exception as error:
@@ -366,8 +371,12 @@ def restore(folder: Path, step: int, template: TrainState) -> TrainState:
     finally:
         checkpoints.close()
     state = restored["state"]
-    if not (before_chain_state or before_messages or without_adversary):
+    if not legacy:
         return _refilled(template, state)
+    if before_heard:
+        env_state = state["env_state"]
+        link = template.env_state.link.replace(**env_state.pop("link"))
+        state["env_state"] = template.env_state.replace(**env_state, link=link)
     if before_messages:
         state["agents"] = template.agents.replace(**state["agents"])
     if not before_chain_state:
@@ -389,14 +398,15 @@ def _refilled(template: TrainState, restored: TrainState) -> TrainState:
     return jax.tree_util.tree_map(lambda own, stored: own if stored is None else stored, template, restored)
 
 
-def _stored_fields(folder: Path, step: int) -> tuple[set[str], set[str]]:
-    """The top-level fields of the train state that checkpoint ``step`` holds, and those of its agents."""
+def _stored_fields(folder: Path, step: int) -> tuple[set[str], set[str], set[str]]:
+    """The top-level fields of the train state that checkpoint ``step`` holds, those of its agents, and those of
+    its environment states' links."""
     handlers = {"state": ocp.StandardCheckpointHandler(), "record": ocp.JsonCheckpointHandler()}
     options = ocp.CheckpointManagerOptions(create=False)
     reader = ocp.CheckpointManager(folder.resolve() / "checkpoints", options=options, item_handlers=handlers)
     try:
         state = reader.item_metadata(step)["state"]
-        return set(state.keys()), set(state["agents"].keys())
+        return set(state.keys()), set(state["agents"].keys()), set(state["env_state"]["link"].keys())
     except Exception as error:
         raise CheckpointError(f"{folder}: checkpoint {step} is damaged or incomplete ({error})") from None
     finally:
@@ -409,6 +419,15 @@ def _without_encoder(agents: Any, where: str) -> dict[str, Any]:
     if jax.tree_util.tree_leaves((agents.encoder, agents.encoder_opt)):
         raise CheckpointError(f"{where}: written without message encoders, which this config's messages need")
     return {f.name: getattr(agents, f.name) for f in dataclasses.fields(agents) if f.name not in ENCODER_FIELDS}
+
+
+def _without_heard(env_state: Any) -> dict[str, Any]:
+    """The abstract environment states of a checkpoint written before the consensus base held lost corrections:
+    every field, and of the link's every one but ``heard``."""
+    fields = {f.name: getattr(env_state, f.name) for f in dataclasses.fields(env_state)}
+    fields["link"] = {f.name: getattr(env_state.link, f.name) for f in dataclasses.fields(env_state.link)}
+    del fields["link"]["heard"]
+    return fields
 
 
 # The agents' fields that checkpoints written before learned messages lack.

@@ -66,13 +66,15 @@ class OwnerPolicy:
     message_noise_multiplier: float = 0.0
     # The consensus base controller under its increments (jaxmg.env.actions.ConsensusBase; both gains 0: none):
     # its gains, the owners whose last corrections it reads, their agent indices (what a late correction's draw
-    # is about) and their weights a_ij, in the same order, and the share of the coupling a late one gets.
+    # is about) and their weights a_ij, in the same order, the share of the coupling a late one gets, and whether
+    # a lost one is held at its last value (OwnerController keeps it) in place of dropping out of the term.
     base_error_gain: float = 0.0
     base_coupling: float = 0.0
     base_neighbours: tuple[str, ...] = ()
     base_neighbour_agents: tuple[int, ...] = ()
     base_weights: tuple[float, ...] = ()
     base_late_share: float = 1.0
+    base_hold_lost: bool = False
 
     def correction(self, observation: np.ndarray, previous: float, heard: np.ndarray | None = None) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
@@ -189,6 +191,7 @@ class OwnerPolicy:
             base_neighbour_agents=np.array(self.base_neighbour_agents, np.int64),
             base_weights=np.array(self.base_weights, np.float64),
             base_late_share=self.base_late_share,
+            base_hold_lost=self.base_hold_lost,
             **arrays,
         )
 
@@ -262,8 +265,12 @@ def _check_base(policy: OwnerPolicy, path: Path) -> None:
         raise PolicyFileError(f"{path}: field 'base_neighbour_agents' = {list(policy.base_neighbour_agents)}")
     if not 0.0 <= policy.base_late_share <= 1.0:
         raise PolicyFileError(f"{path}: field 'base_late_share' = {policy.base_late_share!r} is not in [0, 1]")
-    if policy.base_late_share != 1.0 and not policy.base_neighbour_agents:
-        raise PolicyFileError(f"{path}: field 'base_late_share' needs 'base_neighbour_agents'")
+    for field_name, is_set in (
+        ("base_late_share", policy.base_late_share != 1.0),
+        ("base_hold_lost", policy.base_hold_lost),
+    ):
+        if is_set and not policy.base_neighbour_agents:
+            raise PolicyFileError(f"{path}: field {field_name!r} needs 'base_neighbour_agents'")
 
 
 def _base_fields_of(data) -> dict:
@@ -283,6 +290,7 @@ def _base_fields_of(data) -> dict:
             if "base_late_share" in data
             else {}
         ),
+        **({"base_hold_lost": bool(data["base_hold_lost"])} if "base_hold_lost" in data else {}),
     }
 
 
@@ -459,6 +467,7 @@ def _base_fields(env: MicrogridEnv, agent: int) -> dict:
         "base_neighbour_agents": tuple(neighbours),
         "base_weights": tuple(float(row[j]) for j in neighbours),
         "base_late_share": float(base.late_share),
+        "base_hold_lost": bool(base.hold_lost),
     }
 
 
@@ -495,6 +504,8 @@ class OwnerController:
         self.armed = np.array([policy.arming_level <= 0])
         self.filtered = np.zeros((1, len(policy.inverters)))
         self.alpha = filter_gain(control_interval_s, policy.arming_filter_s)
+        # The last correction heard from each of its base's neighbours (0 before a neighbour's first).
+        self.last_heard = [0.0] * len(policy.base_neighbours) if isinstance(policy, OwnerPolicy) else []
 
     def step(
         self,
@@ -506,7 +517,8 @@ class OwnerController:
         """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, what the
         owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`), and their
         ``corrections`` as they arrived, and which came ``late``, when its policy has a consensus base
-        (:meth:`OwnerPolicy.held`)."""
+        (:meth:`OwnerPolicy.held`; a base that holds lost corrections takes the last one heard for a lost one, as
+        late as one that came late)."""
         policy = self.policy
         armed, filtered = alarm(
             self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha
@@ -514,13 +526,26 @@ class OwnerController:
         self.armed, self.filtered = np.asarray(armed), np.asarray(filtered)
         obs = observation(reading, self.previous, policy, self.past)
         if isinstance(policy, OwnerPolicy):
-            held = policy.held(reading, self.previous, corrections, late)
+            held = policy.held(reading, self.previous, *self.base_inputs(corrections, late))
             correction = policy.correction(obs, held, heard) if self.armed[0] else 0.0
         else:
             correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0
         self.previous = correction
         self.past = [np.asarray(reading), *self.past][: policy.observation_history - 1]
         return correction
+
+    def base_inputs(
+        self, corrections: Sequence[float | None], late: Sequence[bool] = ()
+    ) -> tuple[Sequence[float | None], Sequence[bool]]:
+        """Its neighbours' ``corrections`` (None: lost) and which came ``late``, as its consensus base couples
+        them: as they are, or, when its base holds lost corrections, a lost one replaced by the last one it heard
+        from that neighbour and counted late; it remembers what it hears."""
+        policy = self.policy
+        if not isinstance(policy, OwnerPolicy) or not policy.base_hold_lost or len(corrections) != len(self.last_heard):
+            return corrections, late  # (OwnerPolicy.held refuses a count of corrections that is not its neighbours')
+        stale = [c is None or (bool(late[k]) if late else False) for k, c in enumerate(corrections)]
+        self.last_heard = [self.last_heard[k] if c is None else float(c) for k, c in enumerate(corrections)]
+        return list(self.last_heard), stale
 
     def outgoing(self, age: int, key=None) -> np.ndarray:
         """The message this owner sends for the next interval: about the reading ``age`` intervals old in that
