@@ -577,3 +577,28 @@ def test_the_help_is_one_paragraph_and_the_grouped_options():
         "vertical critic:",
     ]
     assert "--twin-fraction X" in sections[2] and "--batch-size N" in sections[4]
+
+
+def test_a_reward_margin_narrows_the_training_band_and_one_the_reward_cannot_feel_is_refused(
+    islanded_case, tmp_path, capsys
+):
+    import jax.numpy as jnp
+
+    from jaxmg.rl.trainer import TrainConfig, make_trainer
+    from train.fedsac import main
+
+    trainer, params = make_trainer(islanded_case, TrainConfig(reward_margin=0.002))  # the paper's reward
+    narrowed = trainer.training_params(params)
+    assert float(narrowed.band) == pytest.approx(float(params.band) - 0.002)
+    env = trainer.env
+    within = jnp.broadcast_to(params.v_steady, (env.n_agents, env.max_inverters_per_agent, 3)) * 1.009
+    idle, attacked = jnp.zeros(env.n_agents), jnp.asarray(True)
+    assert np.all(np.asarray(env.reward(within, idle, attacked, params)) == 0)  # inside the case's band
+    assert np.all(np.asarray(env.reward(within, idle, attacked, narrowed)) < 0)  # outside the training band
+    # The default preset's reward tracks the voltage inside the band at the voltage weight: no band enters it.
+    assert main(["--reward-margin", "0.002", "--out", str(tmp_path / "run")]) == 2
+    assert _one_line_error(capsys) == (
+        "error: --reward-margin 0.002 changes nothing with --tracking-weight 10.0, the case's voltage weight: the "
+        "reward is then the same inside the band and outside it"
+    )
+    assert not (tmp_path / "run").exists()

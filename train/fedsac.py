@@ -346,6 +346,8 @@ def _trainer(case: Case, config: TrainConfig) -> tuple[Trainer, EnvParams]:
     """The trainer of ``config`` on ``case``; a rule the case cannot serve is a :class:`UsageError` naming its flag."""
     try:
         return make_trainer(case, config)
+    except ConfigError as error:  # a combination the case's reward cannot serve
+        raise UsageError(error.naming(FLAGS)) from None
     except ValueError as error:
         # A rule that needs more learners than the case has, or a compromised owner it does not have.
         if not str(error).startswith(("aggregator ", "poisoned_owner ")):

@@ -167,7 +167,12 @@ class TrainConfig:
         choices=OBSERVATION_SCALINGS,
     )
     reward_margin: float = option(
-        0.0, help="pu by which the training reward's band is narrower", group="environment", low=0, below=0.01
+        0.0,
+        help="pu by which the training reward's band is narrower (needs a tracking weight other than the voltage "
+        "weight: at it no band enters the reward)",
+        group="environment",
+        low=0,
+        below=0.01,
     )
     tracking_weight: float = option(
         0.0, help="per pu: the training reward's penalty on deviations inside the band", group="environment", low=0
@@ -1129,6 +1134,7 @@ def make_trainer(
             arming_level=0.0,
         )
         env = dataclasses.replace(env, config=settings)
+    _check_reward_margin(config, env)
     training = load_training_distribution(case, env.config) if config.randomize else None
     if training is not None and not config.benign_episodes:
         training = dataclasses.replace(training, events=None)
@@ -1145,6 +1151,19 @@ def make_trainer(
             consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))
         env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=consensus))
     return Trainer(env, config, training, graph if talks else None, _adversary_settings(case, config)), params
+
+
+def _check_reward_margin(config: TrainConfig, env: MicrogridEnv) -> None:
+    """Refuse a reward margin that would change nothing: with a tracking weight equal to the case's voltage
+    weight the reward charges a deviation alike inside the band and outside it, so no band enters it."""
+    if config.reward_margin > 0 and config.tracking_weight == env.config.voltage_weight:
+        raise ConfigError(
+            lambda name: (
+                f"{name('reward_margin')} {config.reward_margin} changes nothing with {name('tracking_weight')} "
+                f"{config.tracking_weight}, the case's voltage weight: the reward is then the same inside the band "
+                "and outside it"
+            )
+        )
 
 
 def _adversary_settings(case: Case, config: TrainConfig) -> AdversarySettings | None:
