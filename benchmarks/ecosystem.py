@@ -119,7 +119,7 @@ def rejax_sac(env: MicrogridEnv, params: EnvParams, total_steps: int) -> None:
     )
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+def build_parser() -> cli.ArgumentParser:
     parser = cli.ArgumentParser(description=__doc__)
     parser.add_argument("--case", default=DEFAULT_ISLANDED_CASE, help=f"the case (default {DEFAULT_ISLANDED_CASE})")
     parser.add_argument(
@@ -129,7 +129,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--episodes", type=cli.positive_int, default=2, help="episodes timed per size (default 2)")
     parser.add_argument("--marl-envs", type=cli.positive_int, default=64, help="JaxMARL envs (default 64)")
     parser.add_argument("--rejax-steps", type=cli.non_negative_int, default=0, help="rejax SAC env-steps (0: skip)")
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

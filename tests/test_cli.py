@@ -9,35 +9,11 @@ import subprocess
 import sys
 
 import pytest
+from entry_points import COMMANDS, PARSER_MODULES, PROGRAMS, SOURCES
 
 from jaxmg import cli
 from jaxmg.grid.powerflow.__main__ import main as powerflow_main
 
-HELP_MODULES = (
-    "jaxmg.grid.powerflow",
-    "validate.opendss",
-    "benchmarks.powerflow",
-    "jaxmg.env.simulate",
-    "benchmarks.env_throughput",
-    "train.fedsac",
-    "evaluate.policy",
-    "train.experiments",
-    "evaluate.tune_baselines",
-    "evaluate.benchmark",
-    "evaluate.selection",
-    "evaluate.attack",
-    "evaluate.false_messages",
-    "benchmarks.train_throughput",
-    "validate.gridlabd",
-    "validate.gridlabd.federate",
-    "validate.cosim.policy_federate",
-    "benchmarks.gridlabd_vs_jax",
-    "benchmarks.replay_scaling",
-    "jaxmg.grid.opendss",
-    "validate.opendss.imported",
-    "benchmarks.feeder_scaling",
-    "benchmarks.ecosystem",
-)
 EXPERIMENTS = ("paper", "seeds")
 GRIDLABD_REPORTS = ("replay", "suite", "attacks", "fidelity")
 
@@ -68,7 +44,7 @@ print(json.dumps(answers))
 def help_answers() -> dict[str, tuple[int, str]]:
     """What every entry point (and subcommand) prints for ``--help``, with its exit status, keyed by its line."""
     lines = [
-        *([m, "--help"] for m in HELP_MODULES),
+        *([m, "--help"] for m in COMMANDS),
         *(["train.experiments", c, "--help"] for c in EXPERIMENTS),
         *(["validate.gridlabd", c, "--help"] for c in GRIDLABD_REPORTS),
     ]
@@ -79,11 +55,25 @@ def help_answers() -> dict[str, tuple[int, str]]:
     return {line: (code, out) for line, (code, out) in json.loads(done.stdout.splitlines()[-1]).items()}
 
 
-@pytest.mark.parametrize("module", HELP_MODULES)
+@pytest.mark.parametrize("module", COMMANDS)
 def test_help(module, help_answers):
     code, out = help_answers[f"{module} --help"]
     assert code == 0
     assert "usage:" in out and "--" in out
+
+
+def test_every_program_builds_its_parser_in_one_place():
+    """A module that runs as a program defines ``build_parser``, or is a ``__main__.py`` handing over to one that
+    does, so that the tests of ``--help`` and of hostile argument lists find it."""
+    sources = dict(SOURCES)
+    stray = [
+        name
+        for name in PROGRAMS
+        if name not in PARSER_MODULES
+        and not any(f"from {parser} import main" in sources[name] for parser in PARSER_MODULES)
+    ]
+    assert not stray, f"programs without build_parser: {stray}"
+    assert {"train.fedsac", "validate.gridlabd", "evaluate.benchmark", "validate.opendss"} <= set(COMMANDS)
 
 
 @pytest.mark.parametrize("command", EXPERIMENTS)

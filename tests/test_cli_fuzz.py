@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from entry_points import PARSER_MODULES
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -22,32 +23,6 @@ from jaxmg import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
-MODULES = (
-    "jaxmg.grid.powerflow.__main__",
-    "jaxmg.env.simulate",
-    "train.fedsac",
-    "evaluate.policy",
-    "train.experiments",
-    "evaluate.tune_baselines",
-    "evaluate.benchmark",
-    "evaluate.selection",
-    "evaluate.attack",
-    "evaluate.false_messages",
-    "train.federated",
-    "validate.opendss.crosscheck",
-    "validate.gridlabd.__main__",
-    "validate.gridlabd.federate",
-    "validate.cosim.policy_federate",
-    "benchmarks.powerflow",
-    "benchmarks.env_throughput",
-    "benchmarks.train_throughput",
-    "benchmarks.gridlabd_vs_jax",
-    "benchmarks.federation_latency",
-    "benchmarks.replay_scaling",
-    "jaxmg.grid.opendss.__main__",
-    "validate.opendss.imported",
-    "benchmarks.feeder_scaling",
-)
 EXAMPLES_PER_MODULE = 200  # each run draws afresh (no example database), so runs add up
 FIXED_VALUES = (
     "0",
@@ -131,7 +106,7 @@ def argument_lists(root: Path, parser) -> st.SearchStrategy[list[str]]:
     return st.one_of(soup, formed)
 
 
-@pytest.mark.parametrize("name", MODULES)
+@pytest.mark.parametrize("name", PARSER_MODULES)
 def test_any_argument_list_parses_or_ends_in_one_line(name, sandbox, capsys):
     module = importlib.import_module(name)
 
