@@ -186,6 +186,17 @@ def test_holding_lost_corrections_a_receiver_keeps_the_last_one_it_heard_at_the_
     np.testing.assert_array_equal(plain.held_correction(state, params)[1], state.link.heard)
 
 
+def test_what_each_receiver_hears_of_itself_is_ignored_as_the_diagonal_of_the_graph_is():
+    """Told per receiver and sender (n, n), the consensus term ignores a receiver's own entry and the graph's
+    diagonal alike: it equals the term over a graph without a diagonal."""
+    correction, error = np.array([0.3, -0.2, 0.05]), np.array([0.01, 0.0, -0.02])
+    heard = np.array([[0.9, 0.2, -0.1], [0.4, -0.7, 0.05], [-0.3, 0.6, 0.5]])
+    graph = np.ones((3, 3)) - np.eye(3)
+    expected = consensus_update(correction, error, graph, 0.4, 0.3, 0.06, heard * graph)
+    np.testing.assert_allclose(consensus_update(correction, error, graph, 0.4, 0.3, 0.06, heard), expected)
+    np.testing.assert_allclose(consensus_update(correction, error, graph + np.eye(3), 0.4, 0.3, 0.06, heard), expected)
+
+
 @pytest.mark.parametrize(
     ("coupling", "healthy_modes", "late_modes"),
     [(0.3, [0.1], [0.548, 0.6]), (0.134, [0.598], [0.268, 0.366])],  # docs/training.md: why a late link costs more

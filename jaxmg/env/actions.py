@@ -138,7 +138,10 @@ def consensus_update(
         (n_agents,) in [-1, 1].
     """
     heard = correction if neighbours is None else neighbours
-    heard_sum = (adjacency * heard).sum(axis=1) if heard.ndim == 2 else adjacency @ heard
+    if heard.ndim == 2:  # nobody hears itself: a receiver's own entry counts as its own correction
+        heard_sum = (adjacency * heard).sum(axis=1) - adjacency.diagonal() * (heard.diagonal() - correction)
+    else:
+        heard_sum = adjacency @ heard
     disagreement = heard_sum - adjacency.sum(axis=1) * correction  # sum_j a_ij (u_j - u_i)
     return (correction + error_gain * error / scale + consensus_gain * disagreement).clip(-1.0, 1.0)
 

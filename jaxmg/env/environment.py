@@ -370,14 +370,12 @@ class MicrogridEnv:
             late_key, loss_key = jax.random.split(jax.random.fold_in(state.key, NEIGHBOUR_LINK_STREAM))
             late = jax.random.uniform(late_key, (self.n_agents,)) < base.late  # per sender
             lost = jax.random.uniform(loss_key, adjacency.shape) < base.loss  # per receiver and sender
-            itself = jnp.eye(self.n_agents, dtype=bool)  # nobody hears itself: the diagonal stays ignored
-            lost |= itself
+            lost |= jnp.eye(self.n_agents, dtype=bool)  # nobody hears itself: the diagonal stays ignored
             arrived = jnp.where(late, state.link.sent[:, base.delay], state.previous_action)
             stale = jnp.broadcast_to(late[None, :], adjacency.shape)  # per receiver and sender
             if base.hold_lost:  # a lost correction: the receiver holds the last one it heard from that sender
                 heard = jnp.where(lost, heard, arrived[None, :])
                 neighbours, stale = heard, stale | lost
-                adjacency = jnp.where(itself, 0.0, adjacency).astype(dtype)
             else:  # a lost correction drops out of the receiver's term
                 neighbours = arrived
                 adjacency = jnp.where(lost, 0.0, adjacency).astype(dtype)
