@@ -166,6 +166,12 @@ def test_a_coordinated_attack_is_judged_from_its_first_attack_instant(env_and_pa
     assert recovered(env, params, trajectory, attack).tolist() == [False]
     later = attack.replace(start_s=jnp.asarray([[0.6, 2.0, 0.0]]))  # judged from 1.6 s: 1.5 s no longer counts
     assert recovered(env, params, trajectory, later).tolist() == [True]
+    one = np.broadcast_to(np.asarray(params.v_steady), voltage.shape).copy()
+    one[0, 14, 0] *= 1.02  # only the first owner's buses out of the band
+    only_first = trajectory.replace(voltage=jnp.asarray(one))
+    assert recovered(env, params, only_first, attack).tolist() == [False]
+    assert recovered(env, params, only_first, attack, agents=range(1, env.n_agents)).tolist() == [True]
+    assert recovered(env, params, only_first, attack, agents=[0]).tolist() == [False]
     # The frequency criterion also needs every GFM's frequency inside the case's band (15 mHz around 60 Hz).
     off = trajectory.replace(frequency=jnp.ones((1, steps, 3)).at[0, 30, 2].set(1.0 + 0.02 / 60))
     assert recovered(env, params, off, later, "voltage_and_frequency", 60.0).tolist() == [False]

@@ -66,16 +66,15 @@ def listening(policy, n_agents: int, liar: int | None, lie: float, clip: float):
 
     def step(obs, carry):
         correction, latch, filtered = carry
-        _, (_, latch_after, filtered_after) = policy(obs, carry)
         reported = correction if liar is None else correction.at[liar].set(lie)
-        rows = []
+        rows, after = [], carry
         for receiver in range(n_agents):
             told = correction if receiver == liar else reported  # the liar hears the truth and acts on it
             heard = correction[receiver] + jnp.clip(told - correction[receiver], -clip, clip)
-            update, _ = policy(obs, (heard, latch, filtered))  # the receiver's own entry is its own correction
+            update, after = policy(obs, (heard, latch, filtered))  # the receiver's own entry is its own correction
             rows.append(update[receiver])
         new = jnp.stack(rows)
-        return new, (new, latch_after, filtered_after)
+        return new, (new, *after[1:])  # the alarm reads the observation alone: any receiver's is every owner's
 
     return step
 
@@ -86,9 +85,8 @@ def measure(args: argparse.Namespace) -> int:
 
     from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
     from jaxmg.env.environment import make
-    from jaxmg.env.recovery import recovered_mask
     from jaxmg.grid.case import load_case
-    from jaxmg.runs.evaluation import criterion_inside, family_inputs, rollouts
+    from jaxmg.runs.evaluation import family_inputs, recovered, rollouts
 
     case = load_case(args.case)
     env, params = make(case, action_mode="absolute")
@@ -112,13 +110,11 @@ def measure(args: argparse.Namespace) -> int:
         verdicts, settled = {}, {}
         for liar, lie in runs:
             trajectory = rollouts(env, family_params, scenarios, listening(policy, n, liar, lie, clip), carry)
-            ratio = np.asarray(trajectory.voltage / family_params.v_steady)  # (cases, T, agents, 3, 3)
             honest = [agent for agent in range(n) if agent != liar]
-            inside = criterion_inside(env, trajectory, families[name].criterion, case.base.frequency_hz)
-            start, interval = np.asarray(scenarios.first_start_s), env.config.control_interval_s
-            ok = recovered_mask(ratio[:, :, honest], start, interval, float(family_params.band), inside)
-            verdicts[liar, lie] = ok & np.all(np.asarray(trajectory.converged), axis=1)
-            settled[liar, lie] = float(np.abs(ratio[:, -1, honest] - 1.0).max())
+            criterion, base_hz = families[name].criterion, case.base.frequency_hz
+            verdicts[liar, lie] = recovered(env, family_params, trajectory, scenarios, criterion, base_hz, honest)
+            last = np.asarray(trajectory.voltage[:, -1] / family_params.v_steady)[:, honest]  # at the episode's end
+            settled[liar, lie] = float(np.abs(last - 1.0).max())
             progress.update()
         per_liar = [np.logical_and.reduce([verdicts[liar, lie] for lie in lies]) for liar in range(n)]
         print(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import jax
 import numpy as np
 
@@ -30,10 +32,14 @@ def recovered(
     scenario: AttackScenario,
     criterion: str = "voltage",
     base_hz: float | None = None,
+    agents: Sequence[int] | None = None,
 ) -> np.ndarray:
     """(cases,) bool: the recovery rule on JAX rollouts (a case whose solve failed is not recovered), judged by
-    ``criterion`` (``"voltage"``, or ``"voltage_and_frequency"`` with the case's base frequency ``base_hz``)."""
+    ``criterion`` (``"voltage"``, or ``"voltage_and_frequency"`` with the case's base frequency ``base_hz``) on
+    the buses of ``agents`` (None: every owner's)."""
     ratio = np.asarray(trajectory.voltage / params.v_steady)  # (cases, T, agents, 3, 3)
+    if agents is not None:
+        ratio = ratio[:, :, list(agents)]
     inside = recovered_mask(
         ratio,
         np.asarray(scenario.first_start_s),
