@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmg.env.actions import ConsensusBase, consensus_update
+from jaxmg.env.actions import ConsensusBase, consensus_update, residual_increment
 from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
@@ -81,6 +81,27 @@ def test_a_learned_increment_moves_the_correction_the_base_has_moved(based):
     sent = jax.jit(env.step_env)(state, action, params)[-1]["action"]
     increment = env.config.action_increment
     np.testing.assert_allclose(sent, np.clip(expected + increment * np.asarray(action), -1, 1), rtol=1e-5, atol=1e-6)
+
+
+def test_inside_the_dead_band_only_the_base_moves_the_correction_in_jax_and_on_the_federate(based):
+    env, params, _ = based
+    state = _state_before_a_step(env, params)
+    banded = dataclasses.replace(env.config.consensus_base, dead_band=0.005)  # |ERROR| 0.01 outside, 0 and 0.003 in
+    env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=banded))
+    moved = np.asarray(env.held_correction(state, params)[0])
+    action = jnp.asarray([1.0, 0.5, -1.0], state.previous_action.dtype)
+    sent = np.asarray(jax.jit(env.step_env)(state, action, params)[-1]["action"])
+    increment = env.config.action_increment
+    np.testing.assert_allclose(
+        sent, np.clip(moved + increment * np.array([1.0, 0.0, 0.0]), -1, 1), rtol=1e-5, atol=1e-6
+    )
+    np.testing.assert_array_equal(residual_increment(np.asarray(action), ERROR, 0.0), np.asarray(action))
+    owner = OwnerPolicy(
+        "MG", 0, (0,), (np.zeros((1, 2)),), (np.array([2.0, 0.0]),), np.zeros(1), np.ones(1), 0.06, False,
+        action_increment=increment, base_error_gain=K, base_dead_band=0.005,
+    )  # fmt: skip
+    assert owner.correction(np.zeros(1), 0.2, base_error=0.003) == 0.2  # inside: the held correction alone
+    assert owner.correction(np.zeros(1), 0.2, base_error=-0.01) == pytest.approx(0.2 + increment * np.tanh(2.0))
 
 
 def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_interval_older(based):
@@ -253,6 +274,9 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     holding = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_hold_lost=True)
     trainer, _ = make_trainer(islanded_case, holding, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, hold_lost=True)
+    banded = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_dead_band=0.006)
+    trainer, _ = make_trainer(islanded_case, banded, env_and_params)
+    assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, dead_band=0.006)
 
 
 @pytest.mark.parametrize(
@@ -267,6 +291,10 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
         (
             {"consensus_base_coupling": 0.0, "consensus_base_hold_lost": True},
             "--consensus-base-hold-lost needs a consensus base (--consensus-base-gain or",
+        ),
+        (
+            {"consensus_base_coupling": 0.0, "consensus_base_dead_band": 0.006},
+            "--consensus-base-dead-band needs a consensus base (--consensus-base-gain or",
         ),
         (
             {"consensus_base_coupling": 0.0, "consensus_base_faulty_links": True},

@@ -193,6 +193,11 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
             {"base_neighbour_agents": (), "base_late_share": 1.0, "base_hold_lost": True},
             r"field 'base_hold_lost' needs 'base_neighbour_agents'$",
         ),
+        ({"base_dead_band": -0.001}, r"field 'base_dead_band' = -0.001 is not in \[0, 1\)$"),
+        (
+            {"base_error_gain": 0.0, "base_coupling": 0.0, "base_dead_band": 0.006},
+            r"field 'base_dead_band' needs a base \('base_error_gain' or 'base_coupling'\)$",
+        ),
     ],
 )
 def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_the_field(tmp_path, fields, message):
@@ -203,6 +208,8 @@ def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_t
     assert OwnerPolicy.load(tmp_path / "based.npz").base_late_share == 0.45  # carried as written
     dataclasses.replace(policy, base_hold_lost=True).save(tmp_path / "holding.npz")
     assert OwnerPolicy.load(tmp_path / "holding.npz").base_hold_lost
+    dataclasses.replace(policy, base_dead_band=0.006).save(tmp_path / "banded.npz")
+    assert OwnerPolicy.load(tmp_path / "banded.npz").base_dead_band == 0.006
     dataclasses.replace(policy, **fields).save(tmp_path / "bad.npz")
     with pytest.raises(PolicyFileError, match=r"bad\.npz: " + message):
         OwnerPolicy.load(tmp_path / "bad.npz")

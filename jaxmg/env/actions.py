@@ -73,6 +73,10 @@ class ConsensusBase:
     link costs the base so much). With ``hold_lost`` a receiver that loses a correction holds the last one it
     heard from that sender (``jaxmg.env.link.LinkState.heard``) in place of dropping the sender from its term;
     a held correction is at least an interval old, so it is coupled at ``late_share`` too.
+
+    With ``dead_band`` the owner's learned increment acts only while its reading of its GFM bus's error is
+    larger than it (:func:`residual_increment`): inside it the base alone moves the correction, so a resting
+    point inside it is the base's own equilibrium, whatever the policy makes of its other readings.
     """
 
     error_gain: float  # k: per unit of the own GFM bus's voltage error, in units of the scale
@@ -83,6 +87,7 @@ class ConsensusBase:
     delay: int = 1  # intervals, at most jaxmg.env.link.MAX_CORRECTION_DELAY
     late_share: float = 1.0  # share of consensus_gain for a correction heard late (its interval stamp tells)
     hold_lost: bool = False  # a lost correction: hold the sender's last one heard (False: drop it from the term)
+    dead_band: float = 0.0  # pu of V / V_ss: the learned increment is 0 while |GFM-bus error read| <= it
 
     def __post_init__(self) -> None:
         for name, ok in (
@@ -90,6 +95,7 @@ class ConsensusBase:
             ("late", 0.0 <= self.late <= 1.0),
             ("delay", 1 <= self.delay <= MAX_CORRECTION_DELAY),
             ("late_share", 0.0 <= self.late_share <= 1.0),
+            ("dead_band", 0.0 <= self.dead_band < 1.0),
         ):
             if not ok:
                 raise ValueError(f"ConsensusBase.{name} = {getattr(self, name)!r} is out of range")
@@ -106,6 +112,24 @@ def gfm_bus_error(gfm_phases):
     environment and the integral owner's federate on GridLAB-D alike. NumPy in, NumPy out (the federate's own
     precision); a JAX array (traced or not) in, a JAX array out."""
     return 1.0 - gfm_phases.mean(axis=-1)
+
+
+def residual_increment(action: Array, error: Array, dead_band: float) -> Array:
+    """The learned actions that move the corrections over a consensus base with a dead band: each owner's
+    action where its GFM-bus error read is outside ``dead_band``, 0 inside it (:attr:`ConsensusBase.dead_band`).
+    NumPy in, NumPy out (an owner's federate on GridLAB-D); JAX in, JAX out.
+
+    Args:
+        action: (n_agents,) finite actions in [-1, 1].
+        error: (n_agents,) each owner's :func:`gfm_bus_error` of the readings the action was chosen from.
+        dead_band: pu of V / V_ss; 0 passes every action.
+    Returns:
+        (n_agents,) shaped and typed like ``action``.
+    """
+    if dead_band <= 0:
+        return action
+    outside = abs(error) > dead_band
+    return action * outside.astype(action.dtype)
 
 
 def consensus_update(
@@ -146,4 +170,11 @@ def consensus_update(
     return (correction + error_gain * error / scale + consensus_gain * disagreement).clip(-1.0, 1.0)
 
 
-__all__ = ["ACTION_MODES", "ConsensusBase", "consensus_update", "finite_action", "sent_correction"]
+__all__ = [
+    "ACTION_MODES",
+    "ConsensusBase",
+    "consensus_update",
+    "finite_action",
+    "residual_increment",
+    "sent_correction",
+]

@@ -77,7 +77,14 @@ from jaxmg.dynamics.model import (
     advance,
     build_model,
 )
-from jaxmg.env.actions import ACTION_MODES, consensus_update, finite_action, gfm_bus_error, sent_correction
+from jaxmg.env.actions import (
+    ACTION_MODES,
+    consensus_update,
+    finite_action,
+    gfm_bus_error,
+    residual_increment,
+    sent_correction,
+)
 from jaxmg.env.arming import AlarmState, silenced, sound_alarm
 from jaxmg.env.attacks import AttackScenario, AttackSequences, attack_started, set_point_offsets
 from jaxmg.env.config import EnvConfig, load_env_config
@@ -312,6 +319,8 @@ class MicrogridEnv:
         chex.assert_shape(action, (self.n_agents,))
         config = self.config
         action_valid, action = finite_action(action)
+        if config.consensus_base is not None:  # a dead band leaves the base alone near its equilibrium
+            action = residual_increment(action, self.base_error(state), config.consensus_base.dead_band)
         held, heard = self.held_correction(state, params)
         action = sent_correction(held, action, config.action_mode, config.action_increment)
         # The alarm reads the readings the action was chosen from; a silent owner sends no correction.
@@ -361,7 +370,7 @@ class MicrogridEnv:
                 f"a consensus base controller needs the incremental action mode, got {self.config.action_mode!r}: "
                 "an absolute action would replace the correction the base moved"
             )
-        error = gfm_bus_error(state.history.newest[:, GFM_SLOT])
+        error = self.base_error(state)
         dtype = state.previous_action.dtype
         gain = jnp.ones(self.n_agents, dtype) * base.error_gain
         adjacency, scale = jnp.asarray(base.adjacency, dtype), params.v_correction_scale
@@ -383,6 +392,11 @@ class MicrogridEnv:
                 adjacency = jnp.where(stale, adjacency * base.late_share, adjacency).astype(dtype)
         moved = consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale, neighbours)
         return moved, heard
+
+    def base_error(self, state: EnvState) -> jax.Array:
+        """(n_agents,) each owner's voltage error at its GFM bus as its newest readings give it, the error a
+        consensus base integrates (:func:`jaxmg.env.actions.gfm_bus_error`)."""
+        return gfm_bus_error(state.history.newest[:, GFM_SLOT])
 
     def solved_voltages(
         self, outputs: Outputs, status: StepStatus, last_valid: jax.Array, params: EnvParams

@@ -154,6 +154,14 @@ class TrainConfig:
         "share (off: a lost one drops out of its consensus term)",
         group="environment",
     )
+    consensus_base_dead_band: float = option(
+        0.0,
+        help="pu of V / V_ss: the learned increment is 0 while an owner's GFM-bus error read is within it, where "
+        "that controller alone moves the correction (0: the increment always acts)",
+        group="environment",
+        low=0,
+        high=0.5,
+    )
     consensus_base_faulty_links: bool = option(
         False,
         help="in training: that controller hears its neighbours' corrections over the messages' training links "
@@ -386,6 +394,7 @@ class TrainConfig:
             for field_name, is_set in (
                 ("consensus_base_late_share", self.consensus_base_late_share != 1.0),
                 ("consensus_base_hold_lost", self.consensus_base_hold_lost),
+                ("consensus_base_dead_band", self.consensus_base_dead_band > 0),
                 ("consensus_base_faulty_links", self.consensus_base_faulty_links),
             )
             if is_set
@@ -1145,7 +1154,11 @@ def make_trainer(
     if config.has_consensus_base and graph is not None:
         gains = (config.consensus_base_gain, config.consensus_base_coupling)
         consensus = ConsensusBase(
-            *gains, graph, late_share=config.consensus_base_late_share, hold_lost=config.consensus_base_hold_lost
+            *gains,
+            graph,
+            late_share=config.consensus_base_late_share,
+            hold_lost=config.consensus_base_hold_lost,
+            dead_band=config.consensus_base_dead_band,
         )
         if config.consensus_base_faulty_links:
             consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmg import outputs
-from jaxmg.env.actions import consensus_update, gfm_bus_error
+from jaxmg.env.actions import consensus_update, gfm_bus_error, residual_increment
 from jaxmg.env.arming import alarm, filter_gain
 from jaxmg.env.environment import MicrogridEnv
 from jaxmg.errors import InputError
@@ -67,7 +67,8 @@ class OwnerPolicy:
     # The consensus base controller under its increments (jaxmg.env.actions.ConsensusBase; both gains 0: none):
     # its gains, the owners whose last corrections it reads, their agent indices (what a late correction's draw
     # is about) and their weights a_ij, in the same order, the share of the coupling a late one gets, and whether
-    # a lost one is held at its last value (OwnerController keeps it) in place of dropping out of the term.
+    # a lost one is held at its last value (OwnerController keeps it) in place of dropping out of the term, and
+    # the dead band inside which its learned increment is 0.
     base_error_gain: float = 0.0
     base_coupling: float = 0.0
     base_neighbours: tuple[str, ...] = ()
@@ -75,11 +76,22 @@ class OwnerPolicy:
     base_weights: tuple[float, ...] = ()
     base_late_share: float = 1.0
     base_hold_lost: bool = False
+    base_dead_band: float = 0.0
 
-    def correction(self, observation: np.ndarray, previous: float, heard: np.ndarray | None = None) -> float:
+    def correction(
+        self,
+        observation: np.ndarray,
+        previous: float,
+        heard: np.ndarray | None = None,
+        base_error: float | None = None,
+    ) -> float:
         """The correction, as a share of the scale in [-1, 1], the owner sends after its previous one
-        ``previous``: the action itself, or the previous correction moved by it (the env's action modes)."""
+        ``previous``: the action itself, or the previous correction moved by it (the env's action modes); with
+        a consensus base, ``base_error`` is its GFM bus's error read, inside whose dead band the action is 0
+        (:func:`jaxmg.env.actions.residual_increment`)."""
         action = float(np.clip(self.action(observation, heard), -1.0, 1.0))
+        if base_error is not None:
+            action = float(residual_increment(np.array([action]), np.array([base_error]), self.base_dead_band)[0])
         if self.action_increment:
             return float(np.clip(previous + self.action_increment * action, -1.0, 1.0))
         return action
@@ -192,6 +204,7 @@ class OwnerPolicy:
             base_weights=np.array(self.base_weights, np.float64),
             base_late_share=self.base_late_share,
             base_hold_lost=self.base_hold_lost,
+            base_dead_band=self.base_dead_band,
             **arrays,
         )
 
@@ -265,6 +278,10 @@ def _check_base(policy: OwnerPolicy, path: Path) -> None:
         raise PolicyFileError(f"{path}: field 'base_neighbour_agents' = {list(policy.base_neighbour_agents)}")
     if not 0.0 <= policy.base_late_share <= 1.0:
         raise PolicyFileError(f"{path}: field 'base_late_share' = {policy.base_late_share!r} is not in [0, 1]")
+    if not 0.0 <= policy.base_dead_band < 1.0:
+        raise PolicyFileError(f"{path}: field 'base_dead_band' = {policy.base_dead_band!r} is not in [0, 1)")
+    if policy.base_dead_band > 0 and not policy.has_base:
+        raise PolicyFileError(f"{path}: field 'base_dead_band' needs a base ('base_error_gain' or 'base_coupling')")
     for field_name, is_set in (
         ("base_late_share", policy.base_late_share != 1.0),
         ("base_hold_lost", policy.base_hold_lost),
@@ -291,6 +308,7 @@ def _base_fields_of(data) -> dict:
             else {}
         ),
         **({"base_hold_lost": bool(data["base_hold_lost"])} if "base_hold_lost" in data else {}),
+        **({"base_dead_band": float(data["base_dead_band"])} if "base_dead_band" in data else {}),
     }
 
 
@@ -468,6 +486,7 @@ def _base_fields(env: MicrogridEnv, agent: int) -> dict:
         "base_weights": tuple(float(row[j]) for j in neighbours),
         "base_late_share": float(base.late_share),
         "base_hold_lost": bool(base.hold_lost),
+        "base_dead_band": float(base.dead_band),
     }
 
 
@@ -527,7 +546,10 @@ class OwnerController:
         obs = observation(reading, self.previous, policy, self.past)
         if isinstance(policy, OwnerPolicy):
             held = policy.held(reading, self.previous, *self.base_inputs(corrections, late))
-            correction = policy.correction(obs, held, heard) if self.armed[0] else 0.0
+            error = (
+                float(gfm_bus_error(np.asarray(reading, np.float64)[:PHASES_PER_INVERTER])) if policy.has_base else None
+            )
+            correction = policy.correction(obs, held, heard, error) if self.armed[0] else 0.0
         else:
             correction = policy.correction(obs, self.previous) if self.armed[0] else 0.0
         self.previous = correction
