@@ -13,6 +13,7 @@ from jaxmg.env.attacks import scenarios
 from jaxmg.env.controllers import (
     batch_rollouts,
     consensus_controller,
+    help_request_controller,
     integral_controller,
     microgrid_adjacency,
     microgrid_of_node,
@@ -86,6 +87,41 @@ def test_consensus_controller_restores_the_band_after_a_5pct_attack_on_gfm4(env_
     print(f"final corrections: consensus {action}, integral {alone}")
     assert np.all(action[[0, 2]] > 0.1) and action[GFM4] > action[[0, 2]].max()
     assert action[GFM4] < 0.75 * alone[GFM4]
+
+
+def test_until_an_owner_reaches_its_limit_help_requests_are_the_integral_controller(env_and_params, adjacency):
+    env, params = env_and_params
+    scenario = _attack(GFM4, -0.05)  # within MG2's authority: nobody asks
+    integral = _episode(env, params, scenario, *integral_controller(env, params, gain=0.8))
+    helped = _episode(env, params, scenario, *help_request_controller(env, params, adjacency, error_gain=0.8))
+    for name in ("action", "reward", "voltage", "obs"):
+        np.testing.assert_allclose(np.asarray(getattr(helped, name)), np.asarray(getattr(integral, name)), atol=1e-7)
+    assert np.abs(np.asarray(integral.action)).max() > 0.5  # the attack was corrected: not a trivial equality
+
+
+def test_an_owner_at_its_limit_is_helped_by_its_neighbours_with_its_remaining_error(env_and_params, adjacency):
+    env, params = env_and_params
+    policy, carry = help_request_controller(env, params, adjacency, error_gain=0.8, help_gain=0.4)
+    own, _ = carry
+    scale, dtype = float(params.v_correction_scale), own[0].dtype
+    obs = np.ones((env.n_agents, env.observation_size), dtype)  # every reading at its steady state: no error
+    requests = np.array([0.0, 0.02, 0.0], dtype)  # MG2 asks: its GFM bus 2 % low with its correction at +1
+    correction, (_, asked) = policy(obs, ((own[0].at[GFM4].set(1.0), *own[1:]), requests))
+    np.testing.assert_allclose(np.asarray(correction), [0.4 * 0.02 / scale, 1.0, 0.4 * 0.02 / scale], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(asked), 0.0)  # at its limit with no error left: nothing to ask
+    low = obs.copy()
+    low[GFM4, env.gfm_observation_slice] = 0.98
+    _, (_, asked) = policy(low, ((own[0].at[GFM4].set(1.0), *own[1:]), np.zeros_like(requests)))
+    np.testing.assert_allclose(np.asarray(asked), [0.0, 0.02, 0.0], atol=1e-6)
+    far = _attack(2, -0.14)  # beyond MG3's authority: the integral controller alone leaves it out of the band
+    ends = {}
+    for name, (p, c) in {
+        "integral": integral_controller(env, params, gain=0.8),
+        "help": help_request_controller(env, params, adjacency, error_gain=0.8, help_gain=0.4),
+    }.items():
+        ratio = np.asarray(_episode(env, params, far, p, c).voltage / params.v_steady)[-1]
+        ends[name] = np.abs(ratio - 1.0)[env.inverter_mask].max()
+    assert ends["integral"] > float(params.band) >= ends["help"]
 
 
 @pytest.mark.slow  # in the slow tier to keep the README's test command in its budget

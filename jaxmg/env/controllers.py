@@ -10,6 +10,9 @@ microgrids (distributed-averaging integral control): the same integral of the ow
 consensus term that pulls each correction towards its neighbours' over the communication graph of the tie
 lines, :func:`microgrid_adjacency`.
 
+``help_request_controller``: the integral controller, and an owner whose correction has reached its limit asks
+its neighbours for help with its remaining error, which they integrate beside their own.
+
 :func:`batch_rollouts` rolls one controller family over a grid of gains and a batch of attacks in one
 ``vmap`` (the gains are traced, so a whole grid is one compiled program); the tuning that scores it with
 the project's recovery rule is ``python -m evaluate.tune_baselines``.
@@ -192,6 +195,59 @@ def consensus_controller(
     return policy, _initial_carry(env, dtype)
 
 
+def help_request_controller(
+    env: MicrogridEnv,
+    params: EnvParams,
+    adjacency: np.ndarray | jax.Array,
+    *,
+    error_gain: float = 0.8,
+    help_gain: float = 0.4,
+    saturation: float = 0.999,
+) -> tuple[Policy[tuple[Carry, jax.Array]], tuple[Carry, jax.Array]]:
+    """Secondary voltage control in which an owner out of authority asks its neighbours for help; returns
+    (policy, initial carry: the integral controller's carry and the requests sent last).
+
+    Each owner ``i`` integrates its own GFM bus's error and the help requests ``r_j`` its neighbours sent at
+    the previous step over the tie lines' graph ``a_ij`` (:func:`microgrid_adjacency`)::
+
+        u_i <- clip(u_i + error_gain e_i / scale + help_gain sum_j a_ij r_j / scale, -1, 1)
+        r_i = e_i if |u_i| >= saturation else 0
+
+    An owner asks only while its correction is at its limit, so until one does this is
+    :func:`integral_controller`: every owner drives its own error to zero, and what the consensus term of
+    :func:`consensus_controller` costs (its equilibrium ``error_gain e / scale = consensus_gain L u`` leaves
+    errors wherever the owners need different corrections, as when every GFM is attacked) is not paid. An
+    owner at its limit keeps an error; its neighbours then settle where ``error_gain e_i = -help_gain sum_j
+    a_ij r_j``: they accept an error of their own, pushing voltage into the ties, in proportion to the help
+    asked. A request is an error reading, sent only while its owner cannot answer it itself.
+
+    Args:
+        env: the absolute-action environment it runs in (its alarm silences an owner as it does the others).
+        params: its params (the correction's scale).
+        adjacency: (n_agents, n_agents) ``a_ij``, receiver ``i``, sender ``j``.
+        error_gain: ``k``, per unit of the own GFM bus's voltage error, in units of the scale.
+        help_gain: per unit of a neighbour's request, in units of the scale.
+        saturation: the share of the correction's range at which an owner asks.
+    """
+    dtype = params.v_steady.dtype
+    a = jnp.asarray(adjacency, dtype)
+    if a.shape != (env.n_agents, env.n_agents):
+        raise ValueError(f"adjacency must be ({env.n_agents}, {env.n_agents}), got {a.shape}")
+    gfm_bus = env.gfm_observation_slice
+
+    def policy(obs: jax.Array, carry: tuple[Carry, jax.Array]):
+        own, requests = carry
+        correction, on = _arm(env, obs, own)
+        error = gfm_bus_error(obs[:, gfm_bus])
+        scale = params.v_correction_scale
+        moved = jnp.clip(correction + error_gain * error / scale + help_gain * (a @ requests) / scale, -1.0, 1.0)
+        correction, own = _silenced(moved, on)
+        asked = jnp.where(jnp.abs(correction) >= saturation, error, 0.0).astype(dtype)
+        return correction, (own, asked)
+
+    return policy, (_initial_carry(env, dtype), jnp.zeros(env.n_agents, dtype))
+
+
 def batch_rollouts(
     env: MicrogridEnv,
     params: EnvParams,
@@ -215,6 +271,7 @@ __all__ = [
     "Policy",
     "batch_rollouts",
     "consensus_controller",
+    "help_request_controller",
     "integral_controller",
     "microgrid_adjacency",
     "microgrid_of_node",
