@@ -18,7 +18,7 @@ from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
-from validate.cosim.owner_policy import OwnerController, OwnerPolicy
+from validate.cosim.owner_policy import OwnerController, OwnerPolicy, PolicyFileError, check_carried
 
 K, C = 0.4, 0.1
 
@@ -102,6 +102,23 @@ def test_inside_the_dead_band_only_the_base_moves_the_correction_in_jax_and_on_t
     )  # fmt: skip
     assert owner.correction(np.zeros(1), 0.2, base_error=0.003) == 0.2  # inside: the held correction alone
     assert owner.correction(np.zeros(1), 0.2, base_error=-0.01) == pytest.approx(0.2 + increment * np.tanh(2.0))
+
+
+def test_an_owner_whose_gfm_reads_back_another_correction_integrates_at_the_readback_gain(based):
+    env, params, adjacency = based
+    state = _state_before_a_step(env, params)
+    dtype = state.previous_action.dtype
+    applied = jnp.asarray([EARLIER[0], PREVIOUS[1], PREVIOUS[2]], dtype)  # MG1's GFM still holds its older one
+    state = state.replace(link=state.link.replace(applied=applied))
+    u, scale = PREVIOUS, float(params.v_correction_scale)
+    consensus = C * (adjacency @ u - adjacency.sum(axis=1) * u)
+    prompt = np.clip(u + K * ERROR / scale + consensus, -1, 1)
+    np.testing.assert_allclose(env.held_correction(state, params)[0], prompt, rtol=1e-5, atol=1e-6)  # without it
+    reading_back = dataclasses.replace(env.config.consensus_base, readback_gain=0.2)
+    env = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=reading_back))
+    expected = np.clip(u + np.array([0.2, K, K]) * ERROR / scale + consensus, -1, 1)
+    np.testing.assert_allclose(env.held_correction(state, params)[0], expected, rtol=1e-5, atol=1e-6)
+    assert abs(expected[0] - prompt[0]) > 0.03  # MG1's error is large enough for the gain to show
 
 
 def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_interval_older(based):
@@ -277,6 +294,11 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     banded = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_dead_band=0.006)
     trainer, _ = make_trainer(islanded_case, banded, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, dead_band=0.006)
+    reading_back = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_readback_gain=0.3)
+    trainer, _ = make_trainer(islanded_case, reading_back, env_and_params)
+    assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, readback_gain=0.3)
+    with pytest.raises(PolicyFileError, match=r"--consensus-base-readback-gain\) needs its GFM's set-point readback"):
+        check_carried(trainer)  # the owners' federates on GridLAB-D do not receive it
 
 
 @pytest.mark.parametrize(
@@ -295,6 +317,10 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
         (
             {"consensus_base_coupling": 0.0, "consensus_base_dead_band": 0.006},
             "--consensus-base-dead-band needs a consensus base (--consensus-base-gain or",
+        ),
+        (
+            {"consensus_base_coupling": 0.0, "consensus_base_readback_gain": 0.3},
+            "--consensus-base-readback-gain needs a consensus base (--consensus-base-gain or",
         ),
         (
             {"consensus_base_coupling": 0.0, "consensus_base_faulty_links": True},

@@ -74,6 +74,11 @@ class ConsensusBase:
     heard from that sender (``jaxmg.env.link.LinkState.heard``) in place of dropping the sender from its term;
     a held correction is at least an interval old, so it is coupled at ``late_share`` too.
 
+    With ``readback_gain`` an owner integrates its error at that gain while its GFM reads back a correction
+    other than the one the owner sent last, which a late or lossy set-point link shows at once: a delayed loop
+    needs a smaller gain than a prompt one (docs/gridlabd.md, ``z^2 - z + g b = 0``), so ``error_gain`` can be
+    the prompt loop's.
+
     With ``dead_band`` the owner's learned increment acts only while its reading of its GFM bus's error is
     larger than it (:func:`residual_increment`): inside it the base alone moves the correction, so a resting
     point inside it is the base's own equilibrium, whatever the policy makes of its other readings.
@@ -88,6 +93,9 @@ class ConsensusBase:
     late_share: float = 1.0  # share of consensus_gain for a correction heard late (its interval stamp tells)
     hold_lost: bool = False  # a lost correction: hold the sender's last one heard (False: drop it from the term)
     dead_band: float = 0.0  # pu of V / V_ss: the learned increment is 0 while |GFM-bus error read| <= it
+    # the error gain while an owner's GFM reads back another correction than the one it sent last (its own
+    # set-point link is late or lost one); None: error_gain always
+    readback_gain: float | None = None
 
     def __post_init__(self) -> None:
         for name, ok in (
@@ -96,6 +104,7 @@ class ConsensusBase:
             ("delay", 1 <= self.delay <= MAX_CORRECTION_DELAY),
             ("late_share", 0.0 <= self.late_share <= 1.0),
             ("dead_band", 0.0 <= self.dead_band < 1.0),
+            ("readback_gain", self.readback_gain is None or self.readback_gain >= 0.0),
         ):
             if not ok:
                 raise ValueError(f"ConsensusBase.{name} = {getattr(self, name)!r} is out of range")

@@ -162,6 +162,13 @@ class TrainConfig:
         low=0,
         high=0.5,
     )
+    consensus_base_readback_gain: float = option(
+        0.0,
+        help="error gain of that controller while an owner's GFM reads back another correction than the one it "
+        "sent last (its own set-point link late or lossy); 0: the error gain k always",
+        group="environment",
+        low=0,
+    )
     consensus_base_faulty_links: bool = option(
         False,
         help="in training: that controller hears its neighbours' corrections over the messages' training links "
@@ -395,6 +402,7 @@ class TrainConfig:
                 ("consensus_base_late_share", self.consensus_base_late_share != 1.0),
                 ("consensus_base_hold_lost", self.consensus_base_hold_lost),
                 ("consensus_base_dead_band", self.consensus_base_dead_band > 0),
+                ("consensus_base_readback_gain", self.consensus_base_readback_gain > 0),
                 ("consensus_base_faulty_links", self.consensus_base_faulty_links),
             )
             if is_set
@@ -1159,6 +1167,7 @@ def make_trainer(
             late_share=config.consensus_base_late_share,
             hold_lost=config.consensus_base_hold_lost,
             dead_band=config.consensus_base_dead_band,
+            readback_gain=config.consensus_base_readback_gain or None,
         )
         if config.consensus_base_faulty_links:
             consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))

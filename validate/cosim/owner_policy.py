@@ -407,6 +407,11 @@ def check_carried(trainer: Trainer) -> None:
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
         )
+    if trainer.config.consensus_base_readback_gain > 0:
+        raise PolicyFileError(
+            "a consensus base with a readback gain (--consensus-base-readback-gain) needs its GFM's set-point "
+            "readback, which the owners' federates on GridLAB-D do not receive"
+        )
 
 
 def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
