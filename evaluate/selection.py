@@ -241,6 +241,19 @@ def validation_scores(table: dict[str, dict[str, dict]]) -> dict[str, float]:
     return {name: float(np.mean(values)) for name, values in scores.items()}
 
 
+def table_markdown(table: dict[str, dict[str, dict]], names: Sequence[str], scores: dict[str, float] | None) -> str:
+    """A ``{family: {controller: figures}}`` table as Markdown, a column per controller of ``names``: recovery
+    per attack family, the share of events acted on needlessly per benign one, and a row of ``scores`` (the
+    validation score) unless None."""
+    lines = ["| family | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for family, rows in table.items():
+        key = "unnecessary_action_rate" if "unnecessary_action_rate" in rows[names[0]] else "recovery_rate"
+        lines.append(f"| {family} ({key.split('_')[0]}) | " + " | ".join(f"{rows[n][key]:.1%}" for n in names) + " |")
+    if scores is not None:
+        lines.append("| **validation score** | " + " | ".join(f"{scores[n]:.3f}" for n in names) + " |")
+    return "\n".join(lines)
+
+
 def add_draws_argument(parser: argparse.ArgumentParser) -> None:
     """``--draws``: which families the validation draws come from (:func:`validation_parts`)."""
     parser.add_argument(
@@ -278,13 +291,7 @@ def validate(args: argparse.Namespace) -> int:
     case, _, _, controllers = load_controllers(args)
     table = validation_table(case, controllers, args.cases, args.draws)
     scores = validation_scores(table)
-    names = list(controllers)
-    print("| family | " + " | ".join(names) + " |")
-    print("|---" * (len(names) + 1) + "|")
-    for family, rows in table.items():
-        key = "unnecessary_action_rate" if "unnecessary_action_rate" in rows[names[0]] else "recovery_rate"
-        print(f"| {family} ({key.split('_')[0]}) | " + " | ".join(f"{rows[n][key]:.1%}" for n in names) + " |")
-    print("| **validation score** | " + " | ".join(f"{scores[n]:.3f}" for n in names) + " |")
+    print(table_markdown(table, list(controllers), scores))
     report = {
         "case": case.name,
         "cases": args.cases,

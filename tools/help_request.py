@@ -78,7 +78,7 @@ def rules(args: argparse.Namespace, case, env, params) -> dict[str, tuple]:
 def measure(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from evaluate.selection import validation_scores, validation_table
+    from evaluate.selection import table_markdown, validation_scores, validation_table
     from jaxmg.env.environment import make
     from jaxmg.grid.case import load_case
     from jaxmg.runs.suite import suite_table
@@ -93,20 +93,9 @@ def measure(args: argparse.Namespace) -> int:
         for name, (armed, armed_params, controller) in tqdm(controllers.items(), desc="test families", unit="rule"):
             for family, rows in suite_table(armed, armed_params, case, {name: controller}, args.cases).items():
                 table.setdefault(family, {}).update(rows)  # one environment per rule: its own alarm level
-    names = list(controllers)
-    print(f"| family ({args.draws} draws, K {args.error_gain:g}) | " + " | ".join(names) + " |")
-    print("|---" * (len(names) + 1) + "|")
-    for family, rows in table.items():
-        cells = []
-        for name in names:
-            row = rows[name]
-            shown = row["unnecessary_action_rate"] if "unnecessary_action_rate" in row else row["recovery_rate"]
-            cells.append(f"{shown:.1%}")
-        kind = "unnecessary" if "unnecessary_action_rate" in rows[names[0]] else "recovery"
-        print(f"| {family} ({kind}) | " + " | ".join(cells) + " |")
-    if args.draws == "validation":
-        scores = validation_scores(table)
-        print("| **validation score** | " + " | ".join(f"{scores[name]:.3f}" for name in names) + " |")
+    print(f"{args.draws} draws, every rule at K {args.error_gain:g}")
+    scores = validation_scores(table) if args.draws == "validation" else None
+    print(table_markdown(table, list(controllers), scores))
     return 0
 
 
