@@ -74,7 +74,7 @@ class ConsensusBase:
     heard from that sender (``jaxmg.env.link.LinkState.heard``) in place of dropping the sender from its term;
     a held correction is at least an interval old, so it is coupled at ``late_share`` too.
 
-    With ``readback_gain`` an owner integrates its error at that gain while its GFM reads back a correction
+    With a ``readback_gain`` above 0 an owner integrates its error at that gain while its GFM reads back a correction
     other than the one the owner sent last, which a late or lossy set-point link shows at once: a delayed loop
     needs a smaller gain than a prompt one (docs/gridlabd.md, ``z^2 - z + g b = 0``), so ``error_gain`` can be
     the prompt loop's.
@@ -94,8 +94,8 @@ class ConsensusBase:
     hold_lost: bool = False  # a lost correction: hold the sender's last one heard (False: drop it from the term)
     dead_band: float = 0.0  # pu of V / V_ss: the learned increment is 0 while |GFM-bus error read| <= it
     # the error gain while an owner's GFM reads back another correction than the one it sent last (its own
-    # set-point link is late or lost one); None: error_gain always
-    readback_gain: float | None = None
+    # set-point link is late or lost one); 0: error_gain always
+    readback_gain: float = 0.0
 
     def __post_init__(self) -> None:
         for name, ok in (
@@ -104,7 +104,7 @@ class ConsensusBase:
             ("delay", 1 <= self.delay <= MAX_CORRECTION_DELAY),
             ("late_share", 0.0 <= self.late_share <= 1.0),
             ("dead_band", 0.0 <= self.dead_band < 1.0),
-            ("readback_gain", self.readback_gain is None or self.readback_gain >= 0.0),
+            ("readback_gain", self.readback_gain >= 0.0),
         ):
             if not ok:
                 raise ValueError(f"ConsensusBase.{name} = {getattr(self, name)!r} is out of range")

@@ -373,7 +373,7 @@ class MicrogridEnv:
         error = self.base_error(state)
         dtype = state.previous_action.dtype
         gain = jnp.ones(self.n_agents, dtype) * base.error_gain
-        if base.readback_gain is not None:  # the GFM holds another correction than the owner's last one
+        if base.readback_gain > 0:  # the GFM holds another correction than the owner's last one
             late_own = state.link.applied != state.link.sent[:, 0]
             gain = jnp.where(late_own, jnp.asarray(base.readback_gain, dtype), gain)
         adjacency, scale = jnp.asarray(base.adjacency, dtype), params.v_correction_scale

@@ -1167,7 +1167,7 @@ def make_trainer(
             late_share=config.consensus_base_late_share,
             hold_lost=config.consensus_base_hold_lost,
             dead_band=config.consensus_base_dead_band,
-            readback_gain=config.consensus_base_readback_gain or None,
+            readback_gain=config.consensus_base_readback_gain,
         )
         if config.consensus_base_faulty_links:
             consensus = base_over(consensus, MessageChannel.of(config.message_loss, config.message_late))
