@@ -1,7 +1,7 @@
 """The evaluation suite: every held-out family of a case, for every controller, in one table.
 
     python -m evaluate.benchmark [--policy ckpt/ ...] [--external MODULE:FACTORY ...] [--baselines baselines.json]
-                                 [--cases N] [--out suite/]
+                                 [--cases N] [--draws test|confirmation] [--out suite/]
 
 The families are the case's ``[test_families.<name>]`` tables (``environment.toml``): each draws its
 attacks from a seed of its own, never a training or tuning seed. The controllers are the grid without
@@ -31,6 +31,10 @@ suite reports the unnecessary-action rate (the share of episodes in which the co
 :data:`UNNECESSARY_CORRECTION_PU`), the mean |correction| and the mean global episode reward, in a table
 of its own (``benign`` in ``suite.json``, a second table in ``suite.md``).
 
+With ``--draws confirmation`` every family is drawn again from a seed no other draw uses (``evaluate.draws``):
+the one independent check of a value that was read off the test draws. Look at it once; a choice made on it
+would need yet another draw.
+
 Writes ``suite.json``, ``suite.md`` and ``suite_recovery.png`` (a heat map of the recovery rates).
 """
 
@@ -44,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evaluate.draws import confirmation_families
 from jaxmg import cli, outputs
 from jaxmg.env.attacks import TestFamily
 from jaxmg.env.controllers import plain_policy
@@ -71,6 +76,8 @@ from jaxmg.runs.trained import (
     on_message_links,
     policy_fn,
 )
+
+DRAWS = ("test", "confirmation")  # which draws of the families the suite judges (--draws)
 
 # --- physical recoverability: the clairvoyant oracle on the cases no controller recovered ------------------
 
@@ -275,6 +282,13 @@ def build_parser() -> cli.ArgumentParser:
     )
     parser.add_argument("--out", type=Path, default=Path("suite"), help="report folder (default suite/)")
     parser.add_argument(
+        "--draws",
+        choices=DRAWS,
+        default="test",
+        help="test: each family's test draws (default); confirmation: the same families drawn from seeds "
+        "nothing else uses (evaluate.draws), the one check of a choice made with the test draws in sight",
+    )
+    parser.add_argument(
         "--oracle-steps",
         type=cli.non_negative_int,
         default=100,
@@ -390,6 +404,8 @@ def recoverability_table(env, params, case: Case, families, table: dict, args: a
 def benchmark(args: argparse.Namespace) -> int:
     case, env, params, controllers = load_controllers(args)
     families, benign_families = chosen_families(case, env, args.families)
+    if args.draws == "confirmation":
+        families, benign_families = confirmation_families(case, env, families, benign_families)
     out = cli.output_folder(args.out, "--out")
     table = run_families(case, controllers, families, args.cases)
     out_of_reach = [f.name for f in families if out_of_vset_reach(f)]
@@ -401,8 +417,10 @@ def benchmark(args: argparse.Namespace) -> int:
     header = f"case {case.name}, recovery rule: inside +-{float(params.band):.0%} from {RECOVERY_STEPS} steps after"
     if env.config.frequency_band_hz is not None:
         header += f" (and +-{env.config.frequency_band_hz:g} Hz where a family's criterion says so)"
+    header += f"; {args.draws} draws"
     report = {
         "case": case.name,
+        "draws": args.draws,
         "families": {
             f.name: {
                 "seed": f.attacks.seed,

@@ -7,9 +7,10 @@ The evaluation suite (``evaluate.benchmark``) judges controllers on the held-out
 hyper-parameter, a reward variant or a training length by those figures would tune to the test draws. This
 module is where such choices are made instead. It draws every ``[training_families.<name>]`` of the case
 (``jaxmg.env.training``) again, from a validation seed of its own (the family's training seed plus
-:data:`VALIDATION_SEED_OFFSET`; a validation seed equal to a test seed is refused), gives every episode faults
-drawn from ``[training_faults]`` (per episode and agent, as in training, from a fixed key), and, where the case
-has ``[training_events]``, draws benign episodes (an event, no attack) from its ranges on its validation seed.
+``evaluate.draws.VALIDATION_SEED_OFFSET``; a validation seed equal to a test seed is refused), gives every
+episode faults drawn from ``[training_faults]`` (per episode and agent, as in training, from a fixed key),
+and, where the case has ``[training_events]``, draws benign episodes (an event, no attack) from its ranges on
+its validation seed.
 
 With ``--draws suite`` the draws are the evaluation suite's own families instead (:func:`suite_parts`): each
 test family's attacks and faults and each benign family's events, from validation seeds (the family's test
@@ -38,39 +39,20 @@ from flax import struct
 from tqdm import tqdm
 
 from evaluate.benchmark import add_controller_arguments, check_controller_arguments, load_controllers
+from evaluate.draws import BENIGN, suite_seeds, validation_seeds
 from jaxmg import cli, outputs
 from jaxmg.env.attacks import AttackScenario
 from jaxmg.env.environment import EnvParams, Faults, MicrogridEnv, faults_in_axes
 from jaxmg.env.events import BenignEvent, load_benign_families, never_attacked
 from jaxmg.env.rollout import Trajectory, run_episode
-from jaxmg.env.training import TrainingDistribution, load_training_distribution
-from jaxmg.errors import DataError
+from jaxmg.env.training import load_training_distribution
 from jaxmg.grid.case import Case
 from jaxmg.runs import checkpoint as ckpt
 from jaxmg.runs.evaluation import recovered
 from jaxmg.runs.suite import benign_metrics, out_of_vset_reach
 
-# A validation draw's seed is its training seed plus this: far from the training seeds (1001...) and from the
-# test seeds (2026xxxx), so the three never meet; load_validation checks it for the case at hand.
-VALIDATION_SEED_OFFSET = 500_000
-BENIGN = "benign"  # the name of the benign part of the training draws in the report
 DRAWS = ("training", "suite")  # where the validation draws come from (validation_parts)
 DEFAULT_CASES = 100
-
-
-def validation_seeds(case: Case, env: MicrogridEnv, training: TrainingDistribution) -> dict[str, int]:
-    """``{family: validation seed}`` (and :data:`BENIGN` for the training events); raises DataError if one
-    equals a test seed."""
-    seeds = {family.name: family.attacks.seed + VALIDATION_SEED_OFFSET for family in training.families}
-    if training.events is not None:
-        seeds[BENIGN] = training.events.events.seed + VALIDATION_SEED_OFFSET
-    test = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
-    for name, seed in seeds.items():
-        if seed in test:
-            path = case.folder / "environment.toml"
-            raise DataError(path, None, f"training_families.{name}.seed", seed - VALIDATION_SEED_OFFSET,
-                            f"its validation seed {seed} is a test seed")  # fmt: skip
-    return seeds
 
 
 @struct.dataclass
@@ -121,29 +103,6 @@ def validation_parts(
             )
         )
     return drawn
-
-
-def suite_seeds(case: Case, env: MicrogridEnv) -> dict[str, int]:
-    """``{family: validation seed}`` for the evaluation suite's test and benign families: each family's test seed
-    plus :data:`VALIDATION_SEED_OFFSET`; raises DataError if one is a seed the case already uses (a test, a
-    training or a training validation seed) or another family's."""
-    training = load_training_distribution(case, env.config)
-    benign = load_benign_families(case)
-    used = {f.attacks.seed for f in env.config.test_families} | {env.config.test_attacks.seed}
-    used |= {f.events.seed for f in benign} | set(validation_seeds(case, env, training).values())
-    used |= {f.attacks.seed for f in training.families}
-    if training.events is not None:
-        used.add(training.events.events.seed)
-    seeds: dict[str, int] = {}
-    sections = [("test_families", f.name, f.attacks.seed) for f in env.config.test_families]
-    sections += [("benign_families", f.name, f.events.seed) for f in benign]
-    for section, name, seed in sections:
-        validation = seed + VALIDATION_SEED_OFFSET
-        if validation in used or validation in seeds.values():
-            raise DataError(case.folder / "environment.toml", None, f"{section}.{name}.seed", seed,
-                            f"its validation seed {validation} is a seed the case already uses")  # fmt: skip
-        seeds[name] = validation
-    return seeds
 
 
 def suite_parts(case: Case, env: MicrogridEnv, cases: int = DEFAULT_CASES) -> list[ValidationPart]:

@@ -35,9 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evaluate.draws import VALIDATION_SEED_OFFSET
 from evaluate.selection import (
     DEFAULT_CASES,
-    VALIDATION_SEED_OFFSET,
     add_draws_argument,
     part_figures,
     part_rollouts,

@@ -195,7 +195,8 @@ def test_tune_baselines_says_what_it_compiles_and_prints_a_line_per_grid_searche
 @pytest.mark.long  # out of CI's slow tier to keep the CI script in budget; `pytest -m long` runs it
 def test_tune_baselines_writes_the_chosen_gains_of_a_tiny_grid(tmp_path, monkeypatch, env_and_params, capsys, case):
     from evaluate import tune_baselines
-    from evaluate.selection import BENIGN, validation_table
+    from evaluate.draws import BENIGN
+    from evaluate.selection import validation_table
 
     monkeypatch.setattr(tune_baselines, "make", lambda case: env_and_params)
     out = tmp_path / "tuned"

@@ -1,21 +1,24 @@
 """Validation on training draws (evaluate.selection): its draws are neither training rows nor test draws, a
 validation seed on a test seed is refused, and its score is the mean of what it reports; the suite's draws
-(--draws suite) are the suite's families from seeds of their own."""
+(--draws suite) are the suite's families from seeds of their own, and so are the confirmation draws
+(evaluate.benchmark --draws confirmation), from seeds no other draw uses."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
-from evaluate.selection import (
+from evaluate.draws import (
     BENIGN,
+    CONFIRMATION_SEED_OFFSET,
     VALIDATION_SEED_OFFSET,
-    suite_parts,
+    confirmation_families,
     suite_seeds,
-    validation_scores,
     validation_seeds,
-    validation_table,
 )
+from evaluate.selection import suite_parts, validation_scores, validation_table
 from jaxmg.env.controllers import integral_controller, no_control
 from jaxmg.env.environment import make
 from jaxmg.env.events import load_benign_families
@@ -133,3 +136,38 @@ def test_the_suite_draws_judge_every_family_and_the_benign_events(case):
     assert table["persistent_5_10"]["none"]["recovery_rate"] == 0.0  # 5-10 % offsets leave the band uncorrected
     expected = np.mean([table[n]["none"]["recovery_rate"] for n in attacked] + [1.0] * len(benign))
     assert validation_scores(table)["none"] == pytest.approx(expected)
+
+
+def test_confirmation_draws_are_the_suite_families_from_seeds_nothing_else_uses(case):
+    env, _ = make(case)
+    training = load_training_distribution(case, env.config)
+    benign = load_benign_families(case)
+    families, events = confirmation_families(case, env, env.config.test_families, tuple(benign))
+    seeds = suite_seeds(case, env, CONFIRMATION_SEED_OFFSET)
+    used = {f.attacks.seed for f in env.config.test_families} | {f.events.seed for f in benign}
+    used |= {f.attacks.seed for f in training.families} | set(validation_seeds(case, env, training).values())
+    used |= set(suite_seeds(case, env).values())
+    assert not set(seeds.values()) & used
+    assert len(set(seeds.values())) == len(seeds)
+    for redrawn, family in zip(families, env.config.test_families, strict=True):
+        assert redrawn.attacks.seed == seeds[family.name] != family.attacks.seed
+        # Everything but the seed is the family's: its ranges, faults and criterion; its cases differ.
+        assert dataclasses.replace(redrawn.attacks, seed=family.attacks.seed) == family.attacks
+        assert (redrawn.name, redrawn.faults, redrawn.criterion) == (family.name, family.faults, family.criterion)
+        drawn, tested = np.asarray(redrawn.attacks.sample(20).start_s), np.asarray(family.attacks.sample(20).start_s)
+        assert not (drawn[:, None, :] == tested[None, :, :]).all(axis=-1).any(), family.name
+    for redrawn, family in zip(events, benign, strict=True):
+        assert redrawn.events.seed == seeds[family.name]
+        assert dataclasses.replace(redrawn.events, seed=family.events.seed) == family.events
+
+
+def test_a_confirmation_seed_on_a_suite_validation_seed_is_refused(edited_case, case):
+    env, _ = make(case)
+    family = env.config.test_families[1]
+    # Another family's validation seed would be this family's confirmation seed.
+    moved = family.attacks.seed + CONFIRMATION_SEED_OFFSET - VALIDATION_SEED_OFFSET
+    copied = edited_case(f"seed = {env.config.test_families[2].attacks.seed}\n", f"seed = {moved}\n", 1)
+    env, _ = make(copied)
+    suite_seeds(copied, env)  # the validation draws alone are fine
+    with pytest.raises(DataError, match=r"test_families\.\w+\.seed.*confirmation seed"):
+        suite_seeds(copied, env, CONFIRMATION_SEED_OFFSET)
