@@ -18,7 +18,7 @@ from jaxmg.env.controllers import consensus_controller, microgrid_adjacency
 from jaxmg.env.rollout import run_episode
 from jaxmg.rl.options import ConfigError
 from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
-from validate.cosim.owner_policy import OwnerController, OwnerPolicy, PolicyFileError, check_carried
+from validate.cosim.owner_policy import OwnerController, OwnerPolicy, check_carried
 
 K, C = 0.4, 0.1
 
@@ -119,6 +119,15 @@ def test_an_owner_whose_gfm_reads_back_another_correction_integrates_at_the_read
     expected = np.clip(u + np.array([0.2, K, K]) * ERROR / scale + consensus, -1, 1)
     np.testing.assert_allclose(env.held_correction(state, params)[0], expected, rtol=1e-5, atol=1e-6)
     assert abs(expected[0] - prompt[0]) > 0.03  # MG1's error is large enough for the gain to show
+    # MG1's federate, told by its GFM's readback that its own link is late, takes the same step.
+    owner = OwnerPolicy(
+        "MG1", 0, (0,), (np.zeros((1, 2)),), (np.zeros(2),), np.zeros(1), np.ones(1), scale, False,
+        base_error_gain=K, base_coupling=C, base_neighbours=("MG2", "MG3"), base_neighbour_agents=(1, 2),
+        base_weights=(float(adjacency[0, 1]), float(adjacency[0, 2])), base_readback_gain=0.2,
+    )  # fmt: skip
+    reading, neighbours = np.full(3, 1.0 - ERROR[0]), [PREVIOUS[1], PREVIOUS[2]]
+    assert owner.held(reading, u[0], neighbours, own_link_late=True) == pytest.approx(expected[0], abs=1e-6)
+    assert owner.held(reading, u[0], neighbours, own_link_late=False) == pytest.approx(prompt[0], abs=1e-6)
 
 
 def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_interval_older(based):
@@ -297,8 +306,7 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     reading_back = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_readback_gain=0.3)
     trainer, _ = make_trainer(islanded_case, reading_back, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, readback_gain=0.3)
-    with pytest.raises(PolicyFileError, match=r"--consensus-base-readback-gain\) needs its GFM's set-point readback"):
-        check_carried(trainer)  # the owners' federates on GridLAB-D do not receive it
+    check_carried(trainer)  # the owners' federates read their GFMs back (tests/test_gridlabd.py)
 
 
 @pytest.mark.parametrize(

@@ -198,6 +198,11 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
             {"base_error_gain": 0.0, "base_coupling": 0.0, "base_dead_band": 0.006},
             r"field 'base_dead_band' needs a base \('base_error_gain' or 'base_coupling'\)$",
         ),
+        ({"base_readback_gain": -0.1}, r"field 'base_readback_gain' = -0.1 is below 0$"),
+        (
+            {"base_error_gain": 0.0, "base_coupling": 0.0, "base_readback_gain": 0.5},
+            r"field 'base_readback_gain' needs a base \('base_error_gain' or 'base_coupling'\)$",
+        ),
     ],
 )
 def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_the_field(tmp_path, fields, message):
@@ -210,6 +215,8 @@ def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_t
     assert OwnerPolicy.load(tmp_path / "holding.npz").base_hold_lost
     dataclasses.replace(policy, base_dead_band=0.006).save(tmp_path / "banded.npz")
     assert OwnerPolicy.load(tmp_path / "banded.npz").base_dead_band == 0.006
+    dataclasses.replace(policy, base_readback_gain=0.5).save(tmp_path / "reading_back.npz")
+    assert OwnerPolicy.load(tmp_path / "reading_back.npz").base_readback_gain == 0.5
     dataclasses.replace(policy, **fields).save(tmp_path / "bad.npz")
     with pytest.raises(PolicyFileError, match=r"bad\.npz: " + message):
         OwnerPolicy.load(tmp_path / "bad.npz")
@@ -730,27 +737,33 @@ def test_messaging_owner_policies_exchange_messages_as_the_trained_agents_hear_t
 @pytest.mark.slow
 def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(tmp_path, islanded_case):
     """Owners whose policy sends learned messages on a consensus base, replayed through HELICS over message links that
-    lose half the messages and make half of them late: every correction is what the owners' own controllers answer
-    to the voltages they were shown and to their neighbours' messages and corrections of the interval before (a late
-    correction, and a lost one held at its last value, at the base's late share of its coupling), lost and late by
-    the case's fault seed (exchanged here in Python as the protocol says), so no message or correction arrived
-    early, or late or lost otherwise."""
+    lose half the messages and make half of them late, and over set-point links one interval late: every correction
+    is what the owners' own controllers answer to the voltages they were shown, to their neighbours' messages and
+    corrections of the interval before (a late correction, and a lost one held at its last value, at the base's late
+    share of its coupling), lost and late by the case's fault seed (exchanged here in Python as the protocol says),
+    and to their GFMs' readback (at the base's readback gain while a GFM held another correction than its owner's
+    last), so no message or correction arrived early, or late or lost otherwise."""
+    import copy
+
     from jaxmg.rl.trainer import PRESETS, TrainConfig, make_trainer
 
     small = {**PRESETS["robust"], "n_envs": 2, "total_env_steps": 2, "buffer_size": 16, "message_size": 4}
     small |= {"consensus_base_gain": 0.8, "consensus_base_coupling": 0.3, "consensus_base_late_share": 0.5}
     small["consensus_base_hold_lost"] = True  # a lost correction: the last one heard, at the late share
+    small["consensus_base_readback_gain"] = 0.2  # while its GFM holds an older correction: a quarter of the gain
     small["arming_level"] = 0.0  # always armed: every correction acts
     trainer, params = make_trainer(islanded_case, TrainConfig(**small))
     state = trainer.init(jax.random.key(4), params)
     owners = export_owner_policies(trainer.deployed_env, trainer, state, tmp_path / "owners")
     seed, rate = 4, 0.5  # this seed's draws, over the 3 intervals: 4 of 6 later messages late, 8 of 18 lost
-    spec = _spec(fault_seed=seed, message_loss=rate, message_late=rate)
+    spec = _spec(fault_seed=seed, message_loss=rate, message_late=rate, correction_delay_steps=1)
     result = run_case(spec, tmp_path / "case.npz", owner_policies=owners, timeout_s=400)
     voltage, correction, v_pre = result["interval_voltage"], result["interval_correction"], result["v_pre"]
+    sent_for = result["interval_correction_sent_for"]
     shown = np.concatenate([v_pre[None], voltage[:-1]])
     policies = [OwnerPolicy.load(path) for path in owners]
     controllers = [OwnerController(p, 0.1) for p in policies]
+    assert all(p.base_readback_gain == 0.2 for p in policies)
 
     def sent(n: int) -> dict:  # every owner's message for interval n: about a reading 2 intervals old when late
         pairs = zip(policies, controllers, strict=True)
@@ -763,6 +776,7 @@ def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(
     # hear for the next interval: the newest, or the one before it when late.
     messages, lost, history = sent(0), [], {p.microgrid: [0.0] for p in policies}
     shared = {p.microgrid: 0.0 for p in policies}
+    ours_pu, read_back = np.zeros(correction.shape), []  # what each owner sent per interval; where the gain shows
     for n in range(3):
         heard = []
         for p, c in zip(policies, controllers, strict=True):
@@ -770,11 +784,21 @@ def test_a_short_cosimulation_carries_the_owners_messages_over_lossy_late_links(
             lost += [m is None for m in arrived(p, messages, p.neighbours, n)]
         for a, (p, c) in enumerate(zip(policies, controllers, strict=True)):
             stamped = [message_is_late(seed, j, n, rate) for j in p.base_neighbour_agents]  # at half the coupling
-            ours = c.step((shown[n, a] / v_pre[a]).ravel(), heard[a], arrived(p, shared, p.base_neighbours, n), stamped)
-            assert correction[n, a] == pytest.approx(ours * p.v_correction_scale_pu, abs=1e-9)
+            inputs = ((shown[n, a] / v_pre[a]).ravel(), heard[a], arrived(p, shared, p.base_neighbours, n), stamped)
+            # Its GFM held over the interval before another correction than the one it sent for that interval.
+            own_late = n > 0 and abs(correction[n - 1, a] - ours_pu[n - 1, a]) > 1e-12
+            prompt = copy.deepcopy(c).step(*inputs, False)
+            ours = c.step(*inputs, own_late)
+            read_back.append(own_late and abs(ours - prompt) > 1e-6)
+            ours_pu[n, a] = ours * p.v_correction_scale_pu
             history[p.microgrid] = [ours, *history[p.microgrid]][:2]
         messages = sent(n + 1)
         shared = {p.microgrid: history[p.microgrid][int(message_is_late(seed, p.agent, n + 1, rate))] for p in policies}
+    # Each GFM applied its owner's correction of the interval before (none before the first one arrived).
+    expected = np.where(sent_for >= 0, ours_pu[np.maximum(sent_for, 0), np.arange(correction.shape[1])], 0.0)
+    np.testing.assert_allclose(correction, expected, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(sent_for, np.arange(3)[:, None] - 1 + np.zeros(correction.shape, int))
     late = [message_is_late(seed, p.agent, n, rate) for p in policies for n in (1, 2)]
     assert 0 < sum(late) < len(late) and 0 < sum(lost) < len(lost)  # both faults, and messages that arrived
+    assert any(read_back)  # the readback gain moved a correction the prompt gain would have moved otherwise
     assert np.any(correction != 0.0)

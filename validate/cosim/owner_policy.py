@@ -67,8 +67,9 @@ class OwnerPolicy:
     # The consensus base controller under its increments (jaxmg.env.actions.ConsensusBase; both gains 0: none):
     # its gains, the owners whose last corrections it reads, their agent indices (what a late correction's draw
     # is about) and their weights a_ij, in the same order, the share of the coupling a late one gets, and whether
-    # a lost one is held at its last value (OwnerController keeps it) in place of dropping out of the term, and
-    # the dead band inside which its learned increment is 0.
+    # a lost one is held at its last value (OwnerController keeps it) in place of dropping out of the term, the
+    # dead band inside which its learned increment is 0, and the error gain while its GFM reads back another
+    # correction than the one it sent last (0: base_error_gain always).
     base_error_gain: float = 0.0
     base_coupling: float = 0.0
     base_neighbours: tuple[str, ...] = ()
@@ -77,6 +78,7 @@ class OwnerPolicy:
     base_late_share: float = 1.0
     base_hold_lost: bool = False
     base_dead_band: float = 0.0
+    base_readback_gain: float = 0.0
 
     def correction(
         self,
@@ -102,13 +104,19 @@ class OwnerPolicy:
         return self.base_error_gain > 0 or self.base_coupling > 0
 
     def held(
-        self, reading: np.ndarray, previous: float, corrections: Sequence[float | None], late: Sequence[bool] = ()
+        self,
+        reading: np.ndarray,
+        previous: float,
+        corrections: Sequence[float | None],
+        late: Sequence[bool] = (),
+        own_link_late: bool = False,
     ) -> float:
         """The correction its action moves (:meth:`jaxmg.env.environment.MicrogridEnv.held_correction`): its
         ``previous`` one after the consensus base's step on this interval's ``reading`` (its V/V_ss values, GFM
         bus first) and its neighbours' ``corrections`` as they arrived (in ``base_neighbours``' order; None: lost,
         out of this interval's consensus term; ``late``: which came late, coupled at ``base_late_share``, none if
-        empty); ``previous`` itself without a base."""
+        empty); its error integrated at ``base_readback_gain`` if that is set and ``own_link_late`` (its GFM read
+        back another correction than ``previous``); ``previous`` itself without a base."""
         if not self.has_base:
             return previous
         if len(corrections) != len(self.base_neighbours):
@@ -118,7 +126,7 @@ class OwnerPolicy:
         last = np.array([previous, *[0.0 if c is None else c for c in corrections]], np.float64)
         error, gain, adjacency = np.zeros_like(last), np.zeros_like(last), np.zeros((last.size, last.size))
         error[0] = gfm_bus_error(np.asarray(reading, np.float64)[:PHASES_PER_INVERTER])
-        gain[0] = self.base_error_gain
+        gain[0] = self.base_readback_gain if own_link_late and self.base_readback_gain > 0 else self.base_error_gain
         adjacency[0, 1:] = [0.0 if c is None else w for c, w in zip(corrections, self.base_weights, strict=True)]
         if late:
             adjacency[0, 1:] *= np.where(np.asarray(late, bool), self.base_late_share, 1.0)
@@ -205,6 +213,7 @@ class OwnerPolicy:
             base_late_share=self.base_late_share,
             base_hold_lost=self.base_hold_lost,
             base_dead_band=self.base_dead_band,
+            base_readback_gain=self.base_readback_gain,
             **arrays,
         )
 
@@ -280,8 +289,11 @@ def _check_base(policy: OwnerPolicy, path: Path) -> None:
         raise PolicyFileError(f"{path}: field 'base_late_share' = {policy.base_late_share!r} is not in [0, 1]")
     if not 0.0 <= policy.base_dead_band < 1.0:
         raise PolicyFileError(f"{path}: field 'base_dead_band' = {policy.base_dead_band!r} is not in [0, 1)")
-    if policy.base_dead_band > 0 and not policy.has_base:
-        raise PolicyFileError(f"{path}: field 'base_dead_band' needs a base ('base_error_gain' or 'base_coupling')")
+    if not policy.base_readback_gain >= 0.0:
+        raise PolicyFileError(f"{path}: field 'base_readback_gain' = {policy.base_readback_gain!r} is below 0")
+    for field_name in ("base_dead_band", "base_readback_gain"):
+        if getattr(policy, field_name) > 0 and not policy.has_base:
+            raise PolicyFileError(f"{path}: field {field_name!r} needs a base ('base_error_gain' or 'base_coupling')")
     for field_name, is_set in (
         ("base_late_share", policy.base_late_share != 1.0),
         ("base_hold_lost", policy.base_hold_lost),
@@ -309,6 +321,7 @@ def _base_fields_of(data) -> dict:
         ),
         **({"base_hold_lost": bool(data["base_hold_lost"])} if "base_hold_lost" in data else {}),
         **({"base_dead_band": float(data["base_dead_band"])} if "base_dead_band" in data else {}),
+        **({"base_readback_gain": float(data["base_readback_gain"])} if "base_readback_gain" in data else {}),
     }
 
 
@@ -407,11 +420,6 @@ def check_carried(trainer: Trainer) -> None:
         raise PolicyFileError(
             "a monotone actor (--monotone-actor) is not a plain MLP; the owners' policy files carry only those"
         )
-    if trainer.config.consensus_base_readback_gain > 0:
-        raise PolicyFileError(
-            "a consensus base with a readback gain (--consensus-base-readback-gain) needs its GFM's set-point "
-            "readback, which the owners' federates on GridLAB-D do not receive"
-        )
 
 
 def export_owner_policies(env: MicrogridEnv, trainer: Trainer, state: TrainState, out_dir: Path) -> list[Path]:
@@ -492,6 +500,7 @@ def _base_fields(env: MicrogridEnv, agent: int) -> dict:
         "base_late_share": float(base.late_share),
         "base_hold_lost": bool(base.hold_lost),
         "base_dead_band": float(base.dead_band),
+        "base_readback_gain": float(base.readback_gain),
     }
 
 
@@ -537,12 +546,15 @@ class OwnerController:
         heard: np.ndarray | None = None,
         corrections: Sequence[float | None] = (),
         late: Sequence[bool] = (),
+        own_link_late: bool = False,
     ) -> float:
         """The correction (a share of the scale in [-1, 1]) sent after this interval's ``reading``, what the
         owner heard from its neighbours in this interval when it listens to messages (:meth:`hear`), and their
         ``corrections`` as they arrived, and which came ``late``, when its policy has a consensus base
         (:meth:`OwnerPolicy.held`; a base that holds lost corrections takes the last one heard for a lost one, as
-        late as one that came late)."""
+        late as one that came late), and whether its GFM read back over the last interval another correction than
+        the one it sent last (``own_link_late``: its own set-point link late or lossy), where a base with a
+        readback gain integrates at that gain."""
         policy = self.policy
         armed, filtered = alarm(
             self.armed, self.filtered, np.reshape(reading, (1, -1, 3)), policy.arming_level, self.alpha
@@ -550,7 +562,7 @@ class OwnerController:
         self.armed, self.filtered = np.asarray(armed), np.asarray(filtered)
         obs = observation(reading, self.previous, policy, self.past)
         if isinstance(policy, OwnerPolicy):
-            held = policy.held(reading, self.previous, *self.base_inputs(corrections, late))
+            held = policy.held(reading, self.previous, *self.base_inputs(corrections, late), own_link_late)
             error = (
                 float(gfm_bus_error(np.asarray(reading, np.float64)[:PHASES_PER_INVERTER])) if policy.has_base else None
             )

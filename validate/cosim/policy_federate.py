@@ -17,7 +17,9 @@ whose policy has a consensus base controller under its increments publishes the 
 ``<MG>/shared_correction`` (0 before the first interval, then at the same slot each interval) and reads its
 base's neighbours' ``<NB>/shared_correction`` of the interval before; those links fail as its messages' do (a
 late correction is the one of the interval before that, coupled at its base's late share since the owner
-knows it came late; a lost one drops out of the interval's consensus term).
+knows it came late; a lost one drops out of the interval's consensus term). A base with a readback gain also
+reads ``gridlabd/<MG>/applied_correction``, the correction its GFM held over the interval before (per unit), and
+integrates at that gain while it differs from the one it sent last.
 """
 
 from __future__ import annotations
@@ -80,6 +82,9 @@ def serve(args: argparse.Namespace) -> int:
         if talks:
             message_out = fed.publish(f"{mg}/message", "vector")
             heard_in = [fed.subscribe(f"{neighbour}/message") for neighbour in policy.neighbours]
+        reads_back = based and policy.base_readback_gain > 0
+        if reads_back:
+            applied_in = fed.subscribe(f"gridlabd/{mg}/applied_correction")
         if based:
             shared_out = fed.publish(f"{mg}/shared_correction", "vector")
             shared_in = [fed.subscribe(f"{neighbour}/shared_correction") for neighbour in policy.base_neighbours]
@@ -90,6 +95,7 @@ def serve(args: argparse.Namespace) -> int:
         if talks:
             fed.send_vector(message_out, list(controller.outgoing(_age(args, policy.agent, 0), _draw(noise_key, -1))))
         shared = [0.0]  # the corrections it sent, newest first; none before the first interval
+        sent_pu = 0.0  # the correction it sent last, per unit, as its GFM would read it back
         if based:
             fed.send_vector(shared_out, [0.0])  # the environment's first step reads no correction sent
         for n in range(args.steps):
@@ -115,8 +121,10 @@ def serve(args: argparse.Namespace) -> int:
                 sent = _received(fed, shared_in, policy.base_neighbours, "correction", 1, policy, n, args)
                 corrections = [None if c is None else float(c[0]) for c in sent]
                 late = [_age(args, j, n) == 2 for j in policy.base_neighbour_agents]  # each is stamped
-            correction = controller.step(voltage / v_steady, heard, corrections, late)
-            fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
+            own_late = reads_back and _read_back(fed, applied_in, mg, n) != sent_pu
+            correction = controller.step(voltage / v_steady, heard, corrections, late, own_late)
+            sent_pu = correction * policy.v_correction_scale_pu
+            fed.send_double(correction_out, sent_pu)
             shared = [correction, *shared][:2]
             if (talks or based) and n + 1 < args.steps:
                 fed.request_time(n * args.interval + MESSAGE_SLOT_S)
@@ -149,6 +157,14 @@ def _received(
         lost = message_is_lost(args.fault_seed, owner.agent, k, interval, args.message_loss)
         received.append(None if lost else value)
     return received
+
+
+def _read_back(fed: ValueFederate, subscription, mg: str, interval: int) -> float:
+    """The correction (per unit) that owner ``mg``'s GFM held over the interval before ``interval``, published
+    with this interval's voltages; one that never came is an error of the exchange."""
+    if not fed.updated(subscription):
+        raise RunError(f"{mg}: no gridlabd/{mg}/applied_correction for the interval at step {interval}")
+    return fed.get_double(subscription)
 
 
 def _age(args: argparse.Namespace, agent: int, interval: int) -> int:

@@ -57,6 +57,8 @@ class OwnerExchange:
                 f"spec helics.microgrids: {len(self.microgrids)} owners for {len(self.widths)} agent_inverters"
             )
         self.pubs = [self.fed.publish(f"gridlabd/{mg}/voltage", "vector") for mg in self.microgrids]
+        # what each GFM held over the interval before, read back by an owner whose base integrates by it
+        self.readback = [self.fed.publish(f"gridlabd/{mg}/applied_correction", "double") for mg in self.microgrids]
         self.subs = [self.fed.subscribe(f"{mg}/v_correction") for mg in self.microgrids]
         self.delay = spec.correction_delay_steps
         self.drop_prob = spec.correction_drop_prob
@@ -78,6 +80,8 @@ class OwnerExchange:
             fed.request_time(interval_start_s)
         for pub, v, width in zip(self.pubs, voltages, self.widths, strict=True):
             fed.send_vector(pub, list(np.reshape(v, width)))
+        for pub, held in zip(self.readback, self.held, strict=True):
+            fed.send_double(pub, float(held))
         sent: dict[str, float] = {}
         for k in range(2, HANDSHAKE_TRIES + 2):
             fed.request_time(interval_start_s + k * HANDSHAKE_S)
