@@ -153,57 +153,23 @@ def test_over_a_faulty_link_a_lost_correction_drops_out_and_a_late_one_is_an_int
     np.testing.assert_allclose(weighed, expected, rtol=1e-5, atol=1e-6)
     healthy = np.asarray(halved.held_correction(state, params)[0])  # nothing late: the share changes nothing
     np.testing.assert_array_equal(healthy, env.held_correction(state, params)[0])
-    _federates_hold(weighed, adjacency, float(params.v_correction_scale), EARLIER, base_late_share=0.5)
-    assert on_message_links(env, None) is env
-    with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
-        dataclasses.replace(env.config.consensus_base, loss=1.5)
-
-
-def test_a_late_correction_at_its_senders_limit_is_coupled_at_the_full_coupling_in_jax_and_on_the_federate(based):
-    from jaxmg.rl.messages import MessageChannel
-    from jaxmg.runs.trained import on_message_links
-
-    env, params, adjacency = based
-    state = _state_before_a_step(env, params)
-    earlier = np.array([1.0, 0.3, -0.4])  # MG1 sent its limit the interval before; its neighbours did not
-    dtype = state.previous_action.dtype
-    state = state.replace(link=state.link.replace(sent=state.link.sent.at[:, 1].set(jnp.asarray(earlier, dtype))))
-    u, scale = PREVIOUS, float(params.v_correction_scale)
-    own = u + K * ERROR / scale
-
-    def held(**changes) -> np.ndarray:  # the base's step with every correction late
-        base = dataclasses.replace(env.config.consensus_base, late_share=0.5, **changes)
-        shared = dataclasses.replace(env, config=dataclasses.replace(env.config, consensus_base=base))
-        return np.asarray(on_message_links(shared, MessageChannel.of(0.0, 1.0)).held_correction(state, params)[0])
-
-    share = np.where(np.abs(earlier) >= 1.0, 1.0, 0.5)[None, :]  # per sender: MG1's at the full coupling
-    weights = adjacency * share
-    expected = np.clip(own + C * (weights @ earlier - weights.sum(axis=1) * u), -1, 1)
-    np.testing.assert_allclose(held(full_share_at_limit=True), expected, rtol=1e-5, atol=1e-6)
-    halved = np.clip(own + 0.5 * C * (adjacency @ earlier - adjacency.sum(axis=1) * u), -1, 1)
-    np.testing.assert_allclose(held(), halved, rtol=1e-5, atol=1e-6)
-    assert np.abs(expected - halved)[1:].max() > 0.05  # MG1's neighbours follow it faster; MG1 hears no limit
-    assert expected[0] == pytest.approx(halved[0], abs=1e-6)
-    _federates_hold(expected, adjacency, scale, earlier, base_late_share=0.5, base_full_share_at_limit=True)
-
-
-def _federates_hold(expected: np.ndarray, adjacency: np.ndarray, scale: float, late: np.ndarray, **base) -> None:
-    """Each owner's federate, told that its neighbours' corrections ``late`` came late, holds ``expected``: the
-    environment's step from the state of :func:`_state_before_a_step`, with the base's options ``base``."""
-    for agent in range(len(expected)):
-        neighbours = [j for j in range(len(expected)) if adjacency[agent, j] > 0]
+    for agent in range(env.n_agents):  # an owner's federate, told which corrections came late, holds the same
+        neighbours = [j for j in range(env.n_agents) if adjacency[agent, j] > 0]
         owner = OwnerPolicy(
-            *("MG", agent, (0,), (), (), np.zeros(0), np.ones(0), scale, False),
+            *("MG", agent, (0,), (), (), np.zeros(0), np.ones(0), float(params.v_correction_scale), False),
             base_error_gain=K,
             base_coupling=C,
             base_neighbours=tuple(f"MG{j}" for j in neighbours),
             base_neighbour_agents=tuple(neighbours),
             base_weights=tuple(float(adjacency[agent, j]) for j in neighbours),
-            **base,
+            base_late_share=0.5,
         )
         reading = np.full(3, 1.0 - ERROR[agent])
-        held_there = owner.held(reading, PREVIOUS[agent], [late[j] for j in neighbours], [True] * len(neighbours))
-        assert held_there == pytest.approx(expected[agent], rel=1e-5, abs=1e-6)
+        held_there = owner.held(reading, PREVIOUS[agent], [EARLIER[j] for j in neighbours], [True] * len(neighbours))
+        assert held_there == pytest.approx(weighed[agent], rel=1e-5, abs=1e-6)
+    assert on_message_links(env, None) is env
+    with pytest.raises(ValueError, match=r"ConsensusBase.loss = 1.5 is out of range"):
+        dataclasses.replace(env.config.consensus_base, loss=1.5)
 
 
 # The corrections each owner heard last (receiver, sender; its own, the diagonal, is never heard).
@@ -337,15 +303,6 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
     banded = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_dead_band=0.006)
     trainer, _ = make_trainer(islanded_case, banded, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, dead_band=0.006)
-    at_limit = _config(
-        consensus_base_gain=K,
-        consensus_base_coupling=C,
-        consensus_base_late_share=0.45,
-        consensus_base_full_share_at_limit=True,
-    )
-    trainer, _ = make_trainer(islanded_case, at_limit, env_and_params)
-    expected = dataclasses.replace(base, late_share=0.45, full_share_at_limit=True)
-    assert trainer.deployed_env.config.consensus_base == expected
     reading_back = _config(consensus_base_gain=K, consensus_base_coupling=C, consensus_base_readback_gain=0.3)
     trainer, _ = make_trainer(islanded_case, reading_back, env_and_params)
     assert trainer.deployed_env.config.consensus_base == dataclasses.replace(base, readback_gain=0.3)
@@ -376,10 +333,6 @@ def test_the_trainer_gives_every_owner_the_base_on_the_case_graph_and_no_learner
         (
             {"consensus_base_coupling": 0.0, "consensus_base_faulty_links": True},
             "--consensus-base-faulty-links needs a consensus base (--consensus-base-gain or",
-        ),
-        (
-            {"consensus_base_full_share_at_limit": True},
-            "--consensus-base-full-share-at-limit needs --consensus-base-late-share below 1",
         ),
     ],
 )

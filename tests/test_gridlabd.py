@@ -198,10 +198,6 @@ def test_an_owner_policy_whose_inverters_do_not_fit_its_actor_is_refused(tmp_pat
             {"base_error_gain": 0.0, "base_coupling": 0.0, "base_dead_band": 0.006},
             r"field 'base_dead_band' needs a base \('base_error_gain' or 'base_coupling'\)$",
         ),
-        (
-            {"base_neighbour_agents": (), "base_late_share": 1.0, "base_full_share_at_limit": True},
-            r"field 'base_full_share_at_limit' needs 'base_neighbour_agents'$",
-        ),
         ({"base_readback_gain": -0.1}, r"field 'base_readback_gain' = -0.1 is below 0$"),
         (
             {"base_error_gain": 0.0, "base_coupling": 0.0, "base_readback_gain": 0.5},
@@ -221,8 +217,6 @@ def test_an_owner_policy_with_an_inconsistent_consensus_base_is_refused_naming_t
     assert OwnerPolicy.load(tmp_path / "banded.npz").base_dead_band == 0.006
     dataclasses.replace(policy, base_readback_gain=0.5).save(tmp_path / "reading_back.npz")
     assert OwnerPolicy.load(tmp_path / "reading_back.npz").base_readback_gain == 0.5
-    dataclasses.replace(policy, base_full_share_at_limit=True).save(tmp_path / "at_limit.npz")
-    assert OwnerPolicy.load(tmp_path / "at_limit.npz").base_full_share_at_limit
     dataclasses.replace(policy, **fields).save(tmp_path / "bad.npz")
     with pytest.raises(PolicyFileError, match=r"bad\.npz: " + message):
         OwnerPolicy.load(tmp_path / "bad.npz")

@@ -392,7 +392,6 @@ SHARED = {
     "consensus_base_coupling": 0.0,
     "consensus_base_late_share": 1.0,
     "consensus_base_hold_lost": False,
-    "consensus_base_full_share_at_limit": False,
     "consensus_base_dead_band": 0.0,
     "consensus_base_readback_gain": 0.0,
     "consensus_base_faulty_links": False,

@@ -72,11 +72,7 @@ class ConsensusBase:
     late link the full coupling makes the owners' corrections swing (docs/training.md, why a late neighbour
     link costs the base so much). With ``hold_lost`` a receiver that loses a correction holds the last one it
     heard from that sender (``jaxmg.env.link.LinkState.heard``) in place of dropping the sender from its term;
-    a held correction is at least an interval old, so it is coupled at ``late_share`` too. With
-    ``full_share_at_limit`` a late or held correction at its sender's limit (``|u| = 1``) is coupled at the full
-    ``consensus_gain``: the late share damps two integrators chasing each other's stale corrections, but a sender
-    at its limit is not chasing anyone (its error exceeds what its authority covers), so its old correction is
-    its present one until its error falls back inside its authority.
+    a held correction is at least an interval old, so it is coupled at ``late_share`` too.
 
     With a ``readback_gain`` above 0 an owner integrates its error at that gain while its GFM reads back a correction
     other than the one the owner sent last, which a late or lossy set-point link shows at once: a delayed loop
@@ -100,7 +96,6 @@ class ConsensusBase:
     # the error gain while an owner's GFM reads back another correction than the one it sent last (its own
     # set-point link is late or lost one); 0: error_gain always
     readback_gain: float = 0.0
-    full_share_at_limit: bool = False  # a late or held correction at its sender's limit: the full coupling
 
     def __post_init__(self) -> None:
         for name, ok in (

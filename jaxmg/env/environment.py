@@ -392,9 +392,6 @@ class MicrogridEnv:
                 neighbours = arrived
                 adjacency = jnp.where(lost, 0.0, adjacency).astype(dtype)
             if base.late_share != 1.0:  # a correction heard late (or held) weighs less in its receiver's term
-                if base.full_share_at_limit:  # ... unless its sender is at its limit, where it stays
-                    told = neighbours if neighbours.ndim == 2 else neighbours[None, :]  # per receiver and sender
-                    stale = stale & (jnp.abs(told) < 1.0)
                 adjacency = jnp.where(stale, adjacency * base.late_share, adjacency).astype(dtype)
         moved = consensus_update(state.previous_action, error, adjacency, gain, base.consensus_gain, scale, neighbours)
         return moved, heard

@@ -154,12 +154,6 @@ class TrainConfig:
         "share (off: a lost one drops out of its consensus term)",
         group="environment",
     )
-    consensus_base_full_share_at_limit: bool = option(
-        False,
-        help="that controller couples a late or held correction at its sender's limit (|u| = 1) at the full "
-        "coupling, not the late share: a sender at its limit stays there (off: the late share for every late one)",
-        group="environment",
-    )
     consensus_base_dead_band: float = option(
         0.0,
         help="pu of V / V_ss: the learned increment is 0 while an owner's GFM-bus error read is within it, where "
@@ -407,7 +401,6 @@ class TrainConfig:
             for field_name, is_set in (
                 ("consensus_base_late_share", self.consensus_base_late_share != 1.0),
                 ("consensus_base_hold_lost", self.consensus_base_hold_lost),
-                ("consensus_base_full_share_at_limit", self.consensus_base_full_share_at_limit),
                 ("consensus_base_dead_band", self.consensus_base_dead_band > 0),
                 ("consensus_base_readback_gain", self.consensus_base_readback_gain > 0),
                 ("consensus_base_faulty_links", self.consensus_base_faulty_links),
@@ -419,13 +412,6 @@ class TrainConfig:
                 lambda name: (
                     f"{name(given[0])} needs a consensus base "
                     f"({name('consensus_base_gain')} or {name('consensus_base_coupling')})"
-                )
-            )
-        if self.consensus_base_full_share_at_limit and self.consensus_base_late_share == 1.0:
-            raise ConfigError(
-                lambda name: (
-                    f"{name('consensus_base_full_share_at_limit')} needs {name('consensus_base_late_share')} below 1 "
-                    "(with the full coupling for every late correction it changes nothing)"
                 )
             )
 
@@ -1180,7 +1166,6 @@ def make_trainer(
             graph,
             late_share=config.consensus_base_late_share,
             hold_lost=config.consensus_base_hold_lost,
-            full_share_at_limit=config.consensus_base_full_share_at_limit,
             dead_band=config.consensus_base_dead_band,
             readback_gain=config.consensus_base_readback_gain,
         )

@@ -68,9 +68,8 @@ class OwnerPolicy:
     # its gains, the owners whose last corrections it reads, their agent indices (what a late correction's draw
     # is about) and their weights a_ij, in the same order, the share of the coupling a late one gets, and whether
     # a lost one is held at its last value (OwnerController keeps it) in place of dropping out of the term, the
-    # dead band inside which its learned increment is 0, the error gain while its GFM reads back another
-    # correction than the one it sent last (0: base_error_gain always), and whether a late or held correction at
-    # its sender's limit is coupled at the full coupling.
+    # dead band inside which its learned increment is 0, and the error gain while its GFM reads back another
+    # correction than the one it sent last (0: base_error_gain always).
     base_error_gain: float = 0.0
     base_coupling: float = 0.0
     base_neighbours: tuple[str, ...] = ()
@@ -80,7 +79,6 @@ class OwnerPolicy:
     base_hold_lost: bool = False
     base_dead_band: float = 0.0
     base_readback_gain: float = 0.0
-    base_full_share_at_limit: bool = False
 
     def correction(
         self,
@@ -117,9 +115,8 @@ class OwnerPolicy:
         ``previous`` one after the consensus base's step on this interval's ``reading`` (its V/V_ss values, GFM
         bus first) and its neighbours' ``corrections`` as they arrived (in ``base_neighbours``' order; None: lost,
         out of this interval's consensus term; ``late``: which came late, coupled at ``base_late_share``, none if
-        empty, except one at its sender's limit with ``base_full_share_at_limit``); its error integrated at
-        ``base_readback_gain`` if that is set and ``own_link_late`` (its GFM read back another correction than
-        ``previous``); ``previous`` itself without a base."""
+        empty); its error integrated at ``base_readback_gain`` if that is set and ``own_link_late`` (its GFM read
+        back another correction than ``previous``); ``previous`` itself without a base."""
         if not self.has_base:
             return previous
         if len(corrections) != len(self.base_neighbours):
@@ -132,10 +129,7 @@ class OwnerPolicy:
         gain[0] = self.base_readback_gain if own_link_late and self.base_readback_gain > 0 else self.base_error_gain
         adjacency[0, 1:] = [0.0 if c is None else w for c, w in zip(corrections, self.base_weights, strict=True)]
         if late:
-            weak = np.asarray(late, bool)
-            if self.base_full_share_at_limit:  # a sender at its limit stays there: its old correction is its present
-                weak &= np.abs(last[1:]) < 1.0
-            adjacency[0, 1:] *= np.where(weak, self.base_late_share, 1.0)
+            adjacency[0, 1:] *= np.where(np.asarray(late, bool), self.base_late_share, 1.0)
         moved = consensus_update(last, error, adjacency, gain, self.base_coupling, self.v_correction_scale_pu)
         return float(moved[0])
 
@@ -220,7 +214,6 @@ class OwnerPolicy:
             base_hold_lost=self.base_hold_lost,
             base_dead_band=self.base_dead_band,
             base_readback_gain=self.base_readback_gain,
-            base_full_share_at_limit=self.base_full_share_at_limit,
             **arrays,
         )
 
@@ -304,7 +297,6 @@ def _check_base(policy: OwnerPolicy, path: Path) -> None:
     for field_name, is_set in (
         ("base_late_share", policy.base_late_share != 1.0),
         ("base_hold_lost", policy.base_hold_lost),
-        ("base_full_share_at_limit", policy.base_full_share_at_limit),
     ):
         if is_set and not policy.base_neighbour_agents:
             raise PolicyFileError(f"{path}: field {field_name!r} needs 'base_neighbour_agents'")
@@ -330,11 +322,6 @@ def _base_fields_of(data) -> dict:
         **({"base_hold_lost": bool(data["base_hold_lost"])} if "base_hold_lost" in data else {}),
         **({"base_dead_band": float(data["base_dead_band"])} if "base_dead_band" in data else {}),
         **({"base_readback_gain": float(data["base_readback_gain"])} if "base_readback_gain" in data else {}),
-        **(
-            {"base_full_share_at_limit": bool(data["base_full_share_at_limit"])}
-            if "base_full_share_at_limit" in data
-            else {}
-        ),
     }
 
 
@@ -514,7 +501,6 @@ def _base_fields(env: MicrogridEnv, agent: int) -> dict:
         "base_hold_lost": bool(base.hold_lost),
         "base_dead_band": float(base.dead_band),
         "base_readback_gain": float(base.readback_gain),
-        "base_full_share_at_limit": bool(base.full_share_at_limit),
     }
 
 
