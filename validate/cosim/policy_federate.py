@@ -95,7 +95,6 @@ def serve(args: argparse.Namespace) -> int:
         if talks:
             fed.send_vector(message_out, list(controller.outgoing(_age(args, policy.agent, 0), _draw(noise_key, -1))))
         shared = [0.0]  # the corrections it sent, newest first; none before the first interval
-        sent_pu = 0.0  # the correction it sent last, per unit, as its GFM would read it back
         if based:
             fed.send_vector(shared_out, [0.0])  # the environment's first step reads no correction sent
         for n in range(args.steps):
@@ -121,10 +120,11 @@ def serve(args: argparse.Namespace) -> int:
                 sent = _received(fed, shared_in, policy.base_neighbours, "correction", 1, policy, n, args)
                 corrections = [None if c is None else float(c[0]) for c in sent]
                 late = [_age(args, j, n) == 2 for j in policy.base_neighbour_agents]  # each is stamped
-            own_late = reads_back and _read_back(fed, applied_in, mg, n) != sent_pu
+            # its GFM held another correction than the one it sent last (0 before the first), as sent, per unit
+            last_sent = controller.previous * policy.v_correction_scale_pu
+            own_late = reads_back and _read_back(fed, applied_in, mg, n) != last_sent
             correction = controller.step(voltage / v_steady, heard, corrections, late, own_late)
-            sent_pu = correction * policy.v_correction_scale_pu
-            fed.send_double(correction_out, sent_pu)
+            fed.send_double(correction_out, correction * policy.v_correction_scale_pu)
             shared = [correction, *shared][:2]
             if (talks or based) and n + 1 < args.steps:
                 fed.request_time(n * args.interval + MESSAGE_SLOT_S)
